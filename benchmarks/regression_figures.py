@@ -22,20 +22,11 @@ DROP = ("step_time_ms", "startup_ms", "controller")
 
 
 def _run(strategy: str, cycle: str, estimator: str) -> dict:
-    try:                                   # the RunSpec API
-        from emtmpc.sim.spec import RunSpec
-        from emtmpc.sim.loop import simulate
+    from emtmpc.sim.loop import simulate
+    from emtmpc.sim.spec import RunSpec
 
-        res = simulate(RunSpec(strategy=strategy, cycle=cycle, estimator=estimator,
-                               sensor_noise=estimator != "truth"))
-    except ImportError:                    # the API before the node split
-        from emtmpc.cli.compare import _plant_options, _run_one
-        from emtmpc.sim.context import make_context
-
-        ctx = make_context(cycle)
-        res = _run_one(strategy, ctx, preview="auto", horizon=20, estimator=estimator,
-                       plant_options=_plant_options(False, None, estimator),
-                       sensor_noise=estimator != "truth", seed=0, progress=None)
+    res = simulate(RunSpec(strategy=strategy, cycle=cycle, estimator=estimator,
+                           plant={"sensor_noise": estimator != "truth"}))
     return {k: v for k, v in res.metrics.items() if k not in DROP}
 
 

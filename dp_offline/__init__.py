@@ -10,7 +10,7 @@ _MEMO: dict = {}
 
 
 def run(ctx, settings: DPSettings | None = None, progress=None):
-    """Build and solve the DP for a :class:`~emtmpc.sim.context.StrategyContext`.
+    """Build and solve the DP for a :class:`~emtmpc.context.StrategyContext`.
 
     Solutions are memoised per process by (vehicle, cycle, weights) hashes and settings, so a
     comparison that needs the DP for several strategies (DP replay, oracle MPC, causal training)

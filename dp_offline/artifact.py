@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from emtmpc.errors import ArtifactError
+from emtmpc.io import atomic_open
 
 FORMAT = "emtmpc-dp-value/1"
 
@@ -61,19 +60,11 @@ def metadata(solution, ctx) -> dict:
 
 def save(path: str | Path, solution, ctx) -> Path:
     """Write the artifact atomically (temp file + rename); returns the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     meta = metadata(solution, ctx)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
-    os.close(fd)
-    try:
-        np.savez_compressed(tmp, value=solution.value, policy=solution.policy,
+    with atomic_open(path, "wb") as fh:
+        np.savez_compressed(fh, value=solution.value, policy=solution.policy,
                             soc_grid=solution.problem.soc_grid, meta=np.array(json.dumps(meta)))
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return Path(path)
 
 
 def load(path: str | Path, *, expect: dict | None = None) -> tuple[np.ndarray, np.ndarray, dict]:

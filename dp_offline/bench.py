@@ -20,7 +20,7 @@ def _rss_mib() -> float:
 
 def run_one(cycle: str, soc_grid: int, n_speed: int, n_torque: int, repeats: int) -> dict:
     from dp_offline import DPSettings, build_problem, solve
-    from emtmpc.sim.context import make_context
+    from emtmpc.context import make_context
 
     ctx = make_context(cycle)
     settings = DPSettings(soc_points=soc_grid, n_speed=n_speed, n_torque=n_torque)

@@ -46,7 +46,7 @@ from typing import Annotated, Literal, get_args
 import numpy as np
 from pydantic import AfterValidator, Field, ValidationError, model_validator
 
-from emtmpc.config import _format_validation, _Frozen, read_toml
+from emtmpc.config import _Frozen, format_validation, read_toml
 from emtmpc.errors import AHPError, ConfigError, EmtError
 from emtmpc.resources import resolve
 
@@ -438,7 +438,7 @@ def load_ahp(name_or_path: str | Path = "paper", enforce_consistency: bool = Tru
         err = exc.errors()[0]
         if not err["loc"]:  # cross-field check of AHPConfig._check
             raise ConfigError(f"{path}: {err['msg'].removeprefix('Value error, ')}") from None
-        raise ConfigError(_format_validation(path, exc, data)) from None
+        raise ConfigError(format_validation(path, exc, data, AHPConfig)) from None
     if enforce_consistency:
         try:
             pattern_weights(cfg)

@@ -27,11 +27,11 @@ class _Frozen(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-def _increasing(name: str, xs: list[float]) -> None:
+def _increasing(name: str, xs: tuple[float, ...] | list[float]) -> None:
     if len(xs) < 2:
         raise ValueError(f"{name} needs at least 2 points, got {len(xs)}")
     if any(b <= a for a, b in zip(xs, xs[1:])):
-        raise ValueError(f"{name} must be strictly increasing, got {xs}")
+        raise ValueError(f"{name} must be strictly increasing, got {list(xs)}")
 
 
 class VehicleBody(_Frozen):
@@ -52,8 +52,8 @@ class VehicleBody(_Frozen):
 class Engine(_Frozen):
     n_idle_rpm: Annotated[float, Field(gt=0, le=3000)]
     n_max_rpm: Annotated[float, Field(gt=0, le=10000)]
-    full_load_speed_rpm: list[float]
-    full_load_torque_nm: list[Annotated[float, Field(gt=0)]]
+    full_load_speed_rpm: tuple[float, ...]
+    full_load_torque_nm: tuple[Annotated[float, Field(gt=0)], ...]
     fuel_lhv_mj_kg: Annotated[float, Field(gt=30, le=50)]
     willans_e_max: Annotated[float, Field(gt=0.1, lt=0.7)]
     willans_e_quad: Annotated[float, Field(ge=0, lt=0.5)]
@@ -95,10 +95,10 @@ class Machine(_Frozen):
 
 class Battery(_Frozen):
     capacity_ah: Annotated[float, Field(gt=1, le=2000)]
-    ocv_soc: list[Annotated[float, Field(ge=0, le=1)]]
-    ocv_v: list[Pos]
-    r_soc: list[Annotated[float, Field(ge=0, le=1)]]
-    r_internal_ohm: list[Annotated[float, Field(gt=0, le=5)]]
+    ocv_soc: tuple[Annotated[float, Field(ge=0, le=1)], ...]
+    ocv_v: tuple[Pos, ...]
+    r_soc: tuple[Annotated[float, Field(ge=0, le=1)], ...]
+    r_internal_ohm: tuple[Annotated[float, Field(gt=0, le=5)], ...]
     rc_r1_fraction: Annotated[float, Field(ge=0, lt=1)]
     rc_tau_s: Pos
     p_discharge_max_kw: Pos
@@ -168,7 +168,28 @@ class PatternConfig(_Frozen):
 M = TypeVar("M", bound=BaseModel)
 
 
-def _format_validation(path: Path, exc: ValidationError, data: dict[str, Any]) -> str:
+def _allowed_keys(model: type[BaseModel] | None, loc: tuple) -> list[str]:
+    """Field names of the (nested) model that holds the key at ``loc``."""
+    import typing
+
+    for key in loc[:-1]:
+        if model is None:
+            return []
+        field = model.model_fields.get(str(key))
+        if field is None:
+            return []
+        ann = field.annotation
+        cand = [a for a in (ann, *typing.get_args(ann)) if isinstance(a, type) and issubclass(a, BaseModel)]
+        model = cand[0] if cand else None
+    return sorted(model.model_fields) if model is not None else []
+
+
+def format_validation(where: str | Path, exc: ValidationError, data: dict[str, Any],
+                      model: type[BaseModel] | None = None) -> str:
+    """One line for a pydantic error: where, the key, the value, what is wrong and the limit;
+    for an unknown key, the allowed keys and the nearest one."""
+    import difflib
+
     err = exc.errors()[0]
     loc = ".".join(str(x) for x in err["loc"])
     value: Any = data
@@ -179,15 +200,20 @@ def _format_validation(path: Path, exc: ValidationError, data: dict[str, Any]) -
             value = err.get("input")
             break
     msg = err["msg"]
+    extra = f"; {len(exc.errors()) - 1} more error(s)" if len(exc.errors()) > 1 else ""
     if err["type"] == "extra_forbidden":
-        return f"{path}: unknown key '{loc}' (value {value!r}); allowed keys are those of the schema"
+        allowed = _allowed_keys(model, tuple(err["loc"]))
+        name = str(err["loc"][-1])
+        close = difflib.get_close_matches(name, allowed, n=1)
+        hint = f"; did you mean '{close[0]}'?" if close else ""
+        listing = f" Allowed keys: {', '.join(allowed)}." if allowed else ""
+        return f"{where}: unknown key '{loc}' (value {value!r}){hint}{listing}{extra}"
     if err["type"] == "missing":
-        return f"{path}: missing key '{loc}'"
+        return f"{where}: missing key '{loc}'{extra}"
     ctx = err.get("ctx") or {}
     limit = ", ".join(f"{k} {v}" for k, v in ctx.items() if k in ("gt", "ge", "lt", "le"))
     limit_s = f" (allowed: {limit})" if limit else ""
-    extra = f"; {len(exc.errors()) - 1} more error(s)" if len(exc.errors()) > 1 else ""
-    return f"{path}: key '{loc}' = {value!r}: {msg}{limit_s}{extra}"
+    return f"{where}: key '{loc}' = {value!r}: {msg}{limit_s}{extra}"
 
 
 def read_toml(path: Path) -> dict[str, Any]:
@@ -206,11 +232,29 @@ def load_model(model: type[M], path: Path, data: dict[str, Any] | None = None) -
     try:
         return model.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(_format_validation(path, exc, data)) from None
+        raise ConfigError(format_validation(path, exc, data, model)) from None
 
 
-def load_vehicle(name_or_path: str | Path = "heavy_tracked") -> VehicleConfig:
-    return load_model(VehicleConfig, resolve("vehicle", name_or_path))
+def load_vehicle(name_or_path: str | Path = "heavy_tracked",
+                 overrides: dict[str, Any] | None = None) -> VehicleConfig:
+    """The vehicle config; ``overrides`` replace dotted keys (``battery.capacity_ah``) first."""
+    path = resolve("vehicle", name_or_path)
+    if not overrides:
+        return load_model(VehicleConfig, path)
+    data = read_toml(path)
+    for key, value in overrides.items():
+        node: Any = data
+        parts = key.split(".")
+        for p in parts[:-1]:
+            if not isinstance(node, dict) or p not in node:
+                raise ConfigError(f"{path}: vehicle override '{key}': no section '{p}'; sections: "
+                                  f"{', '.join(sorted(VehicleConfig.model_fields))}")
+            node = node[p]
+        if len(parts) < 2 or not isinstance(node, dict):
+            raise ConfigError(f"{path}: vehicle override '{key}' must name a key inside a section, "
+                              f"e.g. 'battery.capacity_ah'")
+        node[parts[-1]] = value
+    return load_model(VehicleConfig, path, data)
 
 
 def load_patterns(name_or_path: str | Path = "default") -> PatternConfig:

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from emtmpc.config import PatternConfig, load_vehicle
+from emtmpc.config import PatternConfig
 from emtmpc.errors import ConfigError, CycleError
 from emtmpc.model.longitudinal import Longitudinal
 from emtmpc.patterns import classify_offline
@@ -167,16 +167,8 @@ def _parse(path: Path, header: list[str], rows: list[tuple[int, list[str]]]) -> 
     return cols
 
 
-def _vehicle_limits(max_accel, max_decel) -> tuple[float, float]:
-    if max_accel is None or max_decel is None:
-        body = load_vehicle().vehicle
-        max_accel = body.max_accel_m_s2 if max_accel is None else max_accel
-        max_decel = body.max_decel_m_s2 if max_decel is None else max_decel
-    return float(max_accel), float(max_decel)
-
-
-def _validate(path: Path, cols: dict[str, np.ndarray], lines: list[int], max_accel: float,
-              max_decel: float, max_speed_kmh: float | None) -> float:
+def _validate(path: Path, cols: dict[str, np.ndarray], lines: list[int], max_accel: float | None,
+              max_decel: float | None, max_speed_kmh: float | None) -> float:
     """Check the values; return the constant step [s]."""
 
     def at(i: int, column: str) -> str:
@@ -226,15 +218,18 @@ def _validate(path: Path, cols: dict[str, np.ndarray], lines: list[int], max_acc
 
     v = cols["speed_kmh"] * KMH_TO_M_S
     acc = np.diff(v) / dt
-    for idx, lim, word, key in ((np.flatnonzero(acc > max_accel), max_accel, "acceleration",
-                                 "max_accel_m_s2"),
-                                (np.flatnonzero(-acc > max_decel), max_decel, "deceleration",
-                                 "max_decel_m_s2")):
+    checks = []
+    if max_accel is not None:
+        checks.append((np.flatnonzero(acc > max_accel), max_accel, "acceleration", "max_accel_m_s2"))
+    if max_decel is not None:
+        checks.append((np.flatnonzero(-acc > max_decel), max_decel, "deceleration", "max_decel_m_s2"))
+    for idx, lim, word, key in checks:
         if idx.size:
             i = int(idx[0]) + 1
             s = cols["speed_kmh"]
             raise CycleError(f"{at(i, 'speed_kmh')}: value {s[i]:g} km/h after {s[i - 1]:g} km/h "
-                             f"over {dt:g} s is {'an' if word[0] == 'a' else 'a'} {word} of {abs(acc[i - 1]):.3g} m/s^2, above "
+                             f"over {dt:g} s is {'an' if word[0] == 'a' else 'a'} {word} of "
+                             f"{abs(acc[i - 1]):.3g} m/s^2, above "
                              f"{key} = {lim:g} m/s^2")
     return dt
 
@@ -243,8 +238,8 @@ def load_cycle(name_or_path: str | Path, *, max_accel_m_s2: float | None = None,
                max_decel_m_s2: float | None = None, max_speed_kmh: float | None = None) -> Cycle:
     """Read and validate a cycle CSV (a shipped name such as ``reference`` or a path).
 
-    Acceleration and deceleration limits default to those of the reference vehicle config;
-    the speed is checked against ``1.05 * max_speed_kmh`` only when that is given.
+    Acceleration and deceleration are checked against the limits given (the vehicle's; no
+    vehicle is loaded here), the speed against ``1.05 * max_speed_kmh``, each only when given.
     """
     try:
         path = resolve("cycles", name_or_path)
@@ -255,8 +250,8 @@ def load_cycle(name_or_path: str | Path, *, max_accel_m_s2: float | None = None,
     if len(rows) < 2:
         raise CycleError(f"{path}: {len(rows)} data row(s); a cycle needs at least 2 (one stage)")
     cols = _parse(path, header, rows)
-    acc_lim, dec_lim = _vehicle_limits(max_accel_m_s2, max_decel_m_s2)
-    dt = _validate(path, cols, [line for line, _ in rows], acc_lim, dec_lim, max_speed_kmh)
+    dt = _validate(path, cols, [line for line, _ in rows], max_accel_m_s2, max_decel_m_s2,
+                   max_speed_kmh)
 
     def ro(x: np.ndarray) -> np.ndarray:
         x = np.ascontiguousarray(x, dtype=float)

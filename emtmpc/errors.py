@@ -26,3 +26,7 @@ class ArtifactError(EmtError):
 
 class CANError(EmtError):
     """A CAN database or frame is invalid."""
+
+
+class EstimationError(EmtError):
+    """Bad input to the estimation code (profile, power beyond the battery, estimator kind)."""

@@ -171,7 +171,7 @@ def test_acceleration_above_vehicle_default_limit(tmp_path):
     # 0 -> 14.4 km/h in 1 s is 4 m/s^2, above the reference vehicle's 3 m/s^2 (the default).
     rejects(write(tmp_path, [HEADER, "0,0,0.1,0,0", "1,14.4,0.1,0,0"]), "line 3 (data row 2)",
             "column 'speed_kmh'", "value 14.4 km/h", "acceleration of 4 m/s^2",
-            f"max_accel_m_s2 = {BODY.max_accel_m_s2:g}")
+            f"max_accel_m_s2 = {BODY.max_accel_m_s2:g}", **LIMITS)
 
 
 def test_acceleration_explicit_limit(tmp_path):
@@ -184,7 +184,7 @@ def test_deceleration_limit(tmp_path):
     # 36 -> 0 km/h in 1 s is 10 m/s^2, above the reference vehicle's 6 m/s^2.
     rejects(write(tmp_path, [HEADER, "0,36,0.1,0,0", "1,0,0.1,0,0"]), "line 3 (data row 2)",
             "column 'speed_kmh'", "deceleration of 10 m/s^2",
-            f"max_decel_m_s2 = {BODY.max_decel_m_s2:g}")
+            f"max_decel_m_s2 = {BODY.max_decel_m_s2:g}", **LIMITS)
 
 
 def test_speed_limit_only_when_given(tmp_path):

@@ -101,16 +101,16 @@ def test_settings_are_validated():
 
 @pytest.fixture(scope="module")
 def reference_dp():
-    from emtmpc.sim.context import make_context
+    from emtmpc.context import make_context
     ctx = make_context("reference")
     return ctx, solve(build_problem(ctx.model, ctx.stages, ctx.weights, ctx.vehicle_cfg.objective))
 
 
 def test_value_at_stage0_equals_rolled_out_cost(reference_dp):
     from emtmpc.control.replay import DPReplay
-    from emtmpc.sim.loop import simulate
+    from emtmpc.sim.loop import run_on_context
     ctx, sol = reference_dp
-    res = simulate(DPReplay(sol), ctx)
+    res = run_on_context(ctx, DPReplay(sol))
     v0 = float(np.interp(ctx.soc0, sol.problem.soc_grid, sol.value[0]))
     # Interpolation error of the 1001-point grid accumulated over 1486 stages; measured ~3e-6
     # relative, bound 1e-4.
@@ -178,15 +178,15 @@ def test_artifact_roundtrip_and_hash_refusal(reference_dp, tmp_path):
 def test_grid_refinement_changes_fuel_little():
     """SOC 501 -> 1001 -> 2001 and decision grid x2 change fuel by < 0.5 % (issue 4 (c))."""
     from emtmpc.control.replay import DPReplay
-    from emtmpc.sim.context import make_context
-    from emtmpc.sim.loop import simulate
+    from emtmpc.context import make_context
+    from emtmpc.sim.loop import run_on_context
     ctx = make_context("reference")
     fuel = {}
     for name, s in {"501": DPSettings(soc_points=501), "1001": DPSettings(),
                     "2001": DPSettings(soc_points=2001),
                     "dec2": DPSettings(n_speed=37, n_torque=41)}.items():
         sol = solve(build_problem(ctx.model, ctx.stages, ctx.weights, ctx.vehicle_cfg.objective, s))
-        fuel[name] = simulate(DPReplay(sol), ctx).metrics["fuel_equiv_g"]
+        fuel[name] = run_on_context(ctx, DPReplay(sol)).metrics["fuel_equiv_g"]
     ref = fuel["1001"]
     for name, f in fuel.items():
         assert abs(f - ref) <= 0.005 * ref, fuel
@@ -196,17 +196,16 @@ def test_dp_v_cost_is_no_worse_than_every_other_strategy(reference_dp):
     """Evidence (d): on the same cycle and model (quasi-static plant, true SOC) no other strategy
     that also ends inside the final-SOC window reaches a lower V-cost than the DP. Strategies:
     rule-based, the DP of mode fuel, the oracle MPC (its terminal cost is this DP's V*)."""
-    from emtmpc.control import make_controller
     from emtmpc.control.mpc import make_oracle_mpc
     from emtmpc.control.replay import DPReplay
-    from emtmpc.sim.loop import simulate
+    from emtmpc.sim.loop import run_on_context
 
     ctx, sol = reference_dp
-    dp = simulate(DPReplay(sol), ctx).metrics
+    dp = run_on_context(ctx, DPReplay(sol)).metrics
     others = {
-        "rule": simulate(make_controller("rule", ctx), ctx).metrics,
-        "dp-fuel": simulate(make_controller("dp-fuel", ctx), ctx).metrics,
-        "mpc-oracle": simulate(make_oracle_mpc(ctx, {"solution": sol}), ctx, preview="perfect").metrics,
+        "rule": run_on_context(ctx, "rule").metrics,
+        "dp-fuel": run_on_context(ctx, "dp-fuel").metrics,
+        "mpc-oracle": run_on_context(ctx, make_oracle_mpc(ctx, {"solution": sol}), preview="perfect").metrics,
     }
     lo, hi = ctx.soc0 - 0.01, ctx.soc0 + 0.01
     for name, m in others.items():

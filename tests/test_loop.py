@@ -12,16 +12,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from emtmpc.control import Command, make_controller
+from emtmpc.context import make_context
+from emtmpc.control import make_controller
 from emtmpc.control.preview import PerfectPreview, PredictedPreview, slice_stages
-from emtmpc.control.rule import RuleController
+from emtmpc.control.rule import RuleConfig, RuleController
+from emtmpc.control.setup import setup_from_context
 from emtmpc.cycles import Stages
 from emtmpc.errors import ConfigError
+from emtmpc.messages import Command
 from emtmpc.resources import resolve
-from emtmpc.sim.context import make_context
-from emtmpc.sim.loop import simulate
+from emtmpc.sim.loop import run_on_context
 from emtmpc.sim.metrics import energy_balance
-from emtmpc.sim.plant import Plant, PlantOptions
+from emtmpc.sim.plant import Plant
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 METRIC_KEYS = {"fuel_g", "fuel_l", "soc_final", "fuel_equiv_g", "soc_rms_dev", "cost_v",
@@ -44,11 +46,11 @@ def short_ctx(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def rule_run(short_ctx):
-    return simulate(make_controller("rule", short_ctx), short_ctx)
+    return run_on_context(short_ctx, "rule")
 
 
 def _without_timing(metrics: dict) -> dict:
-    return {k: v for k, v in metrics.items() if k != "step_time_ms"}
+    return {k: v for k, v in metrics.items() if k not in ("step_time_ms", "startup_ms")}
 
 
 # ------------------------------------------------------------------------ bookkeeping
@@ -83,8 +85,8 @@ def test_soc_and_fuel_bookkeeping_against_the_model(rule_run, short_ctx):
 
 
 def test_balance_with_engine_lag_and_rc_battery(short_ctx):
-    opts = PlantOptions(engine_lag=True, rc_battery=True)
-    res = simulate(RuleController(short_ctx.model), short_ctx, plant_options=opts)
+    res = run_on_context(short_ctx, RuleController(short_ctx.model),
+                         plant={"engine_lag": True, "rc_battery": True})
     eb = energy_balance(res)
     assert eb["engine"] == pytest.approx(eb["sinks"], rel=1e-9)   # identity per point, as above
     # RC battery: SOC by coulomb counting of the RC current
@@ -95,7 +97,7 @@ def test_balance_with_engine_lag_and_rc_battery(short_ctx):
 
 # ------------------------------------------------------------------------ determinism
 def test_rule_is_deterministic(short_ctx, rule_run):
-    again = simulate(make_controller("rule", short_ctx), short_ctx)
+    again = run_on_context(short_ctx, "rule")
     a = json.dumps(_without_timing(rule_run.metrics), sort_keys=True)
     b = json.dumps(_without_timing(again.metrics), sort_keys=True)
     assert a == b
@@ -122,7 +124,7 @@ class _Flaky:
 
 
 def test_controller_that_raises_is_survived(short_ctx):
-    res = simulate(_Flaky(short_ctx.model), short_ctx)
+    res = run_on_context(short_ctx, _Flaky(short_ctx.model))
     n = short_ctx.n
     expected = len(range(0, n, 3)) + len(range(1, n, 3))
     assert res.metrics["controller_errors"] == expected
@@ -139,7 +141,7 @@ def test_demand_beyond_capability_is_shortfall(tmp_path):
     path = tmp_path / "wall.csv"
     path.write_text("\n".join(rows) + "\n")
     ctx = make_context(path)
-    res = simulate(make_controller("rule", ctx), ctx)
+    res = run_on_context(ctx, "rule")
     m = res.metrics
     assert m["shortfall_energy_kwh"] > 0.1
     assert m["shortfall_s"] == ctx.n
@@ -163,14 +165,15 @@ def test_plant_projects_bad_commands(short_ctx):
 
 
 def test_unknown_and_unavailable_strategies(short_ctx):
+    setup = setup_from_context(short_ctx, RuleConfig())
     with pytest.raises(ConfigError, match=r"unknown strategy 'nope'.*rule"):
-        make_controller("nope", short_ctx)
+        make_controller("nope", setup)
     from emtmpc.control import LAZY_CONTROLLERS
 
     LAZY_CONTROLLERS["ghost"] = "emtmpc.control.no_such_module:make"
     try:
         with pytest.raises(ConfigError, match="strategy 'ghost' is not available"):
-            make_controller("ghost", short_ctx)
+            make_controller("ghost", setup)
     finally:
         LAZY_CONTROLLERS.pop("ghost")
 
@@ -205,8 +208,8 @@ def test_predicted_preview_is_causal(short_ctx):
 
 def test_loop_runs_with_predicted_preview_and_ekf(short_ctx):
     # plant_options=None with a filter: the 1-RC plant battery, the model the EKF is built on
-    res = simulate(RuleController(short_ctx.model), short_ctx, preview="predicted",
-                   estimator="ekf", sensor_noise=True, seed=3)
+    res = run_on_context(short_ctx, RuleController(short_ctx.model), preview="predicted",
+                         estimator="ekf", seed=3, **{"plant.sensor_noise": True})
     assert res.options["plant"]["rc_battery"] is True
     assert res.metrics["controller_errors"] == 0
     # noise 1 A / 0.5 V, 2 A bias, 1 % dropouts, exact initial SOC: the estimate stays within
@@ -218,7 +221,7 @@ def test_loop_runs_with_predicted_preview_and_ekf(short_ctx):
 # ------------------------------------------------------------------------ rule on the reference
 def test_rule_keeps_soc_in_window_on_reference():
     ctx = make_context("reference")
-    res = simulate(make_controller("rule", ctx), ctx)
+    res = run_on_context(ctx, "rule")
     m = res.metrics
     bat = ctx.model.battery
     assert bat.soc_min <= m["soc_min"] and m["soc_max"] <= bat.soc_max
@@ -253,6 +256,7 @@ def test_compare_writes_json_and_plots(tmp_path, capsys):
     assert METRIC_KEYS <= set(metrics)
     assert set(metrics["j_mean_per_pattern"]) == {"low", "medium", "high"}
     assert set(metrics["step_time_ms"]) == {"median", "p99", "max"}
+    assert metrics["startup_ms"] >= 0
     for name in ("soc.png", "powers.png", "engine_map.png"):
         data = (out / name).read_bytes()
         assert data[:8] == PNG_SIGNATURE

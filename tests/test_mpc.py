@@ -16,8 +16,8 @@ from emtmpc.control.mpc import MPCController, load_mpc_config
 from emtmpc.control.preview import PerfectPreview
 from emtmpc.control.qp import OSQPProblem, cvxpy_problem, set_cvxpy_params, vectors
 from emtmpc.cycles import Cycle
-from emtmpc.sim.context import make_context
-from emtmpc.sim.loop import simulate
+from emtmpc.context import make_context
+from emtmpc.sim.loop import run_on_context
 
 
 @pytest.fixture(scope="module")
@@ -133,7 +133,7 @@ def test_real_solver_failure_is_handled(short_ctx, oracle):
     # max_iter = 1 makes OSQP stop with a non-solved status; with iterates never accepted
     # (accept_prim_res = 0) every solve is a failure: handled by the fallbacks, never raised
     mpc = _mpc(short_ctx, oracle, accept_prim_res=0.0, osqp={"max_iter": 1, "eps_abs": 1e-9, "eps_rel": 1e-9})
-    res = simulate(mpc, short_ctx, preview="perfect")
+    res = run_on_context(short_ctx, mpc, preview="perfect")
     assert res.metrics["controller_errors"] == 0
     assert sum(mpc.stats.failures.values()) == short_ctx.n == sum(mpc.stats.fallbacks.values())
     assert mpc.stats.accepted_max_iter == 0
@@ -145,10 +145,10 @@ def test_iteration_bounded_iterates_accepted_only_within_tolerance(short_ctx, or
     accept_prim_res; the rest fall back. With a tolerance no iterate can meet, none is used."""
     kw = dict(osqp={"max_iter": 25, "eps_abs": 1e-9, "eps_rel": 1e-9})
     loose = _mpc(short_ctx, oracle, accept_prim_res=1e3, accept_dual_res=1e9, **kw)
-    simulate(loose, short_ctx, preview="perfect")
+    run_on_context(short_ctx, loose, preview="perfect")
     assert loose.stats.accepted_max_iter + loose.stats.failures.get("inaccurate", 0) == short_ctx.n
     strict = _mpc(short_ctx, oracle, accept_prim_res=1e-12, **kw)
-    simulate(strict, short_ctx, preview="perfect")
+    run_on_context(short_ctx, strict, preview="perfect")
     assert strict.stats.accepted_max_iter == 0
     assert sum(strict.stats.fallbacks.values()) == short_ctx.n
 
@@ -165,8 +165,8 @@ def test_whole_cycle_horizon_matches_dp(short_ctx, oracle):
                time_budget_ms=1e6, osqp={"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000,
                                           "adaptive_rho_interval": 200})
     from emtmpc.control.replay import DPReplay
-    dp = simulate(DPReplay(oracle), short_ctx).metrics["cost_v"]
-    got = simulate(mpc, short_ctx, preview="perfect", horizon=n).metrics["cost_v"]
+    dp = run_on_context(short_ctx, DPReplay(oracle)).metrics["cost_v"]
+    got = run_on_context(short_ctx, mpc, preview="perfect", horizon=n).metrics["cost_v"]
     assert mpc.stats.failures == {} and mpc.stats.fallbacks == {}
     # cost_v is negative (reserve terms): compare on the magnitude. 0.5 %: the QP plans on the
     # convex hull of the decision grid and executes hull vertices (measured gap ~0.1 %).

@@ -35,3 +35,24 @@ def dumps(obj: Any) -> str:
 
 def echo_json(obj: Any) -> None:
     typer.echo(dumps(obj))
+
+
+def prepare_out(out, default):
+    """The output folder: ``default`` (created with its parents) when ``out`` is None, else
+    ``out`` itself, created if missing but never its parents (a typo must not create folders
+    elsewhere). A ConfigError when ``out`` is a file or its parent does not exist."""
+    from pathlib import Path
+
+    from emtmpc.errors import ConfigError
+
+    if out is None:
+        path = Path(default)
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"--out {path}: exists and is not a folder")
+    if not path.parent.is_dir():
+        raise ConfigError(f"--out {path}: parent folder {path.parent} does not exist")
+    path.mkdir(exist_ok=True)
+    return path

@@ -51,7 +51,7 @@ def bench_mpc(
 ) -> None:
     """MPC per-step latency (linearisation included) over a whole cycle per horizon, and the same
     QPs re-solved by plain cvxpy problem.solve() in the same run."""
-    from emtmpc.control.bench import bench_mpc as run
+    from emtmpc.sim.bench_mpc import bench_mpc as run
 
     try:
         hs = [int(h) for h in horizons.split(",") if h.strip()]

@@ -10,21 +10,18 @@ always go to stderr.
 
 from __future__ import annotations
 
-import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any, Optional
 
 import typer
 
-from emtmpc.cli._common import dumps
+from emtmpc.cli._common import dumps, prepare_out
+from emtmpc.io import write_atomic
 from emtmpc.errors import ConfigError, EmtError
 
 #: strategies run by default, in this order, when their modules are importable
 DEFAULT_STRATEGIES = ("dp", "dp-fuel", "mpc", "mpc-oracle", "rule")
-#: preview each strategy gets with --preview auto (the causal MPC must not see the future)
-AUTO_PREVIEW = {"mpc": "predicted"}
 #: figures of the paper (§6.2) quoted beside the results, never used as results
 PAPER_REFERENCE = {"paper_dp_l": 68.69, "paper_rule_l": 81.38,
                    "paper_saving_pct": round((81.38 - 68.69) / 81.38 * 100.0, 2),
@@ -34,32 +31,6 @@ PAPER_REFERENCE = {"paper_dp_l": 68.69, "paper_rule_l": 81.38,
 def _note(msg: str) -> None:
     print(f"emt: {msg}", file=sys.stderr)
 
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def write_atomic(path: Path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.write("\n")
-        os.chmod(tmp, 0o666 & ~_umask())   # mkstemp creates 0600; give the usual mode
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    return path
 
 
 def _parse_list(text: str) -> list[str]:
@@ -131,22 +102,30 @@ class _Progress:
 
         def update(k: int, n: int) -> None:
             if k == n or k % 25 == 0:
-                self.progress.update(task, completed=k)
+                self.progress.update(task, completed=k, total=n)
 
         return update
 
 
-def _run_one(name: str, ctx, *, preview: str, horizon: int, estimator: str, plant_options,
-             sensor_noise: bool, seed: int, progress):
-    from emtmpc.control import make_controller
-    from emtmpc.sim.loop import simulate
+PLANT_KEYS = ("engine_lag", "rc_battery", "sensor_noise")
 
-    options = {"overrides": {"horizon": horizon}} if name.startswith("mpc") else {}
-    controller = make_controller(name, ctx, **options)
-    pv = AUTO_PREVIEW.get(name, "perfect") if preview == "auto" else preview
-    return simulate(controller, ctx, preview=pv, horizon=horizon, estimator=estimator,  # type: ignore[arg-type]
-                    plant_options=plant_options, sensor_noise=sensor_noise, seed=seed,
-                    progress=progress, name=name)
+
+def build_spec(spec_file: Optional[Path] = None, **options: Any):
+    """The RunSpec of the CLI options: the spec file's (if any), then every option the user
+    gave (None: not given) on top, validated once. Plant options go into ``plant``."""
+    from emtmpc.sim.spec import RunSpec, spec_from_dict
+
+    data = RunSpec.load(spec_file).to_dict() if spec_file is not None else {}
+    plant = dict(data.get("plant", {}))
+    for key, value in options.items():
+        if value is None:
+            continue
+        if key in PLANT_KEYS:
+            plant[key] = value
+        else:
+            data[key] = value
+    data["plant"] = plant
+    return spec_from_dict(data, where=str(spec_file) if spec_file else "options")
 
 
 def _results_json(ctx, metrics: dict[str, dict[str, Any]], options: dict[str, Any],
@@ -223,58 +202,89 @@ def _table(doc: dict[str, Any], title: str) -> None:
                   f"{ref['paper_rule_l']} L ({ref['paper_saving_pct']} % saving)", highlight=False)
 
 
-def _plant_options(engine_lag: bool, rc_battery: Optional[bool], estimator: str):
-    """Plant options; the RC battery defaults to on with a Kalman filter (see simulate)."""
-    from emtmpc.sim.plant import PlantOptions
+def _run_options():
+    """The options shared by compare and simulate (None: not given, the spec's default)."""
+    return dict(
+        cycle=typer.Option(None, "--cycle", help="Cycle: a shipped name or a CSV path (default reference)."),
+        objective=typer.Option(None, "--objective",
+            help="paper (V of eq 16, the default) or fuel (fuel only, charge-sustaining)."),
+        estimator=typer.Option(None, "--estimator", help="SOC the controllers see: truth (default), ekf or ukf."),
+        preview=typer.Option(None, "--preview",
+            help="auto (default: the oracle strategies perfect, the causal ones predicted), perfect or predicted."),
+        horizon=typer.Option(None, "--horizon", min=1, max=500, help="Preview and MPC horizon in stages (default 20)."),
+        vehicle=typer.Option(None, "--vehicle",
+            help="Vehicle config: shipped name or TOML path (default heavy_tracked)."),
+        ahp=typer.Option(None, "--ahp", help="AHP preset: shipped name or TOML path (default paper)."),
+        mpc_config=typer.Option(None, "--mpc-config", help="MPC config: shipped name or TOML path (default mpc)."),
+        rule_config=typer.Option(None, "--rule-config", help="Rule config: shipped name or TOML path (default rule)."),
+        causal=typer.Option(None, "--causal", help="Causal cost-to-go file (emt dp --export-causal) for the MPC."),
+        sensor_noise=typer.Option(None, "--sensor-noise/--no-sensor-noise",
+            help="Noisy battery sensors (with ekf/ukf)."),
+        engine_lag=typer.Option(None, "--engine-lag/--no-engine-lag", help="Plant: first-order engine-speed lag."),
+        rc_battery=typer.Option(None, "--rc-battery/--no-rc-battery",
+            help="Plant: 1-RC battery (default: on with ekf/ukf, off with truth)."),
+        seed=typer.Option(None, "--seed", min=0, help="Sensor-noise seed (default 0)."),
+        spec_file=typer.Option(None, "--spec", help="A run spec (TOML or JSON); the options above override it."),
+    )
 
-    rc = estimator != "truth" if rc_battery is None else rc_battery
-    return PlantOptions(engine_lag=engine_lag, rc_battery=rc)
+
+_O = _run_options()
+
+
+def _check_files(spec) -> None:
+    """Every named input resolves before any work starts (one clear error otherwise)."""
+    from emtmpc.resources import resolve
+
+    resolve("cycles", spec.cycle)
+    resolve("vehicle", spec.vehicle)
+    resolve("ahp", spec.ahp)
+    resolve("controllers", spec.mpc_config)
+    resolve("controllers", spec.rule_config)
+    if spec.causal and not Path(spec.causal).is_file():
+        raise ConfigError(f"--causal {spec.causal}: no such file")
 
 
 def compare_command(
-    cycle: str = typer.Option("reference", "--cycle", help="Cycle: a shipped name or a CSV path."),
     strategies: Optional[str] = typer.Option(
         None, "--strategies", help="Comma-separated strategies (default: every available one of "
                                    "dp, dp-fuel, mpc, mpc-oracle, rule)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default "
                                                            "results/compare-<cycle>)."),
-    estimator: str = typer.Option("truth", "--estimator", help="SOC the controllers see: truth, ekf or ukf."),
-    preview: str = typer.Option("auto", "--preview", help="auto (mpc: predicted, others: perfect), "
-                                                          "perfect or predicted."),
-    horizon: int = typer.Option(20, "--horizon", min=1, help="Preview horizon [stages]."),
-    vehicle: str = typer.Option("heavy_tracked", "--vehicle", help="Vehicle config."),
-    ahp: str = typer.Option("paper", "--ahp", help="AHP preset."),
-    sensor_noise: bool = typer.Option(False, "--sensor-noise", help="Noisy battery sensors (with ekf/ukf)."),
-    engine_lag: bool = typer.Option(False, "--engine-lag", help="Plant: first-order engine-speed lag."),
-    rc_battery: Optional[bool] = typer.Option(
-        None, "--rc-battery/--no-rc-battery",
-        help="Plant: 1-RC battery (default: on with ekf/ukf, off with truth)."),
-    seed: int = typer.Option(0, "--seed", help="Sensor-noise seed."),
+    cycle: Optional[str] = _O["cycle"], objective: Optional[str] = _O["objective"],
+    estimator: Optional[str] = _O["estimator"], preview: Optional[str] = _O["preview"],
+    horizon: Optional[int] = _O["horizon"], vehicle: Optional[str] = _O["vehicle"],
+    ahp: Optional[str] = _O["ahp"], mpc_config: Optional[str] = _O["mpc_config"],
+    rule_config: Optional[str] = _O["rule_config"], causal: Optional[str] = _O["causal"],
+    sensor_noise: Optional[bool] = _O["sensor_noise"], engine_lag: Optional[bool] = _O["engine_lag"],
+    rc_battery: Optional[bool] = _O["rc_battery"], seed: Optional[int] = _O["seed"],
+    spec_file: Optional[Path] = _O["spec_file"],
     as_json: bool = typer.Option(False, "--json", help="Print the results JSON on stdout."),
 ) -> None:
     """Run strategies in closed loop on one cycle; table, plots and results.json."""
     from emtmpc.plots import write_plots
-    from emtmpc.sim.context import make_context
+    from emtmpc.sim.build import build_context
+    from emtmpc.sim.loop import simulate
 
-    _check_choice("--estimator", estimator, ("truth", "ekf", "ukf"))
-    _check_choice("--preview", preview, ("auto", "perfect", "predicted"))
-    ctx = make_context(cycle, vehicle=vehicle, ahp=ahp)
+    base = build_spec(spec_file, cycle=cycle, objective=objective, estimator=estimator,
+                      preview=preview, horizon=horizon, vehicle=vehicle, ahp=ahp,
+                      mpc_config=mpc_config, rule_config=rule_config, causal=causal,
+                      sensor_noise=sensor_noise, engine_lag=engine_lag, rc_battery=rc_battery,
+                      seed=seed)
+    _check_files(base)
     names = _choose_strategies(strategies)
-    out_dir = Path(out) if out is not None else Path("results") / f"compare-{ctx.cycle.name}"
-    out_dir.mkdir(parents=True, exist_ok=True)
-    plant_options = _plant_options(engine_lag, rc_battery, estimator)
-    options = dict(estimator=estimator, preview=preview, horizon=horizon, sensor_noise=sensor_noise,
-                   seed=seed, plant=plant_options.model_dump())
+    specs = {n: base.replace(strategy=n) for n in names}
+    ctx = build_context(base)
+    out_dir = prepare_out(out, Path("results") / f"compare-{ctx.cycle.name}")
+    options = dict(base.to_dict())
+    options.pop("strategy", None)
     results: dict[str, Any] = {}
     metrics: dict[str, dict[str, Any]] = {}
     json_path = out_dir / "results.json"
     with _Progress() as bar:
-        for name in names:
+        for name, spec in specs.items():
             _note(f"running {name} on {ctx.cycle.name} ({ctx.n} stages)")
             try:
-                res = _run_one(name, ctx, preview=preview, horizon=horizon, estimator=estimator,
-                               plant_options=plant_options, sensor_noise=sensor_noise, seed=seed,
-                               progress=bar.callback(name, ctx.n))
+                res = simulate(spec, ctx=ctx, progress=bar.callback(name, ctx.n))
             except EmtError as exc:
                 if strategies is not None:
                     raise
@@ -293,50 +303,64 @@ def compare_command(
     if as_json:
         typer.echo(text)
     else:
-        _table(doc, f"{ctx.cycle.name}: {ctx.n} stages, vehicle {ctx.vehicle_name}, estimator {estimator}")
+        _table(doc, f"{ctx.cycle.name}: {ctx.n} stages, vehicle {ctx.vehicle_name}, "
+                    f"estimator {base.estimator}, objective {base.objective}")
 
 
 def simulate_command(
-    strategy: str = typer.Option(..., "--strategy", help="Strategy name (e.g. rule, dp, mpc)."),
-    cycle: str = typer.Option("reference", "--cycle", help="Cycle: a shipped name or a CSV path."),
-    estimator: str = typer.Option("truth", "--estimator", help="truth, ekf or ukf."),
-    preview: str = typer.Option("auto", "--preview", help="auto, perfect or predicted."),
-    horizon: int = typer.Option(20, "--horizon", min=1, help="Preview horizon [stages]."),
-    vehicle: str = typer.Option("heavy_tracked", "--vehicle", help="Vehicle config."),
-    ahp: str = typer.Option("paper", "--ahp", help="AHP preset."),
-    sensor_noise: bool = typer.Option(False, "--sensor-noise", help="Noisy battery sensors."),
-    engine_lag: bool = typer.Option(False, "--engine-lag", help="Plant: engine-speed lag."),
-    rc_battery: Optional[bool] = typer.Option(
-        None, "--rc-battery/--no-rc-battery",
-        help="Plant: 1-RC battery (default: on with ekf/ukf, off with truth)."),
-    seed: int = typer.Option(0, "--seed", help="Sensor-noise seed."),
+    strategy: Optional[str] = typer.Option(None, "--strategy",
+        help="Strategy name (e.g. rule, dp, mpc); required unless --spec names one."),
+    cycle: Optional[str] = _O["cycle"], objective: Optional[str] = _O["objective"],
+    estimator: Optional[str] = _O["estimator"], preview: Optional[str] = _O["preview"],
+    horizon: Optional[int] = _O["horizon"], vehicle: Optional[str] = _O["vehicle"],
+    ahp: Optional[str] = _O["ahp"], mpc_config: Optional[str] = _O["mpc_config"],
+    rule_config: Optional[str] = _O["rule_config"], causal: Optional[str] = _O["causal"],
+    sensor_noise: Optional[bool] = _O["sensor_noise"], engine_lag: Optional[bool] = _O["engine_lag"],
+    rc_battery: Optional[bool] = _O["rc_battery"], seed: Optional[int] = _O["seed"],
+    spec_file: Optional[Path] = _O["spec_file"],
+    link: str = typer.Option("inproc", "--link",
+        help="inproc (a direct call) or dbc (every message encoded and decoded through "
+             "configs/can/emt.dbc: what CAN quantisation alone does)."),
+    write_spec: Optional[Path] = typer.Option(None, "--write-spec",
+        help="Also write the run's spec (TOML) to this file."),
     as_json: bool = typer.Option(False, "--json", help="Print the metrics JSON on stdout."),
 ) -> None:
     """Run one strategy in closed loop and print its metrics."""
-    from emtmpc.control import is_available, known_strategies
-    from emtmpc.sim.context import make_context
+    from emtmpc.control import is_available
+    from emtmpc.sim.loop import simulate
 
-    _check_choice("--estimator", estimator, ("truth", "ekf", "ukf"))
-    _check_choice("--preview", preview, ("auto", "perfect", "predicted"))
-    if strategy not in known_strategies():
-        raise ConfigError(f"unknown strategy {strategy!r}; known strategies: {', '.join(known_strategies())}")
-    ok, why = is_available(strategy)
+    if strategy is None and spec_file is None:
+        raise ConfigError("give --strategy NAME (or --spec FILE naming one)")
+    spec = build_spec(spec_file, strategy=strategy, cycle=cycle, objective=objective,
+                      estimator=estimator, preview=preview, horizon=horizon, vehicle=vehicle,
+                      ahp=ahp, mpc_config=mpc_config, rule_config=rule_config, causal=causal,
+                      sensor_noise=sensor_noise, engine_lag=engine_lag, rc_battery=rc_battery,
+                      seed=seed)
+    _check_files(spec)
+    _check_choice("--link", link, ("inproc", "dbc"))
+    ok, why = is_available(spec.strategy)
     if not ok:
         raise ConfigError(why)
-    ctx = make_context(cycle, vehicle=vehicle, ahp=ahp)
-    plant_options = _plant_options(engine_lag, rc_battery, estimator)
+    make_link = None
+    if link == "dbc":
+        try:
+            from hil.link import make_dbc_link
+        except ImportError as exc:
+            raise ConfigError(f"--link dbc is not available: {exc}") from None
+        make_link = make_dbc_link
+    if write_spec is not None:
+        write_atomic(write_spec, spec.to_toml())
     with _Progress() as bar:
-        res = _run_one(strategy, ctx, preview=preview, horizon=horizon, estimator=estimator,
-                       plant_options=plant_options, sensor_noise=sensor_noise, seed=seed,
-                       progress=bar.callback(strategy, ctx.n))
-    doc = {"cycle": ctx.cycle.name, "vehicle": ctx.vehicle_name, "strategy": strategy,
+        res = simulate(spec, make_link=make_link, progress=bar.callback(spec.label, 0))
+    doc = {"cycle": res.cycle, "vehicle": res.vehicle, "strategy": spec.label, "link": link,
+           "spec": spec.to_dict(), "spec_hash": spec.spec_hash(),
            "options": dict(res.options), "metrics": res.metrics}
     if as_json:
         typer.echo(dumps(doc))
         return
     m = doc["metrics"]
-    _table({"strategies": {strategy: m}, "fuel_vs_dp_pct": {}, "reference": PAPER_REFERENCE},
-           f"{ctx.cycle.name}: {ctx.n} stages, vehicle {ctx.vehicle_name}, estimator {estimator}")
+    _table({"strategies": {spec.label: m}, "fuel_vs_dp_pct": {}, "reference": PAPER_REFERENCE},
+           f"{res.cycle}: {m['n_stages']} stages, vehicle {res.vehicle}, estimator {spec.estimator}")
     cv = m["constraint_violations"]
     print(f"SOC {m['soc_initial']:.3f} -> {m['soc_final']:.4f} (range {m['soc_min']:.4f}-"
           f"{m['soc_max']:.4f}), projections {cv['projections']}, SOC outside window "

@@ -23,29 +23,28 @@ def _pct(a: float, b: float) -> float:
 
 
 def crossval(cycles: list[str], progress=None) -> dict[str, Any]:
-    from emtmpc.cli.compare import _run_one
-    from emtmpc.control.mpc import causal_terminal_for, make_causal_mpc
+    from emtmpc.control.costtogo import causal_terminal_for
     from emtmpc.resources import shipped_names
-    from emtmpc.sim.context import make_context
+    from emtmpc.sim.build import build_context, build_setup
     from emtmpc.sim.loop import simulate
+    from emtmpc.sim.spec import RunSpec
 
     shipped = shipped_names("cycles")
     rows = []
     for name in cycles:
-        ctx = make_context(name)
-        term = causal_terminal_for(ctx)        # trained on the shipped cycles other than this one
-        res = {}
-        for s in STRATEGIES:
-            if progress:
-                progress(f"{s} on {name}")
-            r = _run_one(s, ctx, preview="auto", horizon=20, estimator="truth", plant_options=None,
-                         sensor_noise=False, seed=0, progress=None)
-            res[s] = r.metrics
+        base = RunSpec(cycle=name)
+        ctx = build_context(base)
+        # trained on the shipped cycles other than this one (what the mpc strategy does)
+        term = causal_terminal_for(build_setup(base, ctx, oracle=False), exclude_cycle=name)
+        specs = {s: base.replace(strategy=s) for s in STRATEGIES}
         # ablation: the same MPC without a terminal cost
-        if progress:
-            progress(f"mpc-no-terminal on {name}")
-        flat = make_causal_mpc(ctx, {"overrides": {"terminal": "none"}, "name": "mpc-no-terminal"})
-        res["mpc-no-terminal"] = simulate(flat, ctx, preview="predicted", horizon=20).metrics
+        specs["mpc-no-terminal"] = base.replace(strategy="mpc", name="mpc-no-terminal",
+                                                **{"mpc.terminal": "none"})
+        res = {}
+        for label, spec in specs.items():
+            if progress:
+                progress(f"{label} on {name}")
+            res[label] = simulate(spec, ctx=ctx).metrics
         dp = res["dp"]
         rows.append({
             "cycle": name, "trained_on": list(term.meta.get("trained_on", [])),
@@ -67,7 +66,7 @@ def crossval_command(
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """Train the causal cost-to-go on all shipped cycles but one, test on that one, for each."""
-    from emtmpc.cli.compare import write_atomic
+    from emtmpc.io import write_atomic
     from emtmpc.resources import shipped_names
 
     names = [c.strip() for c in cycles.split(",")] if cycles else shipped_names("cycles")

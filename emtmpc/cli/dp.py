@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from emtmpc.cli._common import dumps, echo_json
+from emtmpc.cli._common import dumps, echo_json, prepare_out
 from emtmpc.errors import ConfigError
 
 
@@ -34,14 +34,23 @@ def dp_command(
     from rich.progress import Progress
 
     from dp_offline import DPSettings, artifact, build_problem, solve
-    from emtmpc.cli.compare import write_atomic
+    from emtmpc.io import write_atomic
     from emtmpc.control.replay import DPReplay
-    from emtmpc.sim.context import make_context
+    from emtmpc.sim.build import build_context
     from emtmpc.sim.loop import simulate
+    from emtmpc.sim.spec import spec_from_dict
 
     settings = DPSettings(soc_points=soc_grid, n_speed=n_speed, n_torque=n_torque, mode=mode)
-    ctx = make_context(cycle, vehicle=vehicle, ahp=ahp)
-    out = out or Path("results") / f"dp-{ctx.cycle.name}-{mode}"
+    train_names = _train_list(train, export_causal, settings)     # checked before any work
+    if export_causal is not None and not Path(export_causal).parent.is_dir():
+        raise ConfigError(f"--export-causal {export_causal}: folder {Path(export_causal).parent} "
+                          f"does not exist")
+    spec = spec_from_dict({"strategy": "dp", "cycle": cycle, "vehicle": vehicle, "ahp": ahp,
+                           "objective": "fuel" if mode == "fuel" else "paper"}, where="options")
+    ctx = build_context(spec)
+    default_out = Path("results") / f"dp-{ctx.cycle.name}-{mode}"
+    if out is not None:
+        prepare_out(out, default_out)       # refuse a bad --out before the DP runs
     t0 = time.perf_counter()
     with Progress(transient=True, console=_stderr_console()) as bar:
         task = bar.add_task("DP backward", total=ctx.n)
@@ -50,7 +59,9 @@ def dp_command(
         bar.update(task, completed=ctx.n)
         t_dp = time.perf_counter() - t0
         task2 = bar.add_task("rollout", total=ctx.n)
-        res = simulate(DPReplay(sol), ctx, progress=lambda k, n: bar.update(task2, completed=k), name="dp")
+        res = simulate(spec, ctx=ctx, strategy=DPReplay(sol),
+                       progress=lambda k, n: bar.update(task2, completed=k))
+    out = prepare_out(out, default_out)
     path = artifact.save(out / "value.npz", sol, ctx)
     m = res.metrics
     soc0 = ctx.soc0
@@ -69,7 +80,7 @@ def dp_command(
         "artifact": str(path), "metrics": m,
     }
     if export_causal is not None:
-        doc["causal_costtogo"] = _export_causal(export_causal, ctx, train, settings)
+        doc["causal_costtogo"] = _export_causal(export_causal, ctx, train_names, settings)
     write_atomic(out / "dp.json", dumps(doc))
     if as_json:
         echo_json(doc)
@@ -83,16 +94,31 @@ def dp_command(
     typer.echo(f"  wrote {path} and {out / 'dp.json'}")
 
 
-def _export_causal(path: Path, ctx, train: Optional[str], settings) -> dict:
-    """Fit the stationary per-pattern cost-to-go (emtmpc.control.costtogo) and save it."""
-    from emtmpc.control.mpc import causal_terminal_for
+def _train_list(train: Optional[str], export_causal: Optional[Path], settings) -> list[str] | None:
+    """The --train cycles, validated (each must resolve) before any work starts."""
+    from emtmpc.resources import resolve
 
-    names = [t.strip() for t in train.split(",")] if train else None
-    if names is not None and (not names or any(not n for n in names)):
+    if train is None:
+        return None
+    if export_causal is None:
+        raise ConfigError("--train is used only with --export-causal")
+    names = [t.strip() for t in train.split(",")]
+    if not names or any(not n for n in names):
         raise ConfigError(f"--train {train!r}: give a comma-separated list of cycles")
+    for n in names:
+        resolve("cycles", n)
     if settings.mode != "multi":
         raise ConfigError(f"--export-causal needs --mode multi (the MPC's objective), not {settings.mode!r}")
-    term = causal_terminal_for(ctx, train=names, settings=settings)
+    return names
+
+
+def _export_causal(path: Path, ctx, names: list[str] | None, settings) -> dict:
+    """Fit the stationary per-pattern cost-to-go (emtmpc.control.costtogo) and save it."""
+    from emtmpc.control.costtogo import causal_terminal_for
+
+    if settings.mode != "multi":
+        raise ConfigError(f"--export-causal needs --mode multi (the MPC's objective), not {settings.mode!r}")
+    term = causal_terminal_for(ctx, exclude_cycle=ctx.cycle.name, train=names, settings=settings)
     saved = term.save(path)
     return {"path": str(saved), "trained_on": term.meta["trained_on"], "hash": term.meta["hash"]}
 

@@ -1,7 +1,7 @@
 """Controllers and their registry.
 
 Every strategy implements :class:`~emtmpc.control.base.Controller`. A strategy is built by name
-with :func:`make_controller` from a :class:`~emtmpc.sim.context.StrategyContext` and an options
+with :func:`make_controller` from a :class:`~emtmpc.context.StrategyContext` and an options
 dict. Built-in strategies register here; heavy or optional ones are registered *lazily* as
 ``"module:function"`` strings (:data:`LAZY_CONTROLLERS`) and imported on first use, so that a
 strategy whose module is missing or broken gives one clear :class:`~emtmpc.errors.ConfigError`
@@ -15,15 +15,16 @@ import importlib
 import logging
 from typing import TYPE_CHECKING, Any, Callable
 
-from emtmpc.control.base import Command, Controller, Observation, Preview
+from emtmpc.control.base import Controller, Observation, Preview
 from emtmpc.errors import ConfigError
+from emtmpc.messages import Command
 
 if TYPE_CHECKING:
-    from emtmpc.sim.context import StrategyContext
+    from emtmpc.control.setup import ControllerSetup
 
 log = logging.getLogger(__name__)
 
-Factory = Callable[["StrategyContext", dict], Controller]
+Factory = Callable[["ControllerSetup", dict], Controller]
 
 #: name -> factory(ctx, options) of the strategies registered so far
 CONTROLLERS: dict[str, Factory] = {}
@@ -35,6 +36,9 @@ LAZY_CONTROLLERS: dict[str, str] = {
     "mpc": "emtmpc.control.mpc:make_causal_mpc",
     "mpc-oracle": "emtmpc.control.mpc:make_oracle_mpc",
 }
+
+#: strategies that read the cycle under test (the declared oracle input of their setup)
+ORACLE_STRATEGIES = frozenset({"dp", "dp-fuel", "mpc-oracle"})
 
 
 def register_controller(name: str, factory: Factory) -> None:
@@ -81,22 +85,22 @@ def is_available(name: str) -> tuple[bool, str]:
     return True, ""
 
 
-def make_controller(name: str, ctx: "StrategyContext", **options: Any) -> Controller:
-    """Build strategy ``name`` for ``ctx``; ConfigError naming the strategy on any failure."""
+def make_controller(name: str, setup: "ControllerSetup", **options: Any) -> Controller:
+    """Build strategy ``name`` from ``setup``; ConfigError naming the strategy on any failure."""
     factory = _resolve(name)
     try:
-        return factory(ctx, dict(options))
+        return factory(setup, dict(options))
     except ImportError as exc:   # a dependency of the strategy is missing or not written yet
         raise ConfigError(f"strategy {name!r} is not available: {exc}") from None
 
 
-def _make_rule(ctx: "StrategyContext", options: dict) -> Controller:
+def _make_rule(setup: "ControllerSetup", options: dict) -> Controller:
     from emtmpc.control.rule import make_rule
 
-    return make_rule(ctx, options)
+    return make_rule(setup, options)
 
 
 register_controller("rule", _make_rule)
 
-__all__ = ["CONTROLLERS", "LAZY_CONTROLLERS", "Command", "Controller", "Observation", "Preview",
+__all__ = ["CONTROLLERS", "LAZY_CONTROLLERS", "ORACLE_STRATEGIES", "Command", "Controller", "Observation", "Preview",
            "is_available", "known_strategies", "make_controller", "register_controller"]

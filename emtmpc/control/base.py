@@ -1,6 +1,7 @@
 """The one controller seam: every strategy (rule-based, MPC, DP replay) implements
-:class:`Controller`, and the one closed loop (:mod:`emtmpc.sim.loop`) drives any of them,
-in-process or over CAN.
+:class:`Controller`; the controller node (:mod:`emtmpc.sim.controller_node`) drives any of
+them, in-process or over CAN. :class:`~emtmpc.messages.Command` lives in the neutral
+:mod:`emtmpc.messages`.
 
 Timing convention: step ``k`` decides the command for stage ``k``, the interval
 ``[t_k, t_k + dt]``. The demand of the current stage (the driver's request) is known when the
@@ -13,6 +14,8 @@ from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+
+from emtmpc.messages import Command
 
 
 @dataclass(frozen=True)
@@ -43,15 +46,6 @@ class Observation:
     w_e: float           # measured engine speed [rad/s]
     v: float             # measured vehicle speed at t_k [m/s]
     pattern: int         # causal driving-pattern classification at t_k
-
-
-@dataclass(frozen=True)
-class Command:
-    """The model's two free decisions; T_A and T_B follow in the plant (docs/model.md)."""
-
-    w_e: float           # engine speed request [rad/s]
-    t_e: float           # engine torque request [N*m]
-    source: str = ""     # who produced it, e.g. "rule", "qp", "fallback-shift", "fallback-rule"
 
 
 @runtime_checkable

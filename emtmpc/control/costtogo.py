@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from emtmpc.errors import ArtifactError
+from emtmpc.io import atomic_open
 
 log = logging.getLogger(__name__)
 
@@ -63,11 +64,10 @@ class CausalTerminal:
                                np.diff(self.phi[pattern]) / np.diff(self.grid)))
 
     def save(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(path, grid=self.grid, phi=self.phi,
-                            meta=np.array(json.dumps({"format": FORMAT, **self.meta})))
-        return path
+        with atomic_open(path, "wb") as fh:
+            np.savez_compressed(fh, grid=self.grid, phi=self.phi,
+                                meta=np.array(json.dumps({"format": FORMAT, **self.meta})))
+        return Path(path)
 
     @classmethod
     def load(cls, path: str | Path) -> "CausalTerminal":
@@ -116,3 +116,90 @@ def fit_causal(solutions_and_patterns, exclude_end_s: float = 300.0, dt: float =
         phi[p, 1:] = np.cumsum(lam * np.diff(grid))
     digest = hashlib.sha256(phi.tobytes()).hexdigest()[:16]
     return CausalTerminal(grid, phi, {"trained_on": names, "exclude_end_s": exclude_end_s, "hash": digest})
+
+
+# ---------------------------------------------------------------------- training, cached
+def _code_version() -> str:
+    """Hash of the package version and the sources a cost-to-go depends on (model, objectives,
+    DP, this module): a change of any of them retrains."""
+    import emtmpc
+    import dp_offline
+
+    h = hashlib.sha256(emtmpc.__version__.encode())
+    roots = [Path(emtmpc.__file__).parent / "model", Path(dp_offline.__file__).parent]
+    files = sorted(f for r in roots for f in r.glob("*.py"))
+    files += [Path(emtmpc.__file__).parent / "objectives.py", Path(__file__)]
+    for f in files:
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def causal_cache_dir() -> Path:
+    """The folder of cached causal cost-to-go artifacts (the user's cache folder)."""
+    from emtmpc.cache import cache_dir
+
+    return cache_dir("costtogo")
+
+
+def causal_terminal_for(setup, exclude_cycle: str | None = None, train: list[str] | None = None,
+                        settings=None, fit_exclude_end_s: float = 300.0) -> CausalTerminal:
+    """The stationary per-pattern cost-to-go fitted from the DP (``settings``, default
+    ``DPSettings()``; mode ``fuel`` under the fuel objective) on the ``train`` cycles — by default
+    the shipped cycles other than ``exclude_cycle``.
+
+    ``setup`` gives the vehicle, the pattern division and the weights (a
+    :class:`~emtmpc.control.setup.ControllerSetup` or a context). The result is cached in
+    memory and on disk (:func:`causal_cache_dir`), keyed by everything it depends on: the
+    training cycles' contents, the vehicle configuration, the weights, the pattern config, the
+    DP settings, ``fit_exclude_end_s`` and the code version.
+    """
+    from dp_offline import DPSettings, artifact, run
+    from emtmpc.context import make_context
+    from emtmpc.resources import resolve, shipped_names
+
+    if settings is None:
+        settings = DPSettings(mode="fuel" if getattr(setup, "objective", "paper") == "fuel" else "multi")
+    if train is None:
+        train = [n for n in shipped_names("cycles") if n != exclude_cycle]
+    if not train:
+        raise ArtifactError("causal cost-to-go: no training cycle left")
+    parts = {
+        "train": [[n, hashlib.sha256(resolve("cycles", n).read_bytes()).hexdigest()] for n in train],
+        "vehicle": artifact.vehicle_hash(setup.vehicle_cfg),
+        "weights": {k: [float(x) for x in v] for k, v in sorted(setup.ahp_weights.items())},
+        "patterns": setup.pattern_cfg.model_dump(),
+        "settings": repr(settings),
+        "exclude_end_s": float(fit_exclude_end_s),
+        "code": _code_version(),
+    }
+    key = hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:24]
+    if key in _CAUSAL_MEMO:
+        return _CAUSAL_MEMO[key]
+    path = causal_cache_dir() / f"causal-{key}.npz"
+    if path.is_file():
+        try:
+            term = CausalTerminal.load(path)
+            _CAUSAL_MEMO[key] = term
+            log.info("causal cost-to-go from the cache %s", path)
+            return term
+        except ArtifactError as exc:
+            log.warning("cached cost-to-go %s unreadable (%s); training again", path, exc)
+    items = []
+    for name in train:
+        c = make_context(name, vehicle=setup.vehicle_cfg, ahp=setup.ahp_name,
+                         patterns=setup.pattern_cfg, ahp_weights=setup.ahp_weights,
+                         vehicle_name=setup.vehicle_name)
+        items.append((run(c, settings), c.stages.pattern, c.cycle.name))
+    term = fit_causal(items, exclude_end_s=fit_exclude_end_s, dt=float(setup.dt))
+    term.meta["cache_key"] = key
+    log.info("causal cost-to-go trained on %s", ", ".join(train))
+    try:
+        term.save(path)
+    except OSError as exc:   # a read-only cache folder costs time, not correctness
+        log.warning("cannot cache the cost-to-go in %s: %s", path, exc)
+    _CAUSAL_MEMO[key] = term
+    return term
+
+
+_CAUSAL_MEMO: dict[str, CausalTerminal] = {}

@@ -347,65 +347,47 @@ def shift_solution(L: QPLayout, x: np.ndarray, y: np.ndarray):
 
 
 # ---------------------------------------------------------------------- factories
-_CAUSAL_CACHE: dict = {}
+def _config(options: dict) -> MPCConfig:
+    return options.get("config") or load_mpc_config(**options.get("overrides", {}))
 
 
-def causal_terminal_for(ctx, exclude_cycle: str | None = None, cfg: MPCConfig | None = None,
-                        train: list[str] | None = None, settings=None):
-    """Stationary per-pattern cost-to-go fitted from the DP (``settings``, default DPSettings())
-    on the ``train`` cycles — by default the shipped cycles other than the test cycle
-    (``exclude_cycle`` or ``ctx``'s). Cached per process."""
-    from dp_offline import run
-    from emtmpc.control.costtogo import fit_causal
-    from emtmpc.resources import shipped_names
-    from emtmpc.sim.context import make_context
+def make_causal_mpc(setup, options: dict | None = None) -> MPCController:
+    """The causal MPC: the terminal cost of ``cfg.terminal`` (``causal``: the stationary
+    cost-to-go trained on the shipped cycles other than the one under test, or loaded from
+    ``options["causal_file"]`` / ``cfg.causal_file``; ``none``; ``oracle``: V* of the same cycle,
+    which needs the setup's oracle input)."""
+    from emtmpc.control.costtogo import CausalTerminal, OracleTerminal, ZeroTerminal, causal_terminal_for
 
-    cfg = cfg or load_mpc_config()
-    if train is None:
-        test = exclude_cycle or ctx.cycle.name
-        train = [n for n in shipped_names("cycles") if n != test]
-    key = (tuple(train), ctx.vehicle_name, ctx.ahp_name, cfg.fit_exclude_end_s, settings)
-    if key not in _CAUSAL_CACHE:
-        items = []
-        for name in train:
-            c = make_context(name, vehicle=ctx.vehicle_name, ahp=ctx.ahp_name)
-            items.append((run(c, settings), c.stages.pattern, c.cycle.name))
-        _CAUSAL_CACHE[key] = fit_causal(items, exclude_end_s=cfg.fit_exclude_end_s, dt=ctx.dt)
-        log.info("causal cost-to-go trained on %s", ", ".join(train))
-    return _CAUSAL_CACHE[key]
-
-
-def make_causal_mpc(ctx, options: dict | None = None) -> MPCController:
     options = dict(options or {})
-    cfg = options.get("config") or load_mpc_config(**options.get("overrides", {}))
+    cfg = _config(options)
     terminal = options.get("terminal")
+    causal_file = options.get("causal_file") or cfg.causal_file
     if terminal is None:
-        if cfg.terminal == "causal" and cfg.causal_file:
-            from emtmpc.control.costtogo import CausalTerminal
-
-            terminal = CausalTerminal.load(cfg.causal_file)
-            if ctx.cycle.name in terminal.meta.get("trained_on", []):
+        if cfg.terminal == "causal" and causal_file:
+            terminal = CausalTerminal.load(causal_file)
+            if setup.cycle_name in terminal.meta.get("trained_on", []):
                 log.warning("causal cost-to-go %s was trained on %s, the cycle under test: the "
-                            "result is not causal", cfg.causal_file, ctx.cycle.name)
+                            "result is not causal", causal_file, setup.cycle_name)
         elif cfg.terminal == "causal":
-            terminal = causal_terminal_for(ctx, cfg=cfg)
+            terminal = causal_terminal_for(setup, exclude_cycle=setup.cycle_name,
+                                           fit_exclude_end_s=cfg.fit_exclude_end_s)
         elif cfg.terminal == "none":
-            from emtmpc.control.costtogo import ZeroTerminal
-
             terminal = ZeroTerminal()
         else:
             from dp_offline import run
-            from emtmpc.control.costtogo import OracleTerminal
 
-            terminal = OracleTerminal(run(ctx))
-    return MPCController(ctx, cfg, terminal, name=options.get("name", "mpc"))
+            terminal = OracleTerminal(run(setup.require_oracle("mpc with terminal = oracle")))
+    return MPCController(setup, cfg, terminal, name=options.get("name", "mpc"),
+                         fallback=options.get("fallback"))
 
 
-def make_oracle_mpc(ctx, options: dict | None = None) -> MPCController:
+def make_oracle_mpc(setup, options: dict | None = None) -> MPCController:
+    """The oracle MPC: V* of the same cycle as terminal cost (the setup's oracle input)."""
     from dp_offline import run
     from emtmpc.control.costtogo import OracleTerminal
 
     options = dict(options or {})
-    cfg = options.get("config") or load_mpc_config(**options.get("overrides", {}))
-    sol = options.get("solution") or run(ctx)
-    return MPCController(ctx, cfg, OracleTerminal(sol), name=options.get("name", "mpc-oracle"))
+    cfg = _config(options)
+    sol = options.get("solution") or run(setup.require_oracle("mpc-oracle"))
+    return MPCController(setup, cfg, OracleTerminal(sol), name=options.get("name", "mpc-oracle"),
+                         fallback=options.get("fallback"))

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import logging
 
-from emtmpc.control.base import Command, Observation, Preview
+from emtmpc.control.base import Observation, Preview
+from emtmpc.messages import Command
 
 log = logging.getLogger(__name__)
 
@@ -30,20 +31,27 @@ class DPReplay:
         return Command(w_e=w_e, t_e=t_e, source="dp")
 
 
-def make_dp_replay(ctx, options: dict | None = None) -> DPReplay:
-    """Solve the DP on the context's cycle (or reuse ``options['solution']``) and replay it."""
+def make_dp_replay(setup, options: dict | None = None) -> DPReplay:
+    """Solve the DP on the cycle under test (the setup's declared oracle input; or reuse
+    ``options['solution']``) and replay it. The DP minimises the run's objective: V of eq (16)
+    under ``paper``, fuel alone under ``fuel`` (``options['mode']`` overrides)."""
     from dp_offline import DPSettings, run
 
     options = dict(options or {})
     solution = options.get("solution")
     if solution is None:
-        settings = options.get("settings") or DPSettings(mode=options.get("mode", "multi"))
+        ctx = setup.require_oracle("dp")
+        settings = options.get("settings")
+        if settings is None:
+            objective = options.get("objective", getattr(setup, "objective", "paper"))
+            mode = options.get("mode", "fuel" if objective == "fuel" else "multi")
+            settings = DPSettings(**{**options.get("dp", {}), "mode": mode})
         solution = run(ctx, settings, progress=options.get("progress"))
     replay = DPReplay(solution)
     replay.name = options.get("name", "dp" if solution.problem.settings.mode == "multi" else "dp-fuel")
     return replay
 
 
-def make_dp_fuel_replay(ctx, options: dict | None = None) -> DPReplay:
-    """The DP of mode ``fuel`` (J1 alone: the fuel-optimal benchmark) replayed."""
-    return make_dp_replay(ctx, {**(options or {}), "mode": "fuel"})
+def make_dp_fuel_replay(setup, options: dict | None = None) -> DPReplay:
+    """The DP of mode ``fuel`` (the fuel-optimal benchmark) replayed."""
+    return make_dp_replay(setup, {**(options or {}), "mode": "fuel"})

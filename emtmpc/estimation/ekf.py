@@ -4,7 +4,7 @@ State ``x = [SOC, U1, b]``: state of charge, RC-branch voltage [V] and the curre
 [A] as an augmented random-walk state. Input: the MEASURED current ``i_meas``; the filter's
 current is ``i = i_meas - b`` (sign: positive charging). One step, with ``a = e^(-dt/tau)``
 and the resistances frozen at the prior SOC (the same exact ZOH discretisation as the plant,
-:mod:`emtmpc.estimation.battery_rc`)::
+:mod:`emtmpc.model.battery_rc`)::
 
     predict  SOC' = SOC + (i_meas - b) dt / capacity_as
              U1'  = a U1 + R1(SOC) (1 - a) (i_meas - b)
@@ -51,7 +51,7 @@ from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, Unscen
 from pydantic import Field
 
 from emtmpc.config import NonNeg, Pos, _Frozen, load_model
-from emtmpc.estimation.battery_rc import EstimationError
+from emtmpc.errors import EstimationError
 from emtmpc.estimation.sensors import SensorConfig
 from emtmpc.model.components import Battery
 from emtmpc.resources import resolve
@@ -271,12 +271,8 @@ class SocEKF(_KalmanBase):
         self._hxv = np.zeros((1, 1))
         self._reset_counters()
 
-    def step(self, i_meas: float, v_meas: float, valid: bool, dt: float,
-             soc_true: float | None = None) -> float:
-        """One predict (+ update when the voltage is valid); returns the SOC estimate.
-
-        ``soc_true`` is ignored (it exists so every estimator shares one signature).
-        """
+    def step(self, i_meas: float, v_meas: float, valid: bool, dt: float) -> float:
+        """One predict (+ update when the voltage is valid); returns the SOC estimate."""
         if not dt > 0:
             _check_dt(dt)
         kf, m = self.kf, self.model
@@ -394,8 +390,7 @@ class SocUKF(_KalmanBase):
     def _hx(self, x: np.ndarray, u: float = 0.0) -> np.ndarray:
         return np.array([self.model.hx(x[0], x[1], x[2], u)])
 
-    def step(self, i_meas: float, v_meas: float, valid: bool, dt: float,
-             soc_true: float | None = None) -> float:
+    def step(self, i_meas: float, v_meas: float, valid: bool, dt: float) -> float:
         dt = _check_dt(dt)
         kf, m = self.kf, self.model
         u, var_i, v_ok = self._input(i_meas, v_meas, valid)
@@ -435,6 +430,7 @@ class TruthEstimator:
 
     def step(self, i_meas: float, v_meas: float, valid: bool, dt: float,
              soc_true: float | None = None) -> float:
+        """The ideal SOC sensor: returns ``soc_true`` (the measurements are ignored)."""
         if soc_true is None or not math.isfinite(soc_true):
             raise EstimationError("estimator 'truth' needs soc_true at every step")
         self._soc = float(soc_true)

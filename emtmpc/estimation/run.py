@@ -31,12 +31,11 @@ from typing import Any, Literal
 import numpy as np
 from scipy.stats import chi2
 
-from emtmpc.errors import ConfigError, CycleError
-from emtmpc.estimation.battery_rc import EstimationError, RCBattery
-from emtmpc.estimation.ekf import EstimatorConfig, make_estimator
+from emtmpc.errors import CycleError, EstimationError
+from emtmpc.model.battery_rc import RCBattery
+from emtmpc.estimation.ekf import EstimatorConfig, TruthEstimator, make_estimator
 from emtmpc.estimation.sensors import BatterySensors
 from emtmpc.model.components import Battery
-from emtmpc.resources import resolve
 
 log = logging.getLogger(__name__)
 
@@ -61,46 +60,18 @@ def charge_pattern(n: int, dt: float, seed: int, amplitude_w: float = PATTERN_AM
     return out
 
 
-def _read_cycle_columns(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Fallback reader (no :mod:`emtmpc.cycles`): columns t_s and p_elec_kw (0 when absent)."""
-    try:
-        data = np.genfromtxt(path, delimiter=",", names=True, dtype=float, encoding="utf-8")
-    except (OSError, ValueError) as exc:
-        raise CycleError(f"{path}: cannot read as CSV: {exc}") from None
-    names = data.dtype.names or ()
-    if "t_s" not in names:
-        raise CycleError(f"{path}: column 't_s' missing (header has {', '.join(names) or 'nothing'})")
-    t = np.atleast_1d(data["t_s"])
-    p = np.atleast_1d(data["p_elec_kw"]) * 1e3 if "p_elec_kw" in names else np.zeros_like(t)
-    for col, arr in (("t_s", t), ("p_elec_kw", p)):
-        bad = np.flatnonzero(~np.isfinite(arr))
-        if bad.size:
-            raise CycleError(f"{path}: data row {bad[0] + 1}, column '{col}': not a number")
-    return t, p
-
-
 def power_profile_from_cycle(name_or_path: str | Path, seed: int = 0,
                              amplitude_w: float = PATTERN_AMPLITUDE_W) -> tuple[np.ndarray, float, str]:
     """Battery power profile [W] per stage of a cycle, its step [s] and the cycle's name.
 
-    Uses :func:`emtmpc.cycles.load_cycle` (validated) when that module is importable, else a
-    plain read of the ``t_s`` and ``p_elec_kw`` columns. Stage ``k`` holds the electric demand
-    of sample ``k`` (zero-order hold, as :func:`emtmpc.cycles.make_stages`).
+    The cycle is read by :func:`emtmpc.cycles.load_cycle` (validated; only its electric demand
+    is used, so no vehicle limits apply). Stage ``k`` holds the electric demand of sample ``k``
+    (zero-order hold, as :func:`emtmpc.cycles.make_stages`).
     """
-    try:
-        from emtmpc.cycles import load_cycle
-    except ImportError:
-        load_cycle = None
-    if load_cycle is not None:
-        cyc = load_cycle(name_or_path)
-        t, p_elec, name = np.asarray(cyc.t_s), np.asarray(cyc.p_elec_w), cyc.name
-    else:
-        try:
-            path = resolve("cycles", name_or_path)
-        except ConfigError as exc:
-            raise CycleError(str(exc)) from None
-        t, p_elec = _read_cycle_columns(path)
-        name = path.stem
+    from emtmpc.cycles import load_cycle
+
+    cyc = load_cycle(name_or_path)
+    t, p_elec, name = np.asarray(cyc.t_s), np.asarray(cyc.p_elec_w), cyc.name
     if t.size < 2:
         raise CycleError(f"cycle {name}: {t.size} sample(s); at least 2 are needed")
     steps = np.diff(t)
@@ -170,7 +141,11 @@ def run_estimation(profile, battery: Battery, cfg: EstimatorConfig, *,
         i_m, v_m, ok = sensors.measure(i, v)
         if mask is not None and mask[k]:
             i_m, v_m, ok = float("nan"), float("nan"), False
-        soc_hat = est.step(i_m, v_m, ok, dt, soc_true=plant.soc)
+        # the Kalman filters see the measurements only; 'truth' is the ideal SOC sensor
+        if isinstance(est, TruthEstimator):
+            soc_hat = est.step(i_m, v_m, ok, dt, soc_true=plant.soc)
+        else:
+            soc_hat = est.step(i_m, v_m, ok, dt)
         x, P = est.x, est.P
         e = np.array([plant.soc - x[0], plant.u1 - x[1], bias_true - x[2]])
         if kind == "truth":

@@ -10,25 +10,23 @@ cycle and model).
 from __future__ import annotations
 
 from collections import Counter
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from emtmpc.config import Objective
 from emtmpc.patterns import PATTERN_NAMES
+from emtmpc.sim.result import SimResult
 from emtmpc.units import KW, fuel_g_to_l
-
-if TYPE_CHECKING:
-    from emtmpc.sim.context import StrategyContext
-    from emtmpc.sim.loop import SimResult
 
 SHORTFALL_THRESHOLD_W = 1.0 * KW   # a stage counts in shortfall_s when more than 1 kW is unmet
 J_PER_KWH = 3.6e6
 
 
-def compute_metrics(result: "SimResult", ctx: "StrategyContext") -> dict[str, Any]:
-    """The metrics dict of one run (plain Python types, JSON-ready)."""
+def compute_metrics(result: SimResult, obj: Objective) -> dict[str, Any]:
+    """The metrics dict of one run (plain Python types, JSON-ready). ``obj``: the vehicle's
+    objective figures (gamma1, diesel density)."""
     tr, dt = result.trace, result.dt
-    obj = ctx.vehicle_cfg.objective
     fuel_g = float(np.sum(tr.fuel_rate) * dt)
     soc_final = result.soc_final
     soc_dev = np.concatenate(([result.soc0], tr.soc_next)) - result.soc0
@@ -45,7 +43,10 @@ def compute_metrics(result: "SimResult", ctx: "StrategyContext") -> dict[str, An
         share[pname] = float(np.mean(sel)) if n else 0.0
         j_mean[pname] = [float(x) for x in tr.jn[sel].mean(axis=0)] if np.any(sel) else None
 
-    step_ms = tr.step_time_s * 1e3
+    # step 0 carries the one-off set-up (solver factorisation, compiled code on a cold start):
+    # reported apart as startup_ms, not in the step statistics
+    step_ms = tr.step_time_s[1:] * 1e3
+    n_steps = step_ms.size
     return {
         "fuel_g": fuel_g,
         "fuel_l": float(fuel_g_to_l(fuel_g, obj.diesel_density_kg_l)),
@@ -72,10 +73,11 @@ def compute_metrics(result: "SimResult", ctx: "StrategyContext") -> dict[str, An
         "controller_errors": int(result.controller_errors),
         "fallbacks": dict(sorted(Counter(tr.source.tolist()).items())),
         "step_time_ms": {
-            "median": float(np.median(step_ms)) if n else 0.0,
-            "p99": float(np.percentile(step_ms, 99)) if n else 0.0,
-            "max": float(np.max(step_ms)) if n else 0.0,
+            "median": float(np.median(step_ms)) if n_steps else 0.0,
+            "p99": float(np.percentile(step_ms, 99)) if n_steps else 0.0,
+            "max": float(np.max(step_ms)) if n_steps else 0.0,
         },
+        "startup_ms": float(tr.step_time_s[0] * 1e3) if n else 0.0,
         "duration_s": float(n * dt),
         "n_stages": int(n),
         "energy_kwh": {k: v / J_PER_KWH for k, v in energy_balance(result).items()
@@ -83,7 +85,7 @@ def compute_metrics(result: "SimResult", ctx: "StrategyContext") -> dict[str, An
     }
 
 
-def energy_balance(result: "SimResult") -> dict[str, float]:
+def energy_balance(result: SimResult) -> dict[str, float]:
     """Cycle-level energy terms [J] of eq (2), ``P_e = P_d + P_c + P_S + P'`` summed over stages.
 
     ``engine`` = sum P_e dt; ``sinks`` = sum (P_d + P_c + P_S + P') dt with ``P_d`` the delivered

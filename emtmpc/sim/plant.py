@@ -11,7 +11,7 @@ so that replaying a DP trajectory through the plant reproduces the DP exactly. T
   ``w_r + (w_0 - w_r) tau/dt (1 - exp(-dt/tau))`` (so the engine work of the stage is right for
   a constant torque) with the requested torque applied at that speed, and the speed at the end
   of the stage is the next measured speed.
-* ``rc_battery``: the 1-RC Thevenin battery :class:`~emtmpc.estimation.battery_rc.RCBattery`
+* ``rc_battery``: the 1-RC Thevenin battery :class:`~emtmpc.model.battery_rc.RCBattery`
   carries the SOC and the terminal voltage: the battery current solves the RC model for the
   model's terminal power ``P_S``; the SOC follows by coulomb counting.
 
@@ -44,7 +44,7 @@ import numpy as np
 from pydantic import Field
 
 from emtmpc.config import _Frozen
-from emtmpc.control.base import Command
+from emtmpc.messages import Command
 from emtmpc.model.emt import EMTModel, OperatingPoint, reasons
 
 log = logging.getLogger(__name__)
@@ -126,7 +126,7 @@ class Plant:
         self.options = options or PlantOptions()
         self._rc = None
         if self.options.rc_battery:
-            from emtmpc.estimation.battery_rc import RCBattery
+            from emtmpc.model.battery_rc import RCBattery
 
             self._rc = RCBattery(model.battery)
         self.reset(model.battery.soc0)

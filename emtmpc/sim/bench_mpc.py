@@ -92,22 +92,26 @@ def bench_mpc(cycle: str = "reference", horizons=(10, 20, 50), preview: str = "p
     """Per horizon, ``repeats`` identical closed-loop runs (the controller is deterministic; only
     the timing varies); the run with the median step p99 is reported in full, every run's
     median and p99 beside it."""
+    from emtmpc.context import make_context
     from emtmpc.control.mpc import make_causal_mpc
-    from emtmpc.sim.context import make_context
-    from emtmpc.sim.loop import simulate
+    from emtmpc.control.rule import load_rule_config
+    from emtmpc.control.setup import setup_from_context
+    from emtmpc.sim.loop import run_on_context
 
     ctx = make_context(cycle)
+    setup = setup_from_context(ctx, load_rule_config())
 
     def one(H: int) -> dict:
         # the terminal cost (causal: trained once, cached; oracle: the memoised DP) is built
         # before the loop starts: it is not part of the timing
-        mpc = make_causal_mpc(ctx, {"overrides": {"horizon": int(H), "terminal": terminal},
+        mpc = make_causal_mpc(setup, {"overrides": {"horizon": int(H), "terminal": terminal,
+                                                    "time_budget_ms": 1e9},
                                     "name": f"mpc-H{H}"})
         mpc.capture = []
         calibration = _calibration_us()      # the machine's speed just before this run
         gc.collect()
         with gc_off():
-            res = simulate(mpc, ctx, preview=preview, horizon=int(H))
+            res = run_on_context(ctx, mpc, preview=preview, horizon=int(H))
         step_ms = res.trace.step_time_s * 1e3
         build_ms = np.asarray(mpc.stats.build_ms)
         solve_ms = np.asarray(mpc.stats.solve_ms)

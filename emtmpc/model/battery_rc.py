@@ -27,14 +27,10 @@ import math
 
 import numpy as np
 
-from emtmpc.errors import EmtError
+from emtmpc.errors import EstimationError
 from emtmpc.model.components import Battery
 
 log = logging.getLogger(__name__)
-
-
-class EstimationError(EmtError):
-    """Bad input to the estimation code (profile, power beyond the battery, estimator kind)."""
 
 
 class RCBattery:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -56,22 +57,47 @@ def stage_weights(pattern: np.ndarray, ahp_weights: dict[str, np.ndarray]) -> np
     return table[np.asarray(pattern, dtype=int)]
 
 
-def make_context(cycle: str | Path | Cycle = "reference", vehicle: str | Path = "heavy_tracked",
-                 ahp: str | Path = "paper", patterns: str | Path = "default") -> StrategyContext:
+def explicit_weights(weights: dict[str, Any]) -> dict[str, np.ndarray]:
+    """Weights per pattern given explicitly: every pattern, three non-negative numbers summing to
+    1 (within 1e-6), used as given."""
+    from emtmpc.errors import ConfigError
+
+    out = {}
+    for name in PATTERN_NAMES:
+        if name not in weights:
+            raise ConfigError(f"ahp_weights: pattern '{name}' missing; give all of {', '.join(PATTERN_NAMES)}")
+        w = np.asarray(weights[name], dtype=float)
+        if w.shape != (3,) or not np.all(np.isfinite(w)) or np.any(w < 0) or abs(w.sum() - 1) > 1e-6:
+            raise ConfigError(f"ahp_weights.{name} = {list(np.ravel(weights[name]))}: need three "
+                              f"non-negative numbers summing to 1")
+        out[name] = w.copy()
+    return out
+
+
+def make_context(cycle: str | Path | Cycle = "reference",
+                 vehicle: str | Path | VehicleConfig = "heavy_tracked",
+                 ahp: str | Path = "paper", patterns: str | Path | PatternConfig = "default", *,
+                 vehicle_overrides: dict | None = None,
+                 ahp_weights: dict[str, Any] | None = None,
+                 vehicle_name: str = "") -> StrategyContext:
     """Load vehicle, cycle, pattern config and AHP preset; build stages and per-stage weights.
 
     The cycle is validated against the vehicle's acceleration, deceleration and top-speed limits.
+    ``vehicle`` and ``patterns`` may be validated configs instead of names (``vehicle_name``
+    then labels the vehicle). ``vehicle_overrides`` replace dotted vehicle keys; ``ahp_weights``
+    replace the preset's weights per pattern (each summing to 1).
     """
-    vcfg = load_vehicle(vehicle)
+    vcfg = vehicle if isinstance(vehicle, VehicleConfig) else load_vehicle(vehicle, vehicle_overrides)
     model = EMTModel.from_config(vcfg)
     if not isinstance(cycle, Cycle):
         body = vcfg.vehicle
         cycle = load_cycle(cycle, max_accel_m_s2=body.max_accel_m_s2,
                            max_decel_m_s2=body.max_decel_m_s2, max_speed_kmh=body.max_speed_kmh)
-    pcfg = load_patterns(patterns)
+    pcfg = patterns if isinstance(patterns, PatternConfig) else load_patterns(patterns)
     stages = make_stages(cycle, model.longitudinal, pcfg)
     acfg = load_ahp(ahp)
-    aw = pattern_weights(acfg)
+    aw = pattern_weights(acfg) if ahp_weights is None else explicit_weights(ahp_weights)
+    vehicle_name = vehicle_name or Path(str(vehicle)).stem
     for w in aw.values():
         w.setflags(write=False)
     weights = stage_weights(stages.pattern, aw)
@@ -80,5 +106,5 @@ def make_context(cycle: str | Path | Cycle = "reference", vehicle: str | Path = 
              Path(str(vehicle)).stem, Path(str(ahp)).stem)
     return StrategyContext(vehicle_cfg=vcfg, model=model, cycle=cycle, stages=stages,
                            pattern_cfg=pcfg, ahp_weights=aw, weights=weights, dt=float(cycle.dt),
-                           vehicle_name=Path(str(vehicle)).stem, ahp_name=Path(str(ahp)).stem,
+                           vehicle_name=vehicle_name, ahp_name=Path(str(ahp)).stem,
                            ahp_cfg=acfg)
