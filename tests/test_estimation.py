@@ -434,7 +434,7 @@ def test_cli_estimate_json(tmp_path, capsys):
 
 @pytest.mark.parametrize("args, needle", [
     (["--soc0-error", "0.9"], "--soc0-error"),
-    (["--filter", "kalman"], "--filter"),
+    (["--estimator", "kalman"], "--estimator"),
     (["--bias-a", "1000"], "--bias-a"),
     (["--cycle", "no_such_cycle"], "no_such_cycle"),
 ])

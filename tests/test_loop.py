@@ -28,7 +28,7 @@ from emtmpc.sim.plant import Plant
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 METRIC_KEYS = {"fuel_g", "fuel_l", "soc_final", "fuel_equiv_g", "soc_rms_dev", "cost_v",
                "j_mean_per_pattern", "time_per_pattern_s", "pattern_share", "shortfall_energy_kwh",
-               "shortfall_s", "constraint_violations", "controller_errors", "fallbacks",
+               "shortfall_s", "constraint_violations", "controller_errors", "fallbacks", "sources",
                "step_time_ms"}
 
 
@@ -255,6 +255,8 @@ def test_compare_writes_json_and_plots(tmp_path, capsys):
     metrics = doc["strategies"]["rule"]
     assert METRIC_KEYS <= set(metrics)
     assert set(metrics["j_mean_per_pattern"]) == {"low", "medium", "high"}
+    assert all(set(v) == {"J1", "J2", "J3"} for v in metrics["j_mean_per_pattern"].values() if v)
+    assert metrics["sources"] == {"rule": 200} and metrics["fallbacks"] == {}
     assert set(metrics["step_time_ms"]) == {"median", "p99", "max"}
     assert metrics["startup_ms"] >= 0
     for name in ("soc.png", "powers.png", "engine_map.png"):

@@ -18,6 +18,7 @@ import typer
 
 from emtmpc.cli._common import dumps, prepare_out
 from emtmpc.io import write_atomic
+from emtmpc.provenance import display_path, provenance
 from emtmpc.errors import ConfigError, EmtError
 
 #: strategies run by default, in this order, when their modules are importable
@@ -129,7 +130,8 @@ def build_spec(spec_file: Optional[Path] = None, **options: Any):
 
 
 def _results_json(ctx, metrics: dict[str, dict[str, Any]], options: dict[str, Any],
-                  files: list[str]) -> dict[str, Any]:
+                  files: list[str], spec_hashes: dict[str, str] | None = None,
+                  base_hash: str | None = None) -> dict[str, Any]:
     dp = metrics.get("dp")
     vs_dp = {n: (100.0 * (m["fuel_g"] - dp["fuel_g"]) / dp["fuel_g"] if dp else None)
              for n, m in metrics.items()}
@@ -137,7 +139,7 @@ def _results_json(ctx, metrics: dict[str, dict[str, Any]], options: dict[str, An
                     if dp else None) for n, m in metrics.items()}
     return {
         "cycle": ctx.cycle.name,
-        "cycle_path": str(ctx.cycle.path),
+        "cycle_path": display_path(ctx.cycle.path),
         "vehicle": ctx.vehicle_name,
         "ahp": ctx.ahp_name,
         "n_stages": ctx.n,
@@ -149,6 +151,8 @@ def _results_json(ctx, metrics: dict[str, dict[str, Any]], options: dict[str, An
         "reference": PAPER_REFERENCE,
         "against_paper": _against_paper(metrics),
         "files": files,
+        "spec_hashes": spec_hashes or {},
+        "provenance": provenance(base_hash),
     }
 
 
@@ -175,13 +179,14 @@ def _table(doc: dict[str, Any], title: str) -> None:
     from rich.table import Table
 
     table = Table(title=title, box=box.SIMPLE_HEAD)
-    for col in ("strategy", "fuel g", "fuel L", "SOC-corr. g", "ΔSOC end", "V-cost", "vs DP",
+    for col in ("strategy", "fuel g", "fuel L", "SOC-corr. g", "ΔSOC end", "V-cost", "corr. vs DP",
                 "shortfall kWh", "errors", "step ms med/p99"):
         table.add_column(col, justify="left" if col == "strategy" else "right", no_wrap=True)
     for name, m in doc["strategies"].items():
-        vs = doc["fuel_vs_dp_pct"].get(name)
+        vs = doc.get("fuel_equiv_vs_dp_pct", {}).get(name)
         st = m["step_time_ms"]
-        table.add_row(name, f"{m['fuel_g']:.0f}", f"{m['fuel_l']:.2f}", f"{m['fuel_equiv_g']:.0f}",
+        mark = "" if m.get("charge_sustaining", True) else " *"
+        table.add_row(name + mark, f"{m['fuel_g']:.0f}", f"{m['fuel_l']:.2f}", f"{m['fuel_equiv_g']:.0f}",
                       f"{m['delta_soc']:+.4f}", f"{m['cost_v']:.2f}",
                       "—" if vs is None else f"{vs:+.1f} %", f"{m['shortfall_energy_kwh']:.3f}",
                       str(m["controller_errors"]), f"{st['median']:.2f}/{st['p99']:.2f}")
@@ -190,6 +195,9 @@ def _table(doc: dict[str, Any], title: str) -> None:
     if not console.is_terminal:   # piped: do not squeeze the table into 80 columns
         console = Console(width=max(console.width, 130))
     console.print(table)
+    if any(not m.get("charge_sustaining", True) for m in doc["strategies"].values()):
+        console.print("* ends outside SOC_0 ± 0.01: not charge-sustaining (its SOC-corrected fuel "
+                      "carries the correction)", highlight=False)
     ap = doc.get("against_paper", {})
     here = []
     for name, label in (("dp", "DP (V, the paper's objective)"), ("dp-fuel", "DP (fuel only)")):
@@ -273,6 +281,7 @@ def compare_command(
     _check_files(base)
     names = _choose_strategies(strategies)
     specs = {n: base.replace(strategy=n) for n in names}
+    hashes = {n: sp.spec_hash() for n, sp in specs.items()}
     ctx = build_context(base)
     out_dir = prepare_out(out, Path("results") / f"compare-{ctx.cycle.name}")
     options = dict(base.to_dict())
@@ -292,11 +301,12 @@ def compare_command(
                 continue
             results[name] = res
             metrics[name] = res.metrics
-            write_atomic(json_path, dumps(_results_json(ctx, metrics, options, ["results.json"])))
+            write_atomic(json_path, dumps(_results_json(ctx, metrics, options, ["results.json"],
+                                                        hashes, base.spec_hash())))
     if not results:
         raise ConfigError("no strategy could be run")
     files = [p.name for p in write_plots(results, ctx.model, out_dir)] + ["results.json"]
-    doc = _results_json(ctx, metrics, options, files)
+    doc = _results_json(ctx, metrics, options, files, hashes, base.spec_hash())
     text = dumps(doc)
     write_atomic(json_path, text)
     _note(f"wrote {', '.join(str(out_dir / f) for f in files)}")
@@ -364,7 +374,7 @@ def simulate_command(
     cv = m["constraint_violations"]
     print(f"SOC {m['soc_initial']:.3f} -> {m['soc_final']:.4f} (range {m['soc_min']:.4f}-"
           f"{m['soc_max']:.4f}), projections {cv['projections']}, SOC outside window "
-          f"{cv['soc_outside_window_s']:.0f} s, sources {m['fallbacks']}")
+          f"{cv['soc_outside_window_s']:.0f} s, sources {m['sources']}")
 
 
 def register(app: typer.Typer) -> None:

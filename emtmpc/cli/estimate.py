@@ -26,7 +26,7 @@ def estimate(
     cycle: str = typer.Option("reference", "--cycle", help="Cycle name (configs/cycles) or CSV path."),
     soc0_error: float = typer.Option(0.1, "--soc0-error", help="Error of the filter's initial SOC guess."),
     bias_a: float = typer.Option(2.0, "--bias-a", help="Current-sensor bias [A]."),
-    filter_kind: str = typer.Option("ekf", "--filter", help="ekf | ukf | truth."),
+    filter_kind: str = typer.Option("ekf", "--estimator", help="ekf | ukf | truth (the same option as on compare and simulate)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the sensor noise and the charge pattern."),
     vehicle: str = typer.Option("heavy_tracked", "--vehicle", help="Vehicle config name or path."),
     estimator: str = typer.Option("default", "--estimator", help="Estimator config name or path."),
@@ -39,7 +39,7 @@ def estimate(
     from emtmpc.model.components import Battery
 
     if filter_kind not in KINDS:
-        raise EmtError(f"--filter {filter_kind!r}: unknown; choose one of {', '.join(KINDS)}")
+        raise EmtError(f"--estimator {filter_kind!r}: unknown; choose one of {', '.join(KINDS)}")
     if not (math.isfinite(soc0_error) and abs(soc0_error) <= MAX_SOC0_ERROR):
         raise EmtError(f"--soc0-error {soc0_error}: must be within +-{MAX_SOC0_ERROR}")
     if not (math.isfinite(bias_a) and abs(bias_a) <= MAX_BIAS_A):

@@ -19,6 +19,11 @@ from emtmpc.patterns import PATTERN_NAMES
 from emtmpc.sim.result import SimResult
 from emtmpc.units import KW, fuel_g_to_l
 
+#: names of the normalised objectives (paper eqs 12-14): fuel economy, power reserve,
+#: generating reserve
+OBJECTIVE_NAMES = ("J1", "J2", "J3")
+#: a run is charge-sustaining when it ends within SOC_0 +- this (the DP's final-SOC window)
+CHARGE_SUSTAINING_BAND = 0.01
 SHORTFALL_THRESHOLD_W = 1.0 * KW   # a stage counts in shortfall_s when more than 1 kW is unmet
 J_PER_KWH = 3.6e6
 
@@ -34,15 +39,17 @@ def compute_metrics(result: SimResult, obj: Objective) -> dict[str, Any]:
     out_of_window = (tr.soc_next < lo - 1e-12) | (tr.soc_next > hi + 1e-12)
     n = tr.n
 
-    j_mean: dict[str, list[float] | None] = {}
+    j_mean: dict[str, dict[str, float] | None] = {}
     time_per: dict[str, float] = {}
     share: dict[str, float] = {}
     for p, pname in enumerate(PATTERN_NAMES):
         sel = tr.pattern_offline == p
         time_per[pname] = float(np.sum(sel) * dt)
         share[pname] = float(np.mean(sel)) if n else 0.0
-        j_mean[pname] = [float(x) for x in tr.jn[sel].mean(axis=0)] if np.any(sel) else None
+        j_mean[pname] = ({name: float(x) for name, x in zip(OBJECTIVE_NAMES, tr.jn[sel].mean(axis=0))}
+                         if np.any(sel) else None)
 
+    sources = dict(sorted(Counter(tr.source.tolist()).items()))
     # step 0 carries the one-off set-up (solver factorisation, compiled code on a cold start):
     # reported apart as startup_ms, not in the step statistics
     step_ms = tr.step_time_s[1:] * 1e3
@@ -53,6 +60,7 @@ def compute_metrics(result: SimResult, obj: Objective) -> dict[str, Any]:
         "soc_initial": float(result.soc0),
         "soc_final": float(soc_final),
         "delta_soc": float(soc_final - result.soc0),
+        "charge_sustaining": bool(abs(soc_final - result.soc0) <= CHARGE_SUSTAINING_BAND + 1e-12),
         "fuel_equiv_g": float(fuel_g + obj.gamma1_g * (soc_final - result.soc0)),
         "soc_min": float(np.min(tr.soc_next)),
         "soc_max": float(np.max(tr.soc_next)),
@@ -71,7 +79,8 @@ def compute_metrics(result: SimResult, obj: Objective) -> dict[str, Any]:
             "infeasible_applied": int(np.sum(tr.mask != 0)),
         },
         "controller_errors": int(result.controller_errors),
-        "fallbacks": dict(sorted(Counter(tr.source.tolist()).items())),
+        "sources": sources,
+        "fallbacks": {k: c for k, c in sources.items() if not is_normal_source(k)},
         "step_time_ms": {
             "median": float(np.median(step_ms)) if n_steps else 0.0,
             "p99": float(np.percentile(step_ms, 99)) if n_steps else 0.0,
@@ -83,6 +92,12 @@ def compute_metrics(result: SimResult, obj: Objective) -> dict[str, Any]:
         "energy_kwh": {k: v / J_PER_KWH for k, v in energy_balance(result).items()
                        if k != "residual_rel"},
     }
+
+
+def is_normal_source(source: str) -> bool:
+    """A command from the strategy's normal path (not a fallback of the controller node or of
+    the MPC, not the plant's own safe policy)."""
+    return not (source.startswith("fallback") or source in ("plant-safe", "hold"))
 
 
 def energy_balance(result: SimResult) -> dict[str, float]:

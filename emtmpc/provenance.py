@@ -1,0 +1,50 @@
+"""Where a result came from: package version, source commit, spec hash, creation time."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import subprocess
+from pathlib import Path
+from typing import Any
+
+
+def git_commit() -> str | None:
+    """The commit of the source tree the package runs from (None outside a git checkout, e.g.
+    an installed wheel); ``+dirty`` when the tree has uncommitted changes."""
+    root = Path(__file__).resolve().parent.parent
+    if not (root / ".git").exists():
+        return None
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                              text=True, timeout=5, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head + ("+dirty" if dirty else "")
+
+
+def provenance(spec_hash: str | None = None) -> dict[str, Any]:
+    from emtmpc import __version__
+
+    return {"version": __version__, "commit": git_commit(), "spec_hash": spec_hash,
+            "created_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}
+
+
+def display_path(path: str | Path | None) -> str | None:
+    """A path as a user would name it: the shipped name for shipped files (``reference``),
+    else relative to the working folder when below it, else as given."""
+    if path is None:
+        return None
+    from emtmpc.resources import configs_dir
+
+    p = Path(path).resolve()
+    try:
+        rel = p.relative_to(configs_dir().resolve())
+        return str(rel.with_suffix("")) if rel.parts else p.stem
+    except ValueError:
+        pass
+    try:
+        return str(p.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
