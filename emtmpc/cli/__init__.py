@@ -20,6 +20,9 @@ app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
+    # plain click help: rich markup would swallow "[stages]"-style units in the help texts and
+    # typer's rich panels print a "<bool>" type beside every flag
+    rich_markup_mode=None,
 )
 
 
@@ -40,10 +43,13 @@ def _root(
 
 
 def _register() -> None:
-    from emtmpc.cli import ahp, bench, compare, crossval, cycle, dp, estimate  # noqa: F401
+    from emtmpc.cli import ahp, bench, cache, compare, crossval, cycle, dp, estimate  # noqa: F401
 
-    for mod in (cycle, ahp, dp, compare, crossval, estimate, bench):
+    for mod in (cycle, ahp, dp, compare, crossval, estimate, bench, cache):
         mod.register(app)
+    for group in app.registered_groups:      # sub-command groups render their help alike
+        if group.typer_instance is not None:
+            group.typer_instance.rich_markup_mode = None
 
 
 _register()

@@ -1,10 +1,15 @@
-"""Helpers shared by the CLI modules: JSON output and tables."""
+"""Helpers shared by the CLI modules: JSON output, tables that fit the console, progress."""
 
 from __future__ import annotations
 
 import json
 import math
-from typing import Any
+import os
+import sys
+import textwrap
+import time
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any, Literal, TextIO
 
 import numpy as np
 import typer
@@ -35,3 +40,193 @@ def dumps(obj: Any) -> str:
 
 def echo_json(obj: Any) -> None:
     typer.echo(dumps(obj))
+
+
+# ------------------------------------------------------------------------------------ tables
+Layout = Literal["wide", "compact", "transposed", "vertical"]
+LAYOUTS: tuple[Layout, ...] = ("wide", "compact", "transposed", "vertical")
+
+
+def _output_width(console) -> int | None:
+    """The width a table must fit: the terminal's, or ``COLUMNS`` when set; ``None`` (no limit)
+    when the output is piped and ``COLUMNS`` is unset, so that logs get the wide layout."""
+    if console.is_terminal:
+        return console.width
+    env = os.environ.get("COLUMNS", "")
+    return int(env) if env.isdigit() and int(env) > 0 else None
+
+
+def _build(layout: Layout, title: str | None, headers: Sequence[str], rows: Sequence[Sequence[str]],
+           right: Sequence[bool]):
+    from rich import box
+    from rich.cells import cell_len
+    from rich.table import Table
+
+    def column(table, header: str, justify_right: bool, wrap_to: int | None = None) -> None:
+        # numbers never wrap; "fold" instead of rich's default ellipsis if a cell is ever wider
+        # than the console (only possible below the vertical layout's own width)
+        if wrap_to is not None:     # header on as many lines as needed to be no wider than
+            longest = max((cell_len(w) for w in header.split()), default=0)   # the data
+            header = "\n".join(textwrap.wrap(header, width=max(wrap_to, longest))) or header
+        table.add_column(header, justify="right" if justify_right else "left", no_wrap=True,
+                         overflow="fold")
+
+    if layout in ("wide", "compact"):
+        compact = layout == "compact"
+        table = Table(title=title, box=box.SIMPLE_HEAD, pad_edge=not compact,
+                      collapse_padding=compact, padding=(0, 1))
+        for j, (h, r) in enumerate(zip(headers, right)):
+            data = max((cell_len(row[j]) for row in rows), default=0)
+            column(table, h, r, wrap_to=data if compact else None)
+        for row in rows:
+            table.add_row(*row)
+        return table
+    if layout == "transposed":      # one row per figure, one column per entity (strategy)
+        table = Table(title=title, box=box.SIMPLE_HEAD, pad_edge=False, padding=(0, 1))
+        column(table, headers[0], False)
+        for row in rows:
+            column(table, row[0], True)
+        for j in range(1, len(headers)):
+            table.add_row(headers[j], *[row[j] for row in rows])
+        return table
+    # vertical: one key/value block per entity
+    from rich.console import Group
+    from rich.text import Text
+
+    blocks: list[Any] = [Text(title, style="bold")] if title else []
+    for row in rows:
+        table = Table(title=None, box=None, show_header=False, pad_edge=False, padding=(0, 1))
+        column(table, "key", False)
+        column(table, "value", True)
+        table.add_row(Text(f"{headers[0]} {row[0]}", style="bold"), "")
+        for h, cell in zip(headers[1:], row[1:]):
+            table.add_row(f"  {h}", cell)
+        blocks.append(table)
+    return Group(*blocks)
+
+
+def _width_of(renderable) -> int:
+    """Width of ``renderable`` printed without any wrapping (its widest line)."""
+    from rich.console import Console
+
+    probe = Console(width=10_000, file=open(os.devnull, "w"), color_system=None,  # noqa: SIM115
+                    legacy_windows=False)
+    try:
+        lines = probe.render_lines(renderable, probe.options, pad=False)
+        return max((sum(len(seg.text) for seg in line) for line in lines), default=0)
+    finally:
+        probe.file.close()
+
+
+def choose_layout(title: str | None, headers: Sequence[str], rows: Sequence[Sequence[str]],
+                  width: int | None, right: Sequence[bool] | None = None):
+    """The first of :data:`LAYOUTS` whose natural width fits ``width`` (``None``: no limit),
+    with its renderable and that width; the vertical layout when nothing fits."""
+    right = list(right) if right is not None else [False] + [True] * (len(headers) - 1)
+    for layout in LAYOUTS:
+        renderable = _build(layout, title, headers, rows, right)
+        w = _width_of(renderable)
+        if width is None or w <= width or layout == "vertical":
+            return layout, renderable, w
+    raise AssertionError("unreachable")
+
+
+def print_table(headers: Sequence[str], rows: Iterable[Sequence[str]], *, title: str | None = None,
+                right: Sequence[bool] | None = None, console=None, width: int | None = None) -> Layout:
+    """Print a table of preformatted cells that fits the console: the wide layout when it fits,
+    else wrapped headers and tight padding, else entities as columns (transposed), else one
+    key/value block per row. Cells are never cut: no "…" in a number.
+
+    ``headers[0]`` names the entity column (e.g. "strategy"); ``right[i]`` right-aligns column i
+    (default: every column but the first). ``width`` overrides the console's width. Returns the
+    layout used.
+    """
+    from rich.console import Console
+
+    console = console or Console()
+    rows = [[str(c) for c in r] for r in rows]
+    if any(len(r) != len(headers) for r in rows):
+        raise ValueError(f"every row needs {len(headers)} cells")
+    limit = width if width is not None else _output_width(console)
+    layout, renderable, natural = choose_layout(title, headers, rows, limit, right)
+    if limit is None and natural > console.width:   # piped: print at the table's own width
+        console = Console(file=console.file, width=natural, color_system=None)
+    console.print(renderable)
+    return layout
+
+
+# ---------------------------------------------------------------------------------- progress
+class ProgressReporter:
+    """Progress of long work on stderr, in and out of a terminal.
+
+    In a terminal: a rich bar per task (transient). Otherwise (a log file, CI, a pipe): one plain
+    line per task each time it passes another ``step_pct`` per cent, and when it ends, e.g.
+    ``emt: DP backward: 40 % (595/1486), 12.3 s``. Use as a context manager; :meth:`task` gives
+    the ``progress(done, total)`` callback the library functions take.
+    """
+
+    def __init__(self, *, stream: TextIO | None = None, step_pct: float = 10.0,
+                 terminal: bool | None = None, prefix: str = "emt") -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        self.step_pct = float(step_pct)
+        self.prefix = prefix
+        if terminal is None:
+            isatty = getattr(self.stream, "isatty", None)
+            terminal = bool(isatty and isatty()) and os.environ.get("TERM") != "dumb"
+        self.terminal = terminal
+        self._progress = None
+        if terminal:
+            from rich.console import Console
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+            )
+
+            self._progress = Progress(TextColumn("{task.description}", markup=False), BarColumn(),
+                                      MofNCompleteColumn(), TimeElapsedColumn(),
+                                      console=Console(file=self.stream), transient=True)
+
+    def __enter__(self) -> ProgressReporter:
+        if self._progress is not None:
+            self._progress.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._progress is not None:
+            self._progress.__exit__(*exc)
+
+    def note(self, message: str) -> None:
+        """One line of text on the same stream (above the bars in a terminal)."""
+        if self._progress is not None:
+            self._progress.console.print(f"{self.prefix}: {message}", highlight=False, markup=False)
+        else:
+            print(f"{self.prefix}: {message}", file=self.stream, flush=True)
+
+    def task(self, description: str, total: int) -> Callable[[int, int], None]:
+        """Start a task of ``total`` units; returns ``update(done, total)``."""
+        total = max(int(total), 1)
+        t0 = time.monotonic()          # display only: never feeds a simulated trajectory
+        if self._progress is not None:
+            bar, task_id = self._progress, self._progress.add_task(description, total=total)
+
+            def update_bar(done: int, n: int = total) -> None:
+                bar.update(task_id, completed=int(done), total=max(int(n), 1))
+
+            return update_bar
+        state = {"next": self.step_pct, "done": False}
+
+        def update_plain(done: int, n: int = total) -> None:
+            n = max(int(n), 1)
+            pct = 100.0 * min(int(done), n) / n
+            if state["done"] or (pct < state["next"] and done < n):
+                return
+            print(f"{self.prefix}: {description}: {pct:.0f} % ({int(done)}/{n}), "
+                  f"{time.monotonic() - t0:.1f} s", file=self.stream, flush=True)
+            while state["next"] <= pct:
+                state["next"] += self.step_pct
+            state["done"] = done >= n
+
+        return update_plain

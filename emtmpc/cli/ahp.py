@@ -79,7 +79,10 @@ def ahp_command(
         None, "--matrix", help='Analyse only this matrix, e.g. "1,1/5,1/9;5,1,1/7;9,7,1".'),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
 ) -> None:
-    """Weights, lambda_max, CI and CR (paper Table 2 RI) of each judgment matrix."""
+    """AHP weights, lambda_max, CI and CR of each judgment matrix.
+
+    The random index RI is the paper's Table 2; CR < 0.1 counts as consistent.
+    """
     if method is not None and method not in METHODS:
         raise AHPError(f"--method {method!r} is not one of {', '.join(METHODS)}")
     results: dict[str, dict[str, Any]] = {}

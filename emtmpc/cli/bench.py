@@ -8,7 +8,7 @@ import sys
 
 import typer
 
-from emtmpc.cli._common import echo_json
+from emtmpc.cli._common import ProgressReporter, echo_json
 from emtmpc.errors import EmtError
 
 bench_app = typer.Typer(help="Benchmarks: wall time, throughput, latency, memory.", no_args_is_help=True)
@@ -23,13 +23,24 @@ def _subprocess_json(args: list[str]) -> dict:
 
 @bench_app.command("dp")
 def bench_dp(
-    cycle: str = typer.Option("reference", "--cycle"),
+    cycle: str = typer.Option("reference", "--cycle", help="Shipped cycle name or CSV path."),
     repeats: int = typer.Option(3, "--repeats", help="Timed solves per grid (best is reported)."),
-    as_json: bool = typer.Option(False, "--json"),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON on stdout."),
 ) -> None:
-    """DP wall time, stage-cost evaluations per second and peak memory (1001 and 2001 SOC points)."""
-    runs = [_subprocess_json(["-m", "dp_offline.bench", "--cycle", cycle, "--soc-grid", str(n),
-                              "--repeats", str(repeats)]) for n in (1001, 2001)]
+    """DP wall time, evaluations per second, peak memory.
+
+    Two grids, 1001 and 2001 SOC points, each solved in its own process so that its peak
+    resident memory is its own.
+    """
+    grids = (1001, 2001)
+    runs = []
+    with ProgressReporter(step_pct=50) as bar:
+        done = bar.task("bench dp [grids]", len(grids))
+        for i, n in enumerate(grids):
+            bar.note(f"bench dp: {n} SOC points, {repeats + 1} solves in a subprocess")
+            runs.append(_subprocess_json(["-m", "dp_offline.bench", "--cycle", cycle,
+                                          "--soc-grid", str(n), "--repeats", str(repeats)]))
+            done(i + 1, len(grids))
     doc = {"benchmark": "dp", "runs": runs}
     if as_json:
         echo_json(doc)
@@ -42,15 +53,18 @@ def bench_dp(
 
 @bench_app.command("mpc")
 def bench_mpc(
-    cycle: str = typer.Option("reference", "--cycle"),
+    cycle: str = typer.Option("reference", "--cycle", help="Shipped cycle name or CSV path."),
     horizons: str = typer.Option("10,20,50", "--horizons", help="Comma-separated horizons [steps]."),
     preview: str = typer.Option("predicted", "--preview", help="predicted (causal, default) or perfect."),
     terminal: str = typer.Option("causal", "--terminal", help="causal (default) or oracle."),
     repeats: int = typer.Option(3, "--repeats", help="Identical runs per horizon; the median-p99 run is reported."),
-    as_json: bool = typer.Option(False, "--json"),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON on stdout."),
 ) -> None:
-    """MPC per-step latency (linearisation included) over a whole cycle per horizon, and the same
-    QPs re-solved by plain cvxpy problem.solve() in the same run."""
+    """MPC per-step latency per horizon, against cvxpy on the same QPs.
+
+    The causal MPC runs a whole cycle per horizon (linearisation included in the step time);
+    the same QPs are then re-solved by plain cvxpy problem.solve() in the same run.
+    """
     from emtmpc.control.bench import bench_mpc as run
 
     try:
@@ -63,7 +77,15 @@ def bench_mpc(
         raise EmtError(f"--preview {preview!r} / --terminal {terminal!r}: allowed predicted|perfect, causal|oracle")
     if not 1 <= repeats <= 20:
         raise EmtError(f"--repeats {repeats}: allowed 1..20")
-    doc = run(cycle, hs, preview=preview, terminal=terminal, repeats=repeats)
+    with ProgressReporter(step_pct=100.0 / len(hs)) as bar:
+        bar.note(f"bench mpc: horizons {', '.join(map(str, hs))}, {repeats} closed-loop run(s) each")
+        done, finished = bar.task("bench mpc [horizons]", len(hs)), []
+
+        def one_done(h: int) -> None:
+            finished.append(h)
+            done(len(finished), len(hs))
+
+        doc = run(cycle, hs, preview=preview, terminal=terminal, repeats=repeats, progress=one_done)
     if as_json:
         echo_json(doc)
         return
@@ -82,7 +104,7 @@ def bench_mpc(
 def bench_ekf(
     steps: int = typer.Option(20000, "--steps", help="Timed filter steps (>= 10000)."),
     ukf: bool = typer.Option(False, "--ukf", help="Also time the UKF (2000 steps)."),
-    as_json: bool = typer.Option(False, "--json"),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON on stdout."),
 ) -> None:
     """One EKF update (predict + update): median and p99 in microseconds."""
     from emtmpc.estimation.bench import bench_ekf as run

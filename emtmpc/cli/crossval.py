@@ -64,9 +64,13 @@ def crossval(cycles: list[str], progress=None) -> dict[str, Any]:
 def crossval_command(
     cycles: Optional[str] = typer.Option(None, "--cycles", help="Comma-separated test cycles (default: every shipped cycle)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Also write the JSON to this file."),
-    as_json: bool = typer.Option(False, "--json"),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON on stdout."),
 ) -> None:
-    """Train the causal cost-to-go on all shipped cycles but one, test on that one, for each."""
+    """Leave-one-cycle-out test of the MPC's causal cost-to-go.
+
+    For each test cycle the cost-to-go is trained on all the other shipped cycles, and DP,
+    causal MPC, oracle MPC, rule-based and an MPC without terminal cost run on the test cycle.
+    """
     from emtmpc.cli.compare import write_atomic
     from emtmpc.resources import shipped_names
 

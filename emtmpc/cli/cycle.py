@@ -68,7 +68,11 @@ def show(
     vehicle: str = typer.Option("heavy_tracked", "--vehicle", help="Vehicle config (name or path)."),
     patterns: str = typer.Option("default", "--patterns", help="Pattern config (name or path)."),
 ) -> None:
-    """Duration, distance, speeds, electric demand, and time and energy per driving pattern."""
+    """Figures of one cycle: distance, speeds, energies per pattern.
+
+    Duration, distance, mean and maximum speed, electric demand, and the time and traction
+    and braking energy of each driving pattern.
+    """
     cyc, st = _load(name_or_path, vehicle, patterns)
     s = summary(cyc, st)
     if json_out:

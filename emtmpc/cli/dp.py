@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 from typing import Optional
 
 import typer
 
-from emtmpc.cli._common import dumps, echo_json
+from emtmpc.cli._common import ProgressReporter, dumps, echo_json
 from emtmpc.errors import ConfigError
 
 
@@ -30,9 +29,11 @@ def dp_command(
         None, "--train", help="Training cycles for --export-causal, comma-separated (default: every "
                               "shipped cycle except --cycle)."),
 ) -> None:
-    """Solve the DP (paper eq 18) backwards, roll out its policy from SOC_0, save V*(k, SOC)."""
-    from rich.progress import Progress
+    """The paper's DP on a cycle: solve, roll out, save V*.
 
+    Solves the DP (paper eq 18) backwards, rolls its policy out through the closed loop from
+    SOC_0 and saves the value function V*(k, SOC), the MPC's oracle terminal cost.
+    """
     from dp_offline import DPSettings, artifact, build_problem, solve
     from emtmpc.cli.compare import write_atomic
     from emtmpc.control.replay import DPReplay
@@ -43,14 +44,13 @@ def dp_command(
     ctx = make_context(cycle, vehicle=vehicle, ahp=ahp)
     out = out or Path("results") / f"dp-{ctx.cycle.name}-{mode}"
     t0 = time.perf_counter()
-    with Progress(transient=True, console=_stderr_console()) as bar:
-        task = bar.add_task("DP backward", total=ctx.n)
+    with ProgressReporter() as bar:
+        backward = bar.task("DP backward [stages]", ctx.n)
         problem = build_problem(ctx.model, ctx.stages, ctx.weights, ctx.vehicle_cfg.objective, settings)
-        sol = solve(problem, progress=lambda k, n: bar.update(task, completed=k))
-        bar.update(task, completed=ctx.n)
+        sol = solve(problem, progress=backward)
+        backward(ctx.n, ctx.n)
         t_dp = time.perf_counter() - t0
-        task2 = bar.add_task("rollout", total=ctx.n)
-        res = simulate(DPReplay(sol), ctx, progress=lambda k, n: bar.update(task2, completed=k), name="dp")
+        res = simulate(DPReplay(sol), ctx, progress=bar.task("rollout [stages]", ctx.n), name="dp")
     path = artifact.save(out / "value.npz", sol, ctx)
     m = res.metrics
     soc0 = ctx.soc0
@@ -69,6 +69,7 @@ def dp_command(
         "artifact": str(path), "metrics": m,
     }
     if export_causal is not None:
+        typer.echo("emt: fitting the causal cost-to-go (one DP per training cycle)", err=True)
         doc["causal_costtogo"] = _export_causal(export_causal, ctx, train, settings)
     write_atomic(out / "dp.json", dumps(doc))
     if as_json:
@@ -95,11 +96,6 @@ def _export_causal(path: Path, ctx, train: Optional[str], settings) -> dict:
     term = causal_terminal_for(ctx, train=names, settings=settings)
     saved = term.save(path)
     return {"path": str(saved), "trained_on": term.meta["trained_on"], "hash": term.meta["hash"]}
-
-
-def _stderr_console():
-    from rich.console import Console
-    return Console(file=sys.stderr)
 
 
 def register(app: typer.Typer) -> None:
