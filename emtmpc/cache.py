@@ -112,8 +112,10 @@ def info() -> list[KindInfo]:
 
 def clear(kind: str | None = None) -> list[KindInfo]:
     """Remove one kind of cache, or all of them; return what was removed (before removal)."""
+    if kind is not None:
+        _check_kind(kind)
     root = cache_root()
-    targets = [k for k in info() if kind is None or k.kind == _check_kind(kind)]
+    targets = [k for k in info() if kind is None or k.kind == kind]
     for k in targets:
         shutil.rmtree(k.path)
         log.info("removed %s (%d files, %d bytes)", k.path, k.files, k.bytes)

@@ -279,8 +279,7 @@ def plot_engine_map(results: Mapping[str, SimResult], model: EMTModel, path: Pat
     """Per strategy: dwell-time-weighted engine points over the BSFC map. ``band_rpm`` "rule"
     draws the rule-based strategy's speed band from its config; ``None`` draws none."""
     facts = run_facts(results)
-    if band_rpm == "rule":
-        band_rpm = rule_band_rpm()
+    band = rule_band_rpm() if band_rpm == "rule" else band_rpm
     n = max(1, len(results))
     cols = min(n, 2)
     rows = int(np.ceil(n / cols))
@@ -301,9 +300,9 @@ def plot_engine_map(results: Mapping[str, SimResult], model: EMTModel, path: Pat
                         colors="0.55", linewidths=0.7, zorder=1)
         ax.clabel(cs, fmt="%d", fontsize=7, inline=True, inline_spacing=2)
         ax.plot(m["rpm"], m["full_load_nm"], "k-", lw=1.6, zorder=2)
-        if band_rpm is not None:
-            ax.axvspan(band_rpm[0], band_rpm[1], color="0.5", alpha=0.08, lw=0, zorder=0)
-            for b in band_rpm:
+        if isinstance(band, tuple):
+            ax.axvspan(band[0], band[1], color="0.5", alpha=0.08, lw=0, zorder=0)
+            for b in band:
                 ax.axvline(b, color="0.35", ls="--", lw=0.8, zorder=1)
         p = pts[name]
         load, idle = ~p["idle"], p["idle"]
@@ -324,9 +323,9 @@ def plot_engine_map(results: Mapping[str, SimResult], model: EMTModel, path: Pat
     # one legend for the whole figure, below the maps (nothing covers a trace or a label)
     handles = [Line2D([], [], color="k", lw=1.6, label="external characteristic (full load)"),
                Line2D([], [], color="0.55", lw=0.7, label="BSFC contours [g/kWh]")]
-    if band_rpm is not None:
+    if isinstance(band, tuple):
         handles.append(Line2D([], [], color="0.35", ls="--", lw=0.8,
-                              label=f"rule-based speed band {band_rpm[0]:.0f}-{band_rpm[1]:.0f} rpm"))
+                              label=f"rule-based speed band {band[0]:.0f}-{band[1]:.0f} rpm"))
     handles.append(Line2D([], [], ls="", marker="o", markerfacecolor="none", markeredgecolor="0.3",
                           markersize=7, label=f"no load (torque < {IDLE_TORQUE_NM:g} N m)"))
     for sec in _reference_seconds(s_ref):

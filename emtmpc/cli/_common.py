@@ -9,6 +9,7 @@ import sys
 import textwrap
 import time
 from collections.abc import Callable, Iterable, Sequence
+from types import TracebackType
 from typing import Any, Literal, TextIO
 
 import numpy as np
@@ -194,9 +195,10 @@ class ProgressReporter:
             self._progress.__enter__()
         return self
 
-    def __exit__(self, *exc: object) -> None:
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
         if self._progress is not None:
-            self._progress.__exit__(*exc)
+            self._progress.__exit__(exc_type, exc, tb)
 
     def note(self, message: str) -> None:
         """One line of text on the same stream (above the bars in a terminal)."""

@@ -29,21 +29,23 @@ def info_command(
 
     kinds = cache.info()
     numba_dir = os.environ.get("NUMBA_CACHE_DIR", "")
-    doc = {"root": str(cache.cache_root()), "numba_cache_dir": numba_dir,
+    root = str(cache.cache_root())
+    total = sum(k.bytes for k in kinds)
+    doc = {"root": root, "numba_cache_dir": numba_dir,
            "kinds": {k.kind: {"path": str(k.path), "files": k.files, "bytes": k.bytes} for k in kinds},
-           "total_bytes": sum(k.bytes for k in kinds)}
+           "total_bytes": total}
     if as_json:
         echo_json(doc)
         return
-    typer.echo(f"cache folder: {doc['root']}")
-    if numba_dir and not numba_dir.startswith(doc["root"]):
+    typer.echo(f"cache folder: {root}")
+    if numba_dir and not numba_dir.startswith(root):
         typer.echo(f"numba kernels: {numba_dir} (NUMBA_CACHE_DIR set by you; not managed here)")
     if not kinds:
         typer.echo("empty")
         return
     print_table(["cache", "files", "size"],
                 [[k.kind, str(k.files), _size(k.bytes)] for k in kinds]
-                + [["total", str(sum(k.files for k in kinds)), _size(doc["total_bytes"])]])
+                + [["total", str(sum(k.files for k in kinds)), _size(total)]])
 
 
 @cache_app.command("clear")
