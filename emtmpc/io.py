@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
@@ -51,10 +51,19 @@ def atomic_open(path: str | Path, mode: str = "w", suffix: str = ".tmp") -> Iter
         raise
 
 
-def write_atomic(path: str | Path, text: str) -> Path:
-    """Write ``text`` (and a final newline) to ``path`` atomically; returns the path."""
-    with atomic_open(path, "w") as fh:
-        fh.write(text)
-        if not text.endswith("\n"):
-            fh.write("\n")
+def write_atomic(path: str | Path, data: str | bytes | Callable[[IO[bytes]], None]) -> Path:
+    """Write ``data`` to ``path`` atomically; returns the path. Text is written as UTF-8 with a
+    final newline added if missing; bytes as they are; a callable is given the binary file
+    (``lambda fh: fig.savefig(fh)``)."""
+    if isinstance(data, str):
+        with atomic_open(path, "w") as fh:
+            fh.write(data)
+            if not data.endswith("\n"):
+                fh.write("\n")
+    else:
+        with atomic_open(path, "wb") as fh:
+            if callable(data):
+                data(fh)
+            else:
+                fh.write(data)
     return Path(path)

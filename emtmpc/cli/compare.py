@@ -11,12 +11,13 @@ always go to stderr.
 from __future__ import annotations
 
 import sys
+import textwrap
 from pathlib import Path
 from typing import Any, Optional
 
 import typer
 
-from emtmpc.cli._common import dumps, prepare_out
+from emtmpc.cli._common import ProgressReporter, dumps, prepare_out, print_table
 from emtmpc.io import write_atomic
 from emtmpc.provenance import display_path, provenance
 from emtmpc.errors import ConfigError, EmtError
@@ -77,35 +78,6 @@ def _check_choice(option: str, value: str, allowed: tuple[str, ...]) -> str:
     if value not in allowed:
         raise ConfigError(f"{option} {value!r}: choose one of {', '.join(allowed)}")
     return value
-
-
-class _Progress:
-    """A rich progress bar on stderr (disabled when stderr is not a terminal)."""
-
-    def __init__(self) -> None:
-        from rich.console import Console
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-        console = Console(stderr=True)
-        self.progress = Progress(TextColumn("{task.description}"), BarColumn(),
-                                 TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),
-                                 console=console, transient=True, disable=not console.is_terminal)
-
-    def __enter__(self) -> "_Progress":
-        self.progress.__enter__()
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.progress.__exit__(*exc)
-
-    def callback(self, name: str, total: int):
-        task = self.progress.add_task(name, total=total)
-
-        def update(k: int, n: int) -> None:
-            if k == n or k % 25 == 0:
-                self.progress.update(task, completed=k, total=n)
-
-        return update
 
 
 PLANT_KEYS = ("engine_lag", "rc_battery", "sensor_noise")
@@ -174,40 +146,33 @@ def _against_paper(metrics: dict[str, dict[str, Any]]) -> dict[str, Any]:
 
 
 def _table(doc: dict[str, Any], title: str) -> None:
-    from rich import box
-    from rich.console import Console
-    from rich.table import Table
+    from emtmpc.report import comparison_table
 
-    table = Table(title=title, box=box.SIMPLE_HEAD)
-    for col in ("strategy", "fuel g", "fuel L", "SOC-corr. g", "ΔSOC end", "V-cost", "corr. vs DP",
-                "shortfall kWh", "errors", "step ms med/p99"):
-        table.add_column(col, justify="left" if col == "strategy" else "right", no_wrap=True)
-    for name, m in doc["strategies"].items():
-        vs = doc.get("fuel_equiv_vs_dp_pct", {}).get(name)
-        st = m["step_time_ms"]
-        mark = "" if m.get("charge_sustaining", True) else " *"
-        table.add_row(name + mark, f"{m['fuel_g']:.0f}", f"{m['fuel_l']:.2f}", f"{m['fuel_equiv_g']:.0f}",
-                      f"{m['delta_soc']:+.4f}", f"{m['cost_v']:.2f}",
-                      "—" if vs is None else f"{vs:+.1f} %", f"{m['shortfall_energy_kwh']:.3f}",
-                      str(m["controller_errors"]), f"{st['median']:.2f}/{st['p99']:.2f}")
-    ref = doc["reference"]
-    console = Console()
-    if not console.is_terminal:   # piped: do not squeeze the table into 80 columns
-        console = Console(width=max(console.width, 130))
-    console.print(table)
+    headers, rows, _ = comparison_table(doc)
+    for row, name in zip(rows, doc["strategies"]):
+        if not doc["strategies"][name].get("charge_sustaining", True):
+            row[0] = name + " *"
+    print_table(headers, rows, title=title)
+    lines = []
     if any(not m.get("charge_sustaining", True) for m in doc["strategies"].values()):
-        console.print("* ends outside SOC_0 ± 0.01: not charge-sustaining (its SOC-corrected fuel "
-                      "carries the correction)", highlight=False)
+        lines.append("* ends outside SOC_0 ± 0.01: not charge-sustaining (the SOC correction "
+                     "carries the difference)")
+    ref = doc["reference"]
     ap = doc.get("against_paper", {})
-    here = []
-    for name, label in (("dp", "DP (V, the paper's objective)"), ("dp-fuel", "DP (fuel only)")):
+    for name, label in (("dp", "DP"), ("dp-fuel", "DP (fuel only)")):
         if f"{name}_l" in ap:
-            here.append(f"{label} {ap[name + '_l']:.2f} L vs rule-based {ap['rule_l']:.2f} L "
-                        f"({ap[name + '_saving_pct']:+.1f} % saving)")
-    if here:
-        console.print("here: " + "; ".join(here), highlight=False)
-    console.print(f"paper (§6.2, its own vehicle and cycle): DP {ref['paper_dp_l']} L, rule-based "
-                  f"{ref['paper_rule_l']} L ({ref['paper_saving_pct']} % saving)", highlight=False)
+            lines.append(f"here: {label} {ap[name + '_l']:.2f} L vs rule-based {ap['rule_l']:.2f} L "
+                         f"({ap[name + '_saving_pct']:+.1f} % saving)")
+    lines.append(f"paper (§6.2, its own vehicle and cycle): DP {ref['paper_dp_l']} L, rule-based "
+                 f"{ref['paper_rule_l']} L ({ref['paper_saving_pct']} % saving)")
+    for line in lines:
+        typer.echo(textwrap.fill(line, width=_width(), subsequent_indent="  "))
+
+
+def _width() -> int:
+    import shutil
+
+    return max(40, min(shutil.get_terminal_size((100, 24)).columns, 100))
 
 
 def _run_options():
@@ -219,7 +184,7 @@ def _run_options():
         estimator=typer.Option(None, "--estimator", help="SOC the controllers see: truth (default), ekf or ukf."),
         preview=typer.Option(None, "--preview",
             help="auto (default: the oracle strategies perfect, the causal ones predicted), perfect or predicted."),
-        horizon=typer.Option(None, "--horizon", min=1, max=500, help="Preview and MPC horizon in stages (default 20)."),
+        horizon=typer.Option(None, "--horizon", min=1, max=500, help="Preview and MPC horizon [stages] (default 20)."),
         vehicle=typer.Option(None, "--vehicle",
             help="Vehicle config: shipped name or TOML path (default heavy_tracked)."),
         ahp=typer.Option(None, "--ahp", help="AHP preset: shipped name or TOML path (default paper)."),
@@ -266,9 +231,16 @@ def compare_command(
     sensor_noise: Optional[bool] = _O["sensor_noise"], engine_lag: Optional[bool] = _O["engine_lag"],
     rc_battery: Optional[bool] = _O["rc_battery"], seed: Optional[int] = _O["seed"],
     spec_file: Optional[Path] = _O["spec_file"],
+    report: bool = typer.Option(False, "--report",
+        help="Also write report.html: one self-contained interactive page (works offline)."),
     as_json: bool = typer.Option(False, "--json", help="Print the results JSON on stdout."),
 ) -> None:
-    """Run strategies in closed loop on one cycle; table, plots and results.json."""
+    """Strategies in closed loop on one cycle: table, plots, JSON.
+
+    Runs each strategy through the one closed loop on the same cycle, prints one table (SOC-
+    corrected fuel against the DP) and writes results.json, soc.png, powers.png,
+    engine_map.png (and report.html with --report) into the output folder.
+    """
     from emtmpc.plots import write_plots
     from emtmpc.sim.build import build_context
     from emtmpc.sim.loop import simulate
@@ -289,11 +261,11 @@ def compare_command(
     results: dict[str, Any] = {}
     metrics: dict[str, dict[str, Any]] = {}
     json_path = out_dir / "results.json"
-    with _Progress() as bar:
+    with ProgressReporter() as bar:
         for name, spec in specs.items():
             _note(f"running {name} on {ctx.cycle.name} ({ctx.n} stages)")
             try:
-                res = simulate(spec, ctx=ctx, progress=bar.callback(name, ctx.n))
+                res = simulate(spec, ctx=ctx, progress=bar.task(f"{name} [stages]", ctx.n))
             except EmtError as exc:
                 if strategies is not None:
                     raise
@@ -306,7 +278,13 @@ def compare_command(
     if not results:
         raise ConfigError("no strategy could be run")
     files = [p.name for p in write_plots(results, ctx.model, out_dir)] + ["results.json"]
+    if report:
+        files.append("report.html")
     doc = _results_json(ctx, metrics, options, files, hashes, base.spec_hash())
+    if report:
+        from emtmpc.report import write_report
+
+        write_report(out_dir / "report.html", doc, results, model=ctx.model)
     text = dumps(doc)
     write_atomic(json_path, text)
     _note(f"wrote {', '.join(str(out_dir / f) for f in files)}")
@@ -360,8 +338,8 @@ def simulate_command(
         make_link = make_dbc_link
     if write_spec is not None:
         write_atomic(write_spec, spec.to_toml())
-    with _Progress() as bar:
-        res = simulate(spec, make_link=make_link, progress=bar.callback(spec.label, 0))
+    with ProgressReporter() as bar:
+        res = simulate(spec, make_link=make_link, progress=bar.task(f"{spec.label} [stages]", 0))
     doc = {"cycle": res.cycle, "vehicle": res.vehicle, "strategy": spec.label, "link": link,
            "spec": spec.to_dict(), "spec_hash": spec.spec_hash(),
            "options": dict(res.options), "metrics": res.metrics}
@@ -369,7 +347,7 @@ def simulate_command(
         typer.echo(dumps(doc))
         return
     m = doc["metrics"]
-    _table({"strategies": {spec.label: m}, "fuel_vs_dp_pct": {}, "reference": PAPER_REFERENCE},
+    _table({"strategies": {spec.label: m}, "reference": PAPER_REFERENCE},
            f"{res.cycle}: {m['n_stages']} stages, vehicle {res.vehicle}, estimator {spec.estimator}")
     cv = m["constraint_violations"]
     print(f"SOC {m['soc_initial']:.3f} -> {m['soc_final']:.4f} (range {m['soc_min']:.4f}-"

@@ -101,7 +101,12 @@ def crossval_command(
     out: Optional[Path] = typer.Option(None, "--out", help="Also write the JSON to this file."),
     as_json: bool = typer.Option(False, "--json", help="Print the JSON on stdout."),
 ) -> None:
-    """Each causal strategy trained on all shipped cycles but one, tested on that one, for each."""
+    """Leave-one-cycle-out test of every causal strategy.
+
+    For each test cycle the causal strategies are trained (the MPC's cost-to-go) or tuned
+    (A-ECMS) on the other shipped cycles; the DP, both MPCs, A-ECMS, both rules and two MPC
+    ablations run on the test cycle.
+    """
     from emtmpc.io import write_atomic
     from emtmpc.resources import resolve, shipped_names
 
