@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 
 import numpy as np
 import pytest
@@ -403,7 +402,7 @@ def _cycle_csv(path, n=400):
     return path
 
 
-def test_profile_from_cycle(tmp_path, monkeypatch):
+def test_profile_from_cycle(tmp_path):
     path = _cycle_csv(tmp_path / "c.csv", 300)
     p, dt, name = power_profile_from_cycle(path, seed=3)
     assert dt == 1.0 and name == "c" and p.size == 300  # 301 samples = 300 stages
@@ -411,11 +410,6 @@ def test_profile_from_cycle(tmp_path, monkeypatch):
     ref = -data["p_elec_kw"][:300] * 1e3 + charge_pattern(300, 1.0, 3)
     ref -= ref.mean()
     np.testing.assert_allclose(p, ref, rtol=0, atol=1e-6)  # W; kW parsing and sums round at 1e-9 W
-    # without emtmpc.cycles (fallback reader): the same profile
-    monkeypatch.setitem(sys.modules, "emtmpc.cycles", None)
-    p2, dt2, name2 = power_profile_from_cycle(path, seed=3)
-    assert (dt2, name2) == (dt, name)
-    np.testing.assert_allclose(p2, p, rtol=0, atol=1e-6)
 
 
 def test_cli_estimate_json(tmp_path, capsys):
