@@ -1,0 +1,130 @@
+"""The README's results tables: measured by this script, rendered from its JSON, checked by a test.
+
+    python benchmarks/readme_results.py --run        # measure (minutes): docs/results/readme.json
+    python benchmarks/readme_results.py --render     # print the markdown tables
+    python benchmarks/readme_results.py --update     # rewrite the README block from the JSON
+
+The README holds the rendered tables between ``<!-- results:begin -->`` and
+``<!-- results:end -->``; ``tests/test_readme.py`` renders the committed JSON again and fails
+when the README's block differs, so the README cannot go stale.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+DATA = ROOT / "docs" / "results" / "readme.json"
+README = ROOT / "README.md"
+BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
+COMPARE = ("dp", "mpc", "mpc-oracle", "ecms", "rule", "rule-paper")
+LABELS = {"dp": "DP (the benchmark)", "mpc": "causal MPC (H = 20)", "mpc-oracle": "oracle MPC",
+          "ecms": "A-ECMS", "rule": "rule (tuned)", "rule-paper": "rule (paper §6.2)",
+          "mpc-no-terminal": "causal MPC, no terminal cost", "mpc-greedy": "greedy MPC (H = 1)"}
+
+
+def run() -> dict:
+    from emtmpc.cli.crossval import crossval
+    from emtmpc.control import is_available
+    from emtmpc.sim.build import build_context
+    from emtmpc.sim.loop import simulate
+    from emtmpc.sim.spec import RunSpec
+
+    doc: dict = {"compare": {}, "crossval": {}}
+    t0 = time.perf_counter()
+    for objective in ("fuel", "paper"):
+        base = RunSpec(cycle="reference", objective=objective)    # type: ignore[arg-type]
+        ctx = build_context(base)
+        rows = {}
+        for s in COMPARE:
+            if is_available(s)[0]:
+                print(f"compare {objective} {s}", file=sys.stderr, flush=True)
+                m = simulate(base.replace(strategy=s), ctx=ctx).metrics
+                rows[s] = {k: m.get(k) for k in ("fuel_l", "fuel_g", "delta_soc", "fuel_equiv_g",
+                                                  "charge_sustaining", "cost_v")}
+        doc["compare"][objective] = rows
+        print(f"crossval {objective}", file=sys.stderr, flush=True)
+        cv = crossval(["reference", "hwfet_tracked", "udds_tracked", "us06_tracked"], objective,
+                      progress=lambda msg: print(f"  {msg}", file=sys.stderr, flush=True))
+        doc["crossval"][objective] = {"strategies": cv["strategies"], "targets": cv["targets"],
+                                      "rows": [{"cycle": r["cycle"], "vs_dp": r["fuel_equiv_vs_dp_pct"],
+                                                "cost_v_vs_dp": r["cost_v_vs_dp_pct"]} for r in cv["rows"]]}
+    doc["elapsed_s"] = round(time.perf_counter() - t0, 1)
+    return doc
+
+
+def _pct(x) -> str:
+    return "—" if x is None else f"{x:+.2f} %"
+
+
+def render(doc: dict) -> str:
+    out: list[str] = []
+    for objective, title in (("fuel", "fuel only, charge-sustaining (the standard benchmark)"),
+                             ("paper", "the paper's V of eq (16), eq (15) weights")):
+        rows = doc["compare"].get(objective, {})
+        if not rows:
+            continue
+        dp = rows.get("dp", {}).get("fuel_equiv_g")
+        out.append(f"**Reference cycle (1486 s), objective `{objective}`: {title}.**")
+        out.append("")
+        out.append("| strategy | fuel L | ΔSOC | SOC-corrected fuel g | vs DP (corrected) | V-cost |")
+        out.append("|---|---:|---:|---:|---:|---:|")
+        for s, m in rows.items():
+            vs = None if dp is None or s == "dp" else 100.0 * (m["fuel_equiv_g"] - dp) / dp
+            star = "" if m.get("charge_sustaining", True) else " \\*"
+            out.append(f"| {LABELS.get(s, s)}{star} | {m['fuel_l']:.2f} | {m['delta_soc']:+.4f} | "
+                       f"{m['fuel_equiv_g']:.0f} | {'—' if vs is None else f'{vs:+.2f} %'} | {m['cost_v']:.2f} |")
+        out.append("")
+    for objective in ("fuel", "paper"):
+        cv = doc["crossval"].get(objective)
+        if not cv:
+            continue
+        strategies = [s for s in cv["strategies"] if s != "dp"]
+        out.append(f"**Leave-one-cycle-out (`emt crossval --objective {objective}`): SOC-corrected "
+                   f"fuel against the DP; each causal strategy trained or tuned on the other three "
+                   f"cycles.**")
+        out.append("")
+        out.append("| cycle | " + " | ".join(LABELS.get(s, s) for s in strategies) + " |")
+        out.append("|---|" + "---:|" * len(strategies))
+        for r in cv["rows"]:
+            out.append(f"| {r['cycle']} | " + " | ".join(_pct(r["vs_dp"].get(s)) for s in strategies) + " |")
+        out.append("")
+    return "\n".join(out).rstrip() + "\n"
+
+
+def readme_block(text: str) -> str:
+    if BEGIN not in text or END not in text:
+        raise SystemExit(f"{README}: markers {BEGIN} / {END} not found")
+    return text.split(BEGIN, 1)[1].split(END, 1)[0].strip("\n") + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = ap.add_mutually_exclusive_group(required=True)
+    g.add_argument("--run", action="store_true")
+    g.add_argument("--render", action="store_true")
+    g.add_argument("--update", action="store_true")
+    args = ap.parse_args(argv)
+    if args.run:
+        doc = run()
+        DATA.write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
+        print(f"wrote {DATA} ({doc['elapsed_s']} s)")
+        return 0
+    doc = json.loads(DATA.read_text())
+    if args.render:
+        print(render(doc), end="")
+        return 0
+    text = README.read_text()
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    README.write_text(f"{head}{BEGIN}\n{render(doc)}{END}{tail}")
+    print(f"updated {README}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
