@@ -377,7 +377,7 @@ def _objectives_figure(doc):
     for i, (name, m) in enumerate((doc.get("strategies") or {}).items()):
         per = j_per_pattern(m)
         patterns = [p for p in PATTERN_NAMES if p in per] + [p for p in per if p not in PATTERN_NAMES]
-        for c, (k, label) in enumerate(OBJECTIVES, start=1):
+        for c, (k, _label) in enumerate(OBJECTIVES, start=1):
             fig.add_trace(go.Bar(x=patterns, y=[per[p].get(k) for p in patterns], name=name,
                                  legendgroup=name, showlegend=c == 1, marker_color=_color(i),
                                  hovertemplate=f"{name}, %{{x}}: {k} = %{{y:.4f}}<extra></extra>"),

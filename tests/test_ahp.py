@@ -502,7 +502,7 @@ def test_cli_json_keys_and_values(capsys: pytest.CaptureFixture[str]) -> None:
     assert code == 0, err
     data = json.loads(out)
     assert list(data) == ["low", "medium", "high"]
-    for p, e in data.items():
+    for e in data.values():
         assert {"weights", "lambda_max", "ci", "cr", "consistent", "reported_weights",
                 "weight_diff"} <= set(e)
         # the diff is computed minus reported; float subtraction only

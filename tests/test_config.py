@@ -4,6 +4,7 @@ import re
 from pathlib import Path
 
 import pytest
+from pydantic import ValidationError
 
 from emtmpc.config import load_patterns, load_vehicle
 from emtmpc.errors import ConfigError
@@ -22,7 +23,7 @@ def _variant(tmp_path: Path, old: str, new: str) -> Path:
 
 def test_reference_vehicle_loads_and_is_frozen():
     cfg = load_vehicle("heavy_tracked")
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError):
         cfg.vehicle.mass_kg = 1.0  # frozen
 
 

@@ -87,7 +87,7 @@ def test_rc_profile_matches_fine_integration_and_charge_balance(battery):
     for k in range(n):
         rc.step_current(cur[k], dt)
         ik = cur[k]
-        sol = solve_ivp(lambda t, s: [ik / cap, -s[1] / tau + ik * float(battery.r1(s[0])) / tau],
+        sol = solve_ivp(lambda t, s, ik=ik: [ik / cap, -s[1] / tau + ik * float(battery.r1(s[0])) / tau],
                         (0.0, dt), y, method="DOP853", rtol=1e-11, atol=1e-12)
         y = sol.y[:, -1]
         max_du1 = max(max_du1, abs(rc.u1 - y[1]))

@@ -23,7 +23,7 @@ from emtmpc.errors import ConfigError
 #: strategies of the comparison, in order (those not available are left out, with a note)
 STRATEGIES = ("dp", "mpc", "mpc-oracle", "ecms", "rule", "rule-paper")
 #: the causal MPC's ablations: label -> spec changes
-ABLATIONS = {"mpc-no-terminal": {"mpc.terminal": "none"},
+ABLATIONS: dict[str, dict[str, Any]] = {"mpc-no-terminal": {"mpc.terminal": "none"},
              "mpc-greedy": {"mpc.terminal": "none", "horizon": 1}}
 KEYS = ("fuel_g", "fuel_l", "fuel_equiv_g", "delta_soc", "soc_final", "charge_sustaining", "cost_v",
         "shortfall_energy_kwh", "controller_errors")

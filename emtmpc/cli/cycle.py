@@ -106,7 +106,7 @@ def list_cycles(
 ) -> None:
     """The shipped cycles with their duration, distance and maximum speed."""
     body = load_vehicle(vehicle).vehicle
-    rows = []
+    rows: list[dict[str, Any]] = []
     for name in shipped_names("cycles"):
         cyc = load_cycle(name, max_accel_m_s2=body.max_accel_m_s2,
                          max_decel_m_s2=body.max_decel_m_s2, max_speed_kmh=body.max_speed_kmh)

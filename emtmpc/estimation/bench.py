@@ -14,6 +14,8 @@ figures are only meaningful on an idle machine.
 
 from __future__ import annotations
 
+from typing import Any
+
 import argparse
 import json
 import os
@@ -89,7 +91,7 @@ def bench_ekf(steps: int = 20000, generic: bool = True, ukf: bool = False) -> di
     est = make_estimator("ekf", battery, cfg)
     est.reset(battery.soc0 + 0.1)
     ekf = _stats(_time(est, warm, timed))
-    res = {"benchmark": "ekf_step (predict + update)", "steps": len(timed), "target_us": TARGET_US,
+    res: dict[str, Any] = {"benchmark": "ekf_step (predict + update)", "steps": len(timed), "target_us": TARGET_US,
            **ekf, "target_met": ekf["median_us"] <= TARGET_US,
            "python": platform.python_version(), "numpy": np.__version__,
            "cpus": os.cpu_count(), "loadavg_1min": round(os.getloadavg()[0], 2),

@@ -38,7 +38,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, fields
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
 from pydantic import Field
@@ -219,7 +219,7 @@ class Plant:
                              f"least-violation torque {t_new:.1f} N*m applied ({left})")
             t = t_new
 
-        rec = {name: float(getattr(op, name)) for name in _OP_FIELDS}
+        rec: dict[str, Any] = {name: float(getattr(op, name)) for name in _OP_FIELDS}
         rec["mask"] = int(op.mask)
         if self._rc is not None:
             i = float(self._rc.current_for_power(rec["p_s"], self._rc.soc, self._rc.u1))
