@@ -30,7 +30,7 @@ def estimate(
                                     help="ekf | ukf | truth (the same option as on compare and simulate)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the sensor noise and the charge pattern."),
     vehicle: str = typer.Option("heavy_tracked", "--vehicle", help="Vehicle config name or path."),
-    estimator: str = typer.Option("default", "--estimator", help="Estimator config name or path."),
+    estimator: str = typer.Option("default", "--estimator-config", help="Estimator config name or path."),
     as_json: bool = typer.Option(False, "--json", help="Machine-readable output on stdout."),
     traces: bool = typer.Option(False, "--traces", help="With --json: include the time traces."),
 ) -> None:
