@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -136,6 +136,9 @@ class Objective(_Frozen):
     dsoc_max: Pos = 0.001
     soc_dev_max: Pos = 0.3
     diesel_density_kg_l: Annotated[float, Field(gt=0.6, lt=1.0)] = 0.835
+    #: P_emax of J2: "full_load" (the paper's external characteristic at n_e) or "deliverable"
+    #: (capped by the torque machine A can react; docs/model.md §8)
+    engine_reserve: Literal["full_load", "deliverable"] = "full_load"
 
 
 class VehicleConfig(_Frozen):

@@ -21,7 +21,11 @@ from emtmpc.model.emt import (A_SPEED, A_TORQUE, B_GEN_LIMIT, B_SPEED, BATT_CHAR
                               ENGINE_SPEED, ENGINE_TORQUE, SOC_WINDOW)
 from emtmpc.model.fast import FastGrid, evaluate_grid, pack
 
-M = EMTModel.from_config(emtmpc.config.load_vehicle())
+CFG = emtmpc.config.load_vehicle()
+M = EMTModel.from_config(CFG)
+# the same vehicle with J2's deliverable engine reserve (P_emax capped by machine A)
+M_DELIVERABLE = EMTModel.from_config(CFG.model_copy(update={
+    "objective": CFG.objective.model_copy(update={"engine_reserve": "deliverable"})}))
 ENG = M.engine
 ALL_BITS = (ENGINE_SPEED | ENGINE_TORQUE | A_SPEED | A_TORQUE | B_SPEED | B_GEN_LIMIT | BATT_CHARGE
             | BATT_DISCHARGE | SOC_WINDOW)
@@ -70,8 +74,8 @@ def demands(rng, h):
     return v, force, p_c
 
 
-def reference(v, force, p_c, soc, w_e, t_e, dt):
-    return M.evaluate(v[:, None], force[:, None], p_c[:, None], soc, w_e[None, :], t_e[None, :], dt,
+def reference(v, force, p_c, soc, w_e, t_e, dt, model=M):
+    return model.evaluate(v[:, None], force[:, None], p_c[:, None], soc, w_e[None, :], t_e[None, :], dt,
                       limit_discharge=True)
 
 
@@ -95,24 +99,29 @@ def test_kernel_equals_numpy_model_on_random_grids(seed):
     rng = np.random.default_rng(seed)
     grids = [mpc_grid(13, 17), mpc_grid(19, 21), wild_grid(rng, 257)]
     seen = 0
-    n_charge_limited = n_discharge_limited = 0
-    for w_e, t_e in grids:
-        fg = FastGrid(M, w_e, t_e)
-        for soc in SOCS + list(rng.uniform(0.28, 0.82, 4)):
-            v, force, p_c = demands(rng, 24)
-            dt = float(rng.choice([1.0, 0.5, 2.0]))
-            res = fg(v, force, p_c, soc, dt)
-            op = reference(v, force, p_c, soc, w_e, t_e, dt)
-            assert_same(res, op)
-            seen |= int(np.bitwise_or.reduce(op.mask, axis=None))
-            moving = op.w_out > 1e-9
-            n_charge_limited += int(np.count_nonzero(
-                np.isclose(op.p_s, M.battery.p_ch_max, rtol=1e-9) & (op.t_b < 0)))
-            n_discharge_limited += int(np.count_nonzero(
-                np.isclose(op.p_s, -op.p_smax, rtol=1e-9) & (op.t_b > 0) & moving))
+    n_charge_limited = n_discharge_limited = n_window_limited = 0
+    for model in (M, M_DELIVERABLE):
+        for w_e, t_e in grids:
+            fg = FastGrid(model, w_e, t_e)
+            for soc in SOCS + list(rng.uniform(0.28, 0.82, 4)):
+                v, force, p_c = demands(rng, 24)
+                dt = float(rng.choice([1.0, 0.5, 2.0, 30.0]))
+                res = fg(v, force, p_c, soc, dt)
+                op = reference(v, force, p_c, soc, w_e, t_e, dt, model)
+                assert_same(res, op)
+                seen |= int(np.bitwise_or.reduce(op.mask, axis=None))
+                moving = op.w_out > 1e-9
+                regen = float(model.regen_limit(soc, dt))
+                n_charge_limited += int(np.count_nonzero(
+                    np.isclose(op.p_s, M.battery.p_ch_max, rtol=1e-9) & (op.t_b < 0)))
+                if 0 < regen < M.battery.p_ch_max:     # the SOC window limits regeneration
+                    n_window_limited += int(np.count_nonzero(
+                        np.isclose(op.p_s, regen, rtol=1e-9) & (op.t_b < 0)))
+                n_discharge_limited += int(np.count_nonzero(
+                    np.isclose(op.p_s, -op.p_smax, rtol=1e-9) & (op.t_b > 0) & moving))
     # the sample exercises every branch of the model
     assert seen == ALL_BITS, f"bits never hit: {ALL_BITS & ~seen:#x}"
-    assert n_charge_limited > 0 and n_discharge_limited > 0
+    assert n_charge_limited > 0 and n_discharge_limited > 0 and n_window_limited > 0
 
 
 def test_evaluate_grid_function_matches_wrapper_and_model():

@@ -134,3 +134,75 @@ def test_regeneration_respects_charge_limit_and_brake_takes_rest():
     assert float(op.p_s) <= M.battery.p_ch_max * (1 + 1e-9)
     assert float(op.p_brake) > 0
     assert float(op.shortfall) == 0.0
+
+
+@pytest.mark.parametrize("soc,dt", [(0.7995, 1.0), (0.79, 20.0), (0.79, 1.0), (0.8, 1.0)])
+def test_braking_beyond_what_the_battery_may_take_goes_to_the_friction_brake(soc, dt):
+    """Hard braking (40 -> 30 km/h in 1 s, -1.44 MW) near the top of the SOC window. Before the
+    fix every decision was SOC_WINDOW-infeasible at 0.7995 (docs/model.md §6); now B recovers
+    only what brings SOC to soc_max (or the 220 kW charge limit, whichever binds first: at 0.79
+    over 1 s the power limit, over 20 s the window) and the friction brake takes the rest."""
+    from emtmpc.model.emt import decision_grid
+    bat = M.battery
+    v, a = 35 / 3.6, -10 / 3.6
+    force = M.longitudinal.force(v, a, 0.05)
+    w_e, _, t_e = decision_grid(M, 37, 34)
+    op = M.evaluate(v, force, 20e3, soc, w_e, t_e, dt)
+    ok = op.mask == 0
+    # idle-like decisions (engine torque small: A hardly generates) must be feasible
+    assert np.count_nonzero(ok) > 0.5 * ok.size
+    assert np.all(op.mask[t_e == 0.0] == 0)
+    # the SOC after the stage, from eq (11) written out here (not Battery.dsoc): inside the
+    # window; 1e-12 is the model's own window tolerance
+    v_oc = np.interp(soc, CFG.battery.ocv_soc, CFG.battery.ocv_v)
+    r = np.interp(soc, CFG.battery.r_soc, CFG.battery.r_internal_ohm)
+    ps = op.p_s[ok]
+    soc1 = soc + (np.sqrt(v_oc ** 2 + 4 * ps * r) - v_oc) / (2 * r) * dt / (3600 * CFG.battery.capacity_ah)
+    assert np.all(soc1 <= bat.soc_max + 1e-12)
+    # what the battery may take: the closed form of the current that ends the stage at soc_max,
+    # I = (0.8 - SOC) C / dt, at P = V_oc I + R I^2, or 220 kW
+    i_cap = (bat.soc_max - soc) * 3600 * CFG.battery.capacity_ah / dt
+    p_cap = min(CFG.battery.p_charge_max_kw * 1e3, v_oc * i_cap + r * i_cap ** 2)
+    # no feasible decision charges more; every one whose machine B regenerates below its envelope
+    # while the brake works (B was held back) charges exactly that much (1e-9 relative: the
+    # root of torque_for_p_elec in float64; 1e-6 W absolute at p_cap = 0)
+    assert np.all(op.p_s[ok] <= p_cap * (1 + 1e-9) + 1e-6)
+    held = ok & (op.t_b < 0) & (np.abs(op.t_b) < M.machine_b.t_envelope(op.w_b) * (1 - 1e-9))
+    assert np.count_nonzero(held) > 0.3 * ok.size
+    np.testing.assert_allclose(op.p_s[held], p_cap, rtol=1e-9, atol=1e-6)
+    assert np.all(op.p_brake[ok] > 0)
+    # the braking demand is met exactly and the energy balance (2) closes: P_e = P_d + P_c + P' +
+    # P_S with the brake inside P' (1e-9 relative: round-off of ~10 terms of ~1 MW)
+    np.testing.assert_allclose(op.p_d[ok], force * v, rtol=1e-12)
+    scale = np.abs(force * v)
+    resid = op.p_e - (op.p_d + op.p_c + op.p_loss + op.p_s)
+    assert np.all(np.abs(resid[ok]) <= 1e-9 * scale)
+    # and the recovered power plus the brake's account for the braking power at the output
+    # shaft: -P_out = P_brake + (-P_B) - P_ring (ring power from the engine side, >= 0)
+    p_ring = M.planetary.ring_torque(M.planetary.carrier_torque(op.t_e)) * op.w_out
+    np.testing.assert_allclose((-op.t_out * op.w_out)[ok], (op.p_brake - op.p_b - p_ring)[ok],
+                               rtol=1e-9, atol=1e-6)
+
+
+def test_deliverable_reserve_caps_p_emax_by_machine_a():
+    """``objective.engine_reserve = "deliverable"``: P_emax of J2 is the full-load torque capped
+    by what machine A can react, times n_e. At standstill every engine watt passes through A, so
+    above A's corner the reserve is A's 500 kW (docs/model.md §8); at 40 km/h (A near its
+    mechanical point) the full curve is reachable. Reference: the plant's independent torque cap."""
+    from emtmpc.sim.plant import Plant
+    cfg = CFG.model_copy(update={"objective": CFG.objective.model_copy(update={"engine_reserve": "deliverable"})})
+    md = EMTModel.from_config(cfg)
+    assert md.deliverable_reserve and not M.deliverable_reserve
+    w = rpm_to_rad_s(np.linspace(800, 4300, 36))
+    for v_kmh in (0.0, 20.0, 40.0, 72.0):
+        v = v_kmh / 3.6
+        op_d = md.evaluate(v, 1e3, 30e3, 0.5, w, 0.0)
+        op_f = M.evaluate(v, 1e3, 30e3, 0.5, w, 0.0)
+        cap = Plant(M).torque_cap(w, v)          # min(full load, A's reaction torque)
+        # 1e-12 relative: the same product in a different order
+        np.testing.assert_allclose(op_d.p_emax, cap * w, rtol=1e-12)
+        np.testing.assert_allclose(op_f.p_emax, M.engine.t_max(w) * w, rtol=1e-12)
+        assert np.all(op_d.p_emax <= op_f.p_emax * (1 + 1e-12))
+    at_rest = md.evaluate(0.0, 0.0, 30e3, 0.5, rpm_to_rad_s(3000.0), 0.0)
+    # A's power limit: 500 kW exactly (1e-9: rpm conversion round-off)
+    assert float(at_rest.p_emax) == pytest.approx(500e3, rel=1e-9)

@@ -11,6 +11,9 @@ paper's state ``x = (T_e, n_A, n_B, SOC)`` only SOC carries dynamics.
 
 Demand beyond the powertrain's capability is not an error: the point is evaluated at maximum
 delivery and the unmet power is returned as ``shortfall`` (see :meth:`EMTModel.evaluate`).
+Braking energy the battery may not take -- beyond its charge-power limit, or beyond what brings
+SOC to ``soc_max`` at the end of the stage -- goes to the friction brake
+(:meth:`EMTModel.regen_limit`), so a braking stage near the top of the SOC window stays feasible.
 """
 
 from __future__ import annotations
@@ -110,6 +113,10 @@ class EMTModel:
     eta_final: float
     p_l0: float
     p_l_frac: float
+    #: P_emax of J2 (docs/model.md §4, §8): False = the full-load curve at n_e (the paper's
+    #: external characteristic); True = the engine power machine A can react at the present
+    #: speeds (``objective.engine_reserve = "deliverable"``)
+    deliverable_reserve: bool = False
 
     @classmethod
     def from_config(cls, cfg: VehicleConfig) -> "EMTModel":
@@ -122,7 +129,8 @@ class EMTModel:
                    i_final=cfg.vehicle.final_drive_ratio,
                    eta_final=cfg.vehicle.final_drive_efficiency,
                    p_l0=cfg.electric.p_loss_const_kw * KW,
-                   p_l_frac=cfg.electric.p_loss_load_fraction)
+                   p_l_frac=cfg.electric.p_loss_load_fraction,
+                   deliverable_reserve=cfg.objective.engine_reserve == "deliverable")
 
     # ----------------------------------------------------------------- demand side
     def output_demand(self, v, force):
@@ -145,6 +153,29 @@ class EMTModel:
         w_b = np.asarray(w_out, dtype=float) * self.machine_b.gear
         return w_a, w_b
 
+    def regen_limit(self, soc, dt: float = 1.0):
+        """Most terminal power [W] the battery may take while braking over a stage of ``dt``:
+        the charge-power limit, or the power whose current brings SOC exactly to ``soc_max`` at
+        the end of the stage, whichever is smaller (negative above ``soc_max``: nothing may be
+        recovered). The current is ``I = (soc_max - SOC) C / dt`` and the power ``V_oc I + R I^2``
+        (the inverse of eq 11)."""
+        bat = self.battery
+        soc = np.asarray(soc, dtype=float)
+        i_cap = (bat.soc_max - soc) * bat.capacity_as / dt
+        p_cap = bat.v_oc(soc) * i_cap + bat.r(soc) * i_cap * i_cap
+        return np.minimum(bat.p_ch_max, p_cap)
+
+    def engine_power_reserve(self, w_e, w_a):
+        """P_emax of J2 [W] at engine speed ``w_e`` and machine A speed ``w_a``: the full-load
+        power, or (``deliverable_reserve``) the full-load torque capped by the torque machine A
+        can react, ``|T_A| = i_e T_e / ((1+k) g_A) <= T_A,env(w_A)``, times ``w_e``."""
+        eng = self.engine
+        if not self.deliverable_reserve:
+            return eng.p_max(w_e)
+        ma, pg = self.machine_a, self.planetary
+        t_react = ma.t_envelope(w_a) * ma.gear * (1.0 + pg.k) / pg.i_e
+        return np.minimum(eng.t_max(w_e), t_react) * np.asarray(w_e, dtype=float)
+
     # ----------------------------------------------------------------- evaluation
     def evaluate(self, v, force, p_c, soc, w_e, t_e, dt: float = 1.0, *,
                  limit_discharge: bool = True) -> OperatingPoint:
@@ -155,7 +186,8 @@ class EMTModel:
         torque is clipped to its envelope and, with ``limit_discharge``, to the battery's
         discharge limit; traction that cannot be delivered is ``shortfall``. In braking (or at
         standstill) machine B recovers what its envelope and the battery's charge limit allow
-        and the friction brake takes the rest. Infeasible points carry reason bits in ``mask``
+        and the friction brake takes the rest: B recovers at most :meth:`regen_limit` (the charge
+        limit, or SOC at ``soc_max`` after ``dt``). Infeasible points carry reason bits in ``mask``
         (they are still evaluated, never nan in the powers).
         """
         eng, ma, mb, bat, pg = self.engine, self.machine_a, self.machine_b, self.battery, self.planetary
@@ -194,10 +226,12 @@ class EMTModel:
         p_b_el = mb.p_elec(w_b, t_b)
         p_s = -(rest + p_b_el)
 
-        # Charge limit: recover less with B while braking (brake takes the rest).
-        over = (p_s > bat.p_ch_max) & braking & (t_b < 0)
+        # Regeneration limit (charge power, or the SOC window at the end of the stage): recover
+        # less with B while braking (the brake takes the rest).
+        p_ch = self.regen_limit(soc, dt)
+        over = (p_s > p_ch) & braking & (t_b < 0)
         if np.any(over):
-            t_lim = mb.torque_for_p_elec(w_b, -(rest + bat.p_ch_max))
+            t_lim = mb.torque_for_p_elec(w_b, -(rest + p_ch))
             t_new = np.where(np.isfinite(t_lim), np.clip(t_lim, t_b, 0.0), 0.0)
             t_b = np.where(over, t_new, t_b)
             p_b_el = mb.p_elec(w_b, t_b)
@@ -249,7 +283,7 @@ class EMTModel:
             w_out=w_out, t_out=t_out, t_brake=t_brake, p_brake=p_brake, p_d=p_d,
             p_d_demand=p_d_demand, shortfall=shortfall, p_c=p_c, p_l=p_l, p_loss=p_loss,
             p_s=p_s, i_batt=i_b, v_batt=bat.v_oc(soc) + bat.r(soc) * i_b, dsoc=dsoc,
-            soc_next=soc_next, p_emax=eng.p_max(w_e), p_amax=ma.p_gen_max(w_a),
+            soc_next=soc_next, p_emax=self.engine_power_reserve(w_e, w_a), p_amax=ma.p_gen_max(w_a),
             p_bmax=mb.p_gen_max(w_b), p_smax=p_smax, mask=mask)
 
 

@@ -64,6 +64,9 @@ _S_NAMES = (
     "p_l0", "p_l_frac",
     # battery
     "p_dis_rated", "p_ch_max", "p_ch_lim", "i_max", "i_max_sq", "capacity_as", "soc_lo", "soc_hi",
+    "soc_max",
+    # P_emax of J2: 1.0 = capped by machine A's reaction torque (EMTModel.deliverable_reserve)
+    "deliverable",
 )
 _S = {name: i for i, name in enumerate(_S_NAMES)}
 (N_CURVE, N_OCV, N_R,
@@ -72,7 +75,8 @@ _S = {name: i for i, name in enumerate(_S_NAMES)}
  A_GEAR, A_TMAX, A_PMAX, A_WLIM, A_KC, A_KI, A_KW, A_C0,
  B_GEAR, B_TMAX, B_PMAX, B_WLIM, B_KC, B_KC4, B_KI, B_KW, B_C0,
  P_L0, P_L_FRAC,
- P_DIS_RATED, P_CH_MAX, P_CH_LIM, I_MAX, I_MAX_SQ, CAPACITY_AS, SOC_LO, SOC_HI) = range(len(_S_NAMES))
+ P_DIS_RATED, P_CH_MAX, P_CH_LIM, I_MAX, I_MAX_SQ, CAPACITY_AS, SOC_LO, SOC_HI, SOC_MAX,
+ DELIVERABLE) = range(len(_S_NAMES))
 N_SCALARS = len(_S_NAMES)
 _TABLES = ("curve_w", "curve_t", "ocv_soc", "ocv_v", "r_soc", "r_ohm")
 
@@ -138,7 +142,8 @@ def pack(model: EMTModel) -> Packed:
         "p_l0": model.p_l0, "p_l_frac": model.p_l_frac,
         "p_dis_rated": bat.p_dis_rated, "p_ch_max": bat.p_ch_max, "p_ch_lim": bat.p_ch_max * _TOL,
         "i_max": bat.i_max, "i_max_sq": bat.i_max ** 2, "capacity_as": bat.capacity_as,
-        "soc_lo": bat.soc_min - 1e-12, "soc_hi": bat.soc_max + 1e-12,
+        "soc_lo": bat.soc_min - 1e-12, "soc_hi": bat.soc_max + 1e-12, "soc_max": bat.soc_max,
+        "deliverable": 1.0 if model.deliverable_reserve else 0.0,
     }
     params = np.concatenate([np.array([float(vals[n]) for n in _S_NAMES], dtype=np.float64),
                              curve_w, curve_t, ocv_soc, ocv_v, r_soc, r_ohm])
@@ -212,15 +217,16 @@ def _torque_for_p_elec(w, w_fb, ki_aw, kw_aw3, c0, kc4, p_el):
 OUT_DSOC, OUT_FUEL_RATE, OUT_P_EMAX, OUT_P_AMAX, OUT_P_BMAX, OUT_SHORTFALL, OUT_P_S = range(7)
 N_OUT = 7
 # Planes of the per-decision (column) block of grid_columns.
-COL_FUEL_RATE, COL_P_EMAX, COL_WC1K, COL_T_A, COL_ABS_T_A, COL_KC_TA2, COL_T_RING = range(7)
-N_COL = 7
+(COL_FUEL_RATE, COL_P_EMAX, COL_WC1K, COL_T_A, COL_ABS_T_A, COL_KC_TA2, COL_T_RING, COL_T_MAX,
+ COL_W_E) = range(9)
+N_COL = 9
 
 
 @njit(cache=True, error_model="numpy")
 def grid_columns(params, bits, w_e, t_e):
     """Everything that depends on the decision (w_e, t_e)[d] only: ``(cols (N_COL, D), col_mask
-    (D,) int32)`` with the engine bits, fuel rate, P_emax, ``(1 + k) w_c``, ``t_a``, ``|t_a|``,
-    ``kc_A t_a^2`` and the ring torque."""
+    (D,) int32)`` with the engine bits, fuel rate, full-load power, ``(1 + k) w_c``, ``t_a``,
+    ``|t_a|``, ``kc_A t_a^2``, the ring torque, the full-load torque and ``w_e``."""
     D = w_e.shape[0]
     p = params
     n_curve = int(p[N_CURVE])
@@ -264,6 +270,8 @@ def grid_columns(params, bits, w_e, t_e):
         cols[COL_ABS_T_A, d] = abs(t_a)
         cols[COL_KC_TA2, d] = a_kc * t_a * t_a
         cols[COL_T_RING, d] = k * t_c / one_plus_k
+        cols[COL_T_MAX, d] = tmax
+        cols[COL_W_E, d] = w
     return cols, col_mask
 
 
@@ -275,8 +283,10 @@ def grid_rows_into(params, bits, cols, col_mask, v, force, p_c, soc, dt, out, ma
     Per row the grid is swept three times, each sweep branch-free so that it vectorises:
     (1) machines and bus power at the envelope-clipped B torque, flagging the points where a
     battery power limit applies; (2) only if a point of the row is flagged, machine B's torque
-    reduced to the charge or discharge limit there; (3) friction brake, shortfall, battery current
-    and SOC. Per point this is the numpy model's sequence of operations.
+    reduced to the regeneration limit (charge power, or SOC at ``soc_max`` after ``dt``:
+    ``EMTModel.regen_limit``, the same for every point at this SOC) or the discharge limit there;
+    (3) friction brake, shortfall, battery current and SOC. Per point this is the numpy model's
+    sequence of operations.
     """
     H = v.shape[0]
     D = cols.shape[1]
@@ -321,8 +331,9 @@ def grid_rows_into(params, bits, cols, col_mask, v, force, p_c, soc, dt, out, ma
     b_c0 = p[B_C0]
     p_l0 = p[P_L0]
     p_l_frac = p[P_L_FRAC]
-    p_ch_max = p[P_CH_MAX]
     p_ch_lim = p[P_CH_LIM]
+    deliverable = p[DELIVERABLE] != 0.0
+    one_plus_k = p[ONE_PLUS_K]
     capacity_as = p[CAPACITY_AS]
     soc_lo = p[SOC_LO]
     soc_hi = p[SOC_HI]
@@ -335,6 +346,10 @@ def grid_rows_into(params, bits, cols, col_mask, v, force, p_c, soc, dt, out, ma
     dis_lim = -p_smax * (1.0 + 1e-9)
     vv = v_oc * v_oc
     two_r = 2.0 * r_b
+    # regeneration limit EMTModel.regen_limit: charge power, or SOC at soc_max after dt
+    i_cap = (p[SOC_MAX] - soc) * capacity_as / dt
+    p_regen = min(p[P_CH_MAX], v_oc * i_cap + r_b * i_cap * i_cap)
+    i_e = p[I_E]
 
     col_fuel = cols[COL_FUEL_RATE]
     col_pemax = cols[COL_P_EMAX]
@@ -343,6 +358,8 @@ def grid_rows_into(params, bits, cols, col_mask, v, force, p_c, soc, dt, out, ma
     col_ata = cols[COL_ABS_T_A]
     col_ta_pa = cols[COL_KC_TA2]
     col_tring = cols[COL_T_RING]
+    col_tmax = cols[COL_T_MAX]
+    col_w = cols[COL_W_E]
     rest_row = np.empty(D)
     t_b_row = np.empty(D)
     lim_row = np.empty(D, dtype=np.bool_)
@@ -350,6 +367,7 @@ def grid_rows_into(params, bits, cols, col_mask, v, force, p_c, soc, dt, out, ma
     for h in range(H):
         dsoc_r = out[OUT_DSOC, h]
         pamax_r = out[OUT_P_AMAX, h]
+        pemax_r = out[OUT_P_EMAX, h]
         sf_r = out[OUT_SHORTFALL, h]
         ps_r = out[OUT_P_S, h]
         mask_r = mask[h]
@@ -405,8 +423,10 @@ def grid_rows_into(params, bits, cols, col_mask, v, force, p_c, soc, dt, out, ma
             t_b_row[d] = t_b
             mask_r[d] = m
             pamax_r[d] = t_a_env * aw_a
+            if deliverable:    # EMTModel.engine_power_reserve: full load capped by A's reaction
+                pemax_r[d] = min(col_tmax[d], t_a_env * a_gear * one_plus_k / i_e) * col_w[d]
             # a battery limit applies (see (2)): charge while braking, or discharge
-            lim = ((p_s > p_ch_max) & braking & (t_b < 0.0)) | ((p_s < neg_p_smax) & (t_b > 0.0))
+            lim = ((p_s > p_regen) & braking & (t_b < 0.0)) | ((p_s < neg_p_smax) & (t_b > 0.0))
             lim_row[d] = lim
             n_lim += lim
 
@@ -420,10 +440,10 @@ def grid_rows_into(params, bits, cols, col_mask, v, force, p_c, soc, dt, out, ma
                 p_s = ps_r[d]
                 t_b = t_b_row[d]
                 rest = rest_row[d]
-                over = (p_s > p_ch_max) & braking & (t_b < 0.0)
+                over = (p_s > p_regen) & braking & (t_b < 0.0)
                 # charge limit: recover less with B while braking (the brake takes the rest);
                 # discharge limit: deliver less traction with B (shortfall)
-                p_el = -(rest + p_ch_max) if over else p_smax - rest
+                p_el = -(rest + p_regen) if over else p_smax - rest
                 t_lim = _torque_for_p_elec(w_b, w_b_fb, b_ki_aw, b_kw_aw3, b_c0, b_kc4, p_el)
                 t_clip = min(max(t_lim, t_b), 0.0) if over else min(max(t_lim, 0.0), t_b)
                 t_new = t_clip if np.isfinite(t_lim) else 0.0
