@@ -2,7 +2,9 @@
 
 The SOC-independent part of every decision (battery power, fuel, reserves, shortfall) is
 precomputed by the vectorised model; this kernel adds what depends on SOC — the battery current
-and SOC change of eq (11), P_Smax(SOC) in J2bar/J3bar and in the discharge limit, the gamma2
+and SOC change of eq (11), P_Smax(SOC) in J2bar/J3bar and in the discharge limit, the
+regeneration limit of a braking stage near the top of the window (the model's
+``EMTModel.regen_limit``: what B would recover beyond it goes to the friction brake), the gamma2
 term — and the linearly interpolated cost-to-go on the uniform SOC grid. Compiled once and
 cached on disk (``cache=True``).
 
@@ -24,8 +26,8 @@ BIG = 1.0e6   # cost of a state from which no decision is feasible ("MyInf" of E
 
 @njit(cache=True, fastmath=True, parallel=True)
 def stage_min(socs, v_oc, r_b, p_smax, v_next, grid_lo, grid_step, n_grid,
-              p_s, c0, fuel_coef_dsoc, a2pd, pemax, a3pc, pab, p_discharge_pen,
-              soc_lo, soc_hi, soc0, gamma2_coef, dt, cap_as):
+              p_s, p_floor, c0, fuel_coef_dsoc, a2pd, pemax, a3pc, pab, p_discharge_pen,
+              soc_lo, soc_hi, soc0, gamma2_coef, dt, cap_as, p_ch_max, soc_regen):
     """Minimise stage cost + interpolated cost-to-go over decisions for every SOC in ``socs``.
 
     Per state i (SOC ``socs[i]`` with battery values ``v_oc[i]``, ``r_b[i]``, ``p_smax[i]``) and
@@ -34,7 +36,12 @@ def stage_min(socs, v_oc, r_b, p_smax, v_next, grid_lo, grid_step, n_grid,
     + a3pc/(pab[d]+P_Smax) + pen*max(0, -P_Smax - p_s[d])`` (rates already times dt), with dsoc
     from eq (11) written in its cancellation-free form ``2 P dt / ((sqrt(V^2+4RP) + V) C)``.
     A decision needing more discharge than P_Smax(SOC) is evaluated at P_Smax (the plant
-    delivers its maximum) with the excess penalised. Next SOC outside the window: skipped.
+    delivers its maximum) with the excess penalised. A decision charging more than the
+    regeneration limit ``min(p_ch_max, P to reach soc_regen over dt)`` of the state is evaluated
+    at that limit, but not below ``p_floor[d]`` (its battery power with machine B's recovery shed
+    entirely to the friction brake; ``p_floor = p_s`` where nothing can be shed), as the model
+    does. ``soc_regen`` is ``soc_max`` less a float32 margin. Next SOC outside the window:
+    skipped.
     Returns (cost, index, evaluations); index -1 and cost BIG where nothing is feasible;
     evaluations = the (state, decision) pairs the branch and bound below actually evaluated.
 
@@ -66,6 +73,10 @@ def stage_min(socs, v_oc, r_b, p_smax, v_next, grid_lo, grid_step, n_grid,
     for i in range(n):
         if p_smax[i] > ps_ref:
             ps_ref = p_smax[i]
+    ps_max_all = -np.inf
+    for d in range(nd):
+        if p_s[d] > ps_max_all:
+            ps_max_all = p_s[d]
     ceff = np.empty(nd, dtype=np.float32)
     ps_c = np.empty(nd, dtype=np.float32)
     for d in range(nd):
@@ -89,6 +100,7 @@ def stage_min(socs, v_oc, r_b, p_smax, v_next, grid_lo, grid_step, n_grid,
     ceff_s = np.empty(nd, dtype=np.float32)
     ps_s = np.empty(nd, dtype=np.float32)
     ps_raw_s = np.empty(nd, dtype=np.float32)
+    floor_s = np.empty(nd, dtype=np.float32)
     c0_s = np.empty(nd, dtype=np.float32)
     pe_s = np.empty(nd, dtype=np.float32)
     pab_s = np.empty(nd, dtype=np.float32)
@@ -101,6 +113,7 @@ def stage_min(socs, v_oc, r_b, p_smax, v_next, grid_lo, grid_step, n_grid,
         ceff_s[t] = ceff[d]
         ps_s[t] = ps_c[d]
         ps_raw_s[t] = p_s[d]
+        floor_s[t] = p_floor[d]
         c0_s[t] = c0[d]
         pe_s[t] = pemax[d]
         pab_s[t] = pab[d]
@@ -143,7 +156,15 @@ def stage_min(socs, v_oc, r_b, p_smax, v_next, grid_lo, grid_step, n_grid,
                     dl += a3pc * (ps_ref - ps_max) / ((pab_min + ps_max) * (pab_min + ps_ref))
                 delta_i = np.float32(dl)
                 hi_ps = max(ps_hi_all, -pm)
-            d_lo = k_i * ps_lo_all / (math.sqrt(max(v2 + four_r * ps_lo_all, zero)) + v)
+            # regeneration limit of this state (EMTModel.regen_limit; float64, then float32)
+            i_cap = (soc_regen - socs[i]) * cap_as / dt
+            p_cap64 = min(p_ch_max, v_oc[i] * i_cap + r_b[i] * i_cap * i_cap)
+            capped = p_cap64 < ps_max_all
+            p_cap = np.float32(p_cap64)
+            lo_ps = ps_lo_all
+            if capped:        # a capped decision charges at least min(p_cap, its own p_s)
+                lo_ps = min(ps_lo_all, p_cap)
+            d_lo = k_i * lo_ps / (math.sqrt(max(v2 + four_r * lo_ps, zero)) + v)
             d_hi = k_i * hi_ps / (math.sqrt(max(v2 + four_r * hi_ps, zero)) + v)
             x0 = min(max((soc + d_lo - lo32) * inv_step, zero), top)
             x1 = min(max((soc + d_hi - lo32) * inv_step, zero), top)
@@ -160,8 +181,12 @@ def stage_min(socs, v_oc, r_b, p_smax, v_next, grid_lo, grid_step, n_grid,
                 nev[i] += 1
                 if rated:
                     ps = ps_s[t]
+                    if capped and ps > p_cap:
+                        ps = max(p_cap, floor_s[t])
                 else:
                     ps = ps_raw_s[t]
+                    if capped and ps > p_cap:
+                        ps = max(p_cap, floor_s[t])
                     over = max(-pm - ps, zero)
                     ps = ps + over
                     ct = c0_s[t] + a2 / (pe_s[t] + pm) + a3 / (pab_s[t] + pm) + pen32 * over

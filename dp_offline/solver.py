@@ -5,15 +5,20 @@ two free decisions (docs/model.md) on a grid — engine speed ``n_speed`` points
 maximum, engine torque as ``n_torque`` fractions 0..1 of the full-load torque at that speed (so
 every grid decision lies on or inside the external characteristic); machine A's torque and
 machine B's torque follow from the planetary and the output-torque balance. Stage cost: the
-comprehensive V of eq (16) with that stage's pattern weights (mode ``multi``) or J1 alone
-(``fuel``: weights (1, 0, 0)). Cost-to-go interpolated linearly between grid points.
+comprehensive V of eq (16) with that stage's pattern weights (mode ``multi``, the paper) or
+fuel alone (mode ``fuel``, the standard charge-sustaining benchmark: ``dt * fuel / J1max``, i.e.
+J1bar without the gamma1 SOC price and the gamma2 SOC-holding term, so the final-SOC window is
+the only thing that sustains charge; V* is then in grams / J1max, see :data:`DPProblem.j1max`).
+Cost-to-go interpolated linearly between grid points.
 
 Infeasibility is explicit and finite: a decision that violates a component limit is removed for
 that stage; a decision whose battery discharge would exceed P_Smax(SOC) is evaluated at P_Smax
 with the excess penalised; traction the powertrain cannot deliver (shortfall) is penalised per
 kW; a state from which nothing is feasible costs ``BIG`` (ETH DPM's ``MyInf``); the final-SOC
-window is a steep finite penalty outside ``soc0 ± final_window`` so interpolation stays smooth.
-No nan or inf reaches a result.
+window is a steep finite penalty outside ``soc0 + final_offset ± final_window`` so
+interpolation stays smooth. Braking energy the battery may not take (charge limit, or SOC at
+``soc_max`` at the end of the stage) goes to the friction brake, as in the model. No nan or inf
+reaches a result.
 """
 
 from __future__ import annotations
@@ -31,6 +36,9 @@ from emtmpc.objectives import j1_max
 log = logging.getLogger(__name__)
 
 MODES = ("multi", "fuel")
+#: the kernel's regeneration limit aims at soc_max less this: its float32 SOC (ulp 6e-8 near 0.8)
+#: must not round a capped decision out of the window
+SOC_REGEN_MARGIN = 2e-7
 
 
 @dataclass(frozen=True)
@@ -39,6 +47,9 @@ class DPSettings:
     n_speed: int = 19
     n_torque: int = 21
     final_window: float = 0.01
+    #: centre of the final-SOC window relative to SOC_0 (0: charge sustaining; the accounting
+    #: tests move it to measure the fuel value of charge independently)
+    final_offset: float = 0.0
     mode: str = "multi"
     shortfall_penalty_per_kw: float = 10.0    # V-units per kW not delivered (dominates any V)
     terminal_penalty_per_soc: float = 1.0e4   # V-units per unit SOC outside the final window
@@ -53,6 +64,8 @@ class DPSettings:
             raise ConfigError(f"DP decision grid {self.n_speed}x{self.n_torque} outside 2..400 per axis")
         if not 0 < self.final_window < 0.25:
             raise ConfigError(f"DP final_window={self.final_window} outside (0, 0.25)")
+        if not -0.25 < self.final_offset < 0.25:
+            raise ConfigError(f"DP final_offset={self.final_offset} outside (-0.25, 0.25)")
 
 
 @dataclass
@@ -67,6 +80,7 @@ class DPProblem:
     u: np.ndarray                # (D,) decision torque fraction
     t_e: np.ndarray              # (D,)
     p_s: np.ndarray              # (N, D) battery power before the discharge limit
+    p_floor: np.ndarray          # (N, D) battery power with B's regeneration shed to the brake
     fuel: np.ndarray             # (N, D) g/s
     pemax: np.ndarray            # (N, D)
     pab: np.ndarray              # (N, D) P_Amax + P_Bmax
@@ -76,7 +90,7 @@ class DPProblem:
     v_oc: np.ndarray
     r_b: np.ndarray
     p_smax: np.ndarray
-    j1max: float
+    j1max: float                 # V-units per g/s of fuel (mode fuel: V* x j1max = grams)
     soc0: float
     gamma1: float
     gamma2: float
@@ -102,15 +116,18 @@ class DPProblem:
                    + s.shortfall_penalty_per_kw * self.shortfall[k, idx] / 1e3)
         c0 = c0 + np.where(self.feasible[k, idx], 0.0, BIG)
         obj = self.model
+        soc_terms = 0.0 if s.mode == "fuel" else 1.0     # mode fuel: no gamma1, no gamma2 term
         return idx, dict(
-            p_s=np.ascontiguousarray(self.p_s[k, idx]), c0=np.ascontiguousarray(c0),
-            fuel_coef_dsoc=float(a[0] * self.gamma1 / self.j1max),
+            p_s=np.ascontiguousarray(self.p_s[k, idx]),
+            p_floor=np.ascontiguousarray(self.p_floor[k, idx]), c0=np.ascontiguousarray(c0),
+            fuel_coef_dsoc=float(soc_terms * a[0] * self.gamma1 / self.j1max),
             a2pd=float(dt * a[1] * st.p_d[k]), pemax=np.ascontiguousarray(self.pemax[k, idx]),
             a3pc=float(dt * a[2] * st.p_c[k]), pab=np.ascontiguousarray(self.pab[k, idx]),
             p_discharge_pen=float(dt * s.shortfall_penalty_per_kw / 1e3),
             soc_lo=float(obj.battery.soc_min), soc_hi=float(obj.battery.soc_max),
-            soc0=float(self.soc0), gamma2_coef=float(dt * a[0] * self.gamma2 / self.j1max),
-            dt=dt, cap_as=float(obj.battery.capacity_as))
+            soc0=float(self.soc0), gamma2_coef=float(soc_terms * dt * a[0] * self.gamma2 / self.j1max),
+            dt=dt, cap_as=float(obj.battery.capacity_as), p_ch_max=float(obj.battery.p_ch_max),
+            soc_regen=float(obj.battery.soc_max) - SOC_REGEN_MARGIN)
 
 
 def build_problem(model: EMTModel, stages, weights: np.ndarray, objective_cfg,
@@ -127,9 +144,14 @@ def build_problem(model: EMTModel, stages, weights: np.ndarray, objective_cfg,
     op = model.evaluate(stages.v[:, None], stages.force[:, None], stages.p_c[:, None], bat.soc0,
                         w_e[None, :], t_e[None, :], dt=float(np.mean(stages.dt)), limit_discharge=False)
     feasible = (op.mask & ~(BATT_DISCHARGE | SOC_WINDOW)) == 0
+    # braking with machine B regenerating: its recovery can be shed to the friction brake down to
+    # zero torque, where the battery gets -(P_c + P_l + P_A,el + P_B,el(w_B, 0)) (docs/model.md §6)
+    shed = (np.asarray(stages.force, dtype=float)[:, None] < 0) & (op.t_b < 0)
+    p_floor = np.where(shed, -(op.p_c + op.p_l + op.p_a_el + model.machine_b.loss(op.w_b, 0.0)), op.p_s)
     soc_grid = np.linspace(bat.soc_min, bat.soc_max, settings.soc_points)
     prob = DPProblem(settings=settings, model=model, stages=stages, weights=weights, w_e=w_e, u=u,
-                     t_e=t_e, p_s=op.p_s, fuel=op.fuel_rate, pemax=op.p_emax, pab=op.p_amax + op.p_bmax,
+                     t_e=t_e, p_s=op.p_s, p_floor=p_floor, fuel=op.fuel_rate, pemax=op.p_emax,
+                     pab=op.p_amax + op.p_bmax,
                      shortfall=op.shortfall, feasible=feasible, soc_grid=soc_grid,
                      v_oc=bat.v_oc(soc_grid), r_b=bat.r(soc_grid), p_smax=bat.p_dis_max(soc_grid),
                      j1max=j1_max(objective_cfg), soc0=bat.soc0, gamma1=objective_cfg.gamma1_g,
@@ -167,7 +189,10 @@ class DPSolution:
     def _nearest_window(self, k: int, soc: float) -> int:
         p = self.problem
         bat = p.model.battery
-        ds = bat.dsoc(np.maximum(p.p_s[k], -bat.p_dis_max(soc)), soc, float(np.mean(p.stages.dt)))
+        dt = float(np.mean(p.stages.dt))
+        regen = float(p.model.regen_limit(soc, dt))
+        ps = np.where(p.p_s[k] > regen, np.maximum(regen, p.p_floor[k]), p.p_s[k])
+        ds = bat.dsoc(np.maximum(ps, -bat.p_dis_max(soc)), soc, dt)
         s1 = soc + np.nan_to_num(ds, nan=-1.0)
         dist = np.maximum(bat.soc_min - s1, 0) + np.maximum(s1 - bat.soc_max, 0)
         dist = dist + np.where(p.feasible[k], 0.0, 1.0)
@@ -180,7 +205,7 @@ class DPSolution:
 
 def terminal_cost(problem: DPProblem) -> np.ndarray:
     s = problem.settings
-    dev = np.abs(problem.soc_grid - problem.soc0) - s.final_window
+    dev = np.abs(problem.soc_grid - (problem.soc0 + s.final_offset)) - s.final_window
     return s.terminal_penalty_per_soc * np.maximum(dev, 0.0)
 
 

@@ -12,7 +12,7 @@ from dp_offline.solver import terminal_cost
 from emtmpc.config import load_vehicle
 from emtmpc.errors import ArtifactError, ConfigError
 from emtmpc.model import EMTModel
-from emtmpc.objectives import comprehensive, normalised_from_point
+from emtmpc.objectives import comprehensive, j1_max, normalised_from_point
 
 CFG = load_vehicle()
 M = EMTModel.from_config(CFG)
@@ -29,26 +29,25 @@ def tiny_stages(n: int, seed: int):
 
 
 def exact_stage_cost(prob, k, soc, d):
-    """Stage cost straight from the model and the objectives module (not the kernel)."""
+    """Stage cost straight from the model and the objectives module (not the kernel): V of
+    eq (16) in mode multi, fuel / J1max alone in mode fuel (no SOC term)."""
     st, s = prob.stages, prob.settings
     op = M.evaluate(st.v[k], st.force[k], st.p_c[k], soc, prob.w_e[d], prob.t_e[d], 1.0)
-    jn = normalised_from_point(op, soc, CFG.objective, M.battery.soc0, 1.0)
-    cost = float(comprehensive(jn, prob.weights[k])) + s.shortfall_penalty_per_kw * float(op.shortfall) / 1e3
+    if s.mode == "fuel":
+        cost = float(op.fuel_rate) / j1_max(CFG.objective)
+    else:
+        jn = normalised_from_point(op, soc, CFG.objective, M.battery.soc0, 1.0)
+        cost = float(comprehensive(jn, prob.weights[k]))
+    cost += s.shortfall_penalty_per_kw * float(op.shortfall) / 1e3
     return cost, float(op.soc_next), bool(prob.feasible[k, d]) and int(op.mask) == 0
 
 
-@pytest.mark.parametrize("n,seed", [(3, 0), (4, 1), (5, 2)])
-def test_dp_equals_exhaustive_enumeration(n, seed):
-    stages = tiny_stages(n, seed)
-    weights = np.tile([0.3, 0.3, 0.4], (n, 1))
-    settings = DPSettings(soc_points=20001, n_speed=3, n_torque=3, final_window=0.2)
-    prob = build_problem(M, stages, weights, CFG.objective, settings)
-    sol = solve(prob)
-    soc0 = M.battery.soc0
-    best = np.inf
-    best_seq = None
-    D = prob.w_e.size
-    for seq in itertools.product(range(D), repeat=n):
+def enumerate_best(prob, n, soc0):
+    """Exhaustive enumeration of every decision sequence from ``soc0`` with the terminal
+    penalty written out (the DP's final window as a closed form)."""
+    s = prob.settings
+    best, best_seq = np.inf, None
+    for seq in itertools.product(range(prob.w_e.size), repeat=n):
         soc, total, ok = soc0, 0.0, True
         for k, d in enumerate(seq):
             c, soc, feas = exact_stage_cost(prob, k, soc, d)
@@ -56,8 +55,23 @@ def test_dp_equals_exhaustive_enumeration(n, seed):
                 ok = False
                 break
             total += c
-        if ok and total < best:
-            best, best_seq = total, seq
+        if ok:
+            total += s.terminal_penalty_per_soc * max(abs(soc - (prob.soc0 + s.final_offset)) - s.final_window, 0.0)
+            if total < best:
+                best, best_seq = total, seq
+    return best, best_seq
+
+
+@pytest.mark.parametrize("n,seed,mode", [(3, 0, "multi"), (4, 1, "multi"), (5, 2, "multi"),
+                                         (3, 0, "fuel"), (4, 1, "fuel")])
+def test_dp_equals_exhaustive_enumeration(n, seed, mode):
+    stages = tiny_stages(n, seed)
+    weights = np.tile([0.3, 0.3, 0.4], (n, 1))
+    settings = DPSettings(soc_points=20001, n_speed=3, n_torque=3, final_window=0.2, mode=mode)
+    prob = build_problem(M, stages, weights, CFG.objective, settings)
+    sol = solve(prob)
+    soc0 = M.battery.soc0
+    best, best_seq = enumerate_best(prob, n, soc0)
     assert best_seq is not None
     v0 = float(np.interp(soc0, prob.soc_grid, sol.value[0]))
     # The DP's value at SOC_0 equals the enumerated optimum. Tolerance 1e-5 relative: the
@@ -71,6 +85,60 @@ def test_dp_equals_exhaustive_enumeration(n, seed):
         c, soc, _ = exact_stage_cost(prob, k, soc, d)
         total += c
     assert total == pytest.approx(best, rel=1e-5, abs=1e-6)
+
+
+def braking_stages(n: int, seed: int):
+    """Hard braking (1-2 MW at the sprockets) with light traction in between."""
+    rng = np.random.default_rng(seed)
+    v = rng.uniform(8.0, 16.0, n)
+    a = np.where(np.arange(n) % 2 == 0, rng.uniform(-3.0, -2.0, n), rng.uniform(0.0, 0.3, n))
+    f = rng.uniform(0.03, 0.06, n)
+    force = M.longitudinal.force(v, a, f)
+    return SimpleNamespace(n=n, dt=1.0, v=v, a=a, f=f, force=force, p_d=force * v,
+                           p_c=rng.uniform(20e3, 60e3, n), pattern=np.zeros(n, dtype=np.int8))
+
+
+@pytest.mark.parametrize("soc_start,mode", [(0.7995, "fuel"), (0.7995, "multi"), (0.799, "fuel")])
+def test_dp_braking_at_the_top_of_the_window_equals_enumeration(soc_start, mode):
+    """Braking near SOC 0.8: the kernel's regeneration limit (what the battery may take, the
+    rest shed to the friction brake) against exhaustive enumeration through the numpy model.
+    Before the model fix every decision of such a stage was infeasible (value BIG)."""
+    n = 4
+    stages = braking_stages(n, 7)
+    weights = np.tile([0.3, 0.3, 0.4], (n, 1))
+    # final window 0.54..0.94 (centre 0.74, half-width 0.2): never binding here
+    settings = DPSettings(soc_points=20001, n_speed=3, n_torque=3, final_window=0.2,
+                          final_offset=0.24, mode=mode)
+    prob = build_problem(M, stages, weights, CFG.objective, settings)
+    sol = solve(prob)
+    best, best_seq = enumerate_best(prob, n, soc_start)
+    assert best_seq is not None and best < 1e3
+    v0 = float(np.interp(soc_start, prob.soc_grid, sol.value[0]))
+    # 1e-5 relative as in the unconstrained enumeration test (float32 kernel, 20001-point grid);
+    # the kernel's regeneration limit aims 2e-7 SOC below 0.8 (float32 margin), worth < 1e-5
+    assert v0 == pytest.approx(best, rel=1e-5, abs=1e-5)
+    soc, total = soc_start, 0.0
+    for k in range(n):
+        d, _ = sol.decide(k, soc)
+        c, soc, feas = exact_stage_cost(prob, k, soc, d)
+        assert feas and soc <= M.battery.soc_max + 1e-12
+        total += c
+    assert total == pytest.approx(best, rel=1e-5, abs=1e-5)
+
+
+def test_fuel_mode_stage_cost_carries_no_soc_terms(reference_dp):
+    """Mode fuel prices neither the SOC change (gamma1) nor the SOC deviation (gamma2): the
+    kernel's SOC coefficients are zero and its per-decision constant is dt * fuel / J1max."""
+    ctx, _ = reference_dp
+    prob = build_problem(ctx.model, ctx.stages, ctx.weights, ctx.vehicle_cfg.objective,
+                         DPSettings(mode="fuel"))
+    for k in (0, 400, 900):
+        idx, a = prob.stage_args(k)
+        assert a["fuel_coef_dsoc"] == 0.0 and a["gamma2_coef"] == 0.0
+        assert a["a2pd"] == 0.0 and a["a3pc"] == 0.0
+        ok = prob.feasible[k, idx] & (prob.shortfall[k, idx] == 0)
+        # exact: the same two float64 operations
+        np.testing.assert_array_equal(a["c0"][ok], (1.0 * (prob.fuel[k, idx] / prob.j1max))[ok])
 
 
 def test_no_nan_or_inf_and_infeasible_states_are_finite():
@@ -129,6 +197,12 @@ def _numpy_full_scan(prob, k, v_next):
     soc = g[:, None]
     pm = prob.p_smax[:, None]
     ps = a["p_s"][None, :]
+    # regeneration limit: the current that ends the stage at the kernel's target SOC (soc_max
+    # less its float32 margin) written out, I = (target - SOC) C / dt, P = V_oc I + R I^2; a
+    # braking decision above it charges that much, but not less than with B's recovery shed
+    i_cap = (a["soc_regen"] - soc) * a["cap_as"] / a["dt"]
+    cap = np.minimum(a["p_ch_max"], bat.v_oc(soc) * i_cap + bat.r(soc) * i_cap ** 2)
+    ps = np.where(ps > cap, np.maximum(cap, a["p_floor"][None, :]), ps)
     over = np.maximum(-pm - ps, 0.0)
     dsoc = bat.dsoc(ps + over, soc, a["dt"])
     s1 = soc + dsoc
@@ -214,7 +288,13 @@ def test_dp_v_cost_is_no_worse_than_every_other_strategy(reference_dp):
         # 1e-4 relative: 30x the DP's measured interpolation error (previous test); a strategy
         # with off-grid decisions may beat the gridded DP by at most that much.
         assert dp["cost_v"] <= m["cost_v"] + 1e-4 * abs(dp["cost_v"]), name
-    # and the fuel-mode DP burns the least SOC-corrected fuel of them all (its own objective is
-    # J1, whose SOC terms the correction approximates: 0.5 % margin)
+    # and the fuel-mode DP burns the least SOC-corrected fuel of them all, corrected with its own
+    # marginal value of charge (emtmpc.accounting). 0.1 %: the correction is first order and
+    # V*_fuel(0, .) is linear around SOC_0 to 1.3 % in slope over +-0.05 (docs/dp.md), so for
+    # |dSOC| <= 0.01 the second-order error is < 0.01 * 0.013 * 12400 g ~ 2 g of ~45 kg
+    from dp_offline import run
+    from emtmpc.accounting import fuel_equiv_g, value_from_solution
+    lam = value_from_solution(run(ctx, DPSettings(mode="fuel")))
+    eq = {name: fuel_equiv_g(m["fuel_g"], ctx.soc0, m["soc_final"], lam) for name, m in others.items()}
     for name in ("rule", "mpc-oracle"):
-        assert others["dp-fuel"]["fuel_equiv_g"] <= others[name]["fuel_equiv_g"] * 1.005, name
+        assert eq["dp-fuel"] <= eq[name] * 1.001, (name, eq)
