@@ -1,0 +1,215 @@
+"""Fair SOC accounting: one SOC-corrected fuel for every strategy and objective (docs/dp.md).
+
+A run that ends with more (less) charge than it started with has saved (borrowed) energy that a
+charge-sustaining run would have had to pay for in fuel. The correction prices the SOC change
+at the **marginal value of charge of the fuel-optimal DP on the same cycle**:
+
+    lambda = -dV*_fuel(0, SOC) / dSOC  around SOC_0          [g per unit SOC]
+    fuel_equiv_g = fuel_g + lambda * (SOC_0 - SOC_final)
+
+with ``V*_fuel`` the value function of the DP of mode ``fuel`` (fuel only, no SOC terms,
+final-SOC window SOC_0 ± 0.01) in grams, taken as the central difference over SOC_0 ± 0.01.
+
+Why this value and not gamma1 or a per-point marginal cost:
+
+* It is what charge is *worth* on this cycle: the fuel the optimal controller saves with one
+  more unit of initial charge. So ``fuel_equiv_g(run) - fuel_equiv_g(DP)`` is, to first order,
+  the fuel the run burns above the DP constrained to end at the run's own final SOC -- the one
+  comparison that a controller cannot game by ending charged or depleted (tests/test_accounting.py
+  checks lambda against the DP's fuel difference between two final-SOC targets, an independent
+  computation through the closed loop).
+* gamma1 (eq 3) is the paper's weight, a choice, not a property of the model; an instantaneous
+  marginal cost of charging (fuel per kWh at some operating point) depends on the point chosen
+  (183-215 g/kWh over the model's operating range), while lambda is the one number consistent
+  with optimal use of the charge over the cycle.
+* V*_fuel(0, .) is nearly linear around SOC_0 (measured on the shipped cycles: the slope over
+  SOC_0-0.05..SOC_0 and SOC_0..SOC_0+0.05 differs by at most 1.3 %), so one linear correction
+  is accurate for the SOC changes seen (|dSOC| <= 0.05).
+
+Cost: one fuel-mode DP per cycle (the comparison solves it anyway for ``dp`` under the fuel
+objective; :func:`dp_offline.run` memoises it per process); the value is cached on disk
+(``platformdirs`` user cache dir, or ``$EMTMPC_CACHE_DIR``) keyed by the vehicle configuration,
+the cycle, the DP settings and the source of the model and the DP, so a comparison that has
+seen the cycle before costs nothing.
+
+A run is **charge sustaining** when ``|SOC_final - SOC_0| <= 0.01`` (the DP's final window).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from emtmpc.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+#: half-width of the charge-sustaining window around SOC_0 (the DP's final window)
+SUSTAIN_WINDOW = 0.01
+#: half-width of the central difference that measures dV*/dSOC around SOC_0
+SLOPE_HALF_WIDTH = 0.01
+METHOD = "fuel-dp-dV/dSOC@SOC0+-0.01/v1"
+J_PER_KWH = 3.6e6
+
+
+@dataclass(frozen=True)
+class ChargeValue:
+    """The marginal value of charge of one cycle (see the module docstring)."""
+
+    g_per_soc: float        # grams of fuel per unit SOC
+    g_per_kwh: float        # the same per kWh of open-circuit energy at SOC_0
+    cycle: str
+    soc0: float
+    method: str = METHOD
+
+
+def fuel_equiv_g(fuel_g: float, soc0: float, soc_final: float, g_per_soc: float) -> float:
+    """SOC-corrected fuel [g]: ``fuel_g + g_per_soc * (soc0 - soc_final)`` (a net discharge
+    costs fuel, a net charge is credited)."""
+    return float(fuel_g) + float(g_per_soc) * (float(soc0) - float(soc_final))
+
+
+def charge_sustaining(soc0: float, soc_final: float, window: float = SUSTAIN_WINDOW) -> bool:
+    """``|soc_final - soc0| <= window`` (1e-9 for round-off of a run ending on the edge)."""
+    return bool(abs(float(soc_final) - float(soc0)) <= window + 1e-9)
+
+
+def corrected(fuel_g: float, soc0: float, soc_final: float, value: ChargeValue | float) -> dict[str, Any]:
+    """The accounting entries of one run: ``fuel_g``, ``delta_soc``, ``fuel_equiv_g``,
+    ``charge_sustaining`` and the marginal value used (``charge_value_g_per_kwh``)."""
+    g = value.g_per_soc if isinstance(value, ChargeValue) else float(value)
+    out: dict[str, Any] = {
+        "fuel_g": float(fuel_g),
+        "delta_soc": float(soc_final) - float(soc0),
+        "fuel_equiv_g": fuel_equiv_g(fuel_g, soc0, soc_final, g),
+        "charge_sustaining": charge_sustaining(soc0, soc_final),
+        "charge_value_g_per_soc": g,
+    }
+    if isinstance(value, ChargeValue):
+        out["charge_value_g_per_kwh"] = value.g_per_kwh
+    return out
+
+
+def value_from_solution(solution, half_width: float = SLOPE_HALF_WIDTH) -> float:
+    """``-dV*/dSOC`` [g per unit SOC] of a fuel-mode DP solution at stage 0 around its SOC_0,
+    as the central difference over ``SOC_0 ± half_width`` of the interpolated value."""
+    p = solution.problem
+    if p.settings.mode != "fuel":
+        raise ConfigError(f"the charge value needs the DP of mode 'fuel', got mode {p.settings.mode!r}")
+    g = p.soc_grid
+    lo, hi = p.soc0 - half_width, p.soc0 + half_width
+    if lo < g[0] or hi > g[-1]:
+        raise ConfigError(f"SOC_0 ± {half_width} = {lo:.3f}..{hi:.3f} leaves the DP's SOC grid "
+                          f"{g[0]:.3f}..{g[-1]:.3f}")
+    v = solution.value[0] * p.j1max          # V-units -> grams (mode fuel: dt * fuel / J1max)
+    return float((np.interp(lo, g, v) - np.interp(hi, g, v)) / (hi - lo))
+
+
+def _g_per_kwh(battery, g_per_soc: float, soc0: float) -> float:
+    return g_per_soc / (battery.capacity_as * float(battery.v_oc(soc0)) / J_PER_KWH)
+
+
+def charge_value(ctx, settings=None, *, use_cache: bool = True, progress=None) -> ChargeValue:
+    """The marginal value of charge of ``ctx``'s cycle (vehicle, cycle: a full context), from
+    the fuel-mode DP with ``settings`` (default ``DPSettings(mode="fuel")``); disk-cached."""
+    from dataclasses import replace
+
+    from dp_offline import DPSettings, artifact, run
+
+    settings = settings or DPSettings(mode="fuel")
+    if settings.mode != "fuel":
+        settings = replace(settings, mode="fuel")
+    bat = ctx.model.battery
+    key = {"method": METHOD, "vehicle": artifact.vehicle_hash(ctx.vehicle_cfg),
+           "cycle": artifact.cycle_hash(ctx.cycle), "settings": asdict(settings),
+           "soc0": float(bat.soc0), "source": source_digest(("emtmpc.model.emt", "emtmpc.model.components",
+                                                              "emtmpc.model.longitudinal", "emtmpc.cycles",
+                                                              "dp_offline.solver", "dp_offline.kernel"))}
+
+    def compute() -> dict[str, Any]:
+        sol = run(ctx, settings, progress=progress)
+        return {"g_per_soc": value_from_solution(sol)}
+
+    data = json_cache("charge-value", key, compute) if use_cache else compute()
+    g = float(data["g_per_soc"])
+    return ChargeValue(g_per_soc=g, g_per_kwh=_g_per_kwh(bat, g, float(bat.soc0)),
+                       cycle=ctx.cycle.name, soc0=float(bat.soc0))
+
+
+def lossless_floor_g(ctx) -> float:
+    """Fuel [g] no strategy can beat on ``ctx``'s cycle: the positive traction energy at the
+    sprockets plus the electric load, at the engine's best brake-specific fuel consumption
+    (every converter lossless, no regeneration credit, charge sustained)."""
+    eng = ctx.model.engine
+    st = ctx.stages
+    dt = np.broadcast_to(np.asarray(st.dt, dtype=float), st.p_d.shape)
+    e_j = float(np.sum((np.maximum(st.p_d, 0.0) + st.p_c) * dt))
+    return e_j / J_PER_KWH * best_bsfc_g_per_kwh(eng)
+
+
+def best_bsfc_g_per_kwh(engine, n_speed: int = 3601, n_torque: int = 201) -> float:
+    """Minimum BSFC [g/kWh] over the engine's envelope (speed idle..max x torque 0..full load).
+    Fuel is linear in torque at fixed speed, so the minimum is on the full-load curve; the
+    torque axis is scanned anyway (cheap) so this does not rely on that property."""
+    w = np.linspace(engine.w_min, engine.w_max, n_speed)[:, None]
+    t = np.linspace(0.0, 1.0, n_torque)[None, 1:] * engine.t_max(w)
+    return float(np.min(engine.fuel_rate(w, t) / (t * w) * J_PER_KWH))
+
+
+# ----------------------------------------------------------------------------- disk cache
+def cache_dir() -> Path:
+    """Where computed values are cached: ``$EMTMPC_CACHE_DIR`` or platformdirs' user cache dir."""
+    env = os.environ.get("EMTMPC_CACHE_DIR")
+    if env:
+        return Path(env)
+    import platformdirs
+
+    return Path(platformdirs.user_cache_dir("emtmpc"))
+
+
+def source_digest(modules: tuple[str, ...]) -> str:
+    """Hash of the source files of ``modules``: a cached value computed by older code is not
+    reused (a model fix changes every number derived from the model)."""
+    import importlib.util
+
+    h = hashlib.sha256()
+    for name in modules:
+        spec = importlib.util.find_spec(name)
+        origin = getattr(spec, "origin", None)
+        h.update(name.encode())
+        if origin and os.path.exists(origin):
+            h.update(Path(origin).read_bytes())
+    return h.hexdigest()[:16]
+
+
+def json_cache(kind: str, key: dict[str, Any], compute: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    """``compute()`` cached as JSON under ``cache_dir()/kind/<sha256(key)>.json``. The key is
+    stored beside the value and compared on load (a hash collision or a hand-edited file is
+    recomputed). A cache that cannot be written only logs a warning."""
+    blob = json.dumps(key, sort_keys=True, default=str)
+    path = cache_dir() / kind / (hashlib.sha256(blob.encode()).hexdigest()[:24] + ".json")
+    try:
+        doc = json.loads(path.read_text())
+        if doc.get("key") == json.loads(blob):
+            log.debug("%s: cached %s", kind, path)
+            return doc["value"]
+    except (OSError, ValueError, KeyError, AttributeError):
+        pass
+    value = compute()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+        with os.fdopen(fd, "w") as fh:
+            json.dump({"key": json.loads(blob), "value": value}, fh, indent=1)
+        os.replace(tmp, path)
+    except OSError as exc:
+        log.warning("%s: cannot write the cache %s (%s)", kind, path, exc)
+    return value
