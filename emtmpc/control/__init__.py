@@ -34,6 +34,8 @@ LAZY_CONTROLLERS: dict[str, str] = {
     "dp-fuel": "emtmpc.control.replay:make_dp_fuel_replay",
     "mpc": "emtmpc.control.mpc:make_causal_mpc",
     "mpc-oracle": "emtmpc.control.mpc:make_oracle_mpc",
+    "ecms": "emtmpc.control.ecms:make_ecms",
+    "rule-paper": "emtmpc.control.rule:make_rule_paper",
 }
 
 

@@ -11,7 +11,11 @@ One step (every threshold in ``configs/controllers/rule.toml``):
    recovers the braking energy;
 3. otherwise the engine speed is the lowest of the band whose attainable power times
    ``load_fraction`` covers ``max(P_req, p_engine_min)`` (attainable: full load, and the torque
-   machine A can react at the present vehicle speed), or the speed of maximum attainable power;
+   machine A can react at the present vehicle speed), or the speed of maximum attainable power
+   (``speed_mode = "lowest"``, the tuned rule); with ``speed_mode = "schedule"`` (the paper's
+   rule, ``configs/controllers/rule_paper.toml``) the speed rises linearly over the band with the
+   request, from the band's bottom at zero to its top at ``schedule_power_kw`` (default: the
+   full-load power at the band's top), and never below the lowest speed that covers it;
    on a steep grade at low speed, where the ring must deliver a minimum engine torque that would
    put too much power through the engine at band speeds, the speed leaves the band downwards;
 4. the torque at that speed is set from the model's power balance on a torque grid so that the
@@ -28,7 +32,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -42,6 +46,7 @@ from emtmpc.units import KW, rpm_to_rad_s
 log = logging.getLogger(__name__)
 
 Frac = Annotated[float, Field(gt=0, le=1)]
+SPEED_MODES = ("lowest", "schedule")
 
 
 class RuleConfig(_Frozen):
@@ -66,6 +71,10 @@ class RuleConfig(_Frozen):
     soc_high: Annotated[float, Field(gt=0, lt=1)] = 0.75
     torque_grid_points: Annotated[int, Field(ge=3, le=1001)] = 41
     traction_margin: Annotated[float, Field(ge=1, le=1.5)] = 1.02
+    speed_mode: Literal["lowest", "schedule"] = "lowest"
+    #: request [kW] at which the schedule reaches band_max_rpm; None: the engine's full-load
+    #: power at band_max_rpm (the schedule then ends on the external characteristic)
+    schedule_power_kw: Annotated[float, Field(gt=0, le=1e4)] | None = None
 
     @model_validator(mode="after")
     def _check(self) -> "RuleConfig":
@@ -98,6 +107,8 @@ class RuleController:
         self._low = np.linspace(eng.w_min, lo, c.band_points)
         self._w_idle = min(max(rpm_to_rad_s(c.idle_speed_rpm), eng.w_min), eng.w_max)
         self._unit = np.linspace(0.0, 1.0, c.torque_grid_points)
+        self._p_top = (c.schedule_power_kw * KW if c.schedule_power_kw is not None
+                       else float(eng.p_max(hi)))
         self.soc0 = model.battery.soc0
 
     def reset(self, soc0: float) -> None:
@@ -162,6 +173,12 @@ class RuleController:
         ok = np.flatnonzero(p_cap * c.load_fraction >= p_speed)
         j = int(ok[0]) if ok.size else int(np.argmax(p_cap))
         w = float(band[j])
+        if c.speed_mode == "schedule":
+            # the paper's operating line: speed proportional to the request over the band, at
+            # least the lowest speed that covers it (w above), within A's speed window
+            b0, b1 = float(self._band[0]), float(self._band[-1])
+            w_sched = b0 + (b1 - b0) * min(max(p_speed / self._p_top, 0.0), 1.0)
+            w = min(max(w, w_sched, lo), hi)
         if t_min > 0.0 and t_min * w > p_speed:
             # Steep grade at low speed: the torque the ring must deliver would put more power
             # through the engine than requested at band speeds; leave the band downwards so
@@ -218,13 +235,22 @@ class RuleController:
         return max(0.0, (float(t_out) - t_b_max) / ring_per_te * self.cfg.traction_margin)
 
 
-def make_rule(ctx, options: dict | None = None) -> RuleController:
+def make_rule(ctx, options: dict | None = None, *, default: str = "rule",
+              name: str = "rule") -> RuleController:
     """Registry factory: options ``config`` (name or path of a rule TOML, default ``rule``)."""
     options = dict(options or {})
-    cfg = load_rule_config(options.pop("config", "rule"))
+    cfg = load_rule_config(options.pop("config", default))
     if options:
         from emtmpc.errors import ConfigError
 
-        raise ConfigError(f"strategy 'rule': unknown option(s) {', '.join(sorted(options))}; "
+        raise ConfigError(f"strategy {name!r}: unknown option(s) {', '.join(sorted(options))}; "
                           f"known: config")
-    return RuleController(ctx.model, cfg)
+    ctrl = RuleController(ctx.model, cfg)
+    ctrl.name = name
+    return ctrl
+
+
+def make_rule_paper(ctx, options: dict | None = None) -> RuleController:
+    """The paper's rule (§6.2; configs/controllers/rule_paper.toml): option ``config`` as
+    :func:`make_rule`, default ``rule_paper``. Its commands carry source ``rule``."""
+    return make_rule(ctx, options, default="rule_paper", name="rule-paper")

@@ -1,0 +1,186 @@
+"""Adaptive ECMS (emtmpc.control.ecms): its minimisation against a brute force through the
+numpy model, the PI law against its closed form, a monotonicity property of the equivalence
+factor, causality and caching of the tuning, and the closed loop against the fuel-mode DP."""
+
+import numpy as np
+import pytest
+
+from emtmpc.config import load_vehicle
+from emtmpc.control.ecms import (ECMSConfig, ECMSController, ECMSParams, load_ecms_config,
+                                 make_ecms, rollout, tune_ecms)
+from emtmpc.errors import ConfigError
+from emtmpc.model import EMTModel
+from emtmpc.model.emt import decision_grid
+
+CFG = load_vehicle()
+M = EMTModel.from_config(CFG)
+
+
+def _loop_compatible(ctrl):
+    """Today's loop checks commands against emtmpc.control.base.Command; the ECMS returns the
+    node split's emtmpc.messages.Command. Converted here only while the two classes differ."""
+    from emtmpc.control import base
+    from emtmpc.messages import Command
+    if base.Command is Command:
+        return ctrl
+    step = ctrl.step
+    ctrl.step = lambda obs, prev: (lambda c: base.Command(w_e=c.w_e, t_e=c.t_e, source=c.source))(step(obs, prev))
+    return ctrl
+
+
+def test_decision_is_the_argmin_of_the_equivalent_consumption():
+    """Brute force with EMTModel.evaluate (numpy, not the compiled grid) and the cost written
+    out: fuel + s * V_oc(SOC) * I_discharge / LHV + penalty * shortfall over the feasible points."""
+    cfg = load_ecms_config()
+    ctrl = ECMSController(M, cfg, ECMSParams(2.5, 0.0, 0.0))
+    w_e, _, t_e = decision_grid(M, cfg.n_speed, cfg.n_torque)
+    rng = np.random.default_rng(5)
+    lhv = CFG.engine.fuel_lhv_mj_kg * 1e3
+    checked = 0
+    for _ in range(40):
+        v = float(rng.uniform(0.0, 19.0))
+        a = float(rng.uniform(-2.0, 1.0))
+        force = float(M.longitudinal.force(v, a, rng.uniform(0.03, 0.12)))
+        p_c = float(rng.uniform(20e3, 200e3))
+        soc = float(rng.uniform(0.32, 0.79))
+        ctrl.params = ECMSParams(float(rng.uniform(1.5, 3.5)), 0.0, 0.0)
+        ctrl.reset(soc)                                   # zero SOC error: s = s0
+        d, _ = ctrl.decide(v, force, p_c, soc, 1.0)
+        op = M.evaluate(v, force, p_c, soc, w_e, t_e, 1.0)
+        v_oc = np.interp(soc, CFG.battery.ocv_soc, CFG.battery.ocv_v)
+        cost = (op.fuel_rate + ctrl.params.s0 * v_oc * (-op.i_batt) / lhv
+                + cfg.shortfall_penalty_g_per_kj * op.shortfall / 1e3)
+        ok = op.mask == 0
+        if not ok.any():
+            continue
+        ref = np.where(ok, cost, np.inf)
+        # the same point, or a tie: costs equal within 1e-9 relative (the compiled model agrees
+        # with the numpy one to ~1e-12; tests/test_fast_model.py)
+        assert ok[d]
+        assert cost[d] == pytest.approx(ref.min(), rel=1e-9, abs=1e-9)
+        checked += 1
+    assert checked >= 30
+
+
+def test_pi_law_and_anti_windup():
+    cfg = ECMSConfig(s_min=1.0, s_max=5.0)
+    ctrl = ECMSController(M, cfg, ECMSParams(s0=2.5, kp=20.0, ki=0.1))
+    ctrl.reset(0.5)
+    # closed form: s_k = s0 + kp e_k + ki * sum_{j<k} e_j dt
+    errs = [0.01, 0.02, -0.005, 0.0]
+    integ = 0.0
+    for e in errs:
+        s = ctrl.equivalence_factor(0.5 - e, 2.0)
+        assert s == pytest.approx(2.5 + 20.0 * e + 0.1 * integ, rel=1e-12)
+        integ += e * 2.0
+    # saturated: clipped to s_max and the integral does not grow
+    before = ctrl._integral
+    assert ctrl.equivalence_factor(0.5 - 1.0, 1.0) == 5.0
+    assert ctrl._integral == before
+
+
+def test_charging_grows_with_the_equivalence_factor():
+    """Property of any minimiser of fuel(d) - s g(d): the chosen SOC change g is nondecreasing
+    in s (exchange argument). Checked on random stages over s = 1..5."""
+    cfg = load_ecms_config()
+    ctrl = ECMSController(M, cfg, ECMSParams(2.5, 0.0, 0.0))
+    rng = np.random.default_rng(11)
+    for _ in range(15):
+        v = float(rng.uniform(2.0, 18.0))
+        force = float(M.longitudinal.force(v, rng.uniform(-0.5, 0.8), rng.uniform(0.03, 0.1)))
+        p_c = float(rng.uniform(20e3, 150e3))
+        soc = float(rng.uniform(0.35, 0.75))
+        last = -np.inf
+        for s in np.linspace(1.0, 5.0, 17):
+            ctrl.params = ECMSParams(float(s), 0.0, 0.0)
+            ctrl.reset(soc)
+            d, r = ctrl.decide(v, force, p_c, soc, 1.0)
+            ds = float(r.dsoc[0, d])
+            # 1e-12: ties between decisions of equal cost
+            assert ds >= last - 1e-12
+            last = ds
+
+
+@pytest.fixture(scope="module")
+def small_search():
+    """A search of a few points (the shipped one evaluates ~180): enough to test the machinery."""
+    return load_ecms_config().model_copy(update=dict(
+        kp_values=[50.0], ki_values=[0.0], s0_lo=2.2, s0_hi=2.8, s0_coarse_step=0.3, s0_fine_step=0.15))
+
+
+def test_tuning_never_sees_the_cycle_under_test_and_is_cached(small_search, tmp_path, monkeypatch):
+    import tomli_w
+
+    import emtmpc.sim.context as context
+    from emtmpc.control import ecms
+    monkeypatch.setenv("EMTMPC_CACHE_DIR", str(tmp_path / "cache"))
+    loaded = []
+    real = context.make_context
+
+    def spy(name, *a, **k):
+        loaded.append(str(name))
+        return real(name, *a, **k)
+
+    monkeypatch.setattr(context, "make_context", spy)
+    test_ctx = real("reference")
+    calls = []
+    real_search = ecms._search
+    monkeypatch.setattr(ecms, "_search", lambda *a, **k: (calls.append(1), real_search(*a, **k))[1])
+    toml = tmp_path / "small.toml"
+    toml.write_bytes(tomli_w.dumps(small_search.model_dump()).encode())
+    ctrl = make_ecms(test_ctx, {"train": ["us06_tracked"], "config": str(toml)})
+    assert loaded == ["us06_tracked"]                 # the cycle under test was never loaded
+    assert small_search.s0_lo <= ctrl.params.s0 <= small_search.s0_hi and ctrl.params.kp == 50.0
+    again = tune_ecms(["us06_tracked"], cfg=small_search)
+    assert again == ctrl.params and len(calls) == 1   # the second tuning came from the disk cache
+    other = tune_ecms(["us06_tracked"], cfg=small_search.model_copy(update={"kp_values": [25.0]}))
+    assert other.kp == 25.0 and len(calls) == 2       # another config: searched again
+    # the default training set is the shipped cycles other than the one under test
+    loaded.clear()
+    monkeypatch.setattr(ecms, "tune_ecms", lambda train, **k: (loaded.extend(train), again)[1])
+    make_ecms(test_ctx)
+    assert "reference" not in loaded and len(loaded) == 3
+
+
+def test_factory_errors():
+    from types import SimpleNamespace
+    ctx = SimpleNamespace(model=M, vehicle_name="heavy_tracked")
+    with pytest.raises(ConfigError, match="training cycles are not known"):
+        make_ecms(ctx)
+    with pytest.raises(ConfigError, match="unknown option"):
+        make_ecms(ctx, {"params": {"s0": 2.5, "kp": 1, "ki": 0}, "horizon": 3})
+    with pytest.raises(ConfigError, match="at least one training cycle"):
+        tune_ecms([])
+
+
+def test_closed_loop_is_deterministic_sustains_charge_and_is_near_the_dp():
+    """us06 in the closed loop (quasi-static plant, true SOC) with fixed parameters: two runs
+    are bit-identical; the run ends within SOC_0 +- 0.01; its SOC-corrected fuel is at least
+    the fuel-mode DP's (the DP is the lower bound; 0.1 %: first-order correction and the DP's
+    grid, see tests/test_accounting.py) and within 2 % of it (measured 0.1-0.2 % on the shipped
+    cycles, docs/dp.md)."""
+    from dp_offline import DPSettings, run
+    from emtmpc.accounting import fuel_equiv_g, value_from_solution
+    from emtmpc.control.replay import DPReplay
+    from emtmpc.sim.context import make_context
+    from emtmpc.sim.loop import simulate
+    ctx = make_context("us06_tracked")
+    params = {"s0": 2.5, "kp": 50.0, "ki": 0.0}
+    r1 = simulate(_loop_compatible(make_ecms(ctx, {"params": params})), ctx)
+    r2 = simulate(_loop_compatible(make_ecms(ctx, {"params": params})), ctx)
+    assert np.array_equal(r1.trace.w_e, r2.trace.w_e) and np.array_equal(r1.trace.soc_next, r2.trace.soc_next)
+    m = r1.metrics
+    assert m["controller_errors"] == 0 and m["constraint_violations"]["projections"] == 0
+    assert set(r1.trace.source) == {"ecms"}
+    assert abs(m["soc_final"] - ctx.soc0) <= 0.01
+    sol = run(ctx, DPSettings(mode="fuel"))
+    lam = value_from_solution(sol)
+    dp = simulate(DPReplay(sol), ctx).metrics
+    eq_dp = fuel_equiv_g(dp["fuel_g"], ctx.soc0, dp["soc_final"], lam)
+    eq = fuel_equiv_g(m["fuel_g"], ctx.soc0, m["soc_final"], lam)
+    assert eq_dp * (1 - 1e-3) <= eq <= eq_dp * 1.02
+    # and the internal rollout the tuning uses agrees with the closed loop (same model, true
+    # SOC; the compiled and numpy models differ at round-off, 1e-9 relative in fuel)
+    fuel, soc_f = rollout(make_ecms(ctx, {"params": params}), ctx.stages, ctx.soc0)
+    assert fuel == pytest.approx(m["fuel_g"], rel=1e-9)
+    assert soc_f == pytest.approx(m["soc_final"], abs=1e-9)
