@@ -80,8 +80,14 @@ def test_soc_and_fuel_bookkeeping_against_the_model(rule_run, short_ctx):
     assert rule_run.metrics["fuel_g"] == pytest.approx(fuel_g, rel=1e-12)
     # diesel 0.835 kg/L (vehicle config)
     assert rule_run.metrics["fuel_l"] == pytest.approx(fuel_g / 1000.0 / 0.835, rel=1e-12)
+    # SOC correction: the cycle's marginal value of charge (emtmpc.accounting; its value is
+    # tested against the DP in test_accounting.py) times the charge used
+    from emtmpc.accounting import charge_value
+
     d = rule_run.metrics
-    assert d["fuel_equiv_g"] == pytest.approx(d["fuel_g"] - 12500.0 * (d["soc_final"] - 0.5), rel=1e-12)
+    lam = charge_value(short_ctx).g_per_soc
+    assert 1e4 < lam < 1e5                     # g per unit SOC: ~100-300 g/kWh of ~100 kWh
+    assert d["fuel_equiv_g"] == pytest.approx(d["fuel_g"] + lam * (0.5 - d["soc_final"]), rel=1e-12)
 
 
 def test_balance_with_engine_lag_and_rc_battery(short_ctx):

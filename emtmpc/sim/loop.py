@@ -112,7 +112,7 @@ def assemble(spec: RunSpec, ctx: StrategyContext, plant: PlantNode,
                                     plant=plant.plant.options.model_dump(),
                                     sensor_noise=spec.plant.sensor_noise, seed=spec.seed),
                        soc_window=(bat.soc_min, bat.soc_max), spec=spec)
-    result.metrics = compute_metrics(result, obj)
+    result.metrics = compute_metrics(result, obj, _charge_value(ctx))
     if rec.safe_stages:
         result.metrics["plant_safe_stages"] = rec.safe_stages
     if report is not None:        # a controller's own figures (the MPC's solver statistics)
@@ -139,3 +139,22 @@ def run_on_context(ctx: StrategyContext, strategy: str | Controller, **spec_fiel
         obj = strategy
     spec = spec_from_dict(apply_dotted(base, spec_fields), where="run_on_context")
     return simulate(spec, ctx=ctx, strategy=obj)
+
+
+def _charge_value(ctx: StrategyContext):
+    """The cycle's marginal value of charge (disk-cached fuel-mode DP); None, with a warning,
+    where the DP cannot give one (e.g. a cycle the vehicle cannot drive)."""
+    from emtmpc.accounting import charge_value
+    from emtmpc.errors import EmtError
+
+    try:
+        value = charge_value(ctx)
+    except EmtError as exc:
+        log.warning("no SOC-corrected fuel for %s: %s", ctx.cycle.name, exc)
+        return None
+    if not (np.isfinite(value.g_per_kwh) and 0.0 < value.g_per_kwh < 1000.0):
+        log.warning("no SOC-corrected fuel for %s: marginal value of charge %.4g g/kWh is not "
+                    "plausible (the fuel DP found no feasible charge-sustaining policy)",
+                    ctx.cycle.name, value.g_per_kwh)
+        return None
+    return value

@@ -1,8 +1,9 @@
 """Metrics of one closed-loop run (the results JSON of DESIGN.md) and the energy balance.
 
 Conventions: fuel in g and L (diesel density from the vehicle config, 0.835 kg/L);
-``fuel_equiv_g = fuel_g + gamma1 (SOC_final - SOC_0)`` with ``gamma1 = -12500 g`` (a net
-discharge costs fuel); ``cost_v = sum_k V_k dt`` with the weights of the OFFLINE pattern of each
+``fuel_equiv_g = fuel_g + lambda (SOC_0 - SOC_final)`` with ``lambda`` the cycle's marginal value
+of charge from the fuel-optimal DP (:mod:`emtmpc.accounting`: a net discharge costs fuel, a net
+charge is credited at what charge is worth on that cycle, so ending charged earns nothing); ``cost_v = sum_k V_k dt`` with the weights of the OFFLINE pattern of each
 stage, the same yardstick for every strategy (the DP's value is its lower bound on the same
 cycle and model).
 """
@@ -14,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from emtmpc.accounting import charge_sustaining, fuel_equiv_g
 from emtmpc.config import Objective
 from emtmpc.patterns import PATTERN_NAMES
 from emtmpc.sim.result import SimResult
@@ -22,15 +24,15 @@ from emtmpc.units import KW, fuel_g_to_l
 #: names of the normalised objectives (paper eqs 12-14): fuel economy, power reserve,
 #: generating reserve
 OBJECTIVE_NAMES = ("J1", "J2", "J3")
-#: a run is charge-sustaining when it ends within SOC_0 +- this (the DP's final-SOC window)
-CHARGE_SUSTAINING_BAND = 0.01
 SHORTFALL_THRESHOLD_W = 1.0 * KW   # a stage counts in shortfall_s when more than 1 kW is unmet
 J_PER_KWH = 3.6e6
 
 
-def compute_metrics(result: SimResult, obj: Objective) -> dict[str, Any]:
+def compute_metrics(result: SimResult, obj: Objective, charge_value: Any = None) -> dict[str, Any]:
     """The metrics dict of one run (plain Python types, JSON-ready). ``obj``: the vehicle's
-    objective figures (gamma1, diesel density)."""
+    objective figures (diesel density); ``charge_value``: the cycle's marginal value of charge
+    (:func:`emtmpc.accounting.charge_value`), the one SOC correction of every strategy (None:
+    no corrected fuel)."""
     tr, dt = result.trace, result.dt
     fuel_g = float(np.sum(tr.fuel_rate) * dt)
     soc_final = result.soc_final
@@ -60,8 +62,10 @@ def compute_metrics(result: SimResult, obj: Objective) -> dict[str, Any]:
         "soc_initial": float(result.soc0),
         "soc_final": float(soc_final),
         "delta_soc": float(soc_final - result.soc0),
-        "charge_sustaining": bool(abs(soc_final - result.soc0) <= CHARGE_SUSTAINING_BAND + 1e-12),
-        "fuel_equiv_g": float(fuel_g + obj.gamma1_g * (soc_final - result.soc0)),
+        "charge_sustaining": charge_sustaining(result.soc0, soc_final),
+        "fuel_equiv_g": (None if charge_value is None
+                         else fuel_equiv_g(fuel_g, result.soc0, soc_final, charge_value.g_per_soc)),
+        "charge_value_g_per_kwh": None if charge_value is None else float(charge_value.g_per_kwh),
         "soc_min": float(np.min(tr.soc_next)),
         "soc_max": float(np.max(tr.soc_next)),
         "soc_rms_dev": float(np.sqrt(np.mean(soc_dev ** 2))),
