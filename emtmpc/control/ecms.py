@@ -237,7 +237,7 @@ def _search(ctxs, cfg: ECMSConfig, progress=None) -> ECMSParams:
     best = min([best] + [(score(float(s0), kp, ki), float(s0), kp, ki) for s0 in fine])
     _, s0, kp, ki = best
     log.info("ECMS search: %d evaluations, best score %.5f", len(memo), best[0])
-    return ECMSParams(float(s0), float(kp), float(ki))
+    return ECMSParams(round(float(s0), 9), float(kp), float(ki))     # 2.42, not 2.4200000000000004
 
 
 def _train_default(ctx) -> list[str]:
