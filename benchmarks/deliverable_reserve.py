@@ -26,8 +26,8 @@ def main() -> None:
     from emtmpc.control.rule import make_rule, make_rule_paper
     from emtmpc.model import EMTModel
     from emtmpc.objectives import comprehensive, normalised_from_point
-    from emtmpc.sim.context import make_context
-    from emtmpc.sim.loop import simulate
+    from emtmpc.context import make_context
+    from emtmpc.sim.loop import run_on_context
     from emtmpc.units import rad_s_to_rpm
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -42,11 +42,11 @@ def main() -> None:
     print("| objective P_emax | strategy | fuel L | V own | V full-load | V deliverable | J2bar low | "
           "rpm low | rpm all |")
     for obj_name, ctx in ctxs.items():
-        strategies = {"dp-paper": lambda: DPReplay(run(ctx, DPSettings(mode="multi"))),
-                      "rule": lambda: make_rule(ctx), "rule-paper": lambda: make_rule_paper(ctx)}
+        strategies = {"dp-paper": lambda c=ctx: DPReplay(run(c, DPSettings(mode="multi"))),
+                      "rule": lambda c=ctx: make_rule(c), "rule-paper": lambda c=ctx: make_rule_paper(c)}
         for name, build in strategies.items():
             print(f"{obj_name} {name} ...", file=sys.stderr, flush=True)
-            res = simulate(build(), ctx, name=name)
+            res = run_on_context(ctx, build(), name=name)
             tr = res.trace
             v_under = {}
             for other, octx in ctxs.items():     # the same trajectory under both objectives

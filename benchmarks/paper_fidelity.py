@@ -48,8 +48,8 @@ def measure(cycle: str) -> dict:
     from emtmpc.control.ecms import make_ecms
     from emtmpc.control.replay import DPReplay
     from emtmpc.control.rule import make_rule, make_rule_paper
-    from emtmpc.sim.context import make_context
-    from emtmpc.sim.loop import simulate
+    from emtmpc.context import make_context
+    from emtmpc.sim.loop import run_on_context
     from emtmpc.units import fuel_g_to_l, rad_s_to_rpm
 
     ctx = make_context(cycle)
@@ -71,7 +71,7 @@ def measure(cycle: str) -> dict:
     for name, build in strategies.items():
         t0 = time.perf_counter()
         ctrl = build()
-        res = simulate(ctrl, ctx, name=name)
+        res = run_on_context(ctx, ctrl, name=name)
         m = res.metrics
         acc = accounting.corrected(m["fuel_g"], res.soc0, m["soc_final"], value)
         n_e = rad_s_to_rpm(res.trace.w_e)

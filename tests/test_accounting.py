@@ -16,7 +16,7 @@ from emtmpc.errors import ConfigError
 
 @pytest.fixture(scope="module")
 def us06():
-    from emtmpc.sim.context import make_context
+    from emtmpc.context import make_context
     ctx = make_context("us06_tracked")
     sol = solve(build_problem(ctx.model, ctx.stages, ctx.weights, ctx.vehicle_cfg.objective,
                               DPSettings(mode="fuel")))
@@ -27,10 +27,10 @@ def _fuel_to_target(ctx, offset):
     """Fuel [g] and final SOC of the fuel-mode DP forced into a narrow window SOC_0 + offset
     ± 0.001, replayed through the closed loop (the plant, not the DP's value function)."""
     from emtmpc.control.replay import DPReplay
-    from emtmpc.sim.loop import simulate
+    from emtmpc.sim.loop import run_on_context
     s = DPSettings(mode="fuel", final_offset=offset, final_window=0.001)
     sol = solve(build_problem(ctx.model, ctx.stages, ctx.weights, ctx.vehicle_cfg.objective, s))
-    m = simulate(DPReplay(sol), ctx).metrics
+    m = run_on_context(ctx, DPReplay(sol)).metrics
     return m["fuel_g"], m["soc_final"]
 
 

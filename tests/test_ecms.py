@@ -16,18 +16,6 @@ CFG = load_vehicle()
 M = EMTModel.from_config(CFG)
 
 
-def _loop_compatible(ctrl):
-    """Today's loop checks commands against emtmpc.control.base.Command; the ECMS returns the
-    node split's emtmpc.messages.Command. Converted here only while the two classes differ."""
-    from emtmpc.control import base
-    from emtmpc.messages import Command
-    if base.Command is Command:
-        return ctrl
-    step = ctrl.step
-    ctrl.step = lambda obs, prev: (lambda c: base.Command(w_e=c.w_e, t_e=c.t_e, source=c.source))(step(obs, prev))
-    return ctrl
-
-
 def test_decision_is_the_argmin_of_the_equivalent_consumption():
     """Brute force with EMTModel.evaluate (numpy, not the compiled grid) and the cost written
     out: fuel + s * V_oc(SOC) * I_discharge / LHV + penalty * shortfall over the feasible points."""
@@ -111,7 +99,7 @@ def small_search():
 def test_tuning_never_sees_the_cycle_under_test_and_is_cached(small_search, tmp_path, monkeypatch):
     import tomli_w
 
-    import emtmpc.sim.context as context
+    import emtmpc.context as context
     from emtmpc.control import ecms
     monkeypatch.setenv("EMTMPC_CACHE_DIR", str(tmp_path / "cache"))
     loaded = []
@@ -162,12 +150,12 @@ def test_closed_loop_is_deterministic_sustains_charge_and_is_near_the_dp():
     from dp_offline import DPSettings, run
     from emtmpc.accounting import fuel_equiv_g, value_from_solution
     from emtmpc.control.replay import DPReplay
-    from emtmpc.sim.context import make_context
-    from emtmpc.sim.loop import simulate
+    from emtmpc.context import make_context
+    from emtmpc.sim.loop import run_on_context
     ctx = make_context("us06_tracked")
     params = {"s0": 2.5, "kp": 50.0, "ki": 0.0}
-    r1 = simulate(_loop_compatible(make_ecms(ctx, {"params": params})), ctx)
-    r2 = simulate(_loop_compatible(make_ecms(ctx, {"params": params})), ctx)
+    r1 = run_on_context(ctx, make_ecms(ctx, {"params": params}))
+    r2 = run_on_context(ctx, make_ecms(ctx, {"params": params}))
     assert np.array_equal(r1.trace.w_e, r2.trace.w_e) and np.array_equal(r1.trace.soc_next, r2.trace.soc_next)
     m = r1.metrics
     assert m["controller_errors"] == 0 and m["constraint_violations"]["projections"] == 0
@@ -175,7 +163,7 @@ def test_closed_loop_is_deterministic_sustains_charge_and_is_near_the_dp():
     assert abs(m["soc_final"] - ctx.soc0) <= 0.01
     sol = run(ctx, DPSettings(mode="fuel"))
     lam = value_from_solution(sol)
-    dp = simulate(DPReplay(sol), ctx).metrics
+    dp = run_on_context(ctx, DPReplay(sol)).metrics
     eq_dp = fuel_equiv_g(dp["fuel_g"], ctx.soc0, dp["soc_final"], lam)
     eq = fuel_equiv_g(m["fuel_g"], ctx.soc0, m["soc_final"], lam)
     assert eq_dp * (1 - 1e-3) <= eq <= eq_dp * 1.02

@@ -76,10 +76,10 @@ def test_closed_loop_spreads_over_the_band_and_sustains_charge():
     deliver the output torque and the ring must (rule.toml, traction_margin): there it is
     loaded (T_e > 0, never idling) and the vehicle is slow (< 20 km/h)."""
     from emtmpc.control.rule import make_rule, make_rule_paper
-    from emtmpc.sim.context import make_context
-    from emtmpc.sim.loop import simulate
+    from emtmpc.context import make_context
+    from emtmpc.sim.loop import run_on_context
     ctx = make_context("hwfet_tracked")
-    res = simulate(make_rule_paper(ctx), ctx)
+    res = run_on_context(ctx, make_rule_paper(ctx))
     n = rad_s_to_rpm(res.trace.w_e)
     assert np.all(n <= 4200 + 1e-6)
     below = n < 2700 - 1e-6
@@ -88,5 +88,5 @@ def test_closed_loop_spreads_over_the_band_and_sustains_charge():
     assert np.percentile(n, 90) - np.percentile(n, 10) >= 400
     assert abs(res.metrics["soc_final"] - ctx.soc0) <= 0.01
     assert res.strategy == "rule-paper" and res.metrics["controller_errors"] == 0
-    tuned = rad_s_to_rpm(simulate(make_rule(ctx), ctx).trace.w_e)
+    tuned = rad_s_to_rpm(run_on_context(ctx, make_rule(ctx)).trace.w_e)
     assert np.percentile(tuned, 90) - np.percentile(tuned, 10) < 1    # the tuned rule's edge

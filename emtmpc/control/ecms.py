@@ -166,7 +166,7 @@ def rollout(ctrl: ECMSController, stages, soc0: float) -> tuple[float, float]:
     return fuel, soc
 
 
-def tune_ecms(train: list[str], vehicle: str | Path = "heavy_tracked", cfg: ECMSConfig | None = None,
+def tune_ecms(train: list[str], vehicle: Any = "heavy_tracked", cfg: ECMSConfig | None = None,
               *, use_cache: bool = True, progress=None) -> ECMSParams:
     """ECMS parameters tuned on the ``train`` cycles (names or paths; never the cycle under
     test): the (s0, kp, ki) of the search in ``cfg`` minimising the mean over the training cycles
@@ -176,7 +176,7 @@ def tune_ecms(train: list[str], vehicle: str | Path = "heavy_tracked", cfg: ECMS
     vehicle configuration, each training cycle, the config and the source of the code involved."""
     from dp_offline import artifact
     from emtmpc import accounting
-    from emtmpc.sim.context import make_context
+    from emtmpc.context import make_context
 
     cfg = cfg or load_ecms_config()
     train = list(train)
@@ -266,10 +266,11 @@ def make_ecms(ctx, options: dict | None = None) -> ECMSController:
                           f"known: config, train, params, name, progress")
     if params is None:
         train = list(train) if train is not None else _train_default(ctx)
-        test = getattr(getattr(ctx, "cycle", None), "name", None)
+        test = getattr(getattr(ctx, "cycle", None), "name", None) or getattr(ctx, "cycle_name", None)
         if test is not None and test in train:
             log.warning("ECMS tuned on %s, the cycle under test: the result is not causal", test)
-        params = tune_ecms(train, vehicle=ctx.vehicle_name, cfg=cfg, progress=progress)
+        # the setup's own vehicle configuration (a sweep may have changed its parameters)
+        params = tune_ecms(train, vehicle=ctx.vehicle_cfg, cfg=cfg, progress=progress)
     elif not isinstance(params, ECMSParams):
         params = ECMSParams(**{k: float(params[k]) for k in ("s0", "kp", "ki")})
     ctrl = ECMSController(ctx.model, cfg, params)
