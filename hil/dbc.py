@@ -1,0 +1,116 @@
+"""The CAN database (``configs/can/emt.dbc``) and its AUTOSAR E2E profile 1 convention.
+
+Every message of the database carries, so that any node can check a frame from the DBC alone:
+
+* byte 0: ``<Message>_CRC``, the E2E profile 1 CRC over the whole frame, data ID = the frame ID,
+  ``E2E_P01_DATAID_BOTH`` (computed and checked by ``autosar-e2e``, ``import e2e``);
+* low nibble of byte 1: ``<Message>_Counter`` (0..14, the profile's alive counter);
+* ``<Message>_Stage``: the 16-bit stage counter.
+
+cantools encodes and decodes every value (no byte is packed by hand); :func:`protect` and
+:func:`crc_ok` wrap the profile. :func:`out_of_range` is the receivers' range check against the
+DBC's ``[minimum, maximum]`` (a frame can carry raw values beyond them; cantools does not check
+on decode).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from pathlib import Path
+
+import cantools
+import e2e  # autosar-e2e (never the unrelated PyPI package "e2e")
+
+from emtmpc.errors import CANError
+from emtmpc.resources import resolve
+
+#: the profile's alive counter runs 0..14 (15 is not a valid value)
+COUNTER_MODULO = 15
+DATA_ID_MODE = e2e.p01.E2E_P01_DATAID_BOTH
+
+EMS, PLANT = "EMS", "PLANT"
+
+#: the status set of one stage, in the order the plant sends it (SetMask bit i = STATUS_SET[i]);
+#: PLANT_Clock follows as the last frame of every set
+STATUS_SET = ("PLANT_Speed", "PLANT_Machine", "PLANT_Battery", "PLANT_Demand",
+              "PLANT_DemandForce", "PLANT_DemandElec", "PLANT_Grade", "PLANT_Oracle")
+CLOCK = "PLANT_Clock"
+RUN = "PLANT_Run"
+COMMAND = "EMS_Command"
+DIAG = "EMS_Diag"
+ALIVE = "EMS_Alive"
+
+
+@dataclass(frozen=True)
+class Database:
+    """The loaded DBC with the look-ups the codec needs."""
+
+    db: cantools.database.can.Database
+    path: Path
+
+    @functools.cached_property
+    def by_id(self) -> dict[int, cantools.database.can.Message]:
+        return {m.frame_id: m for m in self.db.messages}
+
+    def message(self, name: str) -> cantools.database.can.Message:
+        return self.db.get_message_by_name(name)
+
+    def frame_id(self, name: str) -> int:
+        return self.message(name).frame_id
+
+    def sender(self, frame_id: int) -> str | None:
+        m = self.by_id.get(frame_id)
+        return m.senders[0] if m is not None and m.senders else None
+
+    def ids_of(self, node: str) -> frozenset[int]:
+        """Frame IDs the node ``node`` sends."""
+        return frozenset(m.frame_id for m in self.db.messages if node in m.senders)
+
+
+@functools.lru_cache(maxsize=4)
+def load_database(path: str | Path = "emt") -> Database:
+    """Load the DBC (a shipped name or a path) with cantools' strict checks, and check that
+    every message follows the E2E convention (CRC byte 0, counter in byte 1's low nibble, a
+    16-bit stage counter, 8 bytes)."""
+    file = resolve("can", path)
+    try:
+        db = cantools.database.load_file(str(file), strict=True)
+    except Exception as exc:  # cantools raises many types; one clear error
+        raise CANError(f"{file}: not a valid DBC: {exc}") from None
+    for m in db.messages:
+        sig = {s.name: s for s in m.signals}
+        need = {f"{m.name}_CRC": (0, 8), f"{m.name}_Counter": (8, 4), f"{m.name}_Stage": (12, 16)}
+        for name, (start, length) in need.items():
+            s = sig.get(name)
+            if s is None or s.start != start or s.length != length or s.byte_order != "little_endian":
+                raise CANError(f"{file}: message {m.name}: signal {name} must be bits "
+                               f"{start}..{start + length - 1} (little endian) for the E2E convention")
+        if m.length != 8:
+            raise CANError(f"{file}: message {m.name}: length {m.length}, expected 8 bytes")
+    return Database(db=db, path=file)
+
+
+def protect(data: bytearray, frame_id: int) -> None:
+    """Write the E2E profile 1 CRC into byte 0 of ``data`` (the counter is already encoded)."""
+    e2e.p01.e2e_p01_protect(data, frame_id, data_id_mode=DATA_ID_MODE, increment_counter=False)
+
+
+def crc_ok(data: bytes | bytearray, frame_id: int) -> bool:
+    """Whether ``data`` passes the E2E profile 1 CRC check for ``frame_id``."""
+    if len(data) < 2:
+        return False
+    return bool(e2e.p01.e2e_p01_check(bytearray(data), frame_id, data_id_mode=DATA_ID_MODE))
+
+
+def out_of_range(message: cantools.database.can.Message, values: dict[str, float]) -> list[str]:
+    """Signals of ``values`` outside the DBC's [minimum, maximum], as 'name=value (min..max)'."""
+    bad = []
+    for s in message.signals:
+        v = values.get(s.name)
+        if v is None:
+            continue
+        lo, hi = s.minimum, s.maximum
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            bad.append(f"{s.name}={v:g} ({lo:g}..{hi:g})")
+    return bad

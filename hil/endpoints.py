@@ -1,0 +1,281 @@
+"""The two ends of the CAN protocol as state machines over frames (no bus, no wall clock).
+
+:class:`ControllerEndpoint` turns the PLANT frames it receives into the EMS frames to send:
+it assembles the status set of a stage, steps the controller node when PLANT_Clock completes
+it, holds its last command when the set is incomplete or invalid, and re-enacts its own
+scheduled stops. :class:`PlantEndpoint` makes the status set of a stage and collects the
+controller's reply. The live processes (:mod:`hil.link`, :mod:`hil.serve`), the ``dbc`` link
+and the log replay all drive these same two classes, which is why a lockstep run over a bus,
+the ``dbc`` link and a replay agree bit for bit. The protocol is documented in docs/hil.md.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from dataclasses import dataclass, field
+
+import can
+
+from emtmpc.errors import CANError
+from emtmpc.messages import Command, ControllerDiag, ControlReply, PlantStatus
+from hil.codec import EMS_STATES, RUN_STATES, Codec, Decoded
+from hil.dbc import ALIVE, CLOCK, COMMAND, DIAG, EMS, PLANT, RUN
+from hil.faults import TxFaults
+from hil.receive import Receiver
+
+log = logging.getLogger(__name__)
+
+
+def _check_hash(what: str, theirs: int, ours: int) -> None:
+    if theirs != ours:
+        raise CANError(f"{what} runs a different specification (spec hash {theirs:07x}, "
+                       f"this node {ours:07x}): start both nodes from the same spec")
+
+
+@dataclass
+class ControllerEndpoint:
+    """The EMS side: ``on_frame(msg) -> frames to send`` (see the module docstring)."""
+
+    node: object                       # the controller node: reset(), step(status), last_diag
+    codec: Codec
+    spec_hash: int
+    faults: TxFaults | None = None
+    sends_diag: bool = True
+    boot: int = 0
+    rx: Receiver = field(init=False)
+    plant_boot: int | None = None
+    started: bool = False
+    finished: str = ""                 # "finished" / "aborted" once the plant says so
+    realtime: bool = False
+    closed: int = -1                   # last stage answered or given up
+    answered: int = 0
+    held: int = 0
+    unanswered: int = 0
+    restarts: int = 0
+    _collecting: int = -1
+    _parts: dict[str, Decoded] = field(default_factory=dict)
+    _last_cmd: Command | None = None
+    _last_diag: ControllerDiag | None = None
+    _down_until: int | None = None
+
+    def __post_init__(self) -> None:
+        self.rx = Receiver(self.codec, PLANT)
+
+    def alive_frame(self, state: str = "ready") -> can.Message:
+        return self.codec.alive_frame(state, max(self.closed, 0), boot=self.boot,
+                                      sends_diag=self.sends_diag, spec_hash=self.spec_hash)
+
+    @property
+    def down(self) -> bool:
+        return self._down_until is not None
+
+    # ------------------------------------------------------------------ frames in
+    def on_frame(self, msg: can.Message) -> list[can.Message]:
+        db = self.codec.db
+        mid = msg.arbitration_id
+        if mid == db.frame_id(RUN):
+            self._on_run(msg)
+            return []
+        if db.sender(mid) != PLANT:
+            return []
+        out: list[can.Message] = []
+        if self._down_until is not None:
+            if not self._restart_due(msg):
+                return []            # a stopped node hears nothing
+            out.append(self._restart())
+        v = self.rx.check(msg, self.closed)
+        f = v.frame
+        if v.kind == "ok" and f is not None:
+            if f.stage > self._collecting:
+                self._new_set(f.stage)
+            elif f.stage < self._collecting:
+                return out           # an older stage after a newer one: nothing to do
+            if v.name == CLOCK:
+                out += self._close(f)
+            else:
+                self._parts[v.name] = f
+        elif v.kind == "out_of_range" and f is not None and v.name == CLOCK:
+            if f.stage > self._collecting:
+                self._new_set(f.stage)
+            out += self._give_up(f.stage, hold=True)
+        elif v.kind == "corrupted" and v.name == CLOCK and self._collecting > self.closed:
+            out += self._give_up(self._collecting, hold=True)   # the set's end came damaged
+        return out
+
+    def _on_run(self, msg: can.Message) -> None:
+        dec = self.rx.lifecycle(msg)
+        if dec is None:
+            return
+        v = dec.values
+        _check_hash("the plant", int(v["PlantSpecHash"]), self.spec_hash)
+        boot = int(v["PlantBoot"])
+        if self.plant_boot is not None and boot != self.plant_boot:
+            self.rx.detected["plant_stop"] += 1
+            self.rx.reset()
+            log.info("plant restarted (boot %d) before stage %d", boot, dec.stage)
+        self.plant_boot = boot
+        state = RUN_STATES[int(v["RunState"])]
+        if state == "running":
+            self.started = True
+            self.realtime = bool(v["RealtimeClock"])
+        elif state in ("finished", "aborted"):
+            self.finished = state
+
+    def _new_set(self, stage: int) -> None:
+        if self._collecting > self.closed:
+            self.unanswered += 1     # the set before never completed (its last frame is missing)
+            self.closed = self._collecting
+        self._collecting = stage
+        self._parts = {}
+
+    def _close(self, clock: Decoded) -> list[can.Message]:
+        k = clock.stage
+        need = self.codec.expected_set(int(clock.values["SetMask"]))
+        if not need <= set(self._parts):
+            missing = ", ".join(sorted(need - set(self._parts)))
+            log.info("stage %d: status set incomplete (%s); holding", k, missing)
+            return self._give_up(k, hold=True)
+        stop = self.faults.stop_starting(k) if self.faults is not None else 0
+        if stop:
+            log.info("stage %d: controller node stops for %d stage(s)", k, stop)
+            self._down_until = k + stop
+            return self._give_up(k, hold=False)
+        status = self.codec.status_from(self._parts, clock)
+        command = self.node.step(status)                    # type: ignore[attr-defined]
+        diag = self.node.last_diag                          # type: ignore[attr-defined]
+        self.closed = k
+        self.answered += 1
+        self._last_cmd, self._last_diag = command, diag
+        return self._send(self.codec.reply_frames(command, diag if self.sends_diag else None), k)
+
+    def _give_up(self, k: int, *, hold: bool) -> list[can.Message]:
+        self.closed = max(self.closed, k)
+        if not hold or self._last_cmd is None:
+            return []
+        self.held += 1
+        last, d = self._last_cmd, self._last_diag
+        cmd = Command(w_e=last.w_e, t_e=last.t_e, source="hold", k=k)
+        diag = ControllerDiag(k=k, soc_est=d.soc_est if d else 0.0, pattern=d.pattern if d else 0,
+                              step_time_s=0.0, source="hold")
+        return self._send(self.codec.reply_frames(cmd, diag if self.sends_diag else None), k)
+
+    def _send(self, frames: list[can.Message], k: int) -> list[can.Message]:
+        return self.faults.apply(frames, k) if self.faults is not None else frames
+
+    # ------------------------------------------------------------------ own stops
+    def _restart_due(self, msg: can.Message) -> bool:
+        """While stopped, only the stage counter is looked at, to end the stop on time (a
+        simulation of a stop lasting a given number of stages)."""
+        try:
+            dec = self.codec.decode(msg)
+        except CANError:
+            return False
+        return self._down_until is not None and dec.stage >= self._down_until
+
+    def _restart(self) -> can.Message:
+        self._down_until = None
+        self.boot = (self.boot + 1) % 16
+        self.restarts += 1
+        self.node.reset()                                   # type: ignore[attr-defined]
+        self.codec.restart()
+        self.rx.reset()
+        if self.faults is not None:
+            self.faults.restart()
+        self._last_cmd = self._last_diag = None
+        self._parts = {}
+        log.info("controller node restarted (boot %d)", self.boot)
+        return self.alive_frame("running")
+
+
+@dataclass
+class PlantEndpoint:
+    """The PLANT side: the status set of a stage out, the controller's reply in."""
+
+    codec: Codec
+    spec_hash: int
+    realtime: bool = False
+    faults: TxFaults | None = None
+    boot: int = 0
+    rx: Receiver = field(init=False)
+    ems_boot: int | None = None
+    ems_state: str = ""
+    sends_diag: bool = False
+    stage: int = -1                     # the stage whose reply is awaited
+    closed: int = -1
+    command: Command | None = None
+    diag: ControllerDiag | None = None
+    misses: Counter[str] = field(default_factory=Counter)
+    heard: bool = False                 # a valid EMS frame arrived since the last stage
+
+    def __post_init__(self) -> None:
+        self.rx = Receiver(self.codec, EMS)
+
+    def run_frame(self, state: str, stage: int) -> can.Message:
+        return self.codec.run_frame(state, stage, boot=self.boot, realtime=self.realtime,
+                                    spec_hash=self.spec_hash)
+
+    def begin(self, status: PlantStatus) -> list[can.Message]:
+        """Start stage ``status.k``: the frames to send."""
+        self.stage, self.command, self.diag, self.heard = status.k, None, None, False
+        frames = self.codec.status_frames(status)
+        return self.faults.apply(frames, status.k) if self.faults is not None else frames
+
+    @property
+    def ended(self) -> bool:
+        """The reply of the stage is complete: EMS_Diag came (it follows the command), or the
+        command came from a controller that sends no diagnostics."""
+        return self.diag is not None or (self.command is not None and not self.sends_diag)
+
+    def on_frame(self, msg: can.Message) -> None:
+        db = self.codec.db
+        mid = msg.arbitration_id
+        if mid == db.frame_id(ALIVE):
+            self._on_alive(msg)
+            return
+        v = self.rx.check(msg, self.closed)
+        if v.kind == "foreign" or v.frame is None:
+            return
+        self.heard = self.heard or v.kind in ("ok", "late", "out_of_range")
+        if v.kind != "ok" or v.frame.stage != self.stage:
+            return
+        if v.name == COMMAND and self.command is None:
+            self.command = self.codec.command_from(v.frame)
+        elif v.name == DIAG and self.diag is None:
+            self.diag = self.codec.diag_from(v.frame)
+
+    def _on_alive(self, msg: can.Message) -> None:
+        dec = self.rx.lifecycle(msg)
+        if dec is None:
+            return
+        v = dec.values
+        _check_hash("the controller", int(v["EmsSpecHash"]), self.spec_hash)
+        boot = int(v["EmsBoot"])
+        if self.ems_boot is not None and boot != self.ems_boot:
+            self.rx.detected["controller_stop"] += 1
+            self.rx.reset()
+            log.info("controller restarted (boot %d) at stage %d", boot, self.stage)
+        self.ems_boot = boot
+        self.ems_state = EMS_STATES[int(v["EmsState"])]
+        self.sends_diag = bool(v["SendsDiag"])
+        self.heard = True
+
+    def skip(self, stage: int, reason: str) -> ControlReply:
+        """Stage ``stage`` passes without an exchange (the plant's own node is stopped)."""
+        self.stage, self.command, self.diag, self.heard = stage, None, None, False
+        return self.finish(reason)
+
+    def finish(self, reason: str = "") -> ControlReply:
+        """Close the stage: its reply (command None = a miss, counted under ``reason``)."""
+        self.closed = self.stage
+        if self.command is None:
+            self.misses[reason or "no-command"] += 1
+        return ControlReply(command=self.command, diag=self.diag)
+
+    def restart(self) -> None:
+        """The plant's CAN node restarts: fresh counters and sequence state, a new boot."""
+        self.boot = (self.boot + 1) % 16
+        self.codec.restart()
+        self.rx.reset()
+        if self.faults is not None:
+            self.faults.restart()

@@ -1,0 +1,474 @@
+"""The HIL processes: the plant node, the controller node, and :func:`run_hil`, which starts
+the bus and both nodes as OS processes and stops everything cleanly.
+
+* :func:`plant_main` (``emt hil plant``): the plant node on a bus (embedding the hub for the
+  ``remote`` transport), the bus log, the one loop over a :class:`~hil.link.CanLink`.
+* :func:`controller_main` (``emt hil controller``): the controller node behind a
+  :class:`~hil.endpoints.ControllerEndpoint`.
+* :func:`run_hil` (``emt hil run``): both as child processes (or, with the ``virtual``
+  transport, in this process), watched until the end; on SIGINT/SIGTERM, or when either side
+  dies, the other is stopped with SIGTERM (every process closes its log and bus on it) and the
+  run fails with one clear error.
+
+Each node process writes its report (JSON) to ``--stats FILE``; :func:`run_hil` merges them
+into the run's document: the metrics of ``emt simulate`` and the HIL figures.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from emtmpc.errors import CANError, EmtError
+from hil.codec import Codec, spec_hash28
+from hil.dbc import EMS, PLANT
+from hil.endpoints import ControllerEndpoint, PlantEndpoint
+from hil.faults import FaultProfile, TxFaults
+from hil.link import CanLink, Interrupted, Lockstep, Realtime
+from hil.receive import FAULT_CLASSES
+from hil.record import BusRecorder, check_log_path
+from hil.serve import serve
+from hil.transport import BusConfig, Hub, new_virtual_channel, open_bus
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[int, int], None]
+
+
+# ---------------------------------------------------------------------------------- signals
+@contextlib.contextmanager
+def stop_on_signals() -> Iterator[None]:
+    """SIGINT and SIGTERM raise :class:`Interrupted` in the main thread for the duration, so
+    that every ``finally`` runs (logs closed, buses shut down); the old handlers come back."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    fired = []
+
+    def handler(signum: int, frame: object) -> None:
+        if fired:                 # once: a second signal must not break the clean-up
+            log.info("%s again: already stopping", signal.Signals(signum).name)
+            return
+        fired.append(signum)
+        raise Interrupted(signal.Signals(signum).name)
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def write_json(path: str | Path, doc: dict[str, Any]) -> None:
+    """Atomically (a reader never sees half a file)."""
+    from emtmpc.io import write_atomic
+
+    write_atomic(Path(path), json.dumps(doc, indent=1, default=_plain))
+
+
+def _plain(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o).__name__)
+
+
+def make_clock(clock: str, period_ms: float, timeout_ms: float) -> Lockstep | Realtime:
+    if clock == "lockstep":
+        return Lockstep(timeout_s=timeout_ms / 1e3)
+    if clock == "realtime":
+        return Realtime(period_s=period_ms / 1e3)
+    raise CANError(f"--clock {clock!r}: choose lockstep or realtime")
+
+
+def _stats(xs: list[float]) -> dict[str, float | None]:
+    a = np.asarray([x for x in xs if x is not None and np.isfinite(x)], dtype=float) * 1e3
+    if a.size == 0:
+        return {"n": 0, "median": None, "p99": None, "max": None}
+    return {"n": int(a.size), "median": float(np.median(a)), "p99": float(np.percentile(a, 99)),
+            "max": float(a.max())}
+
+
+# ---------------------------------------------------------------------------------- plant
+@dataclass
+class PlantOptions:
+    """How the plant process runs (the run itself is the spec)."""
+
+    bus: BusConfig | None = None           # with serve: the hub's virtual channel (None: new)
+    serve: tuple[str, int] | None = None   # embed the hub on (host, port)
+    allow_non_loopback: bool = False
+    clock: str = "lockstep"
+    period_ms: float = 100.0
+    timeout_ms: float = 1000.0
+    faults: FaultProfile | None = None
+    log_path: Path | None = None
+    start_timeout_s: float = 600.0
+    min_clients: int = 1                   # hub clients to wait for before stage 0
+    port_file: Path | None = None
+    parent_pid: int | None = None
+
+
+def plant_main(spec, opts: PlantOptions, progress: Progress | None = None,
+               on_hub: Callable[[Hub], None] | None = None) -> dict[str, Any]:
+    """Run the plant node of ``spec`` on a bus; the plant's report (metrics and HIL figures)."""
+    from emtmpc.sim.build import build_context, build_plant_node
+    from emtmpc.sim.loop import assemble, run_loop
+
+    clock = make_clock(opts.clock, opts.period_ms, opts.timeout_ms)
+    if opts.log_path is not None:
+        check_log_path(opts.log_path)
+    ctx = build_context(spec)
+    plant = build_plant_node(spec, ctx)
+    spec_hash = spec_hash28(spec.spec_hash())
+    codec = Codec(sender=PLANT)
+    faults = (TxFaults.for_node(opts.faults, plant.n_stages, PLANT, codec)
+              if opts.faults is not None else None)
+    ep = PlantEndpoint(codec, spec_hash, realtime=clock.realtime, faults=faults)
+    hub = recorder = port = link = None
+    done = False
+    with stop_on_signals():
+        try:
+            if opts.serve is not None:
+                hub = Hub(opts.bus.channel if opts.bus else None, host=opts.serve[0],
+                          port=opts.serve[1], allow_non_loopback=opts.allow_non_loopback)
+                bus_cfg = hub.plant_config()
+            elif opts.bus is not None:
+                bus_cfg = opts.bus
+            else:
+                raise CANError("the plant needs a bus (--interface/--channel) or a hub (--serve)")
+            if opts.log_path is not None:
+                recorder = BusRecorder(bus_cfg, opts.log_path)
+            port = open_bus(bus_cfg, PLANT)
+            if hub is not None:
+                if opts.port_file is not None:
+                    opts.port_file.write_text(hub.url)   # read by run_hil once complete
+                    os.replace(opts.port_file, opts.port_file.with_suffix(".url"))
+                if on_hub is not None:
+                    on_hub(hub)
+            link = CanLink(port, ep, clock, parent_pid=opts.parent_pid)
+            link.start(timeout_s=opts.start_timeout_s,
+                       clients=(lambda: hub.clients) if hub is not None else None,  # type: ignore[union-attr]
+                       min_clients=opts.min_clients if hub is not None else 0)
+            diags = run_loop(plant, link, progress)
+            link.finish("finished")
+            done = True
+        finally:
+            if link is not None and not done:
+                link.finish("aborted")
+            if recorder is not None:
+                recorder.close()
+            if port is not None:
+                port.close()
+            if hub is not None:
+                hub.close()
+    result = assemble(spec, ctx, plant, diags)
+    wall = link.timing.ended_at - link.timing.started_at
+    return {
+        "strategy": spec.label, "cycle": result.cycle, "vehicle": result.vehicle,
+        "spec": spec.to_dict(), "spec_hash": spec.spec_hash(), "options": dict(result.options),
+        "metrics": result.metrics,
+        "plant": {
+            "transport": "remote" if hub is not None else opts.bus.interface,  # type: ignore[union-attr]
+            "clock": clock.name,
+            "period_ms": opts.period_ms if clock.realtime else None,
+            "timeout_ms": None if clock.realtime else opts.timeout_ms,
+            "wall_s": wall, "n_stages": plant.n_stages,
+            "speed_x_realtime": plant.n_stages * plant.dt / wall if wall > 0 else None,
+            "deadline_misses": dict(ep.misses), "sent": dict(codec.sent),
+            "saturated": dict(codec.saturated), "frames_in": ep.rx.frame_counts(),
+            "detected": dict(ep.rx.detected),
+            "injected": dict(faults.injected) if faults is not None else {},
+            "rtt_s": link.timing.rtt_s,
+            "log": str(opts.log_path) if opts.log_path else None,
+            "log_frames": recorder.frames if recorder is not None else None,
+        },
+    }
+
+
+# ---------------------------------------------------------------------------------- controller
+@dataclass
+class ControllerOptions:
+    bus: BusConfig = field(default_factory=lambda: BusConfig("remote", "ws://127.0.0.1:54701/"))
+    faults: FaultProfile | None = None
+    idle_timeout_s: float = 600.0
+    parent_pid: int | None = None
+
+
+def controller_main(spec, opts: ControllerOptions,
+                    stop: threading.Event | None = None) -> dict[str, Any]:
+    """Run the controller node of ``spec`` on a bus until the plant ends the run; its report."""
+    from emtmpc.sim.build import build_context, build_controller_node
+
+    ctx = build_context(spec)
+    node = build_controller_node(spec, ctx)
+    codec = Codec(sender=EMS)
+    # the fault injector (not the node) needs the run's length to place its injections
+    faults = (TxFaults.for_node(opts.faults, ctx.stages.n, EMS, codec)
+              if opts.faults is not None else None)
+    ep = ControllerEndpoint(node, codec, spec_hash28(spec.spec_hash()), faults=faults)
+    port = None
+    with stop_on_signals():
+        try:
+            port = open_bus(opts.bus, EMS)
+            stats = serve(port, ep, idle_timeout_s=opts.idle_timeout_s,
+                          parent_pid=opts.parent_pid, stop=stop)
+        finally:
+            if port is not None:
+                with contextlib.suppress(CANError):
+                    port.send(ep.alive_frame("stopped"))
+                port.close()
+    return {
+        "answered": ep.answered, "held": ep.held, "unanswered": ep.unanswered,
+        "restarts": ep.restarts, "end": ep.finished, "realtime": ep.realtime,
+        "sent": dict(codec.sent), "saturated": dict(codec.saturated),
+        "frames_in": ep.rx.frame_counts(), "detected": dict(ep.rx.detected),
+        "injected": dict(faults.injected) if faults is not None else {},
+        "n_errors": node.n_errors, "errors": list(node.errors), "report": node.report(),
+        "timing": {"stage": stats.stage, "step_time_s": stats.step_time_s,
+                   "processing_s": stats.processing_s},
+    }
+
+
+# ---------------------------------------------------------------------------------- merge
+def merge_reports(plant: dict[str, Any], ctrl: dict[str, Any], *, transport: str) -> dict[str, Any]:
+    """The run's document: ``emt simulate``'s keys (with the controller's own error count and
+    report in the metrics) and ``hil``: per message frames sent, received, lost, rejected; per
+    fault class injected and detected; deadline misses; timing."""
+    doc = {k: v for k, v in plant.items() if k != "plant"}
+    p = plant["plant"]
+    metrics = dict(doc["metrics"])
+    metrics["controller_errors"] = int(ctrl["n_errors"])
+    if ctrl.get("report") is not None:
+        metrics["controller"] = ctrl["report"]
+    doc["metrics"] = metrics
+    messages: dict[str, dict[str, int]] = {}
+    for sent, frames_in in ((p["sent"], ctrl["frames_in"]), (ctrl["sent"], p["frames_in"])):
+        for name in sorted(set(sent) | set(frames_in)):
+            fi = frames_in.get(name, {})
+            messages[name] = {"sent": int(sent.get(name, 0)), "received": fi.get("received", 0),
+                              "lost": fi.get("lost", 0), "rejected": fi.get("rejected", 0)}
+    injected = {**{k: 0 for k in FAULT_CLASSES}}
+    detected = {**{k: 0 for k in FAULT_CLASSES}}
+    for side in (p, ctrl):
+        for k, v in side["injected"].items():
+            injected[k] += v
+        for k, v in side["detected"].items():
+            detected[k] += v
+    t = ctrl["timing"]
+    processing = dict(zip(t["stage"], t["processing_s"]))
+    transport_rtt = [r - processing[k] for k, r in enumerate(p["rtt_s"])
+                     if r is not None and k in processing]
+    doc["link"] = f"can:{transport}"
+    doc["hil"] = {
+        "transport": transport, "clock": p["clock"], "period_ms": p["period_ms"],
+        "timeout_ms": p["timeout_ms"], "wall_s": p["wall_s"],
+        "speed_x_realtime": p["speed_x_realtime"],
+        "deadline_misses": sum(p["deadline_misses"].values()),
+        "misses_by_reason": p["deadline_misses"],
+        "messages": messages,
+        "faults": {k: {"injected": injected[k], "detected": detected[k]} for k in FAULT_CLASSES},
+        "faults_ok": all(injected[k] == detected[k] for k in FAULT_CLASSES),
+        "controller": {k: ctrl[k] for k in ("answered", "held", "unanswered", "restarts")},
+        "saturated": {**p["saturated"], **{f"EMS:{k}": v for k, v in ctrl["saturated"].items()}},
+        "timing_ms": {"controller_step": _stats(t["step_time_s"]),
+                      "controller_processing": _stats(t["processing_s"]),
+                      "status_to_command": _stats(p["rtt_s"]),
+                      "transport_rtt": _stats(transport_rtt)},
+        "log": p["log"], "log_frames": p["log_frames"],
+    }
+    return doc
+
+
+# ---------------------------------------------------------------------------------- run
+@dataclass
+class RunOptions:
+    transport: str = "remote"
+    channel: str | None = None          # socketcan: vcan0; udp_multicast: the group
+    clock: str = "lockstep"
+    period_ms: float = 100.0
+    timeout_ms: float = 1000.0
+    faults: str | None = None           # a profile name or path
+    log_path: Path | None = None
+    start_timeout_s: float = 600.0
+    stop_timeout_s: float = 10.0
+
+
+def run_hil(spec, opts: RunOptions, child: list[str], progress: Progress | None = None,
+            keep: Path | None = None) -> dict[str, Any]:
+    """Run ``spec`` as HIL: bus and both nodes, then the merged document.
+
+    ``child`` is the command prefix that runs ``emt hil`` (the CLI passes
+    ``[python, -c, "...main()", "hil"]``); ``keep`` keeps the processes' files there."""
+    from hil.faults import load_profile
+
+    profile = load_profile(opts.faults) if opts.faults else None   # bad profiles fail here
+    if opts.log_path is not None:
+        check_log_path(opts.log_path)
+    make_clock(opts.clock, opts.period_ms, opts.timeout_ms)
+    if opts.transport == "virtual":
+        return _run_in_process(spec, opts, profile, progress)
+    with contextlib.ExitStack() as stack:
+        work = keep or Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="emt-hil-")))
+        spec_file = work / "spec.json"
+        spec_file.write_text(spec.to_json())
+        pstats, cstats = work / "plant.json", work / "controller.json"
+        common = ["--spec", str(spec_file), "--parent-pid", str(os.getpid())]
+        if opts.faults:
+            common += ["--faults", str(opts.faults)]
+        plant_cmd = child + ["plant", *common, "--clock", opts.clock,
+                             "--period-ms", str(opts.period_ms), "--timeout-ms", str(opts.timeout_ms),
+                             "--start-timeout-s", str(opts.start_timeout_s), "--stats", str(pstats)]
+        if opts.log_path is not None:
+            plant_cmd += ["--log", str(opts.log_path)]
+        ctrl_cmd = child + ["controller", *common, "--stats", str(cstats)]
+        bus_args = _bus_args(opts)
+        with _Children(opts.stop_timeout_s) as kids:
+            if opts.transport == "remote":
+                port_file = work / "hub.tmp"
+                kids.start("plant", plant_cmd + ["--interface", "virtual", "--serve", "127.0.0.1:0",
+                                                 "--port-file", str(port_file)])
+                url = kids.wait_file(port_file.with_suffix(".url"), opts.start_timeout_s, "plant")
+                kids.start("controller", ctrl_cmd + ["--interface", "remote", "--channel", url])
+            else:
+                kids.start("plant", plant_cmd + bus_args)
+                kids.start("controller", ctrl_cmd + bus_args)
+            kids.wait_all()
+        plant = json.loads(pstats.read_text())
+        ctrl = json.loads(cstats.read_text())
+    return merge_reports(plant, ctrl, transport=opts.transport)
+
+
+def _bus_args(opts: RunOptions) -> list[str]:
+    if opts.transport == "socketcan":
+        return ["--interface", "socketcan", "--channel", opts.channel or "vcan0"]
+    if opts.transport == "udp_multicast":
+        args = ["--interface", "udp_multicast", "--bus-kwargs", "hop_limit=0"]
+        return args + (["--channel", opts.channel] if opts.channel else [])
+    if opts.transport == "remote":
+        return []
+    raise CANError(f"--transport {opts.transport!r}: choose remote, socketcan, virtual or "
+                   "udp_multicast")
+
+
+def _run_in_process(spec, opts: RunOptions, profile: FaultProfile | None,
+                    progress: Progress | None) -> dict[str, Any]:
+    """Both nodes in this process on one ``virtual`` channel (the controller in a thread)."""
+    channel = opts.channel or new_virtual_channel()
+    cfg = BusConfig("virtual", channel)
+    stop = threading.Event()
+    out: dict[str, Any] = {}
+
+    def controller() -> None:
+        try:
+            out["ctrl"] = controller_main(spec, ControllerOptions(bus=cfg, faults=profile), stop=stop)
+        except BaseException as exc:  # noqa: BLE001 -- reported by the main thread
+            out["error"] = exc
+
+    thread = threading.Thread(target=controller, name="emt-hil-controller")
+    thread.start()
+    try:
+        plant = plant_main(spec, PlantOptions(bus=cfg, clock=opts.clock, period_ms=opts.period_ms,
+                                              timeout_ms=opts.timeout_ms, faults=profile,
+                                              log_path=opts.log_path,
+                                              start_timeout_s=opts.start_timeout_s), progress)
+    finally:
+        thread.join(opts.stop_timeout_s)
+        if thread.is_alive():
+            stop.set()
+            thread.join(opts.stop_timeout_s)
+    if "error" in out:
+        err = out["error"]
+        raise err if isinstance(err, EmtError) else CANError(f"controller node failed: {err!r}")
+    return merge_reports(plant, out["ctrl"], transport="virtual")
+
+
+class _Children:
+    """Child processes watched together: any death stops the others (SIGTERM, then SIGKILL)."""
+
+    def __init__(self, stop_timeout_s: float) -> None:
+        self.stop_timeout_s = stop_timeout_s
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._signals: contextlib.AbstractContextManager = stop_on_signals()
+
+    def __enter__(self) -> "_Children":
+        self._signals.__enter__()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        try:
+            self.stop_all()
+        finally:
+            self._signals.__exit__(None, None, None)
+
+    def start(self, name: str, cmd: list[str]) -> None:
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join([_code_root(), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+        log.info("starting %s: %s", name, " ".join(cmd))
+        self.procs[name] = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL,
+                                            stdout=subprocess.DEVNULL, start_new_session=True)
+
+    def _check(self) -> None:
+        for name, p in self.procs.items():
+            rc = p.poll()
+            if rc is not None and rc != 0:
+                others = [n for n in self.procs if n != name]
+                self.stop_all()
+                what = f"signal {-rc}" if rc < 0 else f"exit code {rc}"
+                raise CANError(f"the {name} process ended with {what} (its message is above); "
+                               f"{' and '.join(others) or 'nothing else'} stopped, log closed")
+
+    def wait_file(self, path: Path, timeout_s: float, name: str) -> str:
+        deadline = time.monotonic() + timeout_s
+        while not path.exists():
+            self._check()
+            if self.procs[name].poll() is not None:
+                raise CANError(f"the {name} process ended before it was ready")
+            if time.monotonic() > deadline:
+                raise CANError(f"the {name} process was not ready within {timeout_s:g} s")
+            time.sleep(0.02)
+        return path.read_text().strip()
+
+    def wait_all(self) -> None:
+        while any(p.poll() is None for p in self.procs.values()):
+            self._check()
+            time.sleep(0.05)
+        self._check()
+
+    def stop_all(self) -> None:
+        live = [p for p in self.procs.values() if p.poll() is None]
+        for p in live:
+            with contextlib.suppress(ProcessLookupError):
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + self.stop_timeout_s
+        for p in live:
+            try:
+                p.wait(max(deadline - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired:
+                log.warning("process %d did not stop on SIGTERM: killed", p.pid)
+                p.kill()
+                p.wait()
+
+
+def _code_root() -> str:
+    """The folder holding the ``emtmpc`` and ``hil`` packages this process runs (the children
+    must run the same code, e.g. a source checkout ahead of an installed copy)."""
+    import emtmpc
+
+    return str(Path(emtmpc.__file__).resolve().parent.parent)

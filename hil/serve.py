@@ -1,0 +1,76 @@
+"""The controller node's process loop: a :class:`~hil.endpoints.ControllerEndpoint` on a bus.
+
+:func:`serve` announces the node (EMS_Alive every ``heartbeat_s`` until the plant starts the
+run), then answers every status set until the plant says the run is over. It records, per
+answered stage, the strategy's step time and the node's processing time (PLANT_Clock in ->
+reply out), the figures of ``emt hil bench``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+
+from emtmpc.errors import CANError
+from hil.dbc import CLOCK
+from hil.endpoints import ControllerEndpoint
+from hil.link import Interrupted
+from hil.transport import BusPort
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ServeStats:
+    stage: list[int] = field(default_factory=list)
+    step_time_s: list[float] = field(default_factory=list)      # the strategy's step
+    processing_s: list[float] = field(default_factory=list)     # clock frame in -> reply out
+
+
+def serve(port: BusPort, ep: ControllerEndpoint, *, heartbeat_s: float = 0.1,
+          idle_timeout_s: float = 600.0, parent_pid: int | None = None,
+          stop: threading.Event | None = None) -> ServeStats:
+    """Run the controller's end of the protocol on ``port`` until the plant ends the run.
+
+    Raises :class:`CANError` when nothing comes from the plant for ``idle_timeout_s`` and
+    :class:`~hil.link.Interrupted` when ``stop`` is set or the parent process is gone."""
+    stats = ServeStats()
+    clock_id = ep.codec.db.frame_id(CLOCK)
+    last_heard = time.monotonic()
+    next_beat = 0.0
+    next_watch = 0.0
+    while not ep.finished:
+        now = time.monotonic()
+        if not ep.started and now >= next_beat:
+            port.send(ep.alive_frame("ready"))
+            next_beat = now + heartbeat_s
+        msg = port.recv(0.05)
+        if msg is not None:
+            last_heard = time.monotonic()
+            t_in = time.perf_counter()
+            answered = ep.answered
+            out = ep.on_frame(msg)
+            for f in out:
+                port.send(f)
+            if msg.arbitration_id == clock_id and ep.answered > answered:
+                stats.stage.append(ep.closed)
+                diag = ep.node.last_diag          # type: ignore[attr-defined]
+                stats.step_time_s.append(float(diag.step_time_s) if diag else float("nan"))
+                stats.processing_s.append(time.perf_counter() - t_in)
+            continue
+        now = time.monotonic()
+        if now - last_heard > idle_timeout_s:
+            raise CANError(f"no frame from the plant for {idle_timeout_s:g} s on "
+                           f"{port.config.describe()}")
+        if stop is not None and stop.is_set():
+            raise Interrupted("stop requested")
+        if parent_pid is not None and now >= next_watch:
+            next_watch = now + 0.5
+            if os.getppid() != parent_pid:
+                raise Interrupted("parent process gone")
+    log.info("controller: run %s after %d answered, %d held, %d unanswered stage(s)",
+             ep.finished, ep.answered, ep.held, ep.unanswered)
+    return stats
