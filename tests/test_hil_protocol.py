@@ -13,7 +13,7 @@ import can
 import pytest
 
 from emtmpc.errors import CANError, ConfigError
-from emtmpc.messages import SOURCES, Command, ControllerDiag, DriverDemand, PlantStatus
+from emtmpc.messages import SOURCES, Command, DriverDemand, PlantStatus
 from emtmpc.units import KMH_TO_M_S, RPM_TO_RAD_S
 from hil.codec import Codec
 from hil.dbc import CLOCK, COMMAND, COUNTER_MODULO, EMS, PLANT, STATUS_SET, crc_ok, load_database
