@@ -10,25 +10,28 @@ cycle and model).
 from __future__ import annotations
 
 from collections import Counter
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from emtmpc.config import Objective
 from emtmpc.patterns import PATTERN_NAMES
+from emtmpc.sim.result import SimResult
 from emtmpc.units import KW, fuel_g_to_l
 
-if TYPE_CHECKING:
-    from emtmpc.sim.context import StrategyContext
-    from emtmpc.sim.loop import SimResult
-
+#: names of the normalised objectives (paper eqs 12-14): fuel economy, power reserve,
+#: generating reserve
+OBJECTIVE_NAMES = ("J1", "J2", "J3")
+#: a run is charge-sustaining when it ends within SOC_0 +- this (the DP's final-SOC window)
+CHARGE_SUSTAINING_BAND = 0.01
 SHORTFALL_THRESHOLD_W = 1.0 * KW   # a stage counts in shortfall_s when more than 1 kW is unmet
 J_PER_KWH = 3.6e6
 
 
-def compute_metrics(result: "SimResult", ctx: "StrategyContext") -> dict[str, Any]:
-    """The metrics dict of one run (plain Python types, JSON-ready)."""
+def compute_metrics(result: SimResult, obj: Objective) -> dict[str, Any]:
+    """The metrics dict of one run (plain Python types, JSON-ready). ``obj``: the vehicle's
+    objective figures (gamma1, diesel density)."""
     tr, dt = result.trace, result.dt
-    obj = ctx.vehicle_cfg.objective
     fuel_g = float(np.sum(tr.fuel_rate) * dt)
     soc_final = result.soc_final
     soc_dev = np.concatenate(([result.soc0], tr.soc_next)) - result.soc0
@@ -36,22 +39,28 @@ def compute_metrics(result: "SimResult", ctx: "StrategyContext") -> dict[str, An
     out_of_window = (tr.soc_next < lo - 1e-12) | (tr.soc_next > hi + 1e-12)
     n = tr.n
 
-    j_mean: dict[str, list[float] | None] = {}
+    j_mean: dict[str, dict[str, float] | None] = {}
     time_per: dict[str, float] = {}
     share: dict[str, float] = {}
     for p, pname in enumerate(PATTERN_NAMES):
         sel = tr.pattern_offline == p
         time_per[pname] = float(np.sum(sel) * dt)
         share[pname] = float(np.mean(sel)) if n else 0.0
-        j_mean[pname] = [float(x) for x in tr.jn[sel].mean(axis=0)] if np.any(sel) else None
+        j_mean[pname] = ({name: float(x) for name, x in zip(OBJECTIVE_NAMES, tr.jn[sel].mean(axis=0))}
+                         if np.any(sel) else None)
 
-    step_ms = tr.step_time_s * 1e3
+    sources = dict(sorted(Counter(tr.source.tolist()).items()))
+    # step 0 carries the one-off set-up (solver factorisation, compiled code on a cold start):
+    # reported apart as startup_ms, not in the step statistics
+    step_ms = tr.step_time_s[1:] * 1e3
+    n_steps = step_ms.size
     return {
         "fuel_g": fuel_g,
         "fuel_l": float(fuel_g_to_l(fuel_g, obj.diesel_density_kg_l)),
         "soc_initial": float(result.soc0),
         "soc_final": float(soc_final),
         "delta_soc": float(soc_final - result.soc0),
+        "charge_sustaining": bool(abs(soc_final - result.soc0) <= CHARGE_SUSTAINING_BAND + 1e-12),
         "fuel_equiv_g": float(fuel_g + obj.gamma1_g * (soc_final - result.soc0)),
         "soc_min": float(np.min(tr.soc_next)),
         "soc_max": float(np.max(tr.soc_next)),
@@ -70,12 +79,14 @@ def compute_metrics(result: "SimResult", ctx: "StrategyContext") -> dict[str, An
             "infeasible_applied": int(np.sum(tr.mask != 0)),
         },
         "controller_errors": int(result.controller_errors),
-        "fallbacks": dict(sorted(Counter(tr.source.tolist()).items())),
+        "sources": sources,
+        "fallbacks": {k: c for k, c in sources.items() if not is_normal_source(k)},
         "step_time_ms": {
-            "median": float(np.median(step_ms)) if n else 0.0,
-            "p99": float(np.percentile(step_ms, 99)) if n else 0.0,
-            "max": float(np.max(step_ms)) if n else 0.0,
+            "median": float(np.median(step_ms)) if n_steps else 0.0,
+            "p99": float(np.percentile(step_ms, 99)) if n_steps else 0.0,
+            "max": float(np.max(step_ms)) if n_steps else 0.0,
         },
+        "startup_ms": float(tr.step_time_s[0] * 1e3) if n else 0.0,
         "duration_s": float(n * dt),
         "n_stages": int(n),
         "energy_kwh": {k: v / J_PER_KWH for k, v in energy_balance(result).items()
@@ -83,7 +94,13 @@ def compute_metrics(result: "SimResult", ctx: "StrategyContext") -> dict[str, An
     }
 
 
-def energy_balance(result: "SimResult") -> dict[str, float]:
+def is_normal_source(source: str) -> bool:
+    """A command from the strategy's normal path (not a fallback of the controller node or of
+    the MPC, not the plant's own safe policy)."""
+    return not (source.startswith("fallback") or source in ("plant-safe", "hold"))
+
+
+def energy_balance(result: SimResult) -> dict[str, float]:
     """Cycle-level energy terms [J] of eq (2), ``P_e = P_d + P_c + P_S + P'`` summed over stages.
 
     ``engine`` = sum P_e dt; ``sinks`` = sum (P_d + P_c + P_S + P') dt with ``P_d`` the delivered
