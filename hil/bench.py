@@ -99,7 +99,7 @@ def _samples(folder: Path) -> dict[str, np.ndarray]:
     rtt = plant["rtt_s"]
     s2c = np.array([r for r in rtt if r is not None]) * 1e3
     trans = np.array([r - proc[k] for k, r in enumerate(rtt) if r is not None and k in proc]) * 1e3
-    step = np.array(ctrl["step_time_s"]) * 1e3
+    step = np.array(ctrl["processing_s"]) * 1e3
     return {"controller step": step, "status to command": s2c, "transport round trip": trans}
 
 

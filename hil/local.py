@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections import Counter
 from typing import Any
 
 from emtmpc.errors import CANError
@@ -49,6 +50,9 @@ class LocalCanLink:
             raise CANError(f"transport {transport!r}: choose virtual, remote, socketcan or udp_multicast")
         if faults is not None and n_stages is None:
             raise CANError("a fault profile needs the run's number of stages")
+        pc, cc = Codec(sender=PLANT), Codec(sender=EMS)
+        pf = TxFaults.for_node(faults, n_stages, PLANT, pc) if faults else None  # type: ignore[arg-type]
+        cf = TxFaults.for_node(faults, n_stages, EMS, cc) if faults else None    # type: ignore[arg-type]
         try:
             self.plant_port = open_bus(plant_cfg, PLANT)
             self._ports.append(self.plant_port)
@@ -57,9 +61,6 @@ class LocalCanLink:
         except Exception:
             self.close()
             raise
-        pc, cc = Codec(sender=PLANT), Codec(sender=EMS)
-        pf = TxFaults.for_node(faults, n_stages, PLANT, pc) if faults else None  # type: ignore[arg-type]
-        cf = TxFaults.for_node(faults, n_stages, EMS, cc) if faults else None    # type: ignore[arg-type]
         self.controller = ControllerEndpoint(node, cc, spec_hash, faults=cf)
         self.plant = PlantEndpoint(pc, spec_hash, realtime=self.clock.realtime, faults=pf)
         self.link = CanLink(self.plant_port, self.plant, self.clock)
@@ -108,10 +109,14 @@ class LocalCanLink:
                 self.hub.close()
 
     def report(self) -> dict[str, Any]:
+        """Misses at the plant; fault classes injected and detected, both directions summed."""
+        injected: Counter[str] = Counter()
+        for side in (self.controller.faults, self.plant.faults):
+            if side is not None:
+                injected.update(side.injected)
         return {"plant_misses": dict(self.plant.misses),
-                "detected": {**self.controller.rx.detected, **self.plant.rx.detected},
-                "injected": {**(self.controller.faults.injected if self.controller.faults else {}),
-                             **(self.plant.faults.injected if self.plant.faults else {})}}
+                "detected": dict(self.controller.rx.detected + self.plant.rx.detected),
+                "injected": dict(injected)}
 
 
 def can_link_factory(transport: str = "virtual", **kwargs: Any):

@@ -286,8 +286,10 @@ def merge_reports(plant: dict[str, Any], ctrl: dict[str, Any], *, transport: str
         "faults_ok": all(injected[k] == detected[k] for k in FAULT_CLASSES),
         "controller": {k: ctrl[k] for k in ("answered", "held", "unanswered", "restarts")},
         "saturated": {**p["saturated"], **{f"EMS:{k}": v for k, v in ctrl["saturated"].items()}},
-        "timing_ms": {"controller_step": _stats(t["step_time_s"]),
-                      "controller_processing": _stats(t["processing_s"]),
+        # controller_step: the node's whole step (status set complete -> command sent);
+        # strategy_step: the strategy's own step inside it (what ControllerDiag reports)
+        "timing_ms": {"controller_step": _stats(t["processing_s"]),
+                      "strategy_step": _stats(t["step_time_s"]),
                       "status_to_command": _stats(p["rtt_s"]),
                       "transport_rtt": _stats(transport_rtt)},
         "log": p["log"], "log_frames": p["log_frames"],

@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass, field
 
 from emtmpc.errors import CANError
-from hil.dbc import CLOCK
+from hil.dbc import CLOCK, COMMAND
 from hil.endpoints import ControllerEndpoint
 from hil.link import Interrupted
 from hil.transport import BusPort
@@ -27,7 +27,7 @@ log = logging.getLogger(__name__)
 class ServeStats:
     stage: list[int] = field(default_factory=list)
     step_time_s: list[float] = field(default_factory=list)      # the strategy's step
-    processing_s: list[float] = field(default_factory=list)     # clock frame in -> reply out
+    processing_s: list[float] = field(default_factory=list)     # clock frame in -> command sent
 
 
 def serve(port: BusPort, ep: ControllerEndpoint, *, heartbeat_s: float = 0.1,
@@ -39,6 +39,7 @@ def serve(port: BusPort, ep: ControllerEndpoint, *, heartbeat_s: float = 0.1,
     :class:`~hil.link.Interrupted` when ``stop`` is set or the parent process is gone."""
     stats = ServeStats()
     clock_id = ep.codec.db.frame_id(CLOCK)
+    command_id = ep.codec.db.frame_id(COMMAND)
     last_heard = time.monotonic()
     next_beat = 0.0
     next_watch = 0.0
@@ -52,14 +53,16 @@ def serve(port: BusPort, ep: ControllerEndpoint, *, heartbeat_s: float = 0.1,
             last_heard = time.monotonic()
             t_in = time.perf_counter()
             answered = ep.answered
-            out = ep.on_frame(msg)
-            for f in out:
+            t_out = None
+            for f in ep.on_frame(msg):
                 port.send(f)
-            if msg.arbitration_id == clock_id and ep.answered > answered:
+                if t_out is None and f.arbitration_id == command_id:
+                    t_out = time.perf_counter()
+            if msg.arbitration_id == clock_id and ep.answered > answered and t_out is not None:
                 stats.stage.append(ep.closed)
                 diag = ep.node.last_diag          # type: ignore[attr-defined]
                 stats.step_time_s.append(float(diag.step_time_s) if diag else float("nan"))
-                stats.processing_s.append(time.perf_counter() - t_in)
+                stats.processing_s.append(t_out - t_in)
             continue
         now = time.monotonic()
         if now - last_heard > idle_timeout_s:

@@ -132,13 +132,14 @@ class ControllerNode:
         self._k = k
         soc = self._estimate(status)
         v_kmh = float(status.v) * M_S_TO_KMH
-        if k == 0:
+        if self._history.n == 0:   # the first status since reset: stage 0, or after a restart
             self._clf.reset(v_kmh)
         pattern = self._clf.update(v_kmh)
         seen = self._history.append(status)
         obs = Observation(k=k, t=float(status.t), soc=soc, w_e=float(status.w_e), v=float(status.v),
                           pattern=pattern)
-        preview = self.provider.get(k, seen)
+        # the causal preview sees the statuses received, in order (a lost one leaves a gap)
+        preview = self.provider.get(k if self.preview_kind == "perfect" else seen.n - 1, seen)
 
         t0 = time.perf_counter()
         try:

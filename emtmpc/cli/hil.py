@@ -1,0 +1,290 @@
+"""``emt hil ...``: CAN hardware-in-the-loop (docs/hil.md).
+
+* ``run``: bus and both nodes as OS processes, stopped cleanly at the end, on Ctrl-C, on
+  SIGTERM and when either side dies; the metrics of ``emt simulate`` plus the HIL figures.
+* ``plant`` / ``controller``: one node each, on python-can's own bus arguments (``--interface``,
+  ``--channel``, ``--bus-kwargs``), so that any python-can node can stand in for either side.
+* ``replay``: a log's PLANT frames fed to a controller node.
+* ``bench``: the timing figures.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+
+from emtmpc.cli._common import dumps
+from emtmpc.errors import ConfigError
+
+hil_app = typer.Typer(help="CAN hardware-in-the-loop: controller and plant nodes over a CAN bus.",
+                      no_args_is_help=True)
+
+#: how a parent starts ``emt hil ...`` in a child process (the same interpreter and code)
+CHILD = [sys.executable, "-c", "from emtmpc.cli import main; main()", "hil"]
+
+
+def _note(msg: str) -> None:
+    typer.echo(msg, err=True)
+
+
+def _spec(spec_file: Optional[Path], **options: Any):
+    from emtmpc.cli.compare import build_spec
+
+    return build_spec(spec_file, **options)
+
+
+def _interrupted(exc: BaseException) -> None:
+    _note(f"emt: stopped ({exc}); logs closed")
+    raise typer.Exit(130)
+
+
+class _Bar:
+    """Progress on stderr, in and out of a terminal: a line every ``every`` stages."""
+
+    def __init__(self, label: str, every: int = 100) -> None:
+        self.label, self.every = label, every
+
+    def __call__(self, k: int, n: int) -> None:
+        if k == n or k % self.every == 0:
+            _note(f"{self.label}: stage {k}/{n}")
+
+
+def _bus(interface: Optional[str], channel: Optional[str], bus_kwargs: Optional[list[str]]):
+    from hil.transport import BusConfig, parse_bus_kwargs
+
+    if interface is None:
+        return None
+    return BusConfig(interface, channel, parse_bus_kwargs(bus_kwargs))
+
+
+def _profile(faults: Optional[str]):
+    from hil.faults import load_profile
+
+    return load_profile(faults) if faults else None
+
+
+_SPEC = typer.Option(None, "--spec", help="A run spec (TOML or JSON); the options override it.")
+_STRATEGY = typer.Option(None, "--strategy", help="Strategy (default mpc).")
+_CYCLE = typer.Option(None, "--cycle", help="Cycle: a shipped name or a CSV path (default reference).")
+_ESTIMATOR = typer.Option(None, "--estimator", help="truth (default), ekf or ukf.")
+_IFACE = typer.Option(None, "--interface", "-i",
+                      help="python-can interface (remote, socketcan, virtual, udp_multicast).")
+_CHANNEL = typer.Option(None, "--channel", "-c", help="python-can channel (ws://127.0.0.1:PORT/, vcan0, ...).")
+_KWARGS = typer.Option(None, "--bus-kwargs", help="More python-can bus arguments, key=value (repeatable).")
+_FAULTS = typer.Option(None, "--faults", help="Fault profile: a shipped name (every-class) or a TOML path.")
+_CLOCK = typer.Option("lockstep", "--clock", help="lockstep (deterministic) or realtime.")
+_PERIOD = typer.Option(100.0, "--period-ms", min=1.0, max=60000.0, help="Real-time clock: wall time per stage [ms].")
+_TIMEOUT = typer.Option(1000.0, "--timeout-ms", min=10.0, max=600000.0, help="Lockstep: longest wait for a reply [ms].")
+_JSON = typer.Option(False, "--json", help="Print the JSON document on stdout.")
+
+
+def _strategy_default(spec_file: Optional[Path], strategy: Optional[str]) -> Optional[str]:
+    return strategy if strategy is not None or spec_file is not None else "mpc"
+
+
+@hil_app.command("run")
+def run_command(
+    strategy: Optional[str] = _STRATEGY, cycle: Optional[str] = _CYCLE,
+    estimator: Optional[str] = _ESTIMATOR, spec_file: Optional[Path] = _SPEC,
+    transport: str = typer.Option("remote", "--transport",
+        help="remote (user-space hub, default), socketcan (vcan0), virtual (one process) or "
+             "udp_multicast (opt-in, see docs/hil.md)."),
+    channel: Optional[str] = typer.Option(None, "--channel",
+        help="socketcan: the interface (vcan0); udp_multicast: the group."),
+    clock: str = _CLOCK, period_ms: float = _PERIOD, timeout_ms: float = _TIMEOUT,
+    faults: Optional[str] = _FAULTS,
+    log: Optional[Path] = typer.Option(None, "--log", help="Log every frame (FILE.asc or FILE.blf)."),
+    as_json: bool = _JSON,
+) -> None:
+    """Run a closed loop over CAN: the bus and both nodes as processes."""
+    from hil.link import Interrupted
+    from hil.process import RunOptions, run_hil
+
+    spec = _spec(spec_file, strategy=_strategy_default(spec_file, strategy), cycle=cycle,
+                 estimator=estimator)
+    opts = RunOptions(transport=transport, channel=channel, clock=clock, period_ms=period_ms,
+                      timeout_ms=timeout_ms, faults=faults, log_path=log)
+    _note(f"hil run: {spec.label} on {spec.cycle}, {transport}, {clock}"
+          + (f" {period_ms:g} ms" if clock == "realtime" else "") + (f", faults {faults}" if faults else ""))
+    try:
+        doc = run_hil(spec, opts, CHILD, progress=_Bar("plant"))
+    except Interrupted as exc:
+        _interrupted(exc)
+    if as_json:
+        typer.echo(dumps(doc))
+        return
+    m, h = doc["metrics"], doc["hil"]
+    t = h["timing_ms"]
+    typer.echo(f"{doc['strategy']} on {doc['cycle']} over {h['transport']} ({h['clock']}): "
+               f"fuel {m['fuel_g']:.1f} g ({m['fuel_l']:.2f} L), SOC {m['soc_initial']:.3f} -> "
+               f"{m['soc_final']:.4f}, {m['n_stages']} stages in {h['wall_s']:.1f} s "
+               f"({h['speed_x_realtime']:.1f}x real time), deadline misses {h['deadline_misses']}")
+    cs, rtt = t["controller_step"], t["transport_rtt"]
+    if cs["n"]:
+        typer.echo(f"controller step median {cs['median']:.2f} ms, p99 {cs['p99']:.2f} ms; "
+                   f"transport round trip median {rtt['median']:.3f} ms")
+    if faults:
+        for k, v in h["faults"].items():
+            typer.echo(f"  {k:16s} injected {v['injected']:4d}  detected {v['detected']:4d}")
+    if h["log"]:
+        typer.echo(f"log: {h['log']} ({h['log_frames']} frames)")
+
+
+@hil_app.command("plant")
+def plant_command(
+    spec_file: Path = typer.Option(..., "--spec", help="The run spec (TOML or JSON)."),
+    interface: Optional[str] = _IFACE, channel: Optional[str] = _CHANNEL,
+    bus_kwargs: Optional[list[str]] = _KWARGS,
+    serve: Optional[str] = typer.Option(None, "--serve",
+        help="Embed the remote hub on [HOST:]PORT (0: any free port; HOST 127.0.0.1) on the "
+             "virtual channel --channel."),
+    allow_non_loopback: bool = typer.Option(False, "--allow-non-loopback",
+        help="Let --serve listen on an address other than 127.0.0.1 (no authentication!)."),
+    port_file: Optional[Path] = typer.Option(None, "--port-file", help="Write the hub's URL here."),
+    wait_clients: int = typer.Option(1, "--wait-clients", min=0,
+        help="With --serve: hub clients to wait for before stage 0 (late clients miss frames)."),
+    clock: str = _CLOCK, period_ms: float = _PERIOD, timeout_ms: float = _TIMEOUT,
+    faults: Optional[str] = _FAULTS,
+    log: Optional[Path] = typer.Option(None, "--log", help="Log every frame (FILE.asc or FILE.blf)."),
+    start_timeout_s: float = typer.Option(600.0, "--start-timeout-s", min=1.0,
+        help="Longest wait for the controller's EMS_Alive."),
+    stats: Optional[Path] = typer.Option(None, "--stats", help="Write the plant's report (JSON) here."),
+    parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
+    as_json: bool = _JSON,
+) -> None:
+    """The plant node (vehicle side) on a CAN bus."""
+    from emtmpc.sim.spec import RunSpec
+    from hil.link import Interrupted
+    from hil.process import PlantOptions, plant_main, write_json
+
+    spec = RunSpec.load(spec_file)
+    bus = _bus(interface, channel, bus_kwargs)
+    where = None
+    if serve is not None:
+        host, _, port = serve.rpartition(":")
+        try:
+            where = (host or "127.0.0.1", int(port))
+        except ValueError:
+            raise ConfigError(f"--serve {serve!r}: expected [HOST:]PORT") from None
+        if bus is not None and bus.interface != "virtual":
+            raise ConfigError("--serve bridges a virtual channel: use --interface virtual (or none)")
+    elif bus is None:
+        raise ConfigError("give --interface/--channel, or --serve PORT to embed the hub")
+    opts = PlantOptions(bus=bus, serve=where, allow_non_loopback=allow_non_loopback, clock=clock,
+                        period_ms=period_ms, timeout_ms=timeout_ms, faults=_profile(faults),
+                        log_path=log, start_timeout_s=start_timeout_s, min_clients=wait_clients,
+                        port_file=port_file, parent_pid=parent_pid)
+    try:
+        doc = plant_main(spec, opts, progress=_Bar("plant"),
+                         on_hub=lambda hub: _note(f"hub: {hub.url}"))
+    except Interrupted as exc:
+        _interrupted(exc)
+    if stats is not None:
+        write_json(stats, doc)
+    if as_json:
+        typer.echo(dumps(doc))
+
+
+@hil_app.command("controller")
+def controller_command(
+    spec_file: Path = typer.Option(..., "--spec", help="The run spec (TOML or JSON)."),
+    interface: str = typer.Option("remote", "--interface", "-i", help="python-can interface."),
+    channel: Optional[str] = _CHANNEL, bus_kwargs: Optional[list[str]] = _KWARGS,
+    faults: Optional[str] = _FAULTS,
+    idle_timeout_s: float = typer.Option(600.0, "--idle-timeout-s", min=1.0,
+        help="Give up when nothing comes from the plant for this long."),
+    stats: Optional[Path] = typer.Option(None, "--stats", help="Write the controller's report (JSON) here."),
+    parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
+    as_json: bool = _JSON,
+) -> None:
+    """The controller node (EMS) on a CAN bus."""
+    from emtmpc.sim.spec import RunSpec
+    from hil.link import Interrupted
+    from hil.process import ControllerOptions, controller_main, write_json
+
+    spec = RunSpec.load(spec_file)
+    bus = _bus(interface, channel, bus_kwargs)
+    try:
+        doc = controller_main(spec, ControllerOptions(bus=bus, faults=_profile(faults),
+                                                      idle_timeout_s=idle_timeout_s,
+                                                      parent_pid=parent_pid))
+    except Interrupted as exc:
+        _interrupted(exc)
+    if stats is not None:
+        write_json(stats, doc)
+    if as_json:
+        typer.echo(dumps(doc))
+
+
+@hil_app.command("replay")
+def replay_command(
+    log: Path = typer.Argument(..., help="A bus log of emt hil run (ASC or BLF)."),
+    strategy: Optional[str] = _STRATEGY, cycle: Optional[str] = _CYCLE,
+    estimator: Optional[str] = _ESTIMATOR, spec_file: Optional[Path] = _SPEC,
+    faults: Optional[str] = typer.Option(None, "--faults",
+        help="The run's fault profile (re-enacts the controller's own stops and injections)."),
+    as_json: bool = _JSON,
+) -> None:
+    """Feed the recorded PLANT frames to a controller node and compare its commands."""
+    from hil.replay import replay
+
+    spec = _spec(spec_file, strategy=_strategy_default(spec_file, strategy), cycle=cycle,
+                 estimator=estimator)
+    doc = replay(log, spec, _profile(faults))
+    if as_json:
+        typer.echo(dumps(doc))
+        return
+    verdict = "identical" if doc["identical"] else "DIFFERENT"
+    typer.echo(f"{doc['commands_replayed']} commands replayed against {doc['commands_recorded']} "
+               f"recorded: {verdict} ({doc['commands_equal']} equal)"
+               + ("" if doc["spec_matches_log"] else "; the spec differs from the logged run's"))
+
+
+@hil_app.command("bench")
+def bench_command(
+    strategy: Optional[str] = _STRATEGY, cycle: Optional[str] = _CYCLE,
+    spec_file: Optional[Path] = _SPEC,
+    stages: int = typer.Option(1200, "--stages", min=10, help="Real-time stages per period."),
+    periods: str = typer.Option("100,50,20", "--periods", help="Real-time periods to test [ms], comma-separated."),
+    transport: str = typer.Option("remote", "--transport", help="remote (default), socketcan or udp_multicast."),
+    png: Path = typer.Option(Path("hil-latency.png"), "--png", help="Latency histogram (PNG)."),
+    as_json: bool = _JSON,
+) -> None:
+    """Timing: controller step latency, round trip, deadline misses per period, lockstep speed."""
+    from hil.bench import run_bench
+    from hil.link import Interrupted
+
+    try:
+        ps = tuple(float(p) for p in periods.split(",") if p.strip())
+    except ValueError:
+        raise ConfigError(f"--periods {periods!r}: expected numbers in ms, e.g. 100,50,20") from None
+    if not ps or min(ps) <= 0:
+        raise ConfigError(f"--periods {periods!r}: periods must be positive")
+    spec = _spec(spec_file, strategy=_strategy_default(spec_file, strategy), cycle=cycle)
+    try:
+        doc = run_bench(spec, child=CHILD, stages=stages, periods_ms=ps, transport=transport,
+                        png=png, note=_note)
+    except Interrupted as exc:
+        _interrupted(exc)
+    if as_json:
+        typer.echo(dumps(doc))
+        return
+    lk = doc["lockstep"]
+    typer.echo(f"lockstep: {lk['n_stages']} stages in {lk['wall_s']:.1f} s = "
+               f"{lk['speed_x_realtime']:.1f}x real time ({lk['can_over_inprocess']:.2f}x the "
+               f"in-process run's {lk['inprocess_wall_s']:.1f} s)")
+    for r in doc["realtime"]:
+        t = r["timing_ms"]
+        typer.echo(f"period {r['period_ms']:g} ms: {r['deadline_misses']} misses in "
+                   f"{r['n_stages']} stages; step median {t['controller_step']['median']:.2f} / p99 "
+                   f"{t['controller_step']['p99']:.2f} / max {t['controller_step']['max']:.2f} ms; "
+                   f"round trip median {t['transport_rtt']['median']:.3f} ms")
+    typer.echo(f"smallest period with zero misses: {doc['smallest_period_zero_misses_ms']} ms; "
+               f"histogram {doc.get('histogram_png')}")
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(hil_app, name="hil")
