@@ -113,7 +113,7 @@ def latency_histogram(samples: dict[str, np.ndarray], path: Path, period_ms: flo
     finite = [v[np.isfinite(v) & (v > 0)] for v in samples.values()]
     lo = max(min(float(v.min()) for v in finite if v.size), 1e-3)
     hi = max(float(v.max()) for v in finite if v.size)
-    bins = np.geomspace(lo, hi * 1.01, 60)
+    bins = list(np.geomspace(lo, hi * 1.01, 60))
     for (name, _), v in zip(samples.items(), finite):
         ax.hist(v, bins=bins, histtype="step", linewidth=1.5,
                 label=f"{name} (median {np.median(v):.2f} ms, p99 {np.percentile(v, 99):.2f} ms)")

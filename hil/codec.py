@@ -40,7 +40,7 @@ import logging
 import math
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import can
 
@@ -103,14 +103,16 @@ class Codec:
         if counter is None:
             counter = self._counter.get(name, 0)
             self._counter[name] = (counter + 1) % COUNTER_MODULO
-        data = {f"{name}_CRC": 0, f"{name}_Counter": counter, f"{name}_Stage": int(stage)}
+        data: dict[str, float] = {f"{name}_CRC": 0, f"{name}_Counter": counter,
+                                  f"{name}_Stage": int(stage)}
         for s in m.signals:
             if s.name in data:
                 continue
-            v = values.get(s.name, 0)
-            if not math.isfinite(float(v)):
+            v = float(values.get(s.name, 0))
+            if not math.isfinite(v):
                 raise CANError(f"{name}.{s.name} of stage {stage} is {v}: not encodable")
-            lo, hi = s.minimum, s.maximum
+            lo = -math.inf if s.minimum is None else float(s.minimum)
+            hi = math.inf if s.maximum is None else float(s.maximum)
             if v < lo or v > hi:
                 self.saturated[name] += 1
                 if sum(self.saturated.values()) <= 5:
@@ -130,7 +132,7 @@ class Codec:
             raise CANError(f"frame 0x{msg.arbitration_id:X} is not in {self.db.path.name}")
         if len(msg.data) != m.length:
             raise CANError(f"{m.name}: {len(msg.data)} bytes, expected {m.length}")
-        vals: dict[str, Any] = m.decode(bytes(msg.data), decode_choices=False, scaling=True)
+        vals = cast("dict[str, Any]", m.decode(bytes(msg.data), decode_choices=False, scaling=True))
         counter = int(vals.pop(f"{m.name}_Counter"))
         stage = int(vals.pop(f"{m.name}_Stage"))
         vals.pop(f"{m.name}_CRC")

@@ -78,6 +78,8 @@ def load_database(path: str | Path = "emt") -> Database:
         db = cantools.database.load_file(str(file), strict=True)
     except Exception as exc:  # cantools raises many types; one clear error
         raise CANError(f"{file}: not a valid DBC: {exc}") from None
+    if not isinstance(db, cantools.database.can.Database):
+        raise CANError(f"{file}: not a CAN database")
     for m in db.messages:
         sig = {s.name: s for s in m.signals}
         need = {f"{m.name}_CRC": (0, 8), f"{m.name}_Counter": (8, 4), f"{m.name}_Stage": (12, 16)}

@@ -53,6 +53,10 @@ class ControllerEndpoint:
     held: int = 0
     unanswered: int = 0
     restarts: int = 0
+    skipped: int = 0                   # real time: sets already overtaken by a newer one
+    #: real time: the newest PLANT_Clock stage already received (set by the serve loop); a set
+    #: older than it is past its deadline and is not worked on
+    newest_clock: int = -1
     _collecting: int = -1
     _parts: dict[str, Decoded] = field(default_factory=dict)
     _last_cmd: Command | None = None
@@ -119,6 +123,8 @@ class ControllerEndpoint:
         if state == "running":
             self.started = True
             self.realtime = bool(v["RealtimeClock"])
+            if hasattr(self.node, "realtime"):   # the strategy's time budget: real time only
+                self.node.realtime = self.realtime
         elif state in ("finished", "aborted"):
             self.finished = state
 
@@ -136,6 +142,9 @@ class ControllerEndpoint:
             missing = ", ".join(sorted(need - set(self._parts)))
             log.info("stage %d: status set incomplete (%s); holding", k, missing)
             return self._give_up(k, hold=True)
+        if self.realtime and k < self.newest_clock:
+            self.skipped += 1
+            return self._give_up(k, hold=False)
         stop = self.faults.stop_starting(k) if self.faults is not None else 0
         if stop:
             log.info("stage %d: controller node stops for %d stage(s)", k, stop)

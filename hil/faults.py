@@ -32,7 +32,7 @@ import logging
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any, cast
 
 import can
 import numpy as np
@@ -255,7 +255,7 @@ class TxFaults:
 
     def _out_of_range(self, f: can.Message, arg: int) -> can.Message:
         m = self.codec.db.by_id[f.arbitration_id]
-        values = m.decode(bytes(f.data), decode_choices=False, scaling=True)
+        values = dict(cast("dict[str, Any]", m.decode(bytes(f.data), decode_choices=False)))
         choices = _headroom(m)
         sig, value = choices[arg % len(choices)]
         values[sig] = value

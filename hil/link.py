@@ -175,16 +175,17 @@ class CanLink:
             self.timing.rtt_s.append(None)
             return self.ep.skip(k, "plant-stopped")
 
-        if self.clock.realtime:
-            slot = self._t0 + k * self.clock.period_s
+        clock = self.clock
+        if isinstance(clock, Realtime):
+            slot = self._t0 + k * clock.period_s
             self._pump_until(slot, stop_when_ended=False)
-            deadline = slot + self.clock.period_s
+            deadline = slot + clock.period_s
         frames = self.ep.begin(status)
         for f in frames:
             self.port.send(f)
         sent = time.perf_counter()
-        if not self.clock.realtime:
-            deadline = sent + (0.0 if self._absent else self.clock.timeout_s)
+        if isinstance(clock, Lockstep):
+            deadline = sent + (0.0 if self._absent else clock.timeout_s)
         got = self._pump_until(deadline, stop_when_ended=True)
         self.timing.rtt_s.append(got - sent if got is not None else None)
         reason = "" if self.ep.command is not None else (

@@ -57,7 +57,7 @@ def stop_on_signals() -> Iterator[None]:
         yield
         return
 
-    fired = []
+    fired: list[int] = []
 
     def handler(signum: int, frame: object) -> None:
         if fired:                 # once: a second signal must not break the clean-up
@@ -208,6 +208,29 @@ class ControllerOptions:
     faults: FaultProfile | None = None
     idle_timeout_s: float = 600.0
     parent_pid: int | None = None
+    warm_up: bool = False                  # real-time runs: pay the one-off costs before stage 0
+
+
+def warm_up(node, steps: int = 3) -> float:
+    """A few steps on a made-up driving status, then reset; the wall time it took [s].
+
+    The strategy's one-off costs (compiled code, the QP solver's set-up) are then paid before
+    the run, not inside stage 0's deadline. Only for the real-time clock: the MPC keeps its
+    solver (and its warm start) across a reset, so a lockstep run starts from the node as built
+    to stay bit-identical to ``--link dbc``."""
+    from emtmpc.messages import DriverDemand, PlantStatus
+    from emtmpc.units import rpm_to_rad_s
+
+    t0 = time.perf_counter()
+    soc = float(node.setup.soc0)
+    for k in range(steps):
+        demand = DriverDemand(v=8.0, a=0.3, force=30e3, p_d=240e3, p_c=40e3, grade_pct=0.0,
+                              resistance_coeff=0.05)
+        node.step(PlantStatus(k=k, t=k * float(node.dt), v=8.0, w_e=rpm_to_rad_s(2000.0),
+                              w_a=0.0, w_b=0.0, i_batt=0.0, v_batt=0.0, batt_valid=False,
+                              speed_valid=True, demand=demand, soc_true=soc))
+    node.reset()
+    return time.perf_counter() - t0
 
 
 def controller_main(spec, opts: ControllerOptions,
@@ -222,6 +245,7 @@ def controller_main(spec, opts: ControllerOptions,
     faults = (TxFaults.for_node(opts.faults, ctx.stages.n, EMS, codec)
               if opts.faults is not None else None)
     ep = ControllerEndpoint(node, codec, spec_hash28(spec.spec_hash()), faults=faults)
+    warm_s = warm_up(node) if opts.warm_up else 0.0
     port = None
     with stop_on_signals():
         try:
@@ -235,7 +259,8 @@ def controller_main(spec, opts: ControllerOptions,
                 port.close()
     return {
         "answered": ep.answered, "held": ep.held, "unanswered": ep.unanswered,
-        "restarts": ep.restarts, "end": ep.finished, "realtime": ep.realtime,
+        "restarts": ep.restarts, "skipped": ep.skipped, "end": ep.finished,
+        "realtime": ep.realtime, "warm_up_s": warm_s,
         "sent": dict(codec.sent), "saturated": dict(codec.saturated),
         "frames_in": ep.rx.frame_counts(), "detected": dict(ep.rx.detected),
         "injected": dict(faults.injected) if faults is not None else {},
@@ -284,7 +309,8 @@ def merge_reports(plant: dict[str, Any], ctrl: dict[str, Any], *, transport: str
         "messages": messages,
         "faults": {k: {"injected": injected[k], "detected": detected[k]} for k in FAULT_CLASSES},
         "faults_ok": all(injected[k] == detected[k] for k in FAULT_CLASSES),
-        "controller": {k: ctrl[k] for k in ("answered", "held", "unanswered", "restarts")},
+        "controller": {k: ctrl[k] for k in ("answered", "held", "unanswered", "restarts",
+                                            "skipped", "warm_up_s")},
         "saturated": {**p["saturated"], **{f"EMS:{k}": v for k, v in ctrl["saturated"].items()}},
         # controller_step: the node's whole step (status set complete -> command sent);
         # strategy_step: the strategy's own step inside it (what ControllerDiag reports)
@@ -339,6 +365,8 @@ def run_hil(spec, opts: RunOptions, child: list[str], progress: Progress | None 
         if opts.log_path is not None:
             plant_cmd += ["--log", str(opts.log_path)]
         ctrl_cmd = child + ["controller", *common, "--stats", str(cstats)]
+        if opts.clock == "realtime":
+            ctrl_cmd.append("--warm-up")
         bus_args = _bus_args(opts)
         with _Children(opts.stop_timeout_s) as kids:
             if opts.transport == "remote":
@@ -378,7 +406,8 @@ def _run_in_process(spec, opts: RunOptions, profile: FaultProfile | None,
 
     def controller() -> None:
         try:
-            out["ctrl"] = controller_main(spec, ControllerOptions(bus=cfg, faults=profile), stop=stop)
+            out["ctrl"] = controller_main(spec, ControllerOptions(
+                bus=cfg, faults=profile, warm_up=opts.clock == "realtime"), stop=stop)
         except BaseException as exc:  # noqa: BLE001 -- reported by the main thread
             out["error"] = exc
 

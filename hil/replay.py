@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import can
 
@@ -40,7 +40,8 @@ def logged_spec_hash(frames: list[can.Message]) -> int | None:
     run = db.message(RUN)
     for m in frames:
         if m.arbitration_id == run.frame_id and crc_ok(m.data, run.frame_id):
-            return int(run.decode(bytes(m.data), decode_choices=False)["PlantSpecHash"])
+            values = cast("dict[str, Any]", run.decode(bytes(m.data), decode_choices=False))
+            return int(values["PlantSpecHash"])
     return None
 
 

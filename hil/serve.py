@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass, field
 
 from emtmpc.errors import CANError
-from hil.dbc import CLOCK, COMMAND
+from hil.dbc import CLOCK, COMMAND, crc_ok
 from hil.endpoints import ControllerEndpoint
 from hil.link import Interrupted
 from hil.transport import BusPort
@@ -51,18 +51,14 @@ def serve(port: BusPort, ep: ControllerEndpoint, *, heartbeat_s: float = 0.1,
         msg = port.recv(0.05)
         if msg is not None:
             last_heard = time.monotonic()
-            t_in = time.perf_counter()
-            answered = ep.answered
-            t_out = None
-            for f in ep.on_frame(msg):
-                port.send(f)
-                if t_out is None and f.arbitration_id == command_id:
-                    t_out = time.perf_counter()
-            if msg.arbitration_id == clock_id and ep.answered > answered and t_out is not None:
-                stats.stage.append(ep.closed)
-                diag = ep.node.last_diag          # type: ignore[attr-defined]
-                stats.step_time_s.append(float(diag.step_time_s) if diag else float("nan"))
-                stats.processing_s.append(t_out - t_in)
+            batch = [msg]
+            while (more := port.recv(0.0)) is not None:   # all that is queued, in order
+                batch.append(more)
+            if ep.realtime:
+                ep.newest_clock = max([ep.newest_clock] + [_clock_stage(ep, m, clock_id)
+                                                           for m in batch])
+            for m in batch:
+                _answer(port, ep, m, stats, clock_id, command_id)
             continue
         now = time.monotonic()
         if now - last_heard > idle_timeout_s:
@@ -77,3 +73,26 @@ def serve(port: BusPort, ep: ControllerEndpoint, *, heartbeat_s: float = 0.1,
     log.info("controller: run %s after %d answered, %d held, %d unanswered stage(s)",
              ep.finished, ep.answered, ep.held, ep.unanswered)
     return stats
+
+
+def _clock_stage(ep: ControllerEndpoint, msg, clock_id: int) -> int:
+    if msg.arbitration_id != clock_id or not crc_ok(msg.data, clock_id):
+        return -1
+    return ep.codec.decode(msg).stage
+
+
+def _answer(port: BusPort, ep: ControllerEndpoint, msg, stats: ServeStats, clock_id: int,
+            command_id: int) -> None:
+    """One frame through the endpoint; what it answers goes out; the timing of a step."""
+    t_in = time.perf_counter()
+    answered = ep.answered
+    t_out = None
+    for f in ep.on_frame(msg):
+        port.send(f)
+        if t_out is None and f.arbitration_id == command_id:
+            t_out = time.perf_counter()
+    if msg.arbitration_id == clock_id and ep.answered > answered and t_out is not None:
+        stats.stage.append(ep.closed)
+        diag = ep.node.last_diag          # type: ignore[attr-defined]
+        stats.step_time_s.append(float(diag.step_time_s) if diag else float("nan"))
+        stats.processing_s.append(t_out - t_in)

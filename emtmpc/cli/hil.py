@@ -37,8 +37,9 @@ def _spec(spec_file: Optional[Path], **options: Any):
 
 
 def _interrupted(exc: BaseException) -> None:
-    _note(f"emt: stopped ({exc}); logs closed")
-    raise typer.Exit(130)
+    """Stopped by SIGINT/SIGTERM (everything closed by then): exit 130 through the CLI's abort."""
+    _note(f"emt: stopped ({exc}); logs and buses closed")
+    raise typer.Abort()
 
 
 class _Bar:
@@ -196,6 +197,9 @@ def controller_command(
     faults: Optional[str] = _FAULTS,
     idle_timeout_s: float = typer.Option(600.0, "--idle-timeout-s", min=1.0,
         help="Give up when nothing comes from the plant for this long."),
+    warm: bool = typer.Option(False, "--warm-up",
+        help="Real-time runs: a few steps on a made-up status before announcing the node, so "
+             "its one-off costs (compiled code, solver set-up) are not paid in stage 0."),
     stats: Optional[Path] = typer.Option(None, "--stats", help="Write the controller's report (JSON) here."),
     parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
     as_json: bool = _JSON,
@@ -210,7 +214,7 @@ def controller_command(
     try:
         doc = controller_main(spec, ControllerOptions(bus=bus, faults=_profile(faults),
                                                       idle_timeout_s=idle_timeout_s,
-                                                      parent_pid=parent_pid))
+                                                      parent_pid=parent_pid, warm_up=warm))
     except Interrupted as exc:
         _interrupted(exc)
     if stats is not None:
