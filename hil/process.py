@@ -156,9 +156,10 @@ def plant_main(spec, opts: PlantOptions, progress: Progress | None = None,
                 recorder = BusRecorder(bus_cfg, opts.log_path)
             port = open_bus(bus_cfg, PLANT)
             if hub is not None:
-                if opts.port_file is not None:
-                    opts.port_file.write_text(hub.url)   # read by run_hil once complete
-                    os.replace(opts.port_file, opts.port_file.with_suffix(".url"))
+                if opts.port_file is not None:      # atomic: a reader never sees half of it
+                    from emtmpc.io import write_atomic
+
+                    write_atomic(opts.port_file, hub.url)
                 if on_hub is not None:
                     on_hub(hub)
             link = CanLink(port, ep, clock, parent_pid=opts.parent_pid)
@@ -370,10 +371,10 @@ def run_hil(spec, opts: RunOptions, child: list[str], progress: Progress | None 
         bus_args = _bus_args(opts)
         with _Children(opts.stop_timeout_s) as kids:
             if opts.transport == "remote":
-                port_file = work / "hub.tmp"
+                port_file = work / "hub.url"
                 kids.start("plant", plant_cmd + ["--interface", "virtual", "--serve", "127.0.0.1:0",
                                                  "--port-file", str(port_file)])
-                url = kids.wait_file(port_file.with_suffix(".url"), opts.start_timeout_s, "plant")
+                url = kids.wait_file(port_file, opts.start_timeout_s, "plant")
                 kids.start("controller", ctrl_cmd + ["--interface", "remote", "--channel", url])
             else:
                 kids.start("plant", plant_cmd + bus_args)

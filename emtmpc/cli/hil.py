@@ -187,6 +187,11 @@ def plant_command(
         write_json(stats, doc)
     if as_json:
         typer.echo(dumps(doc))
+    elif stats is None:
+        p, m = doc["plant"], doc["metrics"]
+        typer.echo(f"plant: {p['n_stages']} stages ({p['clock']}) in {p['wall_s']:.1f} s, fuel "
+                   f"{m['fuel_g']:.1f} g, deadline misses {sum(p['deadline_misses'].values())}, "
+                   f"faults detected {p['detected'] or 'none'}")
 
 
 @hil_app.command("controller")
@@ -221,6 +226,10 @@ def controller_command(
         write_json(stats, doc)
     if as_json:
         typer.echo(dumps(doc))
+    elif stats is None:
+        typer.echo(f"controller: run {doc['end']}; {doc['answered']} stages answered, "
+                   f"{doc['held']} held, {doc['restarts']} restart(s), faults detected "
+                   f"{doc['detected'] or 'none'}")
 
 
 @hil_app.command("replay")

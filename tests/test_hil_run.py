@@ -1,0 +1,228 @@
+"""``emt hil run`` as OS processes (issue 11, items 3-8): lockstep equals ``--link dbc`` bit for
+bit, the log decodes and passes E2E and replays to the same commands, faults of every class are
+detected as injected across processes, nothing listens beyond 127.0.0.1, and everything stops
+cleanly on SIGINT, on SIGTERM, when the controller crashes and when the parent is killed.
+
+Rule-based strategy on the first 150-600 s of the reference cycle, to stay fast.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pytest
+from test_hil_link import short_cycle
+from test_nodes import TIMING
+
+from emtmpc.sim.loop import simulate
+from emtmpc.sim.spec import RunSpec
+from hil.dbc import CLOCK, COMMAND, crc_ok, load_database
+from hil.faults import load_profile
+from hil.link import make_dbc_link
+from hil.receive import FAULT_CLASSES, FRAME_FAULTS
+from hil.replay import replay
+
+ROOT = Path(__file__).resolve().parent.parent
+EMT = [sys.executable, "-c", "from emtmpc.cli import main; main()"]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+def emt(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([*EMT, *args], capture_output=True, text=True, timeout=timeout, env=ENV,
+                          cwd=ROOT)
+
+
+def _untimed(m: dict) -> str:
+    return json.dumps({k: v for k, v in m.items() if k not in TIMING}, sort_keys=True)
+
+
+@pytest.fixture(scope="module")
+def lockstep(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("hil")
+    cycle = short_cycle(tmp, 150)
+    log = tmp / "run.asc"
+    r = emt("hil", "run", "--strategy", "rule", "--cycle", str(cycle), "--log", str(log), "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    return json.loads(r.stdout), log
+
+
+def test_lockstep_equals_dbc_link(lockstep):
+    doc, _ = lockstep
+    spec = RunSpec.model_validate(doc["spec"])
+    assert spec.spec_hash() == doc["spec_hash"]
+    ref = simulate(spec, make_link=make_dbc_link)
+    assert _untimed(doc["metrics"]) == _untimed(json.loads(json.dumps(ref.metrics)))
+    inproc = simulate(spec)
+    # the issue's bound on what CAN quantisation may do to the fuel
+    assert doc["metrics"]["fuel_g"] == pytest.approx(inproc.metrics["fuel_g"], rel=1e-3)
+    h = doc["hil"]
+    assert h["deadline_misses"] == 0 and h["faults_ok"]
+    n = doc["metrics"]["n_stages"]
+    for name in ("PLANT_Clock", "PLANT_Speed", "EMS_Command", "EMS_Diag"):
+        assert h["messages"][name] == {"sent": n, "received": n, "lost": 0, "rejected": 0}
+    assert set(h["faults"]) == set(FAULT_CLASSES)
+
+
+def test_log_frames_decode_and_pass_e2e(lockstep):
+    doc, log = lockstep
+    db = load_database()
+    with can.LogReader(str(log)) as reader:
+        frames = list(reader)
+    assert len(frames) == doc["hil"]["log_frames"]
+    for m in frames:
+        assert crc_ok(m.data, m.arbitration_id), m
+        db.by_id[m.arbitration_id].decode(bytes(m.data))
+    n = doc["metrics"]["n_stages"]
+    assert sum(m.arbitration_id == db.frame_id(COMMAND) for m in frames) == n
+    assert sum(m.arbitration_id == db.frame_id(CLOCK) for m in frames) == n
+
+
+def test_replay_reproduces_the_commands_bit_for_bit(lockstep):
+    doc, log = lockstep
+    out = replay(log, RunSpec.model_validate(doc["spec"]))
+    assert out["identical"] and out["spec_matches_log"]
+    assert out["commands_replayed"] == out["commands_recorded"] == doc["metrics"]["n_stages"]
+
+
+def test_every_fault_class_across_processes(tmp_path):
+    profile = tmp_path / "few.toml"
+    lines = ["seed = 9"]
+    for d in ("plant_to_ems", "ems_to_plant"):
+        lines += [f"[{d}]"] + [f"{c} = 2" for c in FRAME_FAULTS]
+    lines += ["[plant_stop]", "count = 2", "stages = 2", "[controller_stop]", "count = 2", "stages = 1"]
+    profile.write_text("\n".join(lines) + "\n")
+    log = tmp_path / "faults.asc"
+    r = emt("hil", "run", "--strategy", "rule", "--cycle", str(short_cycle(tmp_path, 200)),
+            "--faults", str(profile), "--timeout-ms", "300", "--log", str(log), "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    doc = json.loads(r.stdout)
+    h = doc["hil"]
+    for c in FAULT_CLASSES:
+        want = 4 if c in FRAME_FAULTS else 2          # 2 per direction; stops: 2 each
+        assert h["faults"][c] == {"injected": want, "detected": want}, c
+    assert h["faults_ok"] and h["controller"]["restarts"] == 2
+    # the replay re-enacts the controller's own stops and injections from the same profile:
+    # the commands on the bus, faulty ones included, come out bit for bit
+    out = replay(log, RunSpec.model_validate(doc["spec"]), load_profile(profile))
+    assert out["identical"] and out["restarts"] == 2
+
+
+# ------------------------------------------------------------------------ stopping
+def _children(pid: int) -> dict[int, str]:
+    out = {}
+    for d in Path("/proc").glob("[0-9]*"):
+        try:
+            stat = (d / "stat").read_text()
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if int(stat[stat.rfind(")") + 2:].split()[1]) == pid:
+            out[int(d.name)] = cmd
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = (Path("/proc") / str(pid) / "stat").read_text()
+    except OSError:
+        return False
+    return stat[stat.rfind(")") + 2] != "Z"
+
+
+def _start_long_run(tmp: Path, log: Path) -> tuple[subprocess.Popen, int, int]:
+    """A real-time run long enough to be interrupted; returns it with its plant and controller
+    pids once both run and the controller is connected."""
+    cycle = short_cycle(tmp, 600)
+    proc = subprocess.Popen([*EMT, "hil", "run", "--strategy", "rule", "--cycle", str(cycle),
+                             "--clock", "realtime", "--period-ms", "50", "--log", str(log)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
+                            cwd=ROOT, start_new_session=True)
+    deadline = time.monotonic() + 120
+    plant = ctrl = 0
+    while time.monotonic() < deadline and proc.poll() is None:
+        kids = _children(proc.pid)
+        plant = next((p for p, c in kids.items() if " plant " in c), 0)
+        ctrl = next((p for p, c in kids.items() if " controller " in c), 0)
+        if plant and ctrl and _established(ctrl):
+            break
+        time.sleep(0.1)
+    assert plant and ctrl, proc.communicate(timeout=30)
+    time.sleep(2.0)                       # some stages run
+    return proc, plant, ctrl
+
+
+def _established(pid: int) -> bool:
+    """The controller has an established TCP connection (to the hub)."""
+    try:
+        inodes = {os.readlink(f)[8:-1] for f in (Path("/proc") / str(pid) / "fd").iterdir()
+                  if os.readlink(f).startswith("socket:[")}
+        lines = (Path("/proc") / str(pid) / "net" / "tcp").read_text().splitlines()[1:]
+    except OSError:
+        return False
+    return any(ln.split()[3] == "01" and ln.split()[9] in inodes for ln in lines)
+
+
+def _wait_gone(*pids: int, timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(_alive(p) for p in pids), [p for p in pids if _alive(p)]
+
+
+def _check_log(log: Path) -> int:
+    with can.LogReader(str(log)) as reader:
+        frames = list(reader)
+    assert frames and all(crc_ok(m.data, m.arbitration_id) for m in frames)
+    return len(frames)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_stops_everything_and_only_loopback_listens(tmp_path, listening_sockets, sig):
+    log = tmp_path / "run.blf"
+    proc, plant, ctrl = _start_long_run(tmp_path, log)
+    try:
+        socks = {p: listening_sockets(p) for p in (proc.pid, plant, ctrl)}
+        assert socks[plant], "the plant's hub is not listening"
+        for pid, ss in socks.items():
+            assert all(addr == "127.0.0.1" for _, addr, _ in ss), (pid, ss)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, err[-2000:]
+    _wait_gone(plant, ctrl)
+    assert _check_log(log) > 0            # flushed and closed: a BLF is readable only then
+
+
+def test_controller_crash_stops_the_plant_and_closes_the_log(tmp_path):
+    log = tmp_path / "run.blf"
+    proc, plant, ctrl = _start_long_run(tmp_path, log)
+    try:
+        os.kill(ctrl, signal.SIGKILL)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 2
+    assert "controller process ended with signal 9" in err
+    _wait_gone(plant)
+    assert _check_log(log) > 0
+
+
+def test_children_stop_when_the_parent_is_killed(tmp_path):
+    log = tmp_path / "run.asc"
+    proc, plant, ctrl = _start_long_run(tmp_path, log)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.communicate(timeout=30)
+    _wait_gone(plant, ctrl)               # each node watches its parent
+    assert _check_log(log) > 0
