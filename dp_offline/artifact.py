@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +50,7 @@ def metadata(solution, ctx) -> dict:
         "vehicle": ctx.vehicle_name,
         "ahp": ctx.ahp_name,
         "mode": p.settings.mode,
-        "settings": asdict(p.settings),
+        "settings": p.settings.model_dump(),
         "soc_grid": [float(p.soc_grid[0]), float(p.soc_grid[-1]), int(p.soc_grid.size)],
         "n_stages": int(p.n),
         "dt_s": float(np.mean(p.stages.dt)),

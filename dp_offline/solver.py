@@ -26,11 +26,16 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
+from typing import Annotated, Any, Literal
 
 import numpy as np
 
+from pydantic import Field, ValidationError
+
 from dp_offline.kernel import BIG, stage_min
 from emtmpc.model.emt import BATT_DISCHARGE, SOC_WINDOW, EMTModel, decision_grid
+from emtmpc.config import _Frozen, format_validation
+from emtmpc.errors import ConfigError
 from emtmpc.objectives import j1_max
 
 log = logging.getLogger(__name__)
@@ -41,31 +46,27 @@ MODES = ("multi", "fuel")
 SOC_REGEN_MARGIN = 2e-7
 
 
-@dataclass(frozen=True)
-class DPSettings:
-    soc_points: int = 1001
-    n_speed: int = 19
-    n_torque: int = 21
-    final_window: float = 0.01
+class DPSettings(_Frozen):
+    """Grids, final-SOC window, mode and penalties of the DP (validated, frozen, hashable)."""
+
+    soc_points: Annotated[int, Field(ge=11, le=20001)] = 1001
+    n_speed: Annotated[int, Field(ge=2, le=400)] = 19
+    n_torque: Annotated[int, Field(ge=2, le=400)] = 21
+    final_window: Annotated[float, Field(gt=0, lt=0.25)] = 0.01
     #: centre of the final-SOC window relative to SOC_0 (0: charge sustaining; the accounting
     #: tests move it to measure the fuel value of charge independently)
-    final_offset: float = 0.0
-    mode: str = "multi"
-    shortfall_penalty_per_kw: float = 10.0    # V-units per kW not delivered (dominates any V)
-    terminal_penalty_per_soc: float = 1.0e4   # V-units per unit SOC outside the final window
+    final_offset: Annotated[float, Field(gt=-0.25, lt=0.25)] = 0.0
+    mode: Literal["multi", "fuel"] = "multi"
+    #: V-units per kW not delivered (dominates any V)
+    shortfall_penalty_per_kw: Annotated[float, Field(gt=0, le=1e6)] = 10.0
+    #: V-units per unit SOC outside the final window
+    terminal_penalty_per_soc: Annotated[float, Field(gt=0, le=1e9)] = 1.0e4
 
-    def __post_init__(self) -> None:
-        from emtmpc.errors import ConfigError
-        if self.mode not in MODES:
-            raise ConfigError(f"DP mode '{self.mode}' unknown; allowed: {', '.join(MODES)}")
-        if not 11 <= self.soc_points <= 20001:
-            raise ConfigError(f"DP soc_points={self.soc_points} outside the allowed 11..20001")
-        if not 2 <= self.n_speed <= 400 or not 2 <= self.n_torque <= 400:
-            raise ConfigError(f"DP decision grid {self.n_speed}x{self.n_torque} outside 2..400 per axis")
-        if not 0 < self.final_window < 0.25:
-            raise ConfigError(f"DP final_window={self.final_window} outside (0, 0.25)")
-        if not -0.25 < self.final_offset < 0.25:
-            raise ConfigError(f"DP final_offset={self.final_offset} outside (-0.25, 0.25)")
+    def __init__(self, **data: Any) -> None:
+        try:
+            super().__init__(**data)
+        except ValidationError as exc:
+            raise ConfigError(format_validation("DP settings", exc, data, DPSettings)) from None
 
 
 @dataclass

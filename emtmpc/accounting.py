@@ -42,7 +42,7 @@ import json
 import logging
 import os
 import tempfile
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -120,16 +120,14 @@ def _g_per_kwh(battery, g_per_soc: float, soc0: float) -> float:
 def charge_value(ctx, settings=None, *, use_cache: bool = True, progress=None) -> ChargeValue:
     """The marginal value of charge of ``ctx``'s cycle (vehicle, cycle: a full context), from
     the fuel-mode DP with ``settings`` (default ``DPSettings(mode="fuel")``); disk-cached."""
-    from dataclasses import replace
-
     from dp_offline import DPSettings, artifact, run
 
     settings = settings or DPSettings(mode="fuel")
     if settings.mode != "fuel":
-        settings = replace(settings, mode="fuel")
+        settings = DPSettings(**{**settings.model_dump(), "mode": "fuel"})
     bat = ctx.model.battery
     key = {"method": METHOD, "vehicle": artifact.vehicle_hash(ctx.vehicle_cfg),
-           "cycle": artifact.cycle_hash(ctx.cycle), "settings": asdict(settings),
+           "cycle": artifact.cycle_hash(ctx.cycle), "settings": settings.model_dump(),
            "soc0": float(bat.soc0), "source": source_digest(("emtmpc.model.emt", "emtmpc.model.components",
                                                               "emtmpc.model.longitudinal", "emtmpc.cycles",
                                                               "dp_offline.solver", "dp_offline.kernel"))}

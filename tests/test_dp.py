@@ -161,10 +161,12 @@ def test_terminal_window_penalty_shape():
 
 
 def test_settings_are_validated():
-    with pytest.raises(ConfigError, match="soc_points=5 outside"):
+    with pytest.raises(ConfigError, match=r"'soc_points' = 5: .*greater than or equal to 11"):
         DPSettings(soc_points=5)
-    with pytest.raises(ConfigError, match="mode 'cheap' unknown"):
+    with pytest.raises(ConfigError, match=r"'mode' = 'cheap': Input should be 'multi' or 'fuel'"):
         DPSettings(mode="cheap")
+    with pytest.raises(ConfigError, match=r"unknown key 'soc_point'.*did you mean 'soc_points'"):
+        DPSettings(soc_point=501)
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,7 @@ from emtmpc.provenance import display_path, provenance
 from emtmpc.errors import ConfigError, EmtError
 
 #: strategies run by default, in this order, when their modules are importable
-DEFAULT_STRATEGIES = ("dp", "dp-fuel", "mpc", "mpc-oracle", "rule")
+DEFAULT_STRATEGIES = ("dp", "mpc", "mpc-oracle", "ecms", "rule", "rule-paper")
 #: figures of the paper (§6.2) quoted beside the results, never used as results
 PAPER_REFERENCE = {"paper_dp_l": 68.69, "paper_rule_l": 81.38,
                    "paper_saving_pct": round((81.38 - 68.69) / 81.38 * 100.0, 2),
@@ -121,27 +121,33 @@ def _results_json(ctx, metrics: dict[str, dict[str, Any]], options: dict[str, An
         "fuel_vs_dp_pct": vs_dp,
         "fuel_equiv_vs_dp_pct": vs_dp_eq,
         "reference": PAPER_REFERENCE,
-        "against_paper": _against_paper(metrics),
+        "against_paper": _against_paper(metrics, ctx, options.get("objective", "paper")),
         "files": files,
         "spec_hashes": spec_hashes or {},
         "provenance": provenance(base_hash),
     }
 
 
-def _against_paper(metrics: dict[str, dict[str, Any]]) -> dict[str, Any]:
-    """DP (both modes) against the rule-based strategy in litres and per cent (paper §6.2)."""
-    rule = metrics.get("rule")
-    out: dict[str, Any] = {}
-    if rule is None:
-        return out
-    out["rule_l"] = rule["fuel_l"]
-    for name in ("dp", "dp-fuel"):
-        m = metrics.get(name)
-        if m is not None:
-            out[f"{name}_l"] = m["fuel_l"]
-            out[f"{name}_saving_pct"] = 100.0 * (rule["fuel_l"] - m["fuel_l"]) / rule["fuel_l"]
-            out[f"{name}_saving_equiv_pct"] = (100.0 * (rule["fuel_equiv_g"] - m["fuel_equiv_g"])
-                                              / rule["fuel_equiv_g"])
+def _against_paper(metrics: dict[str, dict[str, Any]], ctx, objective: str) -> dict[str, Any]:
+    """The paper's comparison (§6.2: DP against a rule-based strategy) on this cycle, in
+    SOC-corrected fuel: each DP run of the comparison against each rule, and the lossless floor
+    (the cycle's traction and electric energy at the engine's best BSFC: no strategy beats it)."""
+    from emtmpc.accounting import lossless_floor_g
+    from emtmpc.units import fuel_g_to_l
+
+    density = ctx.vehicle_cfg.objective.diesel_density_kg_l
+    floor = lossless_floor_g(ctx)
+    out: dict[str, Any] = {"lossless_floor_g": floor, "lossless_floor_l": float(fuel_g_to_l(floor, density)),
+                           "comparisons": []}
+    dp_label = {"dp": f"DP ({'fuel only' if objective == 'fuel' else 'V, the paper'})", "dp-fuel": "DP (fuel only)"}
+    for d in ("dp", "dp-fuel"):
+        for r in ("rule-paper", "rule"):
+            md, mr = metrics.get(d), metrics.get(r)
+            if md is None or mr is None or md.get("fuel_equiv_g") is None or mr.get("fuel_equiv_g") is None:
+                continue
+            out["comparisons"].append({
+                "dp": d, "dp_label": dp_label[d], "rule": r, "dp_l": md["fuel_l"], "rule_l": mr["fuel_l"],
+                "saving_equiv_pct": 100.0 * (mr["fuel_equiv_g"] - md["fuel_equiv_g"]) / mr["fuel_equiv_g"]})
     return out
 
 
@@ -159,10 +165,12 @@ def _table(doc: dict[str, Any], title: str) -> None:
                      "carries the difference)")
     ref = doc["reference"]
     ap = doc.get("against_paper", {})
-    for name, label in (("dp", "DP"), ("dp-fuel", "DP (fuel only)")):
-        if f"{name}_l" in ap:
-            lines.append(f"here: {label} {ap[name + '_l']:.2f} L vs rule-based {ap['rule_l']:.2f} L "
-                         f"({ap[name + '_saving_pct']:+.1f} % saving)")
+    for c in ap.get("comparisons", []):
+        lines.append(f"here: {c['dp_label']} {c['dp_l']:.2f} L vs {c['rule']} {c['rule_l']:.2f} L: "
+                     f"{c['saving_equiv_pct']:+.1f} % saving in SOC-corrected fuel")
+    if "lossless_floor_l" in ap:
+        lines.append(f"lossless floor of this cycle (traction + electric load at the best BSFC): "
+                     f"{ap['lossless_floor_l']:.2f} L")
     lines.append(f"paper (§6.2, its own vehicle and cycle): DP {ref['paper_dp_l']} L, rule-based "
                  f"{ref['paper_rule_l']} L ({ref['paper_saving_pct']} % saving)")
     for line in lines:
@@ -220,7 +228,7 @@ def _check_files(spec) -> None:
 def compare_command(
     strategies: Optional[str] = typer.Option(
         None, "--strategies", help="Comma-separated strategies (default: every available one of "
-                                   "dp, dp-fuel, mpc, mpc-oracle, rule)."),
+                                   "dp, mpc, mpc-oracle, ecms, rule, rule-paper)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default "
                                                            "results/compare-<cycle>)."),
     cycle: Optional[str] = _O["cycle"], objective: Optional[str] = _O["objective"],
