@@ -1,7 +1,6 @@
-"""The MPC: its QP against independent solves, infeasibility never arising, every fallback path,
-and a whole-cycle horizon against the DP."""
-
-from types import SimpleNamespace
+"""The MPC: the compiled linearisation against the reference path, its QP against independent
+solves, infeasibility never arising, every fallback path, the wall clock never changing a
+simulated run, the fuel objective, and a whole-cycle horizon against the DP."""
 
 import numpy as np
 import osqp
@@ -9,12 +8,13 @@ import pytest
 
 from dp_offline import DPSettings, build_problem, solve
 from emtmpc.control.base import Observation
+from emtmpc.control.convexify import HULL_X_TOL, QPData
 from emtmpc.control.costtogo import OracleTerminal, fit_causal
-from emtmpc.control.envelope_batch import envelopes
 from emtmpc.control.envelope import clamp_slopes, hull_at, lower_hull
+from emtmpc.control.envelope_batch import envelopes
 from emtmpc.control.mpc import MPCController, load_mpc_config
 from emtmpc.control.preview import PerfectPreview
-from emtmpc.control.qp import OSQPProblem, cvxpy_problem, set_cvxpy_params, vectors
+from emtmpc.control.qp import OSQPProblem, cvxpy_problem, set_cvxpy_params
 from emtmpc.cycles import Cycle
 from emtmpc.sim.context import make_context
 from emtmpc.sim.loop import simulate
@@ -38,56 +38,98 @@ def oracle(short_ctx):
     return sol
 
 
-def _mpc(ctx, sol, **over):
+def _mpc(ctx, sol, objective="paper", realtime=False, **over):
     cfg = load_mpc_config(**over)
-    return MPCController(ctx, cfg, OracleTerminal(sol), name="mpc-test")
+    return MPCController(ctx, cfg, OracleTerminal(sol), name="mpc-test", objective=objective,
+                         realtime=realtime)
 
 
-def _qp_data(ctx, mpc, k, soc):
-    prev = PerfectPreview(ctx.stages, mpc.layout.H).get(k, ctx.stages)
-    c2, q, lo, hi, slopes = mpc.build_qp(k, soc, prev)
-    return c2, q, lo, hi, slopes
+def _preview(ctx, mpc, k):
+    return PerfectPreview(ctx.stages, mpc.layout.H).get(k, ctx.stages)
 
 
-def test_compiled_step_pieces_equal_numpy_references(short_ctx, oracle):
-    """The compiled stage costs and hull slopes equal the numpy model + objectives + hull."""
+# ----------------------------------------------------------------------- linearisation
+@pytest.mark.parametrize("objective", ["paper", "fuel"])
+def test_compiled_pass_equals_reference_path(short_ctx, oracle, objective):
+    """The one compiled pass gives the QP vectors of the reference path: the numpy model,
+    objectives and hull in numpy, the terminal slopes and ``qp.vectors``. Near the end of the
+    cycle the preview is shorter than the horizon (held at its last row)."""
+    mpc = _mpc(short_ctx, oracle, objective)
+    cx = mpc.convexifier
+    for k, soc in ((3, 0.5), (50, 0.36), (100, 0.77), (112, 0.52)):
+        prev = _preview(short_ctx, mpc, k)
+        got = cx.build(k, soc, prev).copy()
+        ref, _ = cx.reference(k, soc, prev, numpy_model=True)
+        # the model's equations in float64 in a different operation order (tests/test_fast_model
+        # shows 1e-12 relative); the hull slopes divide differences of O(1) costs over 0.3
+        # per mille, which amplifies that to ~1e-10: 1e-8 absolute on q (slopes x 30) is
+        # far below any decision it could change
+        np.testing.assert_allclose(got.q, ref.q, rtol=1e-9, atol=1e-8)
+        np.testing.assert_allclose(got.l, ref.l, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(got.u, ref.u, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(got.c2, ref.c2, rtol=1e-12, atol=0.0)
+        # with the compiled model the reference path does the same arithmetic in the same order
+        ref_fast, _ = cx.reference(k, soc, prev, numpy_model=False)
+        for a, b in zip((got.c2, got.q, got.l, got.u), (ref_fast.c2, ref_fast.q, ref_fast.l, ref_fast.u)):
+            assert np.array_equal(a, b)
+        # the stage-0 hull on the command grid: the same decisions as the numpy model's hull
+        x, cost, feas, _ = cx.reference_stage_costs(prev, soc, "cmd", 1, numpy_model=True)
+        idx = np.flatnonzero(feas[0]) if feas[0].any() else np.arange(x.shape[1])
+        h = lower_hull(x[0, idx], cost[0, idx], HULL_X_TOL)
+        assert np.array_equal(cx.stage0().decision, idx[h])
+    if objective == "fuel":
+        assert np.all(got.c2 == 0.0)             # no gamma2 SOC-holding term
+
+
+def test_fuel_objective_is_fuel_alone(short_ctx, oracle):
+    """Under ``objective="fuel"`` the stage cost of every decision is dt (fuel / J1max + the
+    shortfall penalty), computed here from the numpy model's fuel rate alone."""
+    mpc = _mpc(short_ctx, oracle, "fuel")
+    cx = mpc.convexifier
+    prev = cx.pad(_preview(short_ctx, mpc, 40))
+    _, cost, _, w = cx.reference_stage_costs(prev, 0.5, "env", mpc.layout.H, numpy_model=True)
+    assert np.all(w == [1.0, 0.0, 0.0])
+    op = short_ctx.model.evaluate(prev.v[:, None], prev.force[:, None], prev.p_c[:, None], 0.5,
+                                  cx.w_env[None, :], cx.t_env[None, :], prev.dt)
+    want = prev.dt * (op.fuel_rate / cx.j1max + mpc.cfg.shortfall_penalty_per_kw * op.shortfall / 1e3)
+    np.testing.assert_allclose(cost, want, rtol=1e-12, atol=1e-15)   # the same float64 terms
+
+
+def test_compiled_hull_slopes_equal_numpy_hull(short_ctx, oracle):
+    """The compiled hull (envelope_batch.envelopes) equals the numpy hull of envelope.py on the
+    numpy model's stage costs."""
     mpc = _mpc(short_ctx, oracle)
-    ref = _mpc(short_ctx, oracle, fast_model=False)
+    cx = mpc.convexifier
     L = mpc.layout
     for k, soc in ((3, 0.5), (50, 0.36), (100, 0.77)):
-        prev = PerfectPreview(short_ctx.stages, L.H).get(k, short_ctx.stages)
-        a = mpc.stage_costs(prev, soc, mpc.w_env, mpc.t_env, L.H, mpc.fast_env)
-        b = ref.stage_costs(prev, soc, ref.w_env, ref.t_env, L.H, None)
-        # same equations in float64, different operation order (see tests/test_fast_model.py)
-        np.testing.assert_allclose(a[0], b[0], rtol=1e-9, atol=1e-12)
-        np.testing.assert_allclose(a[1], b[1], rtol=1e-9, atol=1e-12)
-        assert np.array_equal(a[2], b[2])
-        # hull slopes: numba envelopes vs numpy lower_hull/hull_at/clamp_slopes
-        slopes, u_lo, u_hi, _ = envelopes(a[0], a[1], a[2], mpc.breaks, 1e-6, np.inf)
+        b = cx.reference_stage_costs(_preview(short_ctx, mpc, k), soc, "env", L.H, numpy_model=True)
+        slopes, u_lo, u_hi, _ = envelopes(b[0], b[1], b[2], cx.breaks, HULL_X_TOL, np.inf)
         for j in range(L.H):
             idx = np.flatnonzero(b[2][j]) if b[2][j].any() else np.arange(b[0].shape[1])
-            h = lower_hull(b[0][j, idx], b[1][j, idx], 1e-6)
+            h = lower_hull(b[0][j, idx], b[1][j, idx], HULL_X_TOL)
             xv, yv = b[0][j, idx][h], b[1][j, idx][h]
-            vals = hull_at(xv, yv, mpc.breaks)
-            lo_j = np.clip(xv[0], mpc.breaks[0], mpc.breaks[-1])
-            hi_j = np.clip(xv[-1], mpc.breaks[0], mpc.breaks[-1])
-            want = clamp_slopes(np.diff(vals)[None, :] / L.delta, mpc.breaks, np.array([lo_j]), np.array([hi_j]))[0]
+            vals = hull_at(xv, yv, cx.breaks)
+            lo_j = np.clip(xv[0], cx.breaks[0], cx.breaks[-1])
+            hi_j = np.clip(xv[-1], cx.breaks[0], cx.breaks[-1])
+            want = clamp_slopes(np.diff(vals)[None, :] / L.delta, cx.breaks, np.array([lo_j]), np.array([hi_j]))[0]
+            # the same hull: interpolation in a different order (1e-12 of O(10) slopes)
             np.testing.assert_allclose(slopes[j], want, rtol=1e-9, atol=1e-9)
             assert u_lo[j] == pytest.approx(lo_j) and u_hi[j] == pytest.approx(hi_j)
 
 
+# ----------------------------------------------------------------------- the QP
 @pytest.mark.parametrize("k,soc", [(5, 0.5), (40, 0.49), (70, 0.51)])
 def test_qp_equals_independent_clarabel_solve(short_ctx, oracle, k, soc):
     import cvxpy as cp
     mpc = _mpc(short_ctx, oracle)
-    c2, q, lo, hi, slopes = _qp_data(short_ctx, mpc, k, soc)
+    d = mpc.convexifier.build(k, soc, _preview(short_ctx, mpc, k)).copy()
     # the convexified slopes are nondecreasing (the LP fills segments in order)
-    assert np.all(np.diff(slopes, axis=1) >= -1e-9)
-    tight = dict(eps_abs=1e-7, eps_rel=1e-7, max_iter=200000, polishing=True, verbose=False)
-    res = OSQPProblem(mpc.layout, tight).solve(c2, q, lo, hi)
+    assert np.all(np.diff(mpc.convexifier.slopes, axis=1) >= -1e-9)
+    tight = {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 200000, "polishing": True, "verbose": False}
+    res = OSQPProblem(mpc.layout, tight).solve(d.c2, d.q, d.l, d.u)
     assert res.info.status_val == osqp.SolverStatus.OSQP_SOLVED
     prob, params, x = cvxpy_problem(mpc.layout)
-    set_cvxpy_params(params, mpc.layout, c2, q, lo, hi)
+    set_cvxpy_params(params, mpc.layout, d.c2, d.q, d.l, d.u)
     prob.solve(solver=cp.CLARABEL)
     assert prob.status == "optimal"
     L = mpc.layout
@@ -96,43 +138,114 @@ def test_qp_equals_independent_clarabel_solve(short_ctx, oracle, k, soc):
     # against Clarabel's interior-point 1e-8 gap.
     np.testing.assert_allclose(res.x[L.iu:L.iu + L.H], x.value[L.iu:L.iu + L.H], atol=2e-4)
     np.testing.assert_allclose(res.x[L.iz:L.iz + L.H], x.value[L.iz:L.iz + L.H], atol=1e-3)
+    # the controller's own solver (exact chain DP) on the same QP: within the same 2e-4
+    out = mpc.qp.solve(d)
+    assert out.failure is None
+    np.testing.assert_allclose(out.x[L.iu:L.iu + L.H], x.value[L.iu:L.iu + L.H], atol=2e-4)
 
 
-def test_soft_bounds_never_make_the_qp_infeasible(short_ctx, oracle):
-    mpc = _mpc(short_ctx, oracle)
-    bad = {osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE,
-           osqp.SolverStatus.OSQP_DUAL_INFEASIBLE}
-    # SOC beyond both window edges and demands across the cycle
+@pytest.mark.parametrize("solver", ["chain", "osqp"])
+def test_soft_bounds_never_make_the_qp_infeasible(short_ctx, oracle, solver):
+    mpc = _mpc(short_ctx, oracle, solver=solver)
+    # SOC beyond both window edges and demands across the cycle: the exact solver uses every
+    # solve; OSQP (iteration-bounded) may stop inaccurate, never infeasible
     for soc in (0.25, 0.3, 0.5, 0.8, 0.85):
         for k in range(0, 120, 17):
-            c2, q, lo, hi, _ = _qp_data(short_ctx, mpc, k, soc)
-            res = mpc.qp.solve(c2, q, lo, hi)
-            assert res.info.status_val not in bad, (soc, k, res.info.status)
+            out = mpc.qp.solve(mpc.convexifier.build(k, soc, _preview(short_ctx, mpc, k)))
+            if solver == "chain":
+                assert out.failure is None, (soc, k, out.failure)
+            else:
+                assert out.failure is None or "infeasible" not in out.failure, (soc, k, out.failure)
 
 
-@pytest.mark.parametrize("mode,first,later", [("status", "fallback-rule", "fallback-shift"),
-                                              ("time", "fallback-rule", "fallback-shift"),
-                                              ("exception", "fallback-rule", "fallback-rule")])
-def test_every_fallback_path(short_ctx, oracle, mode, first, later):
+# ----------------------------------------------------------------------- fallbacks
+class _Flaky:
+    """A QP backend that fails on demand: ``mode`` None (pass through), "status" (the solver
+    reports a failed status) or "exception" (it raises)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.mode = None
+        self.name = inner.name
+
+    def solve(self, d):
+        if self.mode == "exception":
+            raise RuntimeError("solver crashed")
+        x, bad, it, inexact = self.inner.solve(d)
+        return (None, "forced", it, False) if self.mode == "status" else (x, bad, it, inexact)
+
+    def accepted(self, x):
+        self.inner.accepted(x)
+
+    def failed(self):
+        self.inner.failed()
+
+
+class _SlowClock:
+    """A wall clock on which every solve takes ``step_s`` seconds (deterministic)."""
+
+    def __init__(self, step_s):
+        self.t = 0.0
+        self.step_s = step_s
+
+    def __call__(self):
+        self.t += self.step_s / 2
+        return self.t
+
+
+def _obs(ctx, k):
+    return Observation(k=k, t=float(k), soc=0.5, w_e=200.0, v=float(ctx.stages.v[k]), pattern=0)
+
+
+@pytest.mark.parametrize("mode,failure,first,later", [
+    ("status", "forced", "fallback-rule", "fallback-shift"),
+    ("exception", "exception", "fallback-rule", "fallback-rule")])
+def test_every_fallback_path(short_ctx, oracle, mode, failure, first, later):
     mpc = _mpc(short_ctx, oracle)
-    prev = PerfectPreview(short_ctx.stages, mpc.layout.H)
-    obs = lambda k: Observation(k=k, t=float(k), soc=0.5, w_e=200.0,
-                                v=float(short_ctx.stages.v[k]), pattern=0)
+    flaky = _Flaky(mpc.qp.backend)
+    mpc.qp.backend = flaky
     mpc.reset(0.5)
-    mpc.force_failure = mode
-    assert mpc.step(obs(0), prev.get(0, short_ctx.stages)).source == first   # no plan yet
-    mpc.force_failure = None
-    assert mpc.step(obs(1), prev.get(1, short_ctx.stages)).source == "qp"
-    mpc.force_failure = mode
-    assert mpc.step(obs(2), prev.get(2, short_ctx.stages)).source == later   # plan shifted
+    flaky.mode = mode
+    assert mpc.step(_obs(short_ctx, 0), _preview(short_ctx, mpc, 0)).source == first   # no plan yet
+    flaky.mode = None
+    assert mpc.step(_obs(short_ctx, 1), _preview(short_ctx, mpc, 1)).source == "qp"
+    flaky.mode = mode
+    assert mpc.step(_obs(short_ctx, 2), _preview(short_ctx, mpc, 2)).source == later   # plan shifted
     assert sum(mpc.stats.fallbacks.values()) == 2
-    assert mpc.stats.failures.get(mode, 0) == 2
+    assert mpc.stats.failures.get(failure, 0) == 2
+
+
+def test_time_budget_acts_only_under_a_real_time_clock(short_ctx, oracle):
+    """Every solve 'takes' 1 s on the injected clock (budget 50 ms): under a real-time clock
+    each is a "time" failure (the rule, then the shifted plan); in simulation none is, and the
+    commands are the ones of a normal clock."""
+    rt = _mpc(short_ctx, oracle, realtime=True)
+    rt.qp.clock = _SlowClock(1.0)
+    sim = _mpc(short_ctx, oracle)
+    sim.qp.clock = _SlowClock(1.0)
+    normal = _mpc(short_ctx, oracle)
+    for c in (rt, sim, normal):
+        c.reset(0.5)
+    assert rt.step(_obs(short_ctx, 0), _preview(short_ctx, rt, 0)).source == "fallback-rule"
+    assert rt.stats.failures == {"time": 1}
+    for k in range(5):
+        a = sim.step(_obs(short_ctx, k), _preview(short_ctx, sim, k))
+        b = normal.step(_obs(short_ctx, k), _preview(short_ctx, normal, k))
+        assert a == b and a.source == "qp"
+    assert sim.stats.failures == {}
+
+
+def test_osqp_gets_time_limit_only_in_real_time(short_ctx, oracle):
+    assert "time_limit" not in _mpc(short_ctx, oracle, solver="osqp").qp.backend.problem.settings
+    rt = _mpc(short_ctx, oracle, solver="osqp", realtime=True)
+    assert rt.qp.backend.problem.settings["time_limit"] == pytest.approx(rt.cfg.time_budget_ms / 1e3)
 
 
 def test_real_solver_failure_is_handled(short_ctx, oracle):
     # max_iter = 1 makes OSQP stop with a non-solved status; with iterates never accepted
     # (accept_prim_res = 0) every solve is a failure: handled by the fallbacks, never raised
-    mpc = _mpc(short_ctx, oracle, accept_prim_res=0.0, osqp={"max_iter": 1, "eps_abs": 1e-9, "eps_rel": 1e-9})
+    mpc = _mpc(short_ctx, oracle, solver="osqp", accept_prim_res=0.0,
+               osqp={"max_iter": 1, "eps_abs": 1e-9, "eps_rel": 1e-9})
     res = simulate(mpc, short_ctx, preview="perfect")
     assert res.metrics["controller_errors"] == 0
     assert sum(mpc.stats.failures.values()) == short_ctx.n == sum(mpc.stats.fallbacks.values())
@@ -141,9 +254,9 @@ def test_real_solver_failure_is_handled(short_ctx, oracle):
 
 
 def test_iteration_bounded_iterates_accepted_only_within_tolerance(short_ctx, oracle):
-    """max_iter as the real-time bound: an iterate is used only when its primal residual is below
-    accept_prim_res; the rest fall back. With a tolerance no iterate can meet, none is used."""
-    kw = dict(osqp={"max_iter": 25, "eps_abs": 1e-9, "eps_rel": 1e-9})
+    """max_iter as OSQP's real-time bound: an iterate is used only when its primal residual is
+    below accept_prim_res; the rest fall back. With a tolerance no iterate can meet, none is."""
+    kw = {"solver": "osqp", "osqp": {"max_iter": 25, "eps_abs": 1e-9, "eps_rel": 1e-9}}
     loose = _mpc(short_ctx, oracle, accept_prim_res=1e3, accept_dual_res=1e9, **kw)
     simulate(loose, short_ctx, preview="perfect")
     assert loose.stats.accepted_max_iter + loose.stats.failures.get("inaccurate", 0) == short_ctx.n
@@ -153,17 +266,21 @@ def test_iteration_bounded_iterates_accepted_only_within_tolerance(short_ctx, or
     assert sum(strict.stats.fallbacks.values()) == short_ctx.n
 
 
+def test_two_runs_are_identical(short_ctx, oracle):
+    a = simulate(_mpc(short_ctx, oracle), short_ctx, preview="perfect")
+    b = simulate(_mpc(short_ctx, oracle), short_ctx, preview="perfect")
+    for f in ("w_e", "t_e", "soc_next"):
+        assert np.array_equal(getattr(a.trace, f), getattr(b.trace, f))
+    assert list(a.trace.source) == list(b.trace.source)
+
+
+# ----------------------------------------------------------------------- against the DP
 def test_whole_cycle_horizon_matches_dp(short_ctx, oracle):
     """With the horizon covering the whole (short) cycle and the oracle terminal V*(N) the MPC is
     the DP up to the convexification; with the same decision grid its cost is within 0.5 % of
     the DP's and never below it (the DP is optimal over that grid on the same model)."""
     n = short_ctx.n
-    # a 120-step QP at 1e-6 tolerances takes thousands of iterations: no time budget here (this
-    # tests the plan, not the latency; fallbacks are asserted absent below), and rho adapted
-    # every 200 iterations (every 25, the H = 20 setting, stalls this longer problem)
-    mpc = _mpc(short_ctx, oracle, horizon=n, n_speed=19, n_torque=21, reg_u=1e-3,
-               time_budget_ms=1e6, osqp={"eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 20000,
-                                          "adaptive_rho_interval": 200})
+    mpc = _mpc(short_ctx, oracle, horizon=n, n_speed=19, n_torque=21, reg_u=1e-3)
     from emtmpc.control.replay import DPReplay
     dp = simulate(DPReplay(oracle), short_ctx).metrics["cost_v"]
     got = simulate(mpc, short_ctx, preview="perfect", horizon=n).metrics["cost_v"]
@@ -179,3 +296,11 @@ def test_causal_fit_is_convex_and_pattern_specific(oracle):
     term = fit_causal([(oracle, pattern, "short")], exclude_end_s=20.0)
     d2 = np.diff(term.phi[0], 2)
     assert np.all(d2 >= -1e-9)               # convex: slopes made nondecreasing
+
+
+def test_qpdata_copy_is_independent(short_ctx, oracle):
+    mpc = _mpc(short_ctx, oracle)
+    a = mpc.convexifier.build(3, 0.5, _preview(short_ctx, mpc, 3))
+    kept = a.copy()
+    mpc.convexifier.build(60, 0.4, _preview(short_ctx, mpc, 60))
+    assert isinstance(kept, QPData) and not np.array_equal(kept.q, a.q)

@@ -3,7 +3,8 @@ hulls as segment slopes, the terminal slopes, and the stage-0 decision.
 
 Each mirrors a numpy reference kept beside it for the tests: :func:`stage_cost_grid` is
 ``objectives.normalised`` + ``comprehensive`` + the shortfall penalty; :func:`envelopes` is
-``envelope.lower_hull`` + ``hull_at`` + ``envelope.clamp_slopes``.
+``envelope.lower_hull`` + ``hull_at`` + ``envelope.clamp_slopes``. The ``*_into`` forms write
+into preallocated arrays; the compiled step (:mod:`emtmpc.control.convexify`) calls them.
 """
 
 from __future__ import annotations
@@ -15,15 +16,10 @@ from emtmpc.control.envelope import lower_hull
 
 
 @njit(cache=True)
-def stage_cost_grid(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
-                    w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits):
-    """Stage cost V (eq 16, without the SOC-only gamma2 term) + shortfall penalty, times dt,
-    the SOC increment in per mille, and feasibility (decisions with shortfall count only in
-    rows where every feasible decision has shortfall)."""
+def stage_cost_into(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
+                    w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, x, cost, feas):
+    """:func:`stage_cost_grid` written into preallocated ``x``, ``cost``, ``feas`` (H, D)."""
     H, D = dsoc.shape
-    cost = np.empty((H, D))
-    x = np.empty((H, D))
-    feas = np.empty((H, D), dtype=np.bool_)
     for j in range(H):
         p_d = v[j] * force[j]
         any_full = False
@@ -42,6 +38,20 @@ def stage_cost_grid(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, 
             for d in range(D):
                 if shortfall[j, d] > 0.0:
                     feas[j, d] = False
+
+
+@njit(cache=True)
+def stage_cost_grid(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
+                    w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits):
+    """Stage cost V (eq 16, without the SOC-only gamma2 term) + shortfall penalty, times dt,
+    the SOC increment in per mille, and feasibility (decisions with shortfall count only in
+    rows where every feasible decision has shortfall)."""
+    H, D = dsoc.shape
+    cost = np.empty((H, D))
+    x = np.empty((H, D))
+    feas = np.empty((H, D), dtype=np.bool_)
+    stage_cost_into(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
+                    w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, x, cost, feas)
     return x, cost, feas
 
 
@@ -61,22 +71,12 @@ def _hull_value(xv, yv, m, xb):
 
 
 @njit(cache=True)
-def envelopes(dsoc, cost, feasible, breaks, x_tol=1e-6, slope_cap=np.inf):
-    """For each row j: lower convex hull of the feasible (dsoc, cost) points, evaluated at
-    ``breaks``; segment slopes; the feasible dsoc range clipped to the breakpoints; slopes of
-    segments outside the range replaced by the nearest in-range slope (always-full or
-    always-empty segments: only a constant changes, the order stays nondecreasing); slopes
-    capped at ``slope_cap``. Rows without a feasible point use every point.
-
-    Returns (slopes (H, B-1), u_lo (H,), u_hi (H,), n_vertices (H,)).
-    """
+def envelopes_into(dsoc, cost, feasible, breaks, x_tol, slope_cap, slopes, u_lo, u_hi, nv, xs, ys):
+    """:func:`envelopes` written into preallocated ``slopes`` (H, B-1), ``u_lo``, ``u_hi``,
+    ``nv`` (H,), with ``xs``, ``ys`` (D,) as scratch."""
     H, D = dsoc.shape
     B = breaks.size
     M = B - 1
-    slopes = np.empty((H, M))
-    u_lo = np.empty(H)
-    u_hi = np.empty(H)
-    nv = np.empty(H, dtype=np.int64)
     vals = np.empty(B)
     for j in range(H):
         cnt = 0
@@ -86,14 +86,14 @@ def envelopes(dsoc, cost, feasible, breaks, x_tol=1e-6, slope_cap=np.inf):
         use_all = cnt == 0
         if use_all:
             cnt = D
-        x = np.empty(cnt)
-        y = np.empty(cnt)
         c = 0
         for d in range(D):
             if use_all or feasible[j, d]:
-                x[c] = dsoc[j, d]
-                y[c] = cost[j, d]
+                xs[c] = dsoc[j, d]
+                ys[c] = cost[j, d]
                 c += 1
+        x = xs[:cnt]
+        y = ys[:cnt]
         h = lower_hull(x, y, x_tol)
         m = h.size
         nv[j] = m
@@ -125,6 +125,26 @@ def envelopes(dsoc, cost, feasible, breaks, x_tol=1e-6, slope_cap=np.inf):
             slopes[j, s] = slopes[j, last]
         for s in range(M):
             slopes[j, s] = min(max(slopes[j, s], -slope_cap), slope_cap)
+
+
+@njit(cache=True)
+def envelopes(dsoc, cost, feasible, breaks, x_tol=1e-6, slope_cap=np.inf):
+    """For each row j: lower convex hull of the feasible (dsoc, cost) points, evaluated at
+    ``breaks``; segment slopes; the feasible dsoc range clipped to the breakpoints; slopes of
+    segments outside the range replaced by the nearest in-range slope (always-full or
+    always-empty segments: only a constant changes, the order stays nondecreasing); slopes
+    capped at ``slope_cap``. Rows without a feasible point use every point.
+
+    Returns (slopes (H, B-1), u_lo (H,), u_hi (H,), n_vertices (H,)).
+    """
+    H, D = dsoc.shape
+    M = breaks.size - 1
+    slopes = np.empty((H, M))
+    u_lo = np.empty(H)
+    u_hi = np.empty(H)
+    nv = np.empty(H, dtype=np.int64)
+    envelopes_into(dsoc, cost, feasible, breaks, x_tol, slope_cap, slopes, u_lo, u_hi, nv,
+                   np.empty(D), np.empty(D))
     return slopes, u_lo, u_hi, nv
 
 
@@ -144,9 +164,10 @@ def convex_slopes(x, y):
 
 
 @njit(cache=True)
-def nearest_vertex_decision(x, y, feasible, u0, x_tol=1e-6):
-    """Index of the decision on the lower convex hull of the feasible (x, y) whose x is nearest
-    to ``u0`` (every decision if none is feasible)."""
+def hull_vertices_into(x, y, feasible, x_tol, idx, hull_d, hull_x):
+    """The lower convex hull of the feasible (x, y) (every point if none is feasible), by
+    increasing x: decision indices into ``hull_d``, their x into ``hull_x``; ``idx`` (D,) is
+    scratch. Returns the number of vertices."""
     D = x.size
     cnt = 0
     for d in range(D):
@@ -155,18 +176,38 @@ def nearest_vertex_decision(x, y, feasible, u0, x_tol=1e-6):
     use_all = cnt == 0
     if use_all:
         cnt = D
-    idx = np.empty(cnt, dtype=np.int64)
     c = 0
     for d in range(D):
         if use_all or feasible[d]:
             idx[c] = d
             c += 1
-    h = lower_hull(x[idx], y[idx], x_tol)
-    best = 0
-    bd = np.inf
+    sel = idx[:cnt]
+    h = lower_hull(x[sel], y[sel], x_tol)
     for t in range(h.size):
-        dist = abs(x[idx[h[t]]] - u0)
+        hull_d[t] = sel[h[t]]
+        hull_x[t] = x[sel[h[t]]]
+    return h.size
+
+
+@njit(cache=True)
+def nearest_of(hull_x, hull_d, n, u0):
+    """The decision of the first vertex (in hull order) whose x is nearest to ``u0``."""
+    best = hull_d[0]
+    bd = np.inf
+    for t in range(n):
+        dist = abs(hull_x[t] - u0)
         if dist < bd:
             bd = dist
-            best = idx[h[t]]
+            best = hull_d[t]
     return best
+
+
+@njit(cache=True)
+def nearest_vertex_decision(x, y, feasible, u0, x_tol=1e-6):
+    """Index of the decision on the lower convex hull of the feasible (x, y) whose x is nearest
+    to ``u0`` (every decision if none is feasible)."""
+    D = x.size
+    hull_d = np.empty(D, dtype=np.int64)
+    hull_x = np.empty(D)
+    n = hull_vertices_into(x, y, feasible, x_tol, np.empty(D, dtype=np.int64), hull_d, hull_x)
+    return nearest_of(hull_x, hull_d, n, u0)

@@ -198,7 +198,7 @@ class OSQPProblem:
 
 def row_groups(L: QPLayout) -> dict[str, np.ndarray]:
     """Row indices of A by kind: equalities, one-sided (>= / <=) and two-sided bounds."""
-    H, M, MT = L.H, L.M, L.MT
+    H, M = L.H, L.M
     r = np.arange(build_matrices(L).shape[0])
     eq = np.concatenate([r[:2 * H], [4 * H]])
     ge = r[2 * H:3 * H]
@@ -240,3 +240,20 @@ def set_cvxpy_params(params, L: QPLayout, c2, q, lo, hi) -> None:
     params["b_le"].value = hi[g["le"]]
     params["box_lo"].value = lo[g["box"]]
     params["box_hi"].value = hi[g["box"]]
+
+
+def shift_solution(L: QPLayout, x: np.ndarray, y: np.ndarray):
+    """Primal/dual warm start for the next step: every per-step block moved one step earlier
+    (the last step repeated); the terminal block kept."""
+    xs = np.array(x, copy=True)
+    for start, width in ((L.iu, 1), (L.i_s, L.M), (L.iz, 1), (L.ilo, 1), (L.ihi, 1)):
+        blk = xs[start:start + L.H * width].reshape(L.H, width)
+        blk[:-1] = blk[1:].copy()
+    ys = np.array(y, copy=True)
+    H = L.H
+    row = 0
+    for _ in range(4):                  # E1, dynamics, soft lo, soft hi rows
+        blk = ys[row:row + H]
+        blk[:-1] = blk[1:].copy()
+        row += H
+    return xs, ys

@@ -1,0 +1,346 @@
+"""Convexification: the QP of one MPC step from the preview, the SOC and the terminal cost.
+
+For every horizon step the model is evaluated on a grid of the two free decisions; the stage
+cost (V of eq 16 with the step's pattern weights, without the SOC-only gamma2 term, plus the
+shortfall penalty; objective ``"fuel"``: fuel alone) against the SOC increment is replaced by
+its lower convex hull, evaluated at fixed breakpoints as segment slopes. The terminal cost on
+SOC_H (values of the DP-derived cost-to-go around the current SOC) is convexified the same way.
+Together with the gamma2 weights on the SOC states they give the QP's ``c2, q, l, u``
+(:mod:`emtmpc.control.qp`); A never changes.
+
+:meth:`Convexifier.build` does all of it in ONE compiled pass (:func:`linearise_step`): the
+horizon grid through the compiled model (:func:`emtmpc.model.fast.grid_rows_into`), stage costs,
+hulls, terminal slopes and the QP vectors, written into arrays allocated once, with no Python
+between the stages. The same pass takes the stage-0 hull on the finer command grid, from which
+:mod:`emtmpc.control.command` picks the command after the solve. Only the terminal's values
+(a Python object: oracle, causal or none) are computed before the pass.
+
+:meth:`Convexifier.reference` is the earlier path, kept as the cross-check: the numpy model
+(:meth:`EMTModel.evaluate`) and :mod:`emtmpc.objectives` (or the compiled model), the
+separate hull function, the terminal slopes and :func:`emtmpc.control.qp.vectors` in numpy.
+``tests/test_mpc.py`` checks that both give the same q, l, u.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numba import njit
+
+from emtmpc.control.base import Preview
+from emtmpc.control.envelope_batch import (
+    convex_slopes,
+    envelopes,
+    envelopes_into,
+    hull_vertices_into,
+    stage_cost_grid,
+    stage_cost_into,
+)
+from emtmpc.control.qp import QPLayout, vectors
+from emtmpc.model.emt import SOC_WINDOW, decision_grid
+from emtmpc.model.fast import (
+    N_OUT,
+    OUT_DSOC,
+    OUT_FUEL_RATE,
+    OUT_P_AMAX,
+    OUT_P_BMAX,
+    OUT_P_EMAX,
+    OUT_SHORTFALL,
+    FastGrid,
+    grid_columns,
+    grid_rows_into,
+    pack,
+)
+from emtmpc.objectives import blended_weights, j1_max, normalised
+
+Objective = Literal["paper", "fuel"]
+
+# layout of the constants vector of linearise_step
+(C_GAMMA1, C_GAMMA2, C_J1MAX, C_SF_PEN, C_X_TOL, C_SLOPE_CAP, C_SCALE, C_DELTA, C_DELTA_T,
+ C_W_T, C_SOC0) = range(11)
+N_CONST = 11
+HULL_X_TOL = 1e-6     # per-mille SOC: decisions closer than this count as one SOC increment
+
+
+@njit(cache=True)
+def linearise_step(params, bits, cols, col_mask, cols_cmd, col_mask_cmd,
+                   pv, pf, ppc, ppat, wtable, wblend, use_blend, soc, dt, cst, ignore_bits,
+                   breaks, zrel, tvals,
+                   rows, w, grid, mask, xs, cost, feas, slopes, u_lo, u_hi, nv, sx, sy,
+                   c2, q, lo, hi,
+                   grid1, mask1, xs1, cost1, feas1, idx1, hull_d, hull_x):
+    """One step's linearisation into the preallocated arrays (see :class:`Convexifier`):
+    preview rows (held at the last row beyond the preview), weights, model grid, stage costs,
+    hulls, terminal slopes, ``c2, q, l, u``; and the stage-0 hull on the command grid.
+    Returns the number of stage-0 hull vertices."""
+    H = rows.shape[1]
+    M = slopes.shape[1]
+    MT = zrel.size - 1
+    hp = pv.shape[0]
+    for j in range(H):
+        i = min(j, hp - 1)
+        rows[0, j] = pv[i]
+        rows[1, j] = pf[i]
+        rows[2, j] = ppc[i]
+        for c in range(3):
+            w[j, c] = wblend[j, c] if use_blend else wtable[ppat[i], c]
+    gamma1 = cst[C_GAMMA1]
+    j1max = cst[C_J1MAX]
+    sf_pen = cst[C_SF_PEN]
+    x_tol = cst[C_X_TOL]
+    scale = cst[C_SCALE]
+    delta = cst[C_DELTA]
+    delta_t = cst[C_DELTA_T]
+    w_t = cst[C_W_T]
+
+    # stage costs and their hulls over the horizon
+    p_smax = grid_rows_into(params, bits, cols, col_mask, rows[0], rows[1], rows[2], soc, dt,
+                            grid, mask)
+    stage_cost_into(grid[OUT_DSOC], grid[OUT_FUEL_RATE], grid[OUT_P_EMAX], grid[OUT_P_AMAX],
+                    grid[OUT_P_BMAX], p_smax, grid[OUT_SHORTFALL], mask, rows[0], rows[1],
+                    rows[2], w, dt, gamma1, j1max, sf_pen, ignore_bits, xs, cost, feas)
+    envelopes_into(xs, cost, feas, breaks, x_tol, cst[C_SLOPE_CAP], slopes, u_lo, u_hi, nv, sx, sy)
+    t_slopes = convex_slopes(zrel, tvals)
+
+    # QP vectors (the fixed entries were written once at set-up)
+    z_now = 1000.0 * (soc - cst[C_SOC0])
+    i_s = H
+    it = H + H * M + 3 * H
+    for j in range(H):
+        c2[j] = scale * (dt * w[j, 0] * cst[C_GAMMA2] / j1max / 1e6)
+        for m in range(M):
+            q[i_s + j * M + m] = (scale * slopes[j, m]) * delta
+        lo[4 * H + 1 + j] = u_lo[j]
+        hi[4 * H + 1 + j] = u_hi[j]
+    for m in range(MT):
+        q[it + m] = (scale * t_slopes[m]) * delta_t
+    lo[H] = z_now
+    hi[H] = z_now
+    lo[4 * H] = z_now - w_t
+    hi[4 * H] = z_now - w_t
+
+    # the stage-0 hull on the command grid
+    p1 = grid_rows_into(params, bits, cols_cmd, col_mask_cmd, rows[0, :1], rows[1, :1],
+                        rows[2, :1], soc, dt, grid1, mask1)
+    stage_cost_into(grid1[OUT_DSOC], grid1[OUT_FUEL_RATE], grid1[OUT_P_EMAX], grid1[OUT_P_AMAX],
+                    grid1[OUT_P_BMAX], p1, grid1[OUT_SHORTFALL], mask1, rows[0, :1], rows[1, :1],
+                    rows[2, :1], w[:1], dt, gamma1, j1max, sf_pen, ignore_bits, xs1, cost1, feas1)
+    return hull_vertices_into(xs1[0], cost1[0], feas1[0], HULL_X_TOL, idx1, hull_d, hull_x)
+
+
+@dataclass(frozen=True)
+class QPData:
+    """One step's QP: the gamma2 weights ``c2`` (H,) of P and ``q, l, u``. From
+    :meth:`Convexifier.build` these are views of its buffers, overwritten by the next step;
+    whoever keeps them copies them."""
+
+    c2: np.ndarray
+    q: np.ndarray
+    l: np.ndarray
+    u: np.ndarray
+
+    def copy(self) -> QPData:
+        return QPData(self.c2.copy(), self.q.copy(), self.l.copy(), self.u.copy())
+
+
+@dataclass(frozen=True)
+class Stage0Hull:
+    """The vertices of the stage-0 hull on the command grid (decision indices and their SOC
+    increments, by increasing increment): the decisions a command may be."""
+
+    decision: np.ndarray
+    dsoc_permille: np.ndarray
+
+
+class Convexifier:
+    """Builds each step's QP (see the module docstring).
+
+    ``objective="paper"``: the stage cost is V of eq (16) with the step's pattern weights
+    (J1 with the gamma1 price of charge; gamma2's SOC-holding term exactly on the SOC states);
+    ``"fuel"``: fuel alone (weights (1, 0, 0), no gamma1 price, no gamma2 term), so that only
+    the terminal cost values charge. Both keep J1's normalisation (fuel / J1max), so costs stay
+    in V-units and the configured scale and slope cap keep their meaning.
+    """
+
+    def __init__(self, model, objective_cfg, pattern_cfg, ahp_weights, cfg, layout: QPLayout,
+                 terminal, soc0: float, objective: Objective = "paper") -> None:
+        if objective not in ("paper", "fuel"):
+            from emtmpc.errors import ConfigError
+
+            raise ConfigError(f"MPC objective {objective!r}; allowed: paper, fuel")
+        self.model = model
+        self.obj = objective_cfg
+        self.objective = objective
+        self.pattern_cfg = pattern_cfg
+        self.cfg = cfg
+        self.layout = L = layout
+        self.terminal = terminal
+        self.soc0 = float(soc0)
+        self.j1max = j1_max(objective_cfg)
+        if objective == "fuel":
+            self.wtable = np.tile([1.0, 0.0, 0.0], (3, 1))
+            self.gamma1, self.gamma2 = 0.0, 0.0
+            self.ahp = {p: self.wtable[0] for p in ("low", "medium", "high")}
+        else:
+            self.ahp = ahp_weights
+            self.wtable = np.stack([np.asarray(ahp_weights[p], dtype=float)
+                                    for p in ("low", "medium", "high")])
+            self.gamma1, self.gamma2 = float(objective_cfg.gamma1_g), float(objective_cfg.gamma2_g)
+        self.breaks = L.breakpoints()
+        bat = model.battery
+        self.z_min = 1000.0 * (bat.soc_min - self.soc0)
+        self.z_max = 1000.0 * (bat.soc_max - self.soc0)
+        self.w_env, _, self.t_env = decision_grid(model, cfg.n_speed, cfg.n_torque)
+        self.w_cmd, _, self.t_cmd = decision_grid(model, cfg.n_speed_cmd, cfg.n_torque_cmd)
+        self.zrel = -L.w_t + L.delta_t * np.arange(L.MT + 1)
+        self._zrel_soc = self.zrel / 1000.0
+        self._blend = bool(cfg.blend_weights and pattern_cfg.blend_width_kmh > 0)
+
+        # the compiled pass's inputs and buffers, allocated once
+        self._params, self._bits = pack(model)
+        self._cols, self._col_mask = grid_columns(self._params, self._bits, self.w_env, self.t_env)
+        self._cols_cmd, self._col_mask_cmd = grid_columns(self._params, self._bits, self.w_cmd, self.t_cmd)
+        H, M, D, Dc = L.H, L.M, self.w_env.size, self.w_cmd.size
+        self._cst = np.zeros(N_CONST)
+        self._cst[[C_GAMMA1, C_GAMMA2, C_J1MAX, C_SF_PEN, C_X_TOL, C_SLOPE_CAP, C_SCALE, C_DELTA,
+                   C_DELTA_T, C_W_T, C_SOC0]] = (
+            self.gamma1, self.gamma2, self.j1max, cfg.shortfall_penalty_per_kw / 1e3, HULL_X_TOL,
+            cfg.slope_cap, cfg.cost_scale, L.delta, L.delta_t, L.w_t, self.soc0)
+        self._rows = np.empty((3, H))
+        self._w = np.empty((H, 3))
+        self._wblend = np.zeros((H, 3))
+        self._grid = np.empty((N_OUT, H, D))
+        self._mask = np.empty((H, D), dtype=np.int32)
+        self._xs = np.empty((H, D))
+        self._cost = np.empty((H, D))
+        self._feas = np.empty((H, D), dtype=np.bool_)
+        self._slopes = np.empty((H, M))
+        self._u_lo = np.empty(H)
+        self._u_hi = np.empty(H)
+        self._nv = np.empty(H, dtype=np.int64)
+        self._sx = np.empty(D)
+        self._sy = np.empty(D)
+        self._grid1 = np.empty((N_OUT, 1, Dc))
+        self._mask1 = np.empty((1, Dc), dtype=np.int32)
+        self._xs1 = np.empty((1, Dc))
+        self._cost1 = np.empty((1, Dc))
+        self._feas1 = np.empty((1, Dc), dtype=np.bool_)
+        self._idx1 = np.empty(Dc, dtype=np.int64)
+        self._hull_d = np.empty(Dc, dtype=np.int64)
+        self._hull_x = np.empty(Dc)
+        self.n_hull = 0
+        # q, l, u with their fixed entries (slack prices, fill and slack bounds, soft SOC
+        # bounds) written once by the reference builder; the pass overwrites the rest
+        q, lo, hi = vectors(L, np.zeros((H, M)), np.zeros(H), np.zeros(H), 0.0, self.z_min,
+                            self.z_max, np.zeros(L.MT))
+        self._c2 = np.zeros(H)
+        self._q, self._lo, self._hi = q, lo, hi
+        self.data = QPData(self._c2, self._q, self._lo, self._hi)
+
+    # ------------------------------------------------------------------ the compiled path
+    def build(self, k: int, soc: float, preview: Preview) -> QPData:
+        """The QP of step ``k`` at SOC ``soc`` (views of the buffers; the stage-0 hull is
+        :meth:`stage0`)."""
+        L = self.layout
+        hp = preview.horizon
+        pattern_end = int(preview.pattern[min(L.H, hp) - 1])
+        tvals = np.asarray(self.terminal.values(k, L.H, pattern_end, soc + self._zrel_soc), dtype=float)
+        if self._blend:
+            self._wblend[:] = self._weights(self._padded_v(preview))
+        self.n_hull = linearise_step(
+            self._params, self._bits, self._cols, self._col_mask, self._cols_cmd, self._col_mask_cmd,
+            preview.v, preview.force, preview.p_c, preview.pattern, self.wtable, self._wblend,
+            self._blend, float(soc), float(preview.dt), self._cst, SOC_WINDOW, self.breaks, self.zrel,
+            tvals, self._rows, self._w, self._grid, self._mask, self._xs, self._cost, self._feas,
+            self._slopes, self._u_lo, self._u_hi, self._nv, self._sx, self._sy,
+            self._c2, self._q, self._lo, self._hi,
+            self._grid1, self._mask1, self._xs1, self._cost1, self._feas1, self._idx1,
+            self._hull_d, self._hull_x)
+        return self.data
+
+    def stage0(self) -> Stage0Hull:
+        """The stage-0 hull of the last :meth:`build` (views)."""
+        n = self.n_hull
+        return Stage0Hull(self._hull_d[:n], self._hull_x[:n])
+
+    @property
+    def slopes(self) -> np.ndarray:
+        """The unscaled stage-cost slopes of the last :meth:`build` (H, M)."""
+        return self._slopes
+
+    # ------------------------------------------------------------------ the reference path
+    def _padded_v(self, preview: Preview) -> np.ndarray:
+        idx = np.minimum(np.arange(self.layout.H), preview.horizon - 1)
+        return preview.v[idx]
+
+    def _weights(self, v: np.ndarray) -> np.ndarray:
+        return blended_weights(v * 3.6, self.ahp, self.pattern_cfg.low_max_kmh,
+                               self.pattern_cfg.medium_max_kmh, self.pattern_cfg.blend_width_kmh)
+
+    def pad(self, preview: Preview) -> Preview:
+        """The preview held at its last row up to the horizon."""
+        H = self.layout.H
+        if preview.horizon >= H:
+            return preview
+        idx = np.minimum(np.arange(H), preview.horizon - 1)
+        return Preview(v=preview.v[idx], a=preview.a[idx], force=preview.force[idx],
+                       p_d=preview.p_d[idx], p_c=preview.p_c[idx], pattern=preview.pattern[idx],
+                       dt=preview.dt, source=preview.source)
+
+    def reference_stage_costs(self, preview: Preview, soc: float, grid: Literal["env", "cmd"],
+                              rows: int, numpy_model: bool = True):
+        """SOC increment [per mille], stage cost and feasibility on a decision grid, and the
+        weights, by the reference path: :meth:`EMTModel.evaluate` and :mod:`emtmpc.objectives`
+        (``numpy_model``), or the compiled model and :func:`stage_cost_grid`."""
+        preview = self.pad(preview)
+        m, dt = self.model, preview.dt
+        w_e, t_e = (self.w_env, self.t_env) if grid == "env" else (self.w_cmd, self.t_cmd)
+        if self._blend:
+            w = self._weights(preview.v[:rows])
+        else:
+            w = self.wtable[np.asarray(preview.pattern[:rows], dtype=int)]
+        if not numpy_model:
+            op = FastGrid(m, w_e, t_e)(preview.v[:rows], preview.force[:rows], preview.p_c[:rows], soc, dt)
+            x, cost, feas = stage_cost_grid(op.dsoc, op.fuel_rate, op.p_emax, op.p_amax, op.p_bmax,
+                                            float(op.p_smax), op.shortfall, op.mask,
+                                            np.ascontiguousarray(preview.v[:rows]),
+                                            np.ascontiguousarray(preview.force[:rows]),
+                                            np.ascontiguousarray(preview.p_c[:rows]),
+                                            np.ascontiguousarray(w), dt, self.gamma1, self.j1max,
+                                            self.cfg.shortfall_penalty_per_kw / 1e3, SOC_WINDOW)
+            return x, cost, feas, w
+        v = preview.v[:rows, None]
+        f = preview.force[:rows, None]
+        pc = preview.p_c[:rows, None]
+        op = m.evaluate(v, f, pc, soc, w_e[None, :], t_e[None, :], dt)
+        jn = normalised(op.fuel_rate, op.dsoc, self.soc0, op.p_emax, op.p_smax, op.p_d_demand,
+                        op.p_amax, op.p_bmax, pc, self.obj, self.soc0, dt)  # soc0: no gamma2
+        if self.objective == "fuel":        # fuel alone: J1 without the gamma1 price
+            jn = jn.copy()
+            jn[..., 0] = op.fuel_rate / self.j1max
+        cost = dt * (np.einsum("hdk,hk->hd", jn, w)
+                     + self.cfg.shortfall_penalty_per_kw * op.shortfall / 1e3)
+        feas = (op.mask & ~SOC_WINDOW) == 0
+        # Decisions that leave traction undelivered enter the hull only in steps where every
+        # decision does (their penalty slopes would otherwise dominate the QP's conditioning).
+        full = feas & (op.shortfall <= 0.0)
+        feas = np.where(np.any(full, axis=1, keepdims=True), full, feas)
+        return 1000.0 * op.dsoc, cost, feas, w
+
+    def reference(self, k: int, soc: float, preview: Preview, numpy_model: bool = True):
+        """The QP of step ``k`` by the reference path: ``(QPData, unscaled slopes)``."""
+        L, cfg = self.layout, self.cfg
+        preview = self.pad(preview)
+        dsoc, cost, feas, w = self.reference_stage_costs(preview, soc, "env", L.H, numpy_model)
+        slopes, u_lo, u_hi, _ = envelopes(dsoc, cost, feas, self.breaks, HULL_X_TOL, cfg.slope_cap)
+        pattern_end = int(preview.pattern[min(L.H, preview.horizon) - 1])
+        socs = soc + self.zrel / 1000.0
+        vals = self.terminal.values(k, L.H, pattern_end, socs)
+        t_slopes = convex_slopes(self.zrel, np.ascontiguousarray(vals, dtype=float))
+        z_now = 1000.0 * (soc - self.soc0)
+        c2 = preview.dt * w[:, 0] * self.gamma2 / self.j1max / 1e6
+        s = cfg.cost_scale
+        q, lo, hi = vectors(L, s * slopes, u_lo, u_hi, z_now, self.z_min, self.z_max, s * t_slopes)
+        return QPData(s * c2, q, lo, hi), slopes

@@ -1,0 +1,156 @@
+"""The MPC's QP solve with its status policy: which solver, which results are used.
+
+Two solvers take the same QP (:class:`~emtmpc.control.convexify.QPData`, the vectors of
+:mod:`emtmpc.control.qp`):
+
+* ``"chain"`` (the default, chosen by ``emt bench mpc --solvers``, docs/mpc.md):
+  :class:`~emtmpc.control.chainqp.ChainQP`, exact dynamic programming on the chain; no
+  iterations, no tolerance, a fixed amount of work per step.
+* ``"osqp"``: OSQP called directly (set up once, vectors updated in place, warm-started from
+  the previous plan shifted one step), iteration-bounded; the reference path.
+
+Status policy, one place for both: a result is **used** when the solver reports it solved
+(OSQP also: solved-inaccurate with primal residual below ``accept_prim_res`` and dual residual
+below ``accept_dual_res``, or stopped at ``max_iter`` with primal residual below
+``accept_prim_res`` when ``accept_max_iter``; counted), its values are finite, and — only when
+the controller runs under a real-time clock (``realtime``) — the solve took at most
+``time_budget_ms``. In simulation the iteration bound is the only bound: the wall clock never
+changes a simulated trajectory. Anything else is a failure named by kind; after one the OSQP
+state is cold-started, so one bad problem cannot poison the next through the warm start.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from emtmpc.control.chainqp import ChainQP
+from emtmpc.control.convexify import QPData
+from emtmpc.control.qp import OSQPProblem, QPLayout, shift_solution
+
+log = logging.getLogger(__name__)
+
+Solver = Literal["chain", "osqp"]
+
+
+@dataclass(frozen=True)
+class QPOutcome:
+    """One solve as the controller sees it: the primal vector (None on failure), the failure
+    kind (None when the result is used), iterations (0 for the chain solver), the solve's wall
+    time and whether an iteration-bounded (inexact) OSQP iterate was accepted."""
+
+    x: np.ndarray | None
+    failure: str | None
+    iterations: int
+    solve_s: float
+    inexact: bool = False
+
+
+class ChainBackend:
+    name = "chain"
+
+    def __init__(self, L: QPLayout) -> None:
+        self.solver = ChainQP(L)
+
+    def solve(self, d: QPData):
+        res = self.solver.solve(d.c2, d.q, d.l, d.u)
+        return res.x, None if res.ok else res.status_name, 0, False
+
+    def accepted(self, x: np.ndarray) -> None:
+        pass
+
+    def failed(self) -> None:
+        pass
+
+
+class OSQPBackend:
+    name = "osqp"
+
+    def __init__(self, L: QPLayout, settings: dict, policy) -> None:
+        self.L = L
+        self.problem = OSQPProblem(L, settings)
+        self.policy = policy
+        self._y = None
+
+    def solve(self, d: QPData):
+        import osqp
+
+        res = self.problem.solve(d.c2, d.q, d.l, d.u)
+        info = res.info
+        st = info.status_val
+        p = self.policy
+        inexact = False
+        bad: str | None = None
+        if st == osqp.SolverStatus.OSQP_SOLVED:
+            pass
+        elif st == osqp.SolverStatus.OSQP_SOLVED_INACCURATE:
+            if not (info.prim_res < p.accept_prim_res and info.dual_res < p.accept_dual_res):
+                bad = "inaccurate"
+        elif st == osqp.SolverStatus.OSQP_MAX_ITER_REACHED and p.accept_max_iter:
+            # iteration-bounded ADMM: the iterate is used when its plan is primal feasible to
+            # tolerance; its optimality is then only approximate (counted)
+            if not info.prim_res < p.accept_prim_res:
+                bad = str(info.status)
+            else:
+                inexact = True
+        else:
+            bad = str(info.status)
+        self._y = res.y
+        return res.x, bad, int(info.iter), inexact
+
+    def accepted(self, x: np.ndarray) -> None:
+        self.problem.warm_start(*shift_solution(self.L, x, self._y))
+
+    def failed(self) -> None:
+        self.problem.reset_state()
+
+
+class QPStage:
+    """Solves each step's QP with the configured solver and applies the status policy.
+
+    ``realtime``: the controller runs under a real-time clock (the CAN HIL sets it); only then
+    does ``time_budget_ms`` act, as a failure of a solve that took longer and as OSQP's
+    ``time_limit``. ``clock`` is the wall clock the budget is measured with."""
+
+    def __init__(self, L: QPLayout, cfg, solver: Solver = "chain", realtime: bool = False,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        self.L = L
+        self.cfg = cfg
+        self.realtime = bool(realtime)
+        self.clock = clock
+        if solver == "chain":
+            self.backend: ChainBackend | OSQPBackend = ChainBackend(L)
+        elif solver == "osqp":
+            settings = cfg.osqp.model_dump()
+            if self.realtime:
+                settings["time_limit"] = cfg.time_budget_ms / 1e3
+            self.backend = OSQPBackend(L, settings, cfg)
+        else:
+            from emtmpc.errors import ConfigError
+
+            raise ConfigError(f"MPC solver {solver!r}; allowed: chain, osqp")
+        self.solver = solver
+
+    def solve(self, d: QPData) -> QPOutcome:
+        t0 = self.clock()
+        x, bad, iters, inexact = self.backend.solve(d)
+        dt = self.clock() - t0
+        if bad is None and (x is None or not np.all(np.isfinite(x))):
+            bad = "nan"
+        if bad is None and self.realtime and dt * 1e3 > self.cfg.time_budget_ms:
+            bad = "time"
+        if bad is None:
+            self.backend.accepted(x)
+            return QPOutcome(x, None, iters, dt, inexact)
+        self.backend.failed()
+        return QPOutcome(None, bad, iters, dt, False)
+
+    @property
+    def refactorisations(self) -> int:
+        b = self.backend
+        return b.problem.refactorisations if isinstance(b, OSQPBackend) else 0
