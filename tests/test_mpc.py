@@ -167,6 +167,7 @@ class _Flaky:
         self.inner = inner
         self.mode = None
         self.name = inner.name
+        self.checks_finite = inner.checks_finite
 
     def solve(self, d):
         if self.mode == "exception":

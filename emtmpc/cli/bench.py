@@ -43,39 +43,74 @@ def bench_dp(
 @bench_app.command("mpc")
 def bench_mpc(
     cycle: str = typer.Option("reference", "--cycle"),
-    horizons: str = typer.Option("10,20,50", "--horizons", help="Comma-separated horizons [steps]."),
+    horizons: str = typer.Option("20,50", "--horizons", help="Comma-separated horizons [steps]."),
     preview: str = typer.Option("predicted", "--preview", help="predicted (causal, default) or perfect."),
-    terminal: str = typer.Option("causal", "--terminal", help="causal (default) or oracle."),
-    repeats: int = typer.Option(3, "--repeats", help="Identical runs per horizon; the median-p99 run is reported."),
+    terminal: str = typer.Option("none", "--terminal",
+                                 help="none (default: no training), causal (trains three DPs first) or oracle."),
+    repeats: int = typer.Option(1, "--repeats", help="Identical runs per horizon; the median-p99 run is reported."),
+    solvers: str = typer.Option("", "--solvers",
+                                help="Compare QP solvers on captured closed-loop QPs, e.g. chain,osqp,daqp,piqp,clarabel "
+                                     "(takes minutes)."),
+    other_cycle: str = typer.Option("us06_tracked", "--other-cycle", help="Second cycle of the solver comparison."),
+    plot: str = typer.Option("bench_mpc_latency.png", "--plot", help="Histogram and CDF PNG ('' for none)."),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
-    """MPC per-step latency (linearisation included) over a whole cycle per horizon, and the same
-    QPs re-solved by plain cvxpy problem.solve() in the same run."""
+    """MPC per-step latency (linearisation included) over a whole cycle per horizon, the same QPs
+    re-solved by plain cvxpy problem.solve() in the same run, and optionally the QP solvers
+    compared on the QPs of whole closed-loop runs."""
+    from pathlib import Path
+
+    from emtmpc.control.bench import SOLVERS
     from emtmpc.control.bench import bench_mpc as run
 
     try:
         hs = [int(h) for h in horizons.split(",") if h.strip()]
     except ValueError:
-        raise EmtError(f"--horizons {horizons!r}: expected comma-separated integers such as 10,20,50") from None
+        raise EmtError(f"--horizons {horizons!r}: expected comma-separated integers such as 20,50") from None
     if not hs or any(not 1 <= h <= 500 for h in hs):
         raise EmtError(f"--horizons {horizons!r}: each horizon must be in 1..500")
-    if preview not in ("predicted", "perfect") or terminal not in ("causal", "oracle"):
-        raise EmtError(f"--preview {preview!r} / --terminal {terminal!r}: allowed predicted|perfect, causal|oracle")
+    if preview not in ("predicted", "perfect") or terminal not in ("none", "causal", "oracle"):
+        raise EmtError(f"--preview {preview!r} / --terminal {terminal!r}: allowed predicted|perfect, "
+                       "none|causal|oracle")
     if not 1 <= repeats <= 20:
         raise EmtError(f"--repeats {repeats}: allowed 1..20")
-    doc = run(cycle, hs, preview=preview, terminal=terminal, repeats=repeats)
+    names = [s.strip() for s in solvers.split(",") if s.strip()]
+    unknown = [s for s in names if s not in SOLVERS]
+    if unknown:
+        raise EmtError(f"--solvers {solvers!r}: unknown {', '.join(unknown)}; allowed {', '.join(SOLVERS)}")
+
+    def progress(msg: str) -> None:
+        print(f"emt bench mpc: {msg}", file=sys.stderr, flush=True)
+
+    doc = run(cycle, hs, preview=preview, terminal=terminal, repeats=repeats, solvers=names,
+              other_cycle=other_cycle, plot=Path(plot) if plot else None, progress=progress)
     if as_json:
         echo_json(doc)
         return
-    typer.echo(f"MPC on {doc['cycle']} ({terminal} terminal, {preview} preview), load {doc['loadavg_1min']}")
+    typer.echo(f"MPC on {doc['cycle']} ({terminal} terminal, {preview} preview, solver {doc['solver']}), "
+               f"load {doc['loadavg_1min']}")
     for r in doc["runs"]:
         st, cv = r["step"], r["cvxpy_step"]
-        typer.echo(f"H={r['horizon']:3d}: step median {st['median_ms']:.3f} ms, p99 {st['p99_ms']:.3f} ms, "
-                   f"max {st['max_ms']:.3f} ms | cvxpy step median {cv['median_ms']:.3f} ms, "
-                   f"p99 {cv['p99_ms']:.3f} ms | ratio {r['ratio_cvxpy_over_direct_median']:.1f}x median, "
-                   f"{r['ratio_cvxpy_over_direct_p99']:.1f}x p99 | failures {sum(r['failures'].values())} | "
-                   f"p99 over {len(r['repeats'])} runs: "
-                   + ", ".join(f"{x['step_p99_ms']:.2f}" for x in r["repeats"]) + " ms")
+        tgt = r["target_p99_over_calibration"]
+        typer.echo(f"H={r['horizon']:3d}: step median {st['median_ms']:.3f} ms, p99 {st['p99_ms']:.3f} ms "
+                   f"({r['p99_over_calibration']:.0f}x calibration {r['calibration_us']:.2f} us"
+                   + (f", target {tgt:.0f}x: {'met' if r['target_met'] else 'missed'}" if tgt else "")
+                   + f"), max {st['max_ms']:.3f} ms, cpu p99 {r['step_cpu']['p99_ms']:.3f} ms | set-up (step 0) "
+                   f"{r['setup_ms']:.1f} ms | cvxpy step median {cv['median_ms']:.3f} ms, p99 {cv['p99_ms']:.3f} ms | "
+                   f"ratio {r['ratio_cvxpy_over_direct_median']:.1f}x median, "
+                   f"{r['ratio_cvxpy_over_direct_p99']:.1f}x p99 | failures {sum(r['failures'].values())}")
+    if doc.get("plot"):
+        typer.echo(f"latency histogram and CDF: {doc['plot']}")
+    cmp_ = doc.get("solver_comparison")
+    if cmp_:
+        typer.echo(f"solvers on {', '.join(cmp_['sets'])}; reference {cmp_['reference']}")
+        typer.echo(f"{'solver':9s} {'median ms':>10s} {'p99 ms':>9s} {'max ms':>9s} {'failures':>8s} "
+                   f"{'|dobj| max':>11s} {'|du0| max':>10s}")
+        for name, s in cmp_["solvers"].items():
+            fmt = lambda v: "-" if v is None else f"{v:.1e}"  # noqa: E731
+            typer.echo(f"{name:9s} {s['median_ms']:10.3f} {s['p99_ms']:9.3f} {s['max_ms']:9.3f} {s['failures']:8d} "
+                       f"{fmt(s['objective_rel_diff_max']):>11s} {fmt(s['u0_diff_permille_max']):>10s}")
+        typer.echo(f"best p99 among the never-failing: {cmp_['best_p99_never_failing']}")
 
 
 @bench_app.command("ekf")

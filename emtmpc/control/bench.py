@@ -1,20 +1,35 @@
-"""MPC latency benchmark: the controller's per-step latency over a whole cycle, and the same QPs
-re-solved through a plain cvxpy ``problem.solve()`` in the same run (``emt bench mpc``).
+"""MPC latency benchmark (``emt bench mpc``): the controller's per-step latency over a whole
+cycle, the same QPs re-solved by a plain cvxpy ``problem.solve()`` in the same run, and (with
+``solvers``) the QP solvers compared on the QPs of whole closed-loop runs.
 
-For each horizon H the causal MPC (causal terminal cost, predicted preview: the default) runs
-the whole cycle in THE closed loop (:func:`emtmpc.sim.loop.simulate`). Per step it records
+**Latency.** For each horizon H the MPC (causal terminal cost, predicted preview: the default)
+runs the whole cycle in THE closed loop (:func:`emtmpc.sim.loop.simulate`). Per step:
 
-* ``step``: the wall time of ``controller.step`` as the loop measures it — linearisation (the
-  horizon grid through the compiled model, stage costs, hulls, terminal slopes, QP vectors),
-  OSQP's vector update and warm-started solve, and the command's decision selection;
-* ``build`` and ``solve``: the linearisation and the OSQP update + solve alone.
+* ``step``: the wall time of ``controller.step`` as the loop measures it — the linearisation
+  (one compiled pass: horizon grid, stage costs, hulls, terminal slopes, QP vectors, stage-0
+  hull), the QP solve, and the command selection; ``step_cpu``: the same call's thread CPU time
+  (what the step costs without the other processes of a shared machine preempting it);
+* ``build`` and ``solve``: the linearisation and the solve alone.
 
-Every QP (its P diagonal, q, l, u) is captured; afterwards each is re-solved in order through
-the cvxpy twin (:func:`emtmpc.control.qp.cvxpy_problem`, DPP parameters, OSQP with the same
-settings, cvxpy's warm start on). ``cvxpy_step`` = ``build`` + the cvxpy ``solve()`` call + the
-command selection: what the controller would cost with cvxpy in its solve path. The ratio
-``cvxpy_step / step`` of medians and of p99s is the figure. Step 0 (OSQP set-up, cvxpy's
-canonicalisation) is reported separately and excluded from the statistics.
+Step 0 (first-call set-up: OSQP's factorisation when OSQP is the solver, numba's dispatch of
+each compiled function's first call) is reported as ``setup_ms`` and excluded from the
+statistics. ``calibration_us`` is a fixed small numpy workload timed just before each run (the
+machine's speed at that moment, unchanged since the first benchmark so the figures stay
+comparable); ``p99_over_calibration`` is the step p99 in units of it, the stable figure on a
+shared VM whose speed varies by 2x.
+
+**cvxpy.** Every QP is captured and afterwards re-solved in order through the cvxpy twin
+(:func:`emtmpc.control.qp.cvxpy_problem`, DPP parameters, OSQP with the configured settings,
+cvxpy's warm start): ``cvxpy_step`` = ``build`` + the ``solve()`` call + the command selection,
+what the controller would cost with cvxpy in its solve path.
+
+**Solvers** (``solvers=...``): the QPs of whole closed-loop runs on ``cycle`` and
+``other_cycle`` under both objectives (paper, fuel) are solved by each solver in the order the
+controller met them: ``chain`` (the exact DP of :mod:`emtmpc.control.chainqp`), ``osqp``
+(direct, set up once, warm-started from the previous solution shifted: the controller's OSQP
+path), ``daqp`` (dense dual active set), ``piqp`` (sparse proximal interior point),
+``clarabel`` (sparse interior point, default tolerances). Per solver: median, p99 and max solve
+time, failures, and the objective and u_0 differences against Clarabel at tight tolerances.
 """
 
 from __future__ import annotations
@@ -24,25 +39,119 @@ import logging
 import os
 import platform
 import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import numpy as np
+import scipy.sparse as sp
 
 from emtmpc.timing import gc_off
 
 log = logging.getLogger(__name__)
 
-TARGET_P99_MS_H20 = 1.0
+#: targets of issue 13, in units of the calibration workload (step p99)
+TARGET_P99_OVER_CALIBRATION = {20: 150.0, 50: 300.0}
+#: the step at H = 20 at least this many times faster at p99 than through cvxpy's solve()
+TARGET_CVXPY_RATIO_P99 = 10.0
+SOLVERS = ("chain", "osqp", "daqp", "piqp", "clarabel")
 
 
-def _stats(ms: np.ndarray) -> dict[str, float]:
+def _stats(ms) -> dict[str, float]:
     ms = np.asarray(ms, dtype=float)
     return {"median_ms": round(float(np.median(ms)), 4), "p99_ms": round(float(np.percentile(ms, 99)), 4),
             "max_ms": round(float(ms.max()), 4), "mean_ms": round(float(ms.mean()), 4)}
 
 
+def _calibration_us() -> float:
+    """Median time of one fixed small numpy workload here (the machine's speed at that moment;
+    on a shared VM it varies by 1.5-2x between runs, and so do the figures). Unchanged since
+    the first MPC benchmark, so that ratios to it stay comparable."""
+    a, b = np.eye(20), np.ones((20, 20))
+    ts = []
+    for _ in range(3000):
+        t0 = time.perf_counter_ns()
+        (a @ b).sum()
+        ts.append(time.perf_counter_ns() - t0)
+    return round(float(np.median(ts)) / 1e3, 3)
+
+
+# ----------------------------------------------------------------------------- capture
+class _Recorder:
+    """Wraps a controller's QP stage: copies every QP it is given (and the solution used) and
+    the thread CPU time of each controller step. The controller itself has no benchmark
+    hooks."""
+
+    def __init__(self, mpc) -> None:
+        self.mpc = mpc
+        self.inner = mpc.qp
+        self.qps: list = []
+        self.cpu_ms: list[float] = []
+        mpc.qp = self
+
+    def solve(self, d):
+        out = self.inner.solve(d)
+        self.qps.append((d.copy(), None if out.x is None else np.array(out.x)))
+        return out
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+class _CpuTimed:
+    """The controller seen by the loop, with the thread CPU time of each step recorded."""
+
+    def __init__(self, mpc, rec: _Recorder) -> None:
+        self._mpc = mpc
+        self._rec = rec
+        self.name = mpc.name
+
+    def reset(self, soc0: float) -> None:
+        self._mpc.reset(soc0)
+
+    def step(self, obs, preview):
+        t0 = time.thread_time_ns()
+        cmd = self._mpc.step(obs, preview)
+        self._rec.cpu_ms.append((time.thread_time_ns() - t0) / 1e6)
+        return cmd
+
+    def report(self) -> dict:
+        return self._mpc.report()
+
+
+def _closed_loop(ctx, H: int, preview: str, terminal, objective: str, solver: str | None = None):
+    """One whole-cycle closed-loop run; returns (controller, recorder, SimResult)."""
+    from emtmpc.control.mpc import MPCController, load_mpc_config
+    from emtmpc.sim.loop import simulate
+
+    over = {"horizon": int(H)} | ({"solver": solver} if solver else {})
+    mpc = MPCController(ctx, load_mpc_config(**over), terminal, name=f"mpc-H{H}", objective=objective)
+    rec = _Recorder(mpc)
+    gc.collect()
+    with gc_off():
+        res = simulate(_CpuTimed(mpc, rec), ctx, preview=preview, horizon=int(H))
+    return mpc, rec, res
+
+
+def terminal_for(ctx, kind: str):
+    """The terminal cost of the benchmark runs (built before any timing)."""
+    if kind == "none":
+        from emtmpc.control.costtogo import ZeroTerminal
+
+        return ZeroTerminal()
+    if kind == "oracle":
+        from dp_offline import run
+        from emtmpc.control.costtogo import OracleTerminal
+
+        return OracleTerminal(run(ctx))
+    from emtmpc.control.mpc import causal_terminal_for
+
+    return causal_terminal_for(ctx)
+
+
+# ----------------------------------------------------------------------------- cvxpy
 def _cvxpy_resolve(layout, captured, osqp_settings: dict) -> tuple[np.ndarray, dict]:
     """Re-solve every captured QP through cvxpy; per-solve wall times [ms] and the agreement
-    with the direct OSQP solutions over the steps both solved to tolerance."""
+    with the controller's solutions."""
     import warnings
 
     import cvxpy as cp
@@ -54,18 +163,18 @@ def _cvxpy_resolve(layout, captured, osqp_settings: dict) -> tuple[np.ndarray, d
     settings["polish"] = settings.pop("polishing", False)
     ts = np.empty(len(captured))
     du, dobj = [], []
-    for i, (c2, q, lo, hi, x_direct, ok_direct) in enumerate(captured):
+    for i, (d, x_used) in enumerate(captured):
         t0 = time.perf_counter()
-        set_cvxpy_params(params, layout, c2, q, lo, hi)
+        set_cvxpy_params(params, layout, d.c2, d.q, d.l, d.u)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")     # "solution may be inaccurate": counted below
             prob.solve(solver=cp.OSQP, warm_start=True, **settings)
         ts[i] = (time.perf_counter() - t0) * 1e3
-        if ok_direct and prob.status == cp.OPTIMAL and x.value is not None:
-            du.append(abs(float(x.value[layout.iu]) - float(x_direct[layout.iu])))
-            d = p_diagonal(layout, c2)
-            f = lambda z: 0.5 * float(d @ (z * z)) + float(q @ z)  # noqa: E731
-            dobj.append(abs(f(x.value) - f(x_direct)) / (1.0 + abs(f(x_direct))))
+        if x_used is not None and prob.status == cp.OPTIMAL and x.value is not None:
+            du.append(abs(float(x.value[layout.iu]) - float(x_used[layout.iu])))
+            pd = p_diagonal(layout, d.c2)
+            f = lambda z: 0.5 * float(pd @ (z * z)) + float(d.q @ z)  # noqa: E731
+            dobj.append(abs(f(x.value) - f(x_used)) / (1.0 + abs(f(x_used))))
     du_a, do_a = np.asarray(du), np.asarray(dobj)
     agree = {"steps_both_solved": int(du_a.size),
              "u0_diff_permille_median": float(np.median(du_a)) if du_a.size else None,
@@ -75,83 +184,276 @@ def _cvxpy_resolve(layout, captured, osqp_settings: dict) -> tuple[np.ndarray, d
     return ts, agree
 
 
-def _calibration_us() -> float:
-    """Median time of one fixed small numpy workload here (the machine's speed at that moment;
-    on a shared VM it varies by 1.5-2x between runs, and so do the figures)."""
-    a, b = np.eye(20), np.ones((20, 20))
-    ts = []
-    for _ in range(3000):
-        t0 = time.perf_counter_ns()
-        (a @ b).sum()
-        ts.append(time.perf_counter_ns() - t0)
-    return round(float(np.median(ts)) / 1e3, 3)
+# ----------------------------------------------------------------------------- solvers
+class _QPMatrices:
+    """The QP of a layout in the forms the solvers take: sparse A with l, u (OSQP), the rows
+    split into equalities and inequalities (Clarabel, PIQP), dense (DAQP)."""
+
+    def __init__(self, L) -> None:
+        from emtmpc.control.qp import build_matrices, row_groups
+
+        self.L = L
+        self.A = build_matrices(L).tocsc()
+        g = row_groups(L)
+        self.eq = g["eq"]
+        self.ineq_lo = np.concatenate([g["ge"], g["box"], g["nonneg"]])   # rows with a finite l
+        self.ineq_hi = np.concatenate([g["le"], g["box"]])                 # rows with a finite u
+        Acsr = self.A.tocsr()
+        self.A_eq = Acsr[self.eq].tocsc()
+        self.G = sp.vstack([-Acsr[self.ineq_lo], Acsr[self.ineq_hi]]).tocsc()   # G x <= h
+        self.A_dense = self.A.toarray()
+
+    def h(self, lo, hi):
+        return np.concatenate([-lo[self.ineq_lo], hi[self.ineq_hi]])
 
 
-def bench_mpc(cycle: str = "reference", horizons=(10, 20, 50), preview: str = "predicted",
-              terminal: str = "causal", progress=None, repeats: int = 3) -> dict:
+def _solver_fns(L, M: _QPMatrices, osqp_settings: dict) -> dict[str, Callable]:
+    """name -> solve(c2, q, lo, hi) -> (x or None, ok), each with its state set up once."""
+    from emtmpc.control.chainqp import ChainQP
+    from emtmpc.control.qp import OSQPProblem, p_diagonal, shift_solution
+
+    fns: dict[str, Callable] = {}
+    chain = ChainQP(L)
+
+    def f_chain(c2, q, lo, hi):
+        r = chain.solve(c2, q, lo, hi)
+        return (np.array(r.x) if r.ok else None), r.ok
+
+    fns["chain"] = f_chain
+
+    osqp_state = {"p": OSQPProblem(L, {k: v for k, v in osqp_settings.items() if k != "time_limit"})}
+
+    def f_osqp(c2, q, lo, hi):
+        import osqp
+
+        p = osqp_state["p"]
+        res = p.solve(c2, q, lo, hi)
+        st = res.info.status_val
+        ok = st == osqp.SolverStatus.OSQP_SOLVED or (
+            st in (osqp.SolverStatus.OSQP_SOLVED_INACCURATE, osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
+            and res.info.prim_res < 1e-2)
+        if ok:
+            p.warm_start(*shift_solution(L, res.x, res.y))
+        else:
+            p.reset_state()
+        return (np.array(res.x) if ok else None), ok
+
+    fns["osqp"] = f_osqp
+
+    def f_daqp(c2, q, lo, hi):
+        import daqp
+
+        H = np.diag(p_diagonal(L, c2))
+        # DAQP takes dense rows; equalities as sense 5; infinite bounds as +-1e30
+        bu = np.where(np.isfinite(hi), hi, 1e30)
+        bl = np.where(np.isfinite(lo), lo, -1e30)
+        sense = np.where(lo == hi, 5, 0).astype(np.int32)
+        x, _, flag, _ = daqp.solve(H, q, M.A_dense, bu, bl, sense)
+        ok = flag == 1 and np.all(np.isfinite(x))
+        return (np.asarray(x) if ok else None), ok
+
+    fns["daqp"] = f_daqp
+
+    def f_piqp(c2, q, lo, hi):
+        import piqp
+
+        s = piqp.SparseSolver()
+        s.settings.verbose = False
+        s.setup(sp.diags(p_diagonal(L, c2), format="csc"), q, M.A_eq, lo[M.eq], M.G, None, M.h(lo, hi))
+        st = s.solve()
+        ok = st == piqp.PIQP_SOLVED
+        return (np.array(s.result.x) if ok else None), ok
+
+    fns["piqp"] = f_piqp
+
+    def f_clarabel(c2, q, lo, hi, tight=False):
+        import clarabel
+
+        st = clarabel.DefaultSettings()
+        st.verbose = False
+        if tight:
+            st.tol_gap_abs, st.tol_gap_rel, st.tol_feas, st.tol_ktratio = 1e-10, 1e-12, 1e-11, 1e-10
+            st.max_iter = 400
+        Aall = sp.vstack([M.A_eq, M.G]).tocsc()
+        b = np.concatenate([lo[M.eq], M.h(lo, hi)])
+        cones = [clarabel.ZeroConeT(M.eq.size), clarabel.NonnegativeConeT(M.G.shape[0])]
+        sol = clarabel.DefaultSolver(sp.diags(p_diagonal(L, c2), format="csc"), q, Aall, b, cones, st).solve()
+        ok = str(sol.status) == "Solved"
+        return (np.array(sol.x) if ok else None), ok
+
+    fns["clarabel"] = f_clarabel
+    fns["_reference"] = lambda c2, q, lo, hi: f_clarabel(c2, q, lo, hi, tight=True)
+    return fns
+
+
+def compare_solvers(qp_sets: Sequence[tuple[str, object, list]], solvers: Sequence[str], osqp_settings: dict,
+                    progress: Callable[[str], None] | None = None) -> dict:
+    """Solve every captured QP of every set (label, layout, [(QPData, x), ...]) with each solver
+    in order; per solver the figures of the module docstring."""
+    from emtmpc.control.qp import p_diagonal
+
+    out: dict[str, dict] = {}
+    per: dict[str, dict[str, list]] = {s: {"ms": [], "du": [], "dobj": [], "fail": []} for s in solvers}
+    for label, L, captured in qp_sets:
+        M = _QPMatrices(L)
+        fns = _solver_fns(L, M, osqp_settings)
+        if progress:
+            progress(f"solvers: tight Clarabel reference on {label} ({len(captured)} QPs)")
+        refs = [fns["_reference"](d.c2, d.q, d.l, d.u)[0] for d, _ in captured]
+        for s in solvers:
+            if progress:
+                progress(f"solvers: {s} on {label}")
+            fn = fns[s]
+            rec = per[s]
+            with gc_off():
+                for (d, _), xr in zip(captured, refs):
+                    t0 = time.perf_counter()
+                    x, ok = fn(d.c2, d.q, d.l, d.u)
+                    rec["ms"].append((time.perf_counter() - t0) * 1e3)
+                    if not ok or x is None:
+                        rec["fail"].append(label)
+                        continue
+                    if xr is None:
+                        continue
+                    pd = p_diagonal(L, d.c2)
+                    fx = 0.5 * float(pd @ (x * x)) + float(d.q @ x)
+                    fr = 0.5 * float(pd @ (xr * xr)) + float(d.q @ xr)
+                    rec["dobj"].append((fx - fr) / (1.0 + abs(fr)))
+                    rec["du"].append(abs(float(x[L.iu]) - float(xr[L.iu])))
+    for s in solvers:
+        r = per[s]
+        du, do = np.asarray(r["du"]), np.asarray(r["dobj"])
+        out[s] = {"solves": len(r["ms"]), **_stats(r["ms"]), "failures": len(r["fail"]),
+                  "objective_rel_diff_max": float(np.max(np.abs(do))) if do.size else None,
+                  "objective_rel_diff_median": float(np.median(np.abs(do))) if do.size else None,
+                  "objective_above_reference_max": float(do.max()) if do.size else None,
+                  "u0_diff_permille_max": float(du.max()) if du.size else None,
+                  "u0_diff_permille_median": float(np.median(du)) if du.size else None}
+    ok = [s for s in solvers if out[s]["failures"] == 0]
+    best = min(ok, key=lambda s: out[s]["p99_ms"]) if ok else None
+    return {"sets": [f"{label} ({len(c)} QPs)" for label, _, c in qp_sets], "reference": "clarabel, "
+            "gap 1e-10 abs / 1e-12 rel, feasibility 1e-11", "solvers": out,
+            "best_p99_never_failing": best}
+
+
+# ----------------------------------------------------------------------------- plots
+def plot_latency(runs: list[dict], step_ms: dict[int, np.ndarray], path: Path) -> Path:
+    """Histogram and CDF of the step latency per horizon (one PNG)."""
+    from matplotlib.figure import Figure
+
+    from emtmpc.plots import _save
+
+    fig = Figure(figsize=(10, 4))
+    ax1, ax2 = fig.subplots(1, 2)
+    for r in runs:
+        H = r["horizon"]
+        ms = np.sort(step_ms[H])
+        ax1.hist(ms, bins=60, histtype="step", label=f"H = {H}")
+        ax2.plot(ms, np.arange(1, ms.size + 1) / ms.size, label=f"H = {H}")
+        ax2.axvline(r["step"]["p99_ms"], ls=":", lw=0.8, color=ax2.lines[-1].get_color())
+    ax1.set_xlabel("step latency [ms]")
+    ax1.set_ylabel("steps")
+    ax1.set_yscale("log")
+    ax2.set_xlabel("step latency [ms]")
+    ax2.set_ylabel("fraction of steps")
+    ax2.set_xscale("log")
+    ax2.grid(True, which="both", alpha=0.3)
+    for ax in (ax1, ax2):
+        ax.legend()
+    fig.suptitle(f"MPC step latency (wall, steps 1..N-1; dotted: p99), calibration "
+                 f"{runs[0]['calibration_us']:.2f} us")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+# ----------------------------------------------------------------------------- the benchmark
+def bench_mpc(cycle: str = "reference", horizons=(20, 50), preview: str = "predicted",
+              terminal: str = "causal", repeats: int = 1, solvers: Sequence[str] = (),
+              other_cycle: str = "us06_tracked", plot: Path | None = None,
+              progress: Callable[[str], None] | None = None) -> dict:
     """Per horizon, ``repeats`` identical closed-loop runs (the controller is deterministic; only
     the timing varies); the run with the median step p99 is reported in full, every run's
-    median and p99 beside it."""
-    from emtmpc.control.mpc import make_causal_mpc
+    median and p99 beside it. ``progress(message)`` is called at every stage."""
+    from emtmpc.control.mpc import load_mpc_config
     from emtmpc.sim.context import make_context
-    from emtmpc.sim.loop import simulate
 
+    note = progress or (lambda msg: None)
     ctx = make_context(cycle)
+    note(f"terminal cost ({terminal}) for {cycle}")
+    term = terminal_for(ctx, terminal)
+    cfg = load_mpc_config()
+    step_ms: dict[int, np.ndarray] = {}
 
-    def one(H: int) -> dict:
-        # the terminal cost (causal: trained once, cached; oracle: the memoised DP) is built
-        # before the loop starts: it is not part of the timing
-        mpc = make_causal_mpc(ctx, {"overrides": {"horizon": int(H), "terminal": terminal},
-                                    "name": f"mpc-H{H}"})
-        mpc.capture = []
+    def one(H: int, rep: int) -> dict:
+        note(f"H={H}: closed-loop run {rep + 1}/{repeats} on {cycle} ({ctx.n} steps)")
         calibration = _calibration_us()      # the machine's speed just before this run
-        gc.collect()
-        with gc_off():
-            res = simulate(mpc, ctx, preview=preview, horizon=int(H))
-        step_ms = res.trace.step_time_s * 1e3
+        mpc, rec, res = _closed_loop(ctx, H, preview, term, "paper")
+        wall = res.trace.step_time_s * 1e3
+        cpu = np.asarray(rec.cpu_ms)
         build_ms = np.asarray(mpc.stats.build_ms)
         solve_ms = np.asarray(mpc.stats.solve_ms)
-        command_ms = step_ms - build_ms - solve_ms     # decision selection + bookkeeping
+        command_ms = wall - build_ms - solve_ms     # decision selection + bookkeeping
+        note(f"H={H}: re-solving {len(rec.qps)} QPs through cvxpy")
         with gc_off():
-            cvx_ms, agree = _cvxpy_resolve(mpc.layout, mpc.capture, mpc.qp.settings)
+            cvx_ms, agree = _cvxpy_resolve(mpc.layout, rec.qps, mpc.cfg.osqp.model_dump())
         cvx_step = build_ms + cvx_ms + command_ms
-        s_step, s_cvx = _stats(step_ms[1:]), _stats(cvx_step[1:])
-        it = np.asarray(mpc.stats.iterations)
+        s_step, s_cvx = _stats(wall[1:]), _stats(cvx_step[1:])
+        target = TARGET_P99_OVER_CALIBRATION.get(int(H))
+        ratio = s_step["p99_ms"] * 1e3 / calibration
         return {
-            "horizon": int(H), "calibration_us": calibration, "steps": int(step_ms.size), "n_variables": mpc.layout.n,
-            "n_constraints": int(mpc.qp.A.shape[0]),
-            "step": s_step, "build": _stats(build_ms[1:]), "solve": _stats(solve_ms[1:]),
-            "first_step_ms": round(float(step_ms[0]), 3),
-            "osqp_iterations": {"median": float(np.median(it)), "p99": float(np.percentile(it, 99)),
-                                "max": int(it.max())},
+            "horizon": int(H), "solver": mpc.qp.solver, "calibration_us": calibration,
+            "steps": int(wall.size), "n_variables": mpc.layout.n,
+            "step": s_step, "p99_over_calibration": round(ratio, 1),
+            "target_p99_over_calibration": target,
+            "target_met": None if target is None else bool(ratio <= target),
+            "step_cpu": _stats(cpu[1:]),
+            "p99_cpu_over_calibration": round(float(np.percentile(cpu[1:], 99)) * 1e3 / calibration, 1),
+            "build": _stats(build_ms[1:]), "solve": _stats(solve_ms[1:]),
+            "setup_ms": round(float(wall[0]), 3),
+            "iterations": {"median": float(np.median(mpc.stats.iterations)),
+                           "max": int(np.max(mpc.stats.iterations))},
             "failures": dict(mpc.stats.failures), "fallbacks": dict(mpc.stats.fallbacks),
-            "refactorisations": int(mpc.stats.refactorisations),
-            "accepted_max_iter": int(mpc.stats.accepted_max_iter),
             "cvxpy_solve": _stats(cvx_ms[1:]), "cvxpy_step": s_cvx,
-            "cvxpy_first_solve_ms": round(float(cvx_ms[0]), 3),
-            "cvxpy_vs_direct": agree,
+            "cvxpy_first_solve_ms": round(float(cvx_ms[0]), 3), "cvxpy_vs_controller": agree,
             "ratio_cvxpy_over_direct_median": round(s_cvx["median_ms"] / s_step["median_ms"], 2),
             "ratio_cvxpy_over_direct_p99": round(s_cvx["p99_ms"] / s_step["p99_ms"], 2),
             "fuel_equiv_g": res.metrics.get("fuel_equiv_g"), "cost_v": res.metrics.get("cost_v"),
+            "_wall": wall[1:],
         }
 
     runs = []
     for H in horizons:
-        reps = [one(int(H)) for _ in range(max(1, int(repeats)))]
+        reps = [one(int(H), r) for r in range(max(1, int(repeats)))]
         order = np.argsort([r["step"]["p99_ms"] for r in reps])
         chosen = dict(reps[int(order[len(order) // 2])])
+        step_ms[int(H)] = chosen.pop("_wall")
         chosen["repeats"] = [{"step_median_ms": r["step"]["median_ms"], "step_p99_ms": r["step"]["p99_ms"],
-                              "step_max_ms": r["step"]["max_ms"],
-                              "cvxpy_step_median_ms": r["cvxpy_step"]["median_ms"],
+                              "step_max_ms": r["step"]["max_ms"], "p99_over_calibration": r["p99_over_calibration"],
                               "calibration_us": r["calibration_us"]} for r in reps]
         runs.append(chosen)
-        if progress is not None:
-            progress(H)
-        log.info("H=%d: step median %.3f ms p99 %.3f ms; cvxpy step median %.3f ms", H,
-                 chosen["step"]["median_ms"], chosen["step"]["p99_ms"], chosen["cvxpy_step"]["median_ms"])
-    h20 = [r for r in runs if r["horizon"] == 20]
-    return {"benchmark": "mpc", "cycle": cycle, "preview": preview, "terminal": terminal,
-            "target_p99_ms_h20": TARGET_P99_MS_H20,
-            "target_met": bool(h20 and h20[0]["step"]["p99_ms"] <= TARGET_P99_MS_H20) if h20 else None,
-            "repeats": int(repeats), "runs": runs, "python": platform.python_version(), "cpus": os.cpu_count(),
-            "loadavg_1min": round(os.getloadavg()[0], 2)}
+        log.info("H=%d: step median %.3f ms p99 %.3f ms (%.0fx calibration)", H,
+                 chosen["step"]["median_ms"], chosen["step"]["p99_ms"], chosen["p99_over_calibration"])
+    h20 = next((r for r in runs if r["horizon"] == 20), None)
+    doc = {"benchmark": "mpc", "cycle": cycle, "preview": preview, "terminal": terminal,
+           "solver": cfg.solver, "targets": {"p99_over_calibration": TARGET_P99_OVER_CALIBRATION,
+                                             "cvxpy_ratio_p99_h20": TARGET_CVXPY_RATIO_P99},
+           "target_met": None if h20 is None else bool(
+               h20["target_met"] and h20["ratio_cvxpy_over_direct_p99"] >= TARGET_CVXPY_RATIO_P99
+               and all(r["target_met"] is not False for r in runs)),
+           "repeats": int(repeats), "runs": runs}
+    if plot is not None:
+        doc["plot"] = str(plot_latency(runs, step_ms, Path(plot)))
+        note(f"wrote {doc['plot']}")
+    if solvers:
+        sets = []
+        for cyc in dict.fromkeys((cycle, other_cycle)):
+            c = ctx if cyc == cycle else make_context(cyc)
+            t = term if cyc == cycle else terminal_for(c, terminal)
+            for objective in ("paper", "fuel"):
+                note(f"solvers: capturing the QPs of {cyc} ({objective}, H=20)")
+                mpc, rec, _ = _closed_loop(c, 20, preview, t, objective)
+                sets.append((f"{cyc}/{objective}", mpc.layout, rec.qps))
+        doc["solver_comparison"] = compare_solvers(sets, list(solvers), cfg.osqp.model_dump(), note)
+    doc.update({"python": platform.python_version(), "cpus": os.cpu_count(),
+                "loadavg_1min": round(os.getloadavg()[0], 2)})
+    return doc

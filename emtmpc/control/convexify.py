@@ -32,11 +32,10 @@ from numba import njit
 from emtmpc.control.base import Preview
 from emtmpc.control.envelope_batch import (
     convex_slopes,
+    envelope_rows_into,
     envelopes,
-    envelopes_into,
-    hull_vertices_into,
+    stage0_hull_into,
     stage_cost_grid,
-    stage_cost_into,
 )
 from emtmpc.control.qp import QPLayout, vectors
 from emtmpc.model.emt import SOC_WINDOW, decision_grid
@@ -64,17 +63,17 @@ N_CONST = 11
 HULL_X_TOL = 1e-6     # per-mille SOC: decisions closer than this count as one SOC increment
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def linearise_step(params, bits, cols, col_mask, cols_cmd, col_mask_cmd,
                    pv, pf, ppc, ppat, wtable, wblend, use_blend, soc, dt, cst, ignore_bits,
                    breaks, zrel, tvals,
-                   rows, w, grid, mask, xs, cost, feas, slopes, u_lo, u_hi, nv, sx, sy,
-                   c2, q, lo, hi,
-                   grid1, mask1, xs1, cost1, feas1, idx1, hull_d, hull_x):
+                   rows, w, grid, mask, slopes, u_lo, u_hi, nv, c2, q, lo, hi,
+                   grid1, mask1, fs, isc, hull_d, hull_x):
     """One step's linearisation into the preallocated arrays (see :class:`Convexifier`):
-    preview rows (held at the last row beyond the preview), weights, model grid, stage costs,
-    hulls, terminal slopes, ``c2, q, l, u``; and the stage-0 hull on the command grid.
-    Returns the number of stage-0 hull vertices."""
+    preview rows (held at the last row beyond the preview), weights, model grid, stage costs
+    and their hulls, terminal slopes, ``c2, q, l, u``; and the stage-0 hull on the command
+    grid. ``fs`` (5, Dmax) float and ``isc`` (4, Dmax + 1) int are scratch. Returns the number
+    of stage-0 hull vertices."""
     H = rows.shape[1]
     M = slopes.shape[1]
     MT = zrel.size - 1
@@ -94,14 +93,17 @@ def linearise_step(params, bits, cols, col_mask, cols_cmd, col_mask_cmd,
     delta = cst[C_DELTA]
     delta_t = cst[C_DELTA_T]
     w_t = cst[C_W_T]
+    px, py, xv, yv, vals = fs[0], fs[1], fs[2], fs[3], fs[4]
+    pidx, order, hull, counts = isc[0], isc[1], isc[2], isc[3]
 
     # stage costs and their hulls over the horizon
     p_smax = grid_rows_into(params, bits, cols, col_mask, rows[0], rows[1], rows[2], soc, dt,
                             grid, mask)
-    stage_cost_into(grid[OUT_DSOC], grid[OUT_FUEL_RATE], grid[OUT_P_EMAX], grid[OUT_P_AMAX],
-                    grid[OUT_P_BMAX], p_smax, grid[OUT_SHORTFALL], mask, rows[0], rows[1],
-                    rows[2], w, dt, gamma1, j1max, sf_pen, ignore_bits, xs, cost, feas)
-    envelopes_into(xs, cost, feas, breaks, x_tol, cst[C_SLOPE_CAP], slopes, u_lo, u_hi, nv, sx, sy)
+    envelope_rows_into(grid[OUT_DSOC], grid[OUT_FUEL_RATE], grid[OUT_P_EMAX], grid[OUT_P_AMAX],
+                       grid[OUT_P_BMAX], p_smax, grid[OUT_SHORTFALL], mask, rows[0], rows[1],
+                       rows[2], w, dt, gamma1, j1max, sf_pen, ignore_bits, breaks, x_tol,
+                       cst[C_SLOPE_CAP], slopes, u_lo, u_hi, nv, px, py, pidx, order, counts, hull,
+                       xv, yv, vals)
     t_slopes = convex_slopes(zrel, tvals)
 
     # QP vectors (the fixed entries were written once at set-up)
@@ -124,10 +126,11 @@ def linearise_step(params, bits, cols, col_mask, cols_cmd, col_mask_cmd,
     # the stage-0 hull on the command grid
     p1 = grid_rows_into(params, bits, cols_cmd, col_mask_cmd, rows[0, :1], rows[1, :1],
                         rows[2, :1], soc, dt, grid1, mask1)
-    stage_cost_into(grid1[OUT_DSOC], grid1[OUT_FUEL_RATE], grid1[OUT_P_EMAX], grid1[OUT_P_AMAX],
-                    grid1[OUT_P_BMAX], p1, grid1[OUT_SHORTFALL], mask1, rows[0, :1], rows[1, :1],
-                    rows[2, :1], w[:1], dt, gamma1, j1max, sf_pen, ignore_bits, xs1, cost1, feas1)
-    return hull_vertices_into(xs1[0], cost1[0], feas1[0], HULL_X_TOL, idx1, hull_d, hull_x)
+    return stage0_hull_into(grid1[OUT_DSOC], grid1[OUT_FUEL_RATE], grid1[OUT_P_EMAX],
+                            grid1[OUT_P_AMAX], grid1[OUT_P_BMAX], p1, grid1[OUT_SHORTFALL], mask1,
+                            rows[0, :1], rows[1, :1], rows[2, :1], w[:1], dt, gamma1, j1max,
+                            sf_pen, ignore_bits, HULL_X_TOL, px, py, pidx, order, counts, hull,
+                            hull_d, hull_x)
 
 
 @dataclass(frozen=True)
@@ -213,21 +216,15 @@ class Convexifier:
         self._wblend = np.zeros((H, 3))
         self._grid = np.empty((N_OUT, H, D))
         self._mask = np.empty((H, D), dtype=np.int32)
-        self._xs = np.empty((H, D))
-        self._cost = np.empty((H, D))
-        self._feas = np.empty((H, D), dtype=np.bool_)
         self._slopes = np.empty((H, M))
         self._u_lo = np.empty(H)
         self._u_hi = np.empty(H)
         self._nv = np.empty(H, dtype=np.int64)
-        self._sx = np.empty(D)
-        self._sy = np.empty(D)
         self._grid1 = np.empty((N_OUT, 1, Dc))
         self._mask1 = np.empty((1, Dc), dtype=np.int32)
-        self._xs1 = np.empty((1, Dc))
-        self._cost1 = np.empty((1, Dc))
-        self._feas1 = np.empty((1, Dc), dtype=np.bool_)
-        self._idx1 = np.empty(Dc, dtype=np.int64)
+        Dmax = max(D, Dc, L.M + 1)
+        self._fs = np.empty((5, Dmax))
+        self._isc = np.empty((4, Dmax + 1), dtype=np.int64)
         self._hull_d = np.empty(Dc, dtype=np.int64)
         self._hull_x = np.empty(Dc)
         self.n_hull = 0
@@ -253,11 +250,9 @@ class Convexifier:
             self._params, self._bits, self._cols, self._col_mask, self._cols_cmd, self._col_mask_cmd,
             preview.v, preview.force, preview.p_c, preview.pattern, self.wtable, self._wblend,
             self._blend, float(soc), float(preview.dt), self._cst, SOC_WINDOW, self.breaks, self.zrel,
-            tvals, self._rows, self._w, self._grid, self._mask, self._xs, self._cost, self._feas,
-            self._slopes, self._u_lo, self._u_hi, self._nv, self._sx, self._sy,
-            self._c2, self._q, self._lo, self._hi,
-            self._grid1, self._mask1, self._xs1, self._cost1, self._feas1, self._idx1,
-            self._hull_d, self._hull_x)
+            tvals, self._rows, self._w, self._grid, self._mask, self._slopes, self._u_lo,
+            self._u_hi, self._nv, self._c2, self._q, self._lo, self._hi, self._grid1, self._mask1,
+            self._fs, self._isc, self._hull_d, self._hull_x)
         return self.data
 
     def stage0(self) -> Stage0Hull:

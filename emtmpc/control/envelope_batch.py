@@ -148,6 +148,188 @@ def envelopes(dsoc, cost, feasible, breaks, x_tol=1e-6, slope_cap=np.inf):
     return slopes, u_lo, u_hi, nv
 
 
+# ----------------------------------------------------------------------------- the fused rows
+# The compiled MPC step (emtmpc.control.convexify) takes each row's hull in one pass: the
+# feasibility rule and the stage cost of stage_cost_into evaluated only at the points that
+# enter the hull (the same float64 expressions), the hull by a counting sort on x plus an
+# insertion pass (numba's argsort of 60-160 points costs ~60 ns a point, this ~15)
+# and the monotone chain of envelope.lower_hull, with no allocation.
+
+
+@njit(cache=True, error_model="numpy")
+def sort_by_x(x, n, order, counts):
+    """Indices 0..n-1 of ``x[:n]`` by increasing x into ``order`` (ties in index order): a
+    counting sort on n equal-width buckets, then an insertion pass. ``counts`` (>= n + 1) is
+    scratch."""
+    if n == 0:
+        return
+    if n <= 32:                        # small: insertion sort alone
+        for i in range(n):
+            order[i] = i
+        for i in range(1, n):
+            v = order[i]
+            xv = x[v]
+            j = i - 1
+            while j >= 0 and x[order[j]] > xv:
+                order[j + 1] = order[j]
+                j -= 1
+            order[j + 1] = v
+        return
+    lo = x[0]
+    hi = x[0]
+    for i in range(1, n):
+        v = x[i]
+        if v < lo:
+            lo = v
+        if v > hi:
+            hi = v
+    if not hi > lo:
+        for i in range(n):
+            order[i] = i
+        return
+    scale = n / (hi - lo)
+    for b in range(n + 1):
+        counts[b] = 0
+    for i in range(n):
+        b = min(int((x[i] - lo) * scale), n - 1)
+        counts[b + 1] += 1
+    for b in range(n):
+        counts[b + 1] += counts[b]
+    for i in range(n):
+        b = min(int((x[i] - lo) * scale), n - 1)
+        order[counts[b]] = i
+        counts[b] += 1
+    for i in range(1, n):
+        v = order[i]
+        xv = x[v]
+        j = i - 1
+        while j >= 0 and (x[order[j]] > xv or (x[order[j]] == xv and order[j] > v)):
+            order[j + 1] = order[j]
+            j -= 1
+        order[j + 1] = v
+
+
+@njit(cache=True, error_model="numpy")
+def lower_hull_into(x, y, n, x_tol, order, counts, hull):
+    """:func:`emtmpc.control.envelope.lower_hull` of the first n points without allocating:
+    vertex indices into ``hull``; returns their number."""
+    sort_by_x(x, n, order, counts)
+    m = 0
+    for t in range(n):
+        i = order[t]
+        if m > 0 and x[i] - x[hull[m - 1]] <= x_tol:
+            if y[i] < y[hull[m - 1]]:
+                m -= 1
+            else:
+                continue
+        while m >= 2:
+            a = hull[m - 2]
+            b = hull[m - 1]
+            cross = (x[b] - x[a]) * (y[i] - y[a]) - (y[b] - y[a]) * (x[i] - x[a])
+            if cross <= 0.0:
+                m -= 1
+            else:
+                break
+        hull[m] = i
+        m += 1
+    return m
+
+
+@njit(cache=True, error_model="numpy")
+def row_points_into(j, dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
+                    w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, px, py, pidx):
+    """The points of row ``j`` that enter its hull, as stage_cost_into selects and prices them
+    (feasible decisions; of those only the ones with full traction if there are any; every
+    decision if none is feasible): SOC increment [per mille] into ``px``, cost into ``py``,
+    decision index into ``pidx``. Returns their number."""
+    D = dsoc.shape[1]
+    any_ok = False
+    any_full = False
+    for d in range(D):
+        if (mask[j, d] & ~ignore_bits) == 0:
+            any_ok = True
+            if shortfall[j, d] <= 0.0:
+                any_full = True
+    p_d = v[j] * force[j]
+    n = 0
+    for d in range(D):
+        ok = (mask[j, d] & ~ignore_bits) == 0
+        if any_full:
+            ok = ok and shortfall[j, d] <= 0.0
+        if any_ok and not ok:
+            continue
+        j1 = (fuel[j, d] + gamma1 * dsoc[j, d] / dt) / j1max
+        j2 = -1.0 + p_d / (pemax[j, d] + psmax)
+        j3 = -1.0 + pc[j] / (pamax[j, d] + pbmax[j, d] + psmax)
+        py[n] = dt * (w[j, 0] * j1 + w[j, 1] * j2 + w[j, 2] * j3 + sf_pen_per_w * shortfall[j, d])
+        px[n] = 1000.0 * dsoc[j, d]
+        pidx[n] = d
+        n += 1
+    return n
+
+
+@njit(cache=True, error_model="numpy")
+def envelope_rows_into(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
+                       w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, breaks, x_tol, slope_cap,
+                       slopes, u_lo, u_hi, nv, px, py, pidx, order, counts, hull, xv, yv, vals):
+    """stage_cost_into + envelopes_into in one pass per row (the same numbers; see the note
+    above), with every array preallocated: ``px, py, xv, yv`` (D,) float, ``pidx, order, hull``
+    (D,) and ``counts`` (D + 1,) int, ``vals`` (B,)."""
+    H = dsoc.shape[0]
+    B = breaks.size
+    M = B - 1
+    for j in range(H):
+        n = row_points_into(j, dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force,
+                            pc, w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, px, py, pidx)
+        m = lower_hull_into(px, py, n, x_tol, order, counts, hull)
+        nv[j] = m
+        for t in range(m):
+            xv[t] = px[hull[t]]
+            yv[t] = py[hull[t]]
+        lo = min(max(xv[0], breaks[0]), breaks[M])
+        hi = min(max(xv[m - 1], breaks[0]), breaks[M])
+        u_lo[j] = lo
+        u_hi[j] = hi
+        for b in range(B):
+            vals[b] = _hull_value(xv, yv, m, breaks[b])
+        first = -1
+        last = -1
+        for s in range(M):
+            slopes[j, s] = (vals[s + 1] - vals[s]) / (breaks[s + 1] - breaks[s])
+            if breaks[s + 1] > lo + 1e-12 and breaks[s] < hi - 1e-12:
+                if first < 0:
+                    first = s
+                last = s
+        if first < 0:
+            s0 = 0
+            while s0 < M - 1 and breaks[s0 + 1] <= lo:
+                s0 += 1
+            first = s0
+            last = s0
+        for s in range(first):
+            slopes[j, s] = slopes[j, first]
+        for s in range(last + 1, M):
+            slopes[j, s] = slopes[j, last]
+        for s in range(M):
+            slopes[j, s] = min(max(slopes[j, s], -slope_cap), slope_cap)
+
+
+@njit(cache=True, error_model="numpy")
+def stage0_hull_into(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc, w,
+                     dt, gamma1, j1max, sf_pen_per_w, ignore_bits, x_tol, px, py, pidx, order,
+                     counts, hull, hull_d, hull_x):
+    """Row 0's hull vertices as decision indices (``hull_d``) and SOC increments (``hull_x``),
+    by increasing increment: what :func:`hull_vertices_into` gives from stage_cost_into's
+    output. Returns their number."""
+    n = row_points_into(0, dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
+                        w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, px, py, pidx)
+    m = lower_hull_into(px, py, n, x_tol, order, counts, hull)
+    for t in range(m):
+        hull_d[t] = pidx[hull[t]]
+        hull_x[t] = px[hull[t]]
+    return m
+
+
 @njit(cache=True)
 def convex_slopes(x, y):
     """Slopes of the lower convex hull of (x, y) (x increasing, equally spaced or not) on the

@@ -53,6 +53,7 @@ class QPOutcome:
 
 class ChainBackend:
     name = "chain"
+    checks_finite = True            # the kernel itself reports a non-finite solution
 
     def __init__(self, L: QPLayout) -> None:
         self.solver = ChainQP(L)
@@ -70,6 +71,7 @@ class ChainBackend:
 
 class OSQPBackend:
     name = "osqp"
+    checks_finite = False
 
     def __init__(self, L: QPLayout, settings: dict, policy) -> None:
         self.L = L
@@ -140,7 +142,7 @@ class QPStage:
         t0 = self.clock()
         x, bad, iters, inexact = self.backend.solve(d)
         dt = self.clock() - t0
-        if bad is None and (x is None or not np.all(np.isfinite(x))):
+        if bad is None and (x is None or not (self.backend.checks_finite or np.all(np.isfinite(x)))):
             bad = "nan"
         if bad is None and self.realtime and dt * 1e3 > self.cfg.time_budget_ms:
             bad = "time"
