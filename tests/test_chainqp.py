@@ -107,3 +107,29 @@ def test_mpc_qps_equal_clarabel():
         for k, soc in ((10, 0.5), (300, 0.31), (700, 0.79), (900, 0.27), (1200, 0.83)):
             d = mpc.convexifier.build(k, soc, pp.get(k, ctx.stages)).copy()
             _check_exact(mpc.layout, d.c2, d.q, d.l, d.u)
+
+
+def test_bench_solver_adapters_pose_the_same_qp():
+    """The solver comparison of `emt bench mpc --solvers` hands each solver the same QP: on a
+    few of the controller's QPs every adapter's solution has the tight reference's objective."""
+    from emtmpc.control.bench import compare_solvers
+    from emtmpc.control.costtogo import ZeroTerminal
+    from emtmpc.control.mpc import MPCController, load_mpc_config
+    from emtmpc.control.preview import PerfectPreview
+    from emtmpc.sim.context import make_context
+
+    ctx = make_context("reference")
+    mpc = MPCController(ctx, load_mpc_config(horizon=8), ZeroTerminal())
+    pp = PerfectPreview(ctx.stages, 8)
+    qps = [(mpc.convexifier.build(k, soc, pp.get(k, ctx.stages)).copy(), None)
+           for k, soc in ((20, 0.5), (400, 0.33), (800, 0.78), (1100, 0.5))]
+    res = compare_solvers([("sample", mpc.layout, qps)], ["chain", "daqp", "piqp", "clarabel", "osqp"],
+                          mpc.cfg.osqp.model_dump())["solvers"]
+    for name in ("chain", "daqp", "piqp", "clarabel"):
+        assert res[name]["failures"] == 0
+        # interior-point tolerances 1e-8 relative on O(10-1000) objectives; exact solvers 1e-9
+        assert res[name]["objective_rel_diff_max"] < 1e-6, name
+    # OSQP at the real-time settings (eps 3e-3, 120 iterations; here without the warm start of a
+    # sequence) may stop unsolved; what it solves has at most a per-cent-level objective error
+    o = res["osqp"]
+    assert o["failures"] < 4 and o["objective_rel_diff_max"] < 0.1

@@ -240,6 +240,15 @@ def test_osqp_gets_time_limit_only_in_real_time(short_ctx, oracle):
     assert "time_limit" not in _mpc(short_ctx, oracle, solver="osqp").qp.backend.problem.settings
     rt = _mpc(short_ctx, oracle, solver="osqp", realtime=True)
     assert rt.qp.backend.problem.settings["time_limit"] == pytest.approx(rt.cfg.time_budget_ms / 1e3)
+    # the attribute the CAN HIL sets after construction switches it too
+    sim = _mpc(short_ctx, oracle, solver="osqp")
+    sim.step(_obs(short_ctx, 0), _preview(short_ctx, sim, 0))      # OSQP set up
+    sim.realtime = True
+    assert sim.qp.backend.problem.solver.settings.time_limit == pytest.approx(sim.cfg.time_budget_ms / 1e3)
+    assert sim.qp.realtime and sim.qp.backend.problem.settings["time_limit"] > 0
+    sim.realtime = False
+    assert "time_limit" not in sim.qp.backend.problem.settings
+    assert sim.qp.backend.problem.solver.settings.time_limit == 1e10     # OSQP's "none"
 
 
 def test_real_solver_failure_is_handled(short_ctx, oracle):

@@ -104,11 +104,14 @@ def bench_mpc(
     cmp_ = doc.get("solver_comparison")
     if cmp_:
         typer.echo(f"solvers on {', '.join(cmp_['sets'])}; reference {cmp_['reference']}")
-        typer.echo(f"{'solver':9s} {'median ms':>10s} {'p99 ms':>9s} {'max ms':>9s} {'failures':>8s} "
-                   f"{'|dobj| max':>11s} {'|du0| max':>10s}")
+        typer.echo(f"{'solver':9s} {'median ms':>10s} {'p99 ms':>9s} {'max ms':>9s} {'cpu p99':>8s} "
+                   f"{'failures':>8s} {'|dobj| max':>11s} {'|du0| max':>10s}")
         for name, s in cmp_["solvers"].items():
-            fmt = lambda v: "-" if v is None else f"{v:.1e}"  # noqa: E731
-            typer.echo(f"{name:9s} {s['median_ms']:10.3f} {s['p99_ms']:9.3f} {s['max_ms']:9.3f} {s['failures']:8d} "
+            def fmt(v) -> str:
+                return "-" if v is None else f"{v:.1e}"
+
+            typer.echo(f"{name:9s} {s['median_ms']:10.3f} {s['p99_ms']:9.3f} {s['max_ms']:9.3f} "
+                       f"{s['cpu_p99_ms']:8.3f} {s['failures']:8d} "
                        f"{fmt(s['objective_rel_diff_max']):>11s} {fmt(s['u0_diff_permille_max']):>10s}")
         typer.echo(f"best p99 among the never-failing: {cmp_['best_p99_never_failing']}")
 

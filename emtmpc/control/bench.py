@@ -29,7 +29,9 @@ controller met them: ``chain`` (the exact DP of :mod:`emtmpc.control.chainqp`), 
 (direct, set up once, warm-started from the previous solution shifted: the controller's OSQP
 path), ``daqp`` (dense dual active set), ``piqp`` (sparse proximal interior point),
 ``clarabel`` (sparse interior point, default tolerances). Per solver: median, p99 and max solve
-time, failures, and the objective and u_0 differences against Clarabel at tight tolerances.
+time (wall, and the thread CPU time beside it: on a shared machine the wall p99 of a fast solver
+is set by the other processes' preemptions), failures, and the objective and u_0 differences
+against Clarabel at tight tolerances.
 """
 
 from __future__ import annotations
@@ -149,6 +151,11 @@ def terminal_for(ctx, kind: str):
 
 
 # ----------------------------------------------------------------------------- cvxpy
+def _objective(layout, d, x, p_diagonal) -> float:
+    pd = p_diagonal(layout, d.c2)
+    return 0.5 * float(pd @ (x * x)) + float(d.q @ x)
+
+
 def _cvxpy_resolve(layout, captured, osqp_settings: dict) -> tuple[np.ndarray, dict]:
     """Re-solve every captured QP through cvxpy; per-solve wall times [ms] and the agreement
     with the controller's solutions."""
@@ -172,9 +179,9 @@ def _cvxpy_resolve(layout, captured, osqp_settings: dict) -> tuple[np.ndarray, d
         ts[i] = (time.perf_counter() - t0) * 1e3
         if x_used is not None and prob.status == cp.OPTIMAL and x.value is not None:
             du.append(abs(float(x.value[layout.iu]) - float(x_used[layout.iu])))
-            pd = p_diagonal(layout, d.c2)
-            f = lambda z: 0.5 * float(pd @ (z * z)) + float(d.q @ z)  # noqa: E731
-            dobj.append(abs(f(x.value) - f(x_used)) / (1.0 + abs(f(x_used))))
+            f_cvx = _objective(layout, d, x.value, p_diagonal)
+            f_used = _objective(layout, d, x_used, p_diagonal)
+            dobj.append(abs(f_cvx - f_used) / (1.0 + abs(f_used)))
     du_a, do_a = np.asarray(du), np.asarray(dobj)
     agree = {"steps_both_solved": int(du_a.size),
              "u0_diff_permille_median": float(np.median(du_a)) if du_a.size else None,
@@ -293,7 +300,8 @@ def compare_solvers(qp_sets: Sequence[tuple[str, object, list]], solvers: Sequen
     from emtmpc.control.qp import p_diagonal
 
     out: dict[str, dict] = {}
-    per: dict[str, dict[str, list]] = {s: {"ms": [], "du": [], "dobj": [], "fail": []} for s in solvers}
+    per: dict[str, dict[str, list]] = {s: {"ms": [], "cpu": [], "setup": [], "du": [], "dobj": [], "fail": []}
+                                       for s in solvers}
     for label, L, captured in qp_sets:
         M = _QPMatrices(L)
         fns = _solver_fns(L, M, osqp_settings)
@@ -306,24 +314,32 @@ def compare_solvers(qp_sets: Sequence[tuple[str, object, list]], solvers: Sequen
             fn = fns[s]
             rec = per[s]
             with gc_off():
-                for (d, _), xr in zip(captured, refs):
+                for i, ((d, _), xr) in enumerate(zip(captured, refs)):
+                    c0 = time.thread_time_ns()
                     t0 = time.perf_counter()
                     x, ok = fn(d.c2, d.q, d.l, d.u)
-                    rec["ms"].append((time.perf_counter() - t0) * 1e3)
+                    ms = (time.perf_counter() - t0) * 1e3
+                    # the first solve of a set is the set-up (OSQP's factorisation, a compiled
+                    # function's first call), reported apart like the controller's step 0
+                    rec["setup" if i == 0 else "ms"].append(ms)
+                    if i > 0:
+                        rec["cpu"].append((time.thread_time_ns() - c0) / 1e6)
                     if not ok or x is None:
                         rec["fail"].append(label)
                         continue
                     if xr is None:
                         continue
-                    pd = p_diagonal(L, d.c2)
-                    fx = 0.5 * float(pd @ (x * x)) + float(d.q @ x)
-                    fr = 0.5 * float(pd @ (xr * xr)) + float(d.q @ xr)
+                    fx = _objective(L, d, x, p_diagonal)
+                    fr = _objective(L, d, xr, p_diagonal)
                     rec["dobj"].append((fx - fr) / (1.0 + abs(fr)))
                     rec["du"].append(abs(float(x[L.iu]) - float(xr[L.iu])))
     for s in solvers:
         r = per[s]
         du, do = np.asarray(r["du"]), np.asarray(r["dobj"])
-        out[s] = {"solves": len(r["ms"]), **_stats(r["ms"]), "failures": len(r["fail"]),
+        out[s] = {"solves": len(r["ms"]) + len(r["setup"]), **_stats(r["ms"]),
+                  "cpu_median_ms": round(float(np.median(r["cpu"])), 4),
+                  "cpu_p99_ms": round(float(np.percentile(r["cpu"], 99)), 4),
+                  "setup_ms_max": round(float(max(r["setup"])), 3), "failures": len(r["fail"]),
                   "objective_rel_diff_max": float(np.max(np.abs(do))) if do.size else None,
                   "objective_rel_diff_median": float(np.median(np.abs(do))) if do.size else None,
                   "objective_above_reference_max": float(do.max()) if do.size else None,
@@ -337,8 +353,10 @@ def compare_solvers(qp_sets: Sequence[tuple[str, object, list]], solvers: Sequen
 
 
 # ----------------------------------------------------------------------------- plots
-def plot_latency(runs: list[dict], step_ms: dict[int, np.ndarray], path: Path) -> Path:
-    """Histogram and CDF of the step latency per horizon (one PNG)."""
+def plot_latency(runs: list[dict], step_ms: dict[int, np.ndarray], cpu_ms: dict[int, np.ndarray],
+                 path: Path) -> Path:
+    """Histogram and CDF of the step latency per horizon (one PNG); the CDF also of the steps'
+    CPU time (dashed: the step without the other processes' preemptions)."""
     from matplotlib.figure import Figure
 
     from emtmpc.plots import _save
@@ -350,7 +368,11 @@ def plot_latency(runs: list[dict], step_ms: dict[int, np.ndarray], path: Path) -
         ms = np.sort(step_ms[H])
         ax1.hist(ms, bins=60, histtype="step", label=f"H = {H}")
         ax2.plot(ms, np.arange(1, ms.size + 1) / ms.size, label=f"H = {H}")
-        ax2.axvline(r["step"]["p99_ms"], ls=":", lw=0.8, color=ax2.lines[-1].get_color())
+        color = ax2.lines[-1].get_color()
+        cpu = np.sort(cpu_ms[H])
+        ax2.plot(cpu, np.arange(1, cpu.size + 1) / cpu.size, ls="--", lw=0.9, color=color,
+                 label=f"H = {H}, CPU time")
+        ax2.axvline(r["step"]["p99_ms"], ls=":", lw=0.8, color=color)
     ax1.set_xlabel("step latency [ms]")
     ax1.set_ylabel("steps")
     ax1.set_yscale("log")
@@ -360,8 +382,8 @@ def plot_latency(runs: list[dict], step_ms: dict[int, np.ndarray], path: Path) -
     ax2.grid(True, which="both", alpha=0.3)
     for ax in (ax1, ax2):
         ax.legend()
-    fig.suptitle(f"MPC step latency (wall, steps 1..N-1; dotted: p99), calibration "
-                 f"{runs[0]['calibration_us']:.2f} us")
+    fig.suptitle(f"MPC step latency (wall, steps 1..N-1; dotted: wall p99), calibration "
+                 f"{runs[0]['calibration_us']:.2f} us, load {os.getloadavg()[0]:.1f}")
     fig.tight_layout()
     return _save(fig, path)
 
@@ -383,6 +405,7 @@ def bench_mpc(cycle: str = "reference", horizons=(20, 50), preview: str = "predi
     term = terminal_for(ctx, terminal)
     cfg = load_mpc_config()
     step_ms: dict[int, np.ndarray] = {}
+    cpu_ms: dict[int, np.ndarray] = {}
 
     def one(H: int, rep: int) -> dict:
         note(f"H={H}: closed-loop run {rep + 1}/{repeats} on {cycle} ({ctx.n} steps)")
@@ -418,7 +441,7 @@ def bench_mpc(cycle: str = "reference", horizons=(20, 50), preview: str = "predi
             "ratio_cvxpy_over_direct_median": round(s_cvx["median_ms"] / s_step["median_ms"], 2),
             "ratio_cvxpy_over_direct_p99": round(s_cvx["p99_ms"] / s_step["p99_ms"], 2),
             "fuel_equiv_g": res.metrics.get("fuel_equiv_g"), "cost_v": res.metrics.get("cost_v"),
-            "_wall": wall[1:],
+            "_wall": wall[1:], "_cpu": cpu[1:],
         }
 
     runs = []
@@ -427,6 +450,7 @@ def bench_mpc(cycle: str = "reference", horizons=(20, 50), preview: str = "predi
         order = np.argsort([r["step"]["p99_ms"] for r in reps])
         chosen = dict(reps[int(order[len(order) // 2])])
         step_ms[int(H)] = chosen.pop("_wall")
+        cpu_ms[int(H)] = chosen.pop("_cpu")
         chosen["repeats"] = [{"step_median_ms": r["step"]["median_ms"], "step_p99_ms": r["step"]["p99_ms"],
                               "step_max_ms": r["step"]["max_ms"], "p99_over_calibration": r["p99_over_calibration"],
                               "calibration_us": r["calibration_us"]} for r in reps]
@@ -442,7 +466,7 @@ def bench_mpc(cycle: str = "reference", horizons=(20, 50), preview: str = "predi
                and all(r["target_met"] is not False for r in runs)),
            "repeats": int(repeats), "runs": runs}
     if plot is not None:
-        doc["plot"] = str(plot_latency(runs, step_ms, Path(plot)))
+        doc["plot"] = str(plot_latency(runs, step_ms, cpu_ms, Path(plot)))
         note(f"wrote {doc['plot']}")
     if solvers:
         sets = []

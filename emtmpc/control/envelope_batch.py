@@ -179,10 +179,8 @@ def sort_by_x(x, n, order, counts):
     hi = x[0]
     for i in range(1, n):
         v = x[i]
-        if v < lo:
-            lo = v
-        if v > hi:
-            hi = v
+        lo = min(lo, v)
+        hi = max(hi, v)
     if not hi > lo:
         for i in range(n):
             order[i] = i

@@ -121,7 +121,6 @@ class MPCController:
         self.name = name
         self.cfg = cfg
         self.objective = objective
-        self.realtime = bool(realtime)
         self.model = ctx.model
         self.terminal = terminal
         self.fallback = fallback or RuleController(ctx.model, load_rule_config(), source="fallback-rule")
@@ -131,10 +130,19 @@ class MPCController:
                                w_t=H * ur + 1.0, slack_lin=cfg.slack_penalty, reg=cfg.reg, reg_u=cfg.reg_u)
         self.convexifier = Convexifier(ctx.model, ctx.vehicle_cfg.objective, ctx.pattern_cfg,
                                        ctx.ahp_weights, cfg, self.layout, terminal, ctx.soc0, objective)
-        self.qp = QPStage(self.layout, cfg, cfg.solver, realtime=self.realtime)
+        self.qp = QPStage(self.layout, cfg, cfg.solver, realtime=realtime)
         self.selector = CommandSelector(self.convexifier.w_cmd, self.convexifier.t_cmd)
         self.stats = MPCStats()
         self._plan: np.ndarray | None = None
+
+    @property
+    def realtime(self) -> bool:
+        """Whether the controller runs under a real-time clock (settable: the CAN HIL sets it)."""
+        return self.qp.realtime
+
+    @realtime.setter
+    def realtime(self, on: bool) -> None:
+        self.qp.realtime = on
 
     # ------------------------------------------------------------------ protocol
     def reset(self, soc0: float) -> None:

@@ -36,6 +36,7 @@ from emtmpc.control.qp import OSQPProblem, QPLayout, shift_solution
 log = logging.getLogger(__name__)
 
 Solver = Literal["chain", "osqp"]
+_OSQP_NO_TIME_LIMIT_S = 1e10          # OSQP's own default (it refuses 0)
 
 
 @dataclass(frozen=True)
@@ -123,20 +124,36 @@ class QPStage:
                  clock: Callable[[], float] = time.perf_counter) -> None:
         self.L = L
         self.cfg = cfg
-        self.realtime = bool(realtime)
         self.clock = clock
         if solver == "chain":
             self.backend: ChainBackend | OSQPBackend = ChainBackend(L)
         elif solver == "osqp":
-            settings = cfg.osqp.model_dump()
-            if self.realtime:
-                settings["time_limit"] = cfg.time_budget_ms / 1e3
-            self.backend = OSQPBackend(L, settings, cfg)
+            self.backend = OSQPBackend(L, cfg.osqp.model_dump(), cfg)
         else:
             from emtmpc.errors import ConfigError
 
             raise ConfigError(f"MPC solver {solver!r}; allowed: chain, osqp")
         self.solver = solver
+        self.realtime = bool(realtime)
+
+    @property
+    def realtime(self) -> bool:
+        return self._realtime
+
+    @realtime.setter
+    def realtime(self, on: bool) -> None:
+        """Switch the time budget on or off (also OSQP's ``time_limit``; off: OSQP's default
+        1e10 s, i.e. none)."""
+        self._realtime = bool(on)
+        b = self.backend
+        if isinstance(b, OSQPBackend):
+            limit = self.cfg.time_budget_ms / 1e3 if self._realtime else _OSQP_NO_TIME_LIMIT_S
+            if self._realtime:
+                b.problem.settings["time_limit"] = limit
+            else:
+                b.problem.settings.pop("time_limit", None)
+            if b.problem.solver is not None:
+                b.problem.solver.update_settings(time_limit=limit)
 
     def solve(self, d: QPData) -> QPOutcome:
         t0 = self.clock()
