@@ -3,7 +3,8 @@ hulls as segment slopes, the terminal slopes, and the stage-0 decision.
 
 Each mirrors a numpy reference kept beside it for the tests: :func:`stage_cost_grid` is
 ``objectives.normalised`` + ``comprehensive`` + the shortfall penalty; :func:`envelopes` is
-``envelope.lower_hull`` + ``hull_at`` + ``envelope.clamp_slopes``.
+``envelope.lower_hull`` + ``hull_at`` + ``envelope.clamp_slopes``. The ``*_into`` forms write
+into preallocated arrays; the compiled step (:mod:`emtmpc.control.convexify`) calls them.
 """
 
 from __future__ import annotations
@@ -15,15 +16,10 @@ from emtmpc.control.envelope import lower_hull
 
 
 @njit(cache=True)
-def stage_cost_grid(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
-                    w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits):
-    """Stage cost V (eq 16, without the SOC-only gamma2 term) + shortfall penalty, times dt,
-    the SOC increment in per mille, and feasibility (decisions with shortfall count only in
-    rows where every feasible decision has shortfall)."""
+def stage_cost_into(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
+                    w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, x, cost, feas):
+    """:func:`stage_cost_grid` written into preallocated ``x``, ``cost``, ``feas`` (H, D)."""
     H, D = dsoc.shape
-    cost = np.empty((H, D))
-    x = np.empty((H, D))
-    feas = np.empty((H, D), dtype=np.bool_)
     for j in range(H):
         p_d = v[j] * force[j]
         any_full = False
@@ -42,6 +38,20 @@ def stage_cost_grid(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, 
             for d in range(D):
                 if shortfall[j, d] > 0.0:
                     feas[j, d] = False
+
+
+@njit(cache=True)
+def stage_cost_grid(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
+                    w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits):
+    """Stage cost V (eq 16, without the SOC-only gamma2 term) + shortfall penalty, times dt,
+    the SOC increment in per mille, and feasibility (decisions with shortfall count only in
+    rows where every feasible decision has shortfall)."""
+    H, D = dsoc.shape
+    cost = np.empty((H, D))
+    x = np.empty((H, D))
+    feas = np.empty((H, D), dtype=np.bool_)
+    stage_cost_into(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
+                    w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, x, cost, feas)
     return x, cost, feas
 
 
@@ -61,22 +71,12 @@ def _hull_value(xv, yv, m, xb):
 
 
 @njit(cache=True)
-def envelopes(dsoc, cost, feasible, breaks, x_tol=1e-6, slope_cap=np.inf):
-    """For each row j: lower convex hull of the feasible (dsoc, cost) points, evaluated at
-    ``breaks``; segment slopes; the feasible dsoc range clipped to the breakpoints; slopes of
-    segments outside the range replaced by the nearest in-range slope (always-full or
-    always-empty segments: only a constant changes, the order stays nondecreasing); slopes
-    capped at ``slope_cap``. Rows without a feasible point use every point.
-
-    Returns (slopes (H, B-1), u_lo (H,), u_hi (H,), n_vertices (H,)).
-    """
+def envelopes_into(dsoc, cost, feasible, breaks, x_tol, slope_cap, slopes, u_lo, u_hi, nv, xs, ys):
+    """:func:`envelopes` written into preallocated ``slopes`` (H, B-1), ``u_lo``, ``u_hi``,
+    ``nv`` (H,), with ``xs``, ``ys`` (D,) as scratch."""
     H, D = dsoc.shape
     B = breaks.size
     M = B - 1
-    slopes = np.empty((H, M))
-    u_lo = np.empty(H)
-    u_hi = np.empty(H)
-    nv = np.empty(H, dtype=np.int64)
     vals = np.empty(B)
     for j in range(H):
         cnt = 0
@@ -86,14 +86,14 @@ def envelopes(dsoc, cost, feasible, breaks, x_tol=1e-6, slope_cap=np.inf):
         use_all = cnt == 0
         if use_all:
             cnt = D
-        x = np.empty(cnt)
-        y = np.empty(cnt)
         c = 0
         for d in range(D):
             if use_all or feasible[j, d]:
-                x[c] = dsoc[j, d]
-                y[c] = cost[j, d]
+                xs[c] = dsoc[j, d]
+                ys[c] = cost[j, d]
                 c += 1
+        x = xs[:cnt]
+        y = ys[:cnt]
         h = lower_hull(x, y, x_tol)
         m = h.size
         nv[j] = m
@@ -125,7 +125,207 @@ def envelopes(dsoc, cost, feasible, breaks, x_tol=1e-6, slope_cap=np.inf):
             slopes[j, s] = slopes[j, last]
         for s in range(M):
             slopes[j, s] = min(max(slopes[j, s], -slope_cap), slope_cap)
+
+
+@njit(cache=True)
+def envelopes(dsoc, cost, feasible, breaks, x_tol=1e-6, slope_cap=np.inf):
+    """For each row j: lower convex hull of the feasible (dsoc, cost) points, evaluated at
+    ``breaks``; segment slopes; the feasible dsoc range clipped to the breakpoints; slopes of
+    segments outside the range replaced by the nearest in-range slope (always-full or
+    always-empty segments: only a constant changes, the order stays nondecreasing); slopes
+    capped at ``slope_cap``. Rows without a feasible point use every point.
+
+    Returns (slopes (H, B-1), u_lo (H,), u_hi (H,), n_vertices (H,)).
+    """
+    H, D = dsoc.shape
+    M = breaks.size - 1
+    slopes = np.empty((H, M))
+    u_lo = np.empty(H)
+    u_hi = np.empty(H)
+    nv = np.empty(H, dtype=np.int64)
+    envelopes_into(dsoc, cost, feasible, breaks, x_tol, slope_cap, slopes, u_lo, u_hi, nv,
+                   np.empty(D), np.empty(D))
     return slopes, u_lo, u_hi, nv
+
+
+# ----------------------------------------------------------------------------- the fused rows
+# The compiled MPC step (emtmpc.control.convexify) takes each row's hull in one pass: the
+# feasibility rule and the stage cost of stage_cost_into evaluated only at the points that
+# enter the hull (the same float64 expressions), the hull by a counting sort on x plus an
+# insertion pass (numba's argsort of 60-160 points costs ~60 ns a point, this ~15)
+# and the monotone chain of envelope.lower_hull, with no allocation.
+
+
+@njit(cache=True, error_model="numpy")
+def sort_by_x(x, n, order, counts):
+    """Indices 0..n-1 of ``x[:n]`` by increasing x into ``order`` (ties in index order): a
+    counting sort on n equal-width buckets, then an insertion pass. ``counts`` (>= n + 1) is
+    scratch."""
+    if n == 0:
+        return
+    if n <= 32:                        # small: insertion sort alone
+        for i in range(n):
+            order[i] = i
+        for i in range(1, n):
+            v = order[i]
+            xv = x[v]
+            j = i - 1
+            while j >= 0 and x[order[j]] > xv:
+                order[j + 1] = order[j]
+                j -= 1
+            order[j + 1] = v
+        return
+    lo = x[0]
+    hi = x[0]
+    for i in range(1, n):
+        v = x[i]
+        lo = min(lo, v)
+        hi = max(hi, v)
+    if not hi > lo:
+        for i in range(n):
+            order[i] = i
+        return
+    scale = n / (hi - lo)
+    for b in range(n + 1):
+        counts[b] = 0
+    for i in range(n):
+        b = min(int((x[i] - lo) * scale), n - 1)
+        counts[b + 1] += 1
+    for b in range(n):
+        counts[b + 1] += counts[b]
+    for i in range(n):
+        b = min(int((x[i] - lo) * scale), n - 1)
+        order[counts[b]] = i
+        counts[b] += 1
+    for i in range(1, n):
+        v = order[i]
+        xv = x[v]
+        j = i - 1
+        while j >= 0 and (x[order[j]] > xv or (x[order[j]] == xv and order[j] > v)):
+            order[j + 1] = order[j]
+            j -= 1
+        order[j + 1] = v
+
+
+@njit(cache=True, error_model="numpy")
+def lower_hull_into(x, y, n, x_tol, order, counts, hull):
+    """:func:`emtmpc.control.envelope.lower_hull` of the first n points without allocating:
+    vertex indices into ``hull``; returns their number."""
+    sort_by_x(x, n, order, counts)
+    m = 0
+    for t in range(n):
+        i = order[t]
+        if m > 0 and x[i] - x[hull[m - 1]] <= x_tol:
+            if y[i] < y[hull[m - 1]]:
+                m -= 1
+            else:
+                continue
+        while m >= 2:
+            a = hull[m - 2]
+            b = hull[m - 1]
+            cross = (x[b] - x[a]) * (y[i] - y[a]) - (y[b] - y[a]) * (x[i] - x[a])
+            if cross <= 0.0:
+                m -= 1
+            else:
+                break
+        hull[m] = i
+        m += 1
+    return m
+
+
+@njit(cache=True, error_model="numpy")
+def row_points_into(j, dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
+                    w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, px, py, pidx):
+    """The points of row ``j`` that enter its hull, as stage_cost_into selects and prices them
+    (feasible decisions; of those only the ones with full traction if there are any; every
+    decision if none is feasible): SOC increment [per mille] into ``px``, cost into ``py``,
+    decision index into ``pidx``. Returns their number."""
+    D = dsoc.shape[1]
+    any_ok = False
+    any_full = False
+    for d in range(D):
+        if (mask[j, d] & ~ignore_bits) == 0:
+            any_ok = True
+            if shortfall[j, d] <= 0.0:
+                any_full = True
+    p_d = v[j] * force[j]
+    n = 0
+    for d in range(D):
+        ok = (mask[j, d] & ~ignore_bits) == 0
+        if any_full:
+            ok = ok and shortfall[j, d] <= 0.0
+        if any_ok and not ok:
+            continue
+        j1 = (fuel[j, d] + gamma1 * dsoc[j, d] / dt) / j1max
+        j2 = -1.0 + p_d / (pemax[j, d] + psmax)
+        j3 = -1.0 + pc[j] / (pamax[j, d] + pbmax[j, d] + psmax)
+        py[n] = dt * (w[j, 0] * j1 + w[j, 1] * j2 + w[j, 2] * j3 + sf_pen_per_w * shortfall[j, d])
+        px[n] = 1000.0 * dsoc[j, d]
+        pidx[n] = d
+        n += 1
+    return n
+
+
+@njit(cache=True, error_model="numpy")
+def envelope_rows_into(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
+                       w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, breaks, x_tol, slope_cap,
+                       slopes, u_lo, u_hi, nv, px, py, pidx, order, counts, hull, xv, yv, vals):
+    """stage_cost_into + envelopes_into in one pass per row (the same numbers; see the note
+    above), with every array preallocated: ``px, py, xv, yv`` (D,) float, ``pidx, order, hull``
+    (D,) and ``counts`` (D + 1,) int, ``vals`` (B,)."""
+    H = dsoc.shape[0]
+    B = breaks.size
+    M = B - 1
+    for j in range(H):
+        n = row_points_into(j, dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force,
+                            pc, w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, px, py, pidx)
+        m = lower_hull_into(px, py, n, x_tol, order, counts, hull)
+        nv[j] = m
+        for t in range(m):
+            xv[t] = px[hull[t]]
+            yv[t] = py[hull[t]]
+        lo = min(max(xv[0], breaks[0]), breaks[M])
+        hi = min(max(xv[m - 1], breaks[0]), breaks[M])
+        u_lo[j] = lo
+        u_hi[j] = hi
+        for b in range(B):
+            vals[b] = _hull_value(xv, yv, m, breaks[b])
+        first = -1
+        last = -1
+        for s in range(M):
+            slopes[j, s] = (vals[s + 1] - vals[s]) / (breaks[s + 1] - breaks[s])
+            if breaks[s + 1] > lo + 1e-12 and breaks[s] < hi - 1e-12:
+                if first < 0:
+                    first = s
+                last = s
+        if first < 0:
+            s0 = 0
+            while s0 < M - 1 and breaks[s0 + 1] <= lo:
+                s0 += 1
+            first = s0
+            last = s0
+        for s in range(first):
+            slopes[j, s] = slopes[j, first]
+        for s in range(last + 1, M):
+            slopes[j, s] = slopes[j, last]
+        for s in range(M):
+            slopes[j, s] = min(max(slopes[j, s], -slope_cap), slope_cap)
+
+
+@njit(cache=True, error_model="numpy")
+def stage0_hull_into(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc, w,
+                     dt, gamma1, j1max, sf_pen_per_w, ignore_bits, x_tol, px, py, pidx, order,
+                     counts, hull, hull_d, hull_x):
+    """Row 0's hull vertices as decision indices (``hull_d``) and SOC increments (``hull_x``),
+    by increasing increment: what :func:`hull_vertices_into` gives from stage_cost_into's
+    output. Returns their number."""
+    n = row_points_into(0, dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
+                        w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, px, py, pidx)
+    m = lower_hull_into(px, py, n, x_tol, order, counts, hull)
+    for t in range(m):
+        hull_d[t] = pidx[hull[t]]
+        hull_x[t] = px[hull[t]]
+    return m
 
 
 @njit(cache=True)
@@ -144,9 +344,10 @@ def convex_slopes(x, y):
 
 
 @njit(cache=True)
-def nearest_vertex_decision(x, y, feasible, u0, x_tol=1e-6):
-    """Index of the decision on the lower convex hull of the feasible (x, y) whose x is nearest
-    to ``u0`` (every decision if none is feasible)."""
+def hull_vertices_into(x, y, feasible, x_tol, idx, hull_d, hull_x):
+    """The lower convex hull of the feasible (x, y) (every point if none is feasible), by
+    increasing x: decision indices into ``hull_d``, their x into ``hull_x``; ``idx`` (D,) is
+    scratch. Returns the number of vertices."""
     D = x.size
     cnt = 0
     for d in range(D):
@@ -155,18 +356,38 @@ def nearest_vertex_decision(x, y, feasible, u0, x_tol=1e-6):
     use_all = cnt == 0
     if use_all:
         cnt = D
-    idx = np.empty(cnt, dtype=np.int64)
     c = 0
     for d in range(D):
         if use_all or feasible[d]:
             idx[c] = d
             c += 1
-    h = lower_hull(x[idx], y[idx], x_tol)
-    best = 0
-    bd = np.inf
+    sel = idx[:cnt]
+    h = lower_hull(x[sel], y[sel], x_tol)
     for t in range(h.size):
-        dist = abs(x[idx[h[t]]] - u0)
+        hull_d[t] = sel[h[t]]
+        hull_x[t] = x[sel[h[t]]]
+    return h.size
+
+
+@njit(cache=True)
+def nearest_of(hull_x, hull_d, n, u0):
+    """The decision of the first vertex (in hull order) whose x is nearest to ``u0``."""
+    best = hull_d[0]
+    bd = np.inf
+    for t in range(n):
+        dist = abs(hull_x[t] - u0)
         if dist < bd:
             bd = dist
-            best = idx[h[t]]
+            best = hull_d[t]
     return best
+
+
+@njit(cache=True)
+def nearest_vertex_decision(x, y, feasible, u0, x_tol=1e-6):
+    """Index of the decision on the lower convex hull of the feasible (x, y) whose x is nearest
+    to ``u0`` (every decision if none is feasible)."""
+    D = x.size
+    hull_d = np.empty(D, dtype=np.int64)
+    hull_x = np.empty(D)
+    n = hull_vertices_into(x, y, feasible, x_tol, np.empty(D, dtype=np.int64), hull_d, hull_x)
+    return nearest_of(hull_x, hull_d, n, u0)

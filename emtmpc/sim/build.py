@@ -69,16 +69,12 @@ def build_plant_node(spec: RunSpec, ctx: StrategyContext | None = None) -> Plant
 
 
 def strategy_options(spec: RunSpec, fallback: RuleController) -> dict[str, Any]:
-    """The options the spec gives the strategy's factory.
-
-    Until the MPC's time budget acts only under a real-time clock, a simulated run switches it
-    off here: the iteration bound is the only bound in simulation."""
+    """The options the spec gives the strategy's factory."""
     name = spec.strategy
     if name.startswith("mpc"):
         from emtmpc.control.mpc import load_mpc_config
 
-        # time_budget_ms: see the note in strategy_options' docstring
-        overrides = {"time_budget_ms": 1e9, **spec.mpc, "horizon": spec.effective_horizon}
+        overrides = {**spec.mpc, "horizon": spec.effective_horizon}
         opts: dict[str, Any] = {"config": load_mpc_config(spec.mpc_config, **overrides),
                                 "fallback": fallback}
         if spec.causal:
