@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
@@ -42,6 +43,9 @@ class ControllerEndpoint:
     spec_hash: int
     faults: TxFaults | None = None
     sends_diag: bool = True
+    #: sends a frame at once (the acknowledgement of a complete set, before the step); None:
+    #: not acknowledged (a replay)
+    send_now: Callable[[can.Message], None] | None = None
     boot: int = 0
     rx: Receiver = field(init=False)
     plant_boot: int | None = None
@@ -66,9 +70,10 @@ class ControllerEndpoint:
     def __post_init__(self) -> None:
         self.rx = Receiver(self.codec, PLANT)
 
-    def alive_frame(self, state: str = "ready") -> can.Message:
-        return self.codec.alive_frame(state, max(self.closed, 0), boot=self.boot,
-                                      sends_diag=self.sends_diag, spec_hash=self.spec_hash)
+    def alive_frame(self, state: str = "ready", stage: int | None = None) -> can.Message:
+        return self.codec.alive_frame(state, max(self.closed, 0) if stage is None else stage,
+                                      boot=self.boot, sends_diag=self.sends_diag,
+                                      spec_hash=self.spec_hash)
 
     @property
     def down(self) -> bool:
@@ -151,6 +156,8 @@ class ControllerEndpoint:
             self._down_until = k + stop
             return self._give_up(k, hold=False)
         status = self.codec.status_from(self._parts, clock)
+        if self.send_now is not None:    # "working on stage k": a lockstep plant waits longer
+            self.send_now(self.alive_frame("running", k))
         command = self.node.step(status)                    # type: ignore[attr-defined]
         diag = self.node.last_diag                          # type: ignore[attr-defined]
         self.closed = k
@@ -216,6 +223,7 @@ class PlantEndpoint:
     diag: ControllerDiag | None = None
     misses: Counter[str] = field(default_factory=Counter)
     heard: bool = False                 # a valid EMS frame arrived since the last stage
+    acked: bool = False                 # the controller is working on this stage's set
 
     def __post_init__(self) -> None:
         self.rx = Receiver(self.codec, EMS)
@@ -227,6 +235,7 @@ class PlantEndpoint:
     def begin(self, status: PlantStatus) -> list[can.Message]:
         """Start stage ``status.k``: the frames to send."""
         self.stage, self.command, self.diag, self.heard = status.k, None, None, False
+        self.acked = False
         frames = self.codec.status_frames(status)
         return self.faults.apply(frames, status.k) if self.faults is not None else frames
 
@@ -266,6 +275,8 @@ class PlantEndpoint:
             log.info("controller restarted (boot %d) at stage %d", boot, self.stage)
         self.ems_boot = boot
         self.ems_state = EMS_STATES[int(v["EmsState"])]
+        if self.ems_state == "running" and dec.stage == self.stage:
+            self.acked = True
         self.sends_diag = bool(v["SendsDiag"])
         self.heard = True
 

@@ -43,7 +43,8 @@ class DbcLink:
 
     def __init__(self, node, *, spec_hash: int = 0) -> None:
         self.plant = PlantEndpoint(Codec(sender=PLANT), spec_hash)
-        self.controller = ControllerEndpoint(node, Codec(sender=EMS), spec_hash)
+        self.controller = ControllerEndpoint(node, Codec(sender=EMS), spec_hash,
+                                             send_now=self.plant.on_frame)
         self._started = False
 
     def _deliver(self, frames: list[can.Message], to_controller: bool) -> None:
@@ -73,9 +74,11 @@ def make_dbc_link(controller_node) -> DbcLink:
 # ---------------------------------------------------------------------------------- clocks
 @dataclass(frozen=True)
 class Lockstep:
-    """Wait for the reply of stage k (up to ``timeout_s``) before stage k+1."""
+    """Wait for the reply of stage k before stage k+1: up to ``timeout_s``, or, once the
+    controller has acknowledged the stage's set (it is stepping), up to ``step_timeout_s``."""
 
     timeout_s: float = 1.0
+    step_timeout_s: float = 300.0
     name: str = "lockstep"
     realtime: bool = False
 
@@ -187,6 +190,9 @@ class CanLink:
         if isinstance(clock, Lockstep):
             deadline = sent + (0.0 if self._absent else clock.timeout_s)
         got = self._pump_until(deadline, stop_when_ended=True)
+        if isinstance(clock, Lockstep) and not self.ep.ended and self.ep.acked:
+            later = self._pump_until(sent + clock.step_timeout_s, stop_when_ended=True)
+            got = got if got is not None else later
         self.timing.rtt_s.append(got - sent if got is not None else None)
         reason = "" if self.ep.command is not None else (
             "no-valid-command" if self.ep.ended or self.ep.diag is not None else "timeout")

@@ -38,6 +38,7 @@ def serve(port: BusPort, ep: ControllerEndpoint, *, heartbeat_s: float = 0.1,
     Raises :class:`CANError` when nothing comes from the plant for ``idle_timeout_s`` and
     :class:`~hil.link.Interrupted` when ``stop`` is set or the parent process is gone."""
     stats = ServeStats()
+    ep.send_now = port.send
     clock_id = ep.codec.db.frame_id(CLOCK)
     command_id = ep.codec.db.frame_id(COMMAND)
     last_heard = time.monotonic()

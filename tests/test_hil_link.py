@@ -108,3 +108,35 @@ def test_every_fault_class_detected_as_injected(tmp_path):
     assert m["plant-stopped"] == 4 and m["no-valid-command"] == 8
     assert 2 <= m["timeout"] <= 2 + 4
     assert res.metrics["plant_safe_stages"] == sum(m.values())
+
+
+class _Slow:
+    """A controller node whose steps at some stages take longer than the plant's timeout."""
+
+    def __init__(self, node, slow: set[int], seconds: float) -> None:
+        self._node, self._slow, self._s = node, slow, seconds
+
+    def __getattr__(self, name):
+        return getattr(self._node, name)
+
+    def step(self, status):
+        if status.k in self._slow:
+            import time
+
+            time.sleep(self._s)
+        return self._node.step(status)
+
+
+def test_lockstep_waits_out_a_slow_step(short, dbc_run):
+    """A step slower than the timeout is no miss: the controller acknowledged the set first
+    (lockstep must not depend on the wall clock)."""
+    spec, ctx = short
+    links = []
+
+    def make(node):
+        links.append(can_link_factory("virtual", clock=Lockstep(timeout_s=0.25))(_Slow(node, {3, 40}, 1.0)))
+        return links[0]
+
+    res = simulate(spec, ctx=ctx, make_link=make)
+    assert links[0].report()["plant_misses"] == {}
+    assert _untimed(res.metrics) == _untimed(dbc_run.metrics)

@@ -140,13 +140,26 @@ class MPCController:
         self.w_cmd, self.t_cmd = _grid(self.model, cfg.n_speed_cmd, cfg.n_torque_cmd)
         self.fast_env = FastGrid(self.model, self.w_env, self.t_env)
         self.fast_cmd = FastGrid(self.model, self.w_cmd, self.t_cmd)
-        settings = cfg.osqp.model_dump()
-        settings["time_limit"] = cfg.time_budget_ms / 1e3
-        self.qp = OSQPProblem(self.layout, settings)
+        self.qp = OSQPProblem(self.layout, cfg.osqp.model_dump())
+        self.realtime = False    # the time budget acts only under a real-time clock (hil)
         self.stats = MPCStats()
         self._plan: np.ndarray | None = None
         self.force_failure: str | None = None    # test hook: "status" | "time" | "exception"
         self.capture: list | None = None         # benchmark hook: (c2, q, l, u, x, solved) per solve
+
+    @property
+    def realtime(self) -> bool:
+        return self._realtime
+
+    @realtime.setter
+    def realtime(self, value: bool) -> None:
+        """Set by the controller node: under a real-time clock OSQP's time limit and the
+        ``time`` fallback apply; in simulation the iteration bound is the only bound."""
+        self._realtime = bool(value)
+        limit = self.cfg.time_budget_ms / 1e3 if self._realtime else 1e10   # 1e10: OSQP's "none"
+        self.qp.settings["time_limit"] = limit
+        if self.qp.solver is not None:
+            self.qp.solver.update_settings(time_limit=limit)
 
     # ------------------------------------------------------------------ protocol
     def reset(self, soc0: float) -> None:
@@ -282,7 +295,7 @@ class MPCController:
             self.stats.accepted_max_iter += 1
         else:
             return str(res.info.status)
-        if solve_ms > self.cfg.time_budget_ms:
+        if self.realtime and solve_ms > self.cfg.time_budget_ms:
             return "time"
         if res.x is None or not np.all(np.isfinite(res.x)):
             return "nan"
