@@ -40,9 +40,9 @@ def _root(
 
 
 def _register() -> None:
-    from emtmpc.cli import ahp, bench, compare, crossval, cycle, dp, estimate  # noqa: F401
+    from emtmpc.cli import ahp, bench, compare, crossval, cycle, dp, estimate, sweep  # noqa: F401
 
-    for mod in (cycle, ahp, dp, compare, crossval, estimate, bench):
+    for mod in (cycle, ahp, dp, compare, crossval, estimate, bench, sweep):
         mod.register(app)
 
 
