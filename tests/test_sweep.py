@@ -348,6 +348,20 @@ def test_non_dominated_against_brute_force():
     assert mask[:20].all() and not mask[20:].any()
 
 
+def test_tolerance_makes_small_differences_ties():
+    # (fuel, J2): b saves 100 g on a for a J2 worse by 0.0005; c saves 10 g on a and is better
+    # by 0.0003 in J2
+    pts = np.array([[1000.0, -0.7500], [900.0, -0.7495], [990.0, -0.7503]])
+    assert non_dominated(pts).tolist() == [False, True, True]           # exact: a loses to c
+    # brute force with eps = (50 g, 0.001): i dominates j iff no worse by more than eps
+    # everywhere and better by more than eps somewhere
+    eps = np.array([50.0, 0.001])
+    brute = [not any(np.all(pts[j] <= pts[i] + eps) and np.any(pts[j] < pts[i] - eps)
+                     for j in range(3)) for i in range(3)]
+    assert brute == [False, True, False]        # b now dominates a and c (their gains are ties)
+    assert non_dominated(pts, eps).tolist() == brute
+
+
 def test_j_triple_accepts_list_and_dict():
     assert j_triple([0.1, -0.2, -0.3]) == (0.1, -0.2, -0.3)
     assert j_triple({"J3": -0.3, "J1": 0.1, "J2": -0.2}) == (0.1, -0.2, -0.3)

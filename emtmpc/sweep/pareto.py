@@ -9,7 +9,9 @@ is *non-dominated* when no other run is at least as good in every one and better
 
 Runs are compared within a group: the same values of every parameter that is not a weight
 (cycle, strategy, horizon, ...). The objective patterns are the spec's ``[pareto] patterns``, by
-default those whose weights vary in the group. The run with the paper's weights (the shipped
+default those whose weights vary in the group; ``tolerance_fuel_g`` and ``tolerance_j`` make
+differences below them ties (a fraction of a percent more reserve is not worth a kilogram of
+fuel, yet it keeps a run non-dominated under exact dominance). The run with the paper's weights (the shipped
 ``paper`` preset, eq 15) is marked, with the runs that dominate it, if any.
 
 Outputs beside the table: ``<stem>.pareto.<csv|parquet>`` (one row per run and group) and
@@ -67,16 +69,21 @@ def effective_weights(spec: dict[str, Any]) -> dict[str, tuple[float, ...]]:
     return {p: tuple(float(x) for x in w) for p, w in pattern_weights(load_ahp(spec.get("ahp", "paper"))).items()}
 
 
-def non_dominated(points: np.ndarray) -> np.ndarray:
-    """Mask of the rows of ``points`` (n, m) that no other row dominates (all columns minimised;
-    equal rows do not dominate each other)."""
+def dominators(points: np.ndarray, i: int, eps: np.ndarray | None = None) -> np.ndarray:
+    """Mask of the rows that dominate row ``i`` (all columns minimised): no worse than it by
+    more than ``eps`` in every column and better by more than ``eps`` in one (``eps`` None or 0:
+    exact dominance; equal rows never dominate each other)."""
+    p = np.asarray(points, dtype=float)
+    e = np.zeros(p.shape[1]) if eps is None else np.broadcast_to(np.asarray(eps, dtype=float), (p.shape[1],))
+    return np.all(p <= p[i] + e, axis=1) & np.any(p < p[i] - e, axis=1)
+
+
+def non_dominated(points: np.ndarray, eps: np.ndarray | None = None) -> np.ndarray:
+    """Mask of the rows of ``points`` (n, m) that no other row dominates (see :func:`dominators`)."""
     p = np.asarray(points, dtype=float)
     if p.ndim != 2:
         raise ValueError(f"points must be 2-D, got shape {p.shape}")
-    mask = np.ones(p.shape[0], dtype=bool)
-    for i in range(p.shape[0]):          # O(n^2 m) time, O(n m) memory
-        mask[i] = not np.any(np.all(p <= p[i], axis=1) & np.any(p < p[i], axis=1))
-    return mask
+    return np.array([not dominators(p, i, eps).any() for i in range(p.shape[0])], dtype=bool)
 
 
 def _is_weight_param(name: str) -> bool:
@@ -93,13 +100,15 @@ class ParetoGroup:
     rows: list[dict[str, Any]] = field(default_factory=list)
     paper_index: int | None = None        # the sweep index of the paper's run, if in the group
     paper_dominated_by: list[int] = field(default_factory=list)
+    tolerance: tuple[float, float] = (0.0, 0.0)     # (fuel g, J) below which differences tie
 
     def summary(self) -> dict[str, Any]:
         nd = [r["index"] for r in self.rows if r["non_dominated"]]
         return {"group": self.label, "params": self.params, "patterns": self.patterns,
                 "runs": len(self.rows), "non_dominated": nd, "paper_index": self.paper_index,
                 "paper_non_dominated": None if self.paper_index is None else not self.paper_dominated_by,
-                "paper_dominated_by": self.paper_dominated_by}
+                "paper_dominated_by": self.paper_dominated_by,
+                "tolerance": {"fuel_g": self.tolerance[0], "j": self.tolerance[1]}}
 
 
 def pareto_view(sweep: Sweep, records: dict[str, dict[str, Any]],
@@ -107,6 +116,8 @@ def pareto_view(sweep: Sweep, records: dict[str, dict[str, Any]],
     """The Pareto groups of the finished runs of ``sweep`` (``records`` by run key)."""
     if patterns is None and sweep.pareto is not None:
         patterns = sweep.pareto.patterns
+    tol_fuel = sweep.pareto.tolerance_fuel_g if sweep.pareto is not None else 0.0
+    tol_j = sweep.pareto.tolerance_j if sweep.pareto is not None else 0.0
     paper = paper_weights()
     groups: dict[str, list[tuple[Any, dict[str, Any], dict[str, tuple[float, ...]]]]] = {}
     gparams: dict[str, dict[str, Any]] = {}
@@ -134,7 +145,7 @@ def pareto_view(sweep: Sweep, records: dict[str, dict[str, Any]],
                 raise ConfigError(f"pareto: pattern(s) {', '.join(missing)} never visited by the "
                                   f"cycle of group {label}")
             pats = [p for p in pats if p in visited]
-        g = ParetoGroup(label=label, params=gp, patterns=pats)
+        g = ParetoGroup(label=label, params=gp, patterns=pats, tolerance=(tol_fuel, tol_j))
         obj = []
         for run, m, w in members:
             row: dict[str, Any] = {"group": label, "index": run.index, "run_key": run.key}
@@ -152,10 +163,10 @@ def pareto_view(sweep: Sweep, records: dict[str, dict[str, Any]],
             obj.append(vec)
             g.rows.append(row)
         pts = np.asarray(obj, dtype=float)
-        mask = non_dominated(pts)
+        eps = np.array([tol_fuel] + [tol_j] * (pts.shape[1] - 1))
         for i, row in enumerate(g.rows):
-            row["non_dominated"] = bool(mask[i])
-            dom = np.all(pts <= pts[i], axis=1) & np.any(pts < pts[i], axis=1)
+            dom = dominators(pts, i, eps)
+            row["non_dominated"] = not dom.any()
             row["dominated_by"] = int(dom.sum())
             if row["paper"] and g.paper_index is None:
                 g.paper_index = row["index"]
@@ -190,7 +201,7 @@ def write_pareto(groups: list[ParetoGroup], table: Path) -> list[Path]:
 
 def _front_2d(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Indices of the 2-D front of (minimise x, maximise y), by increasing x."""
-    idx = np.flatnonzero(non_dominated(np.column_stack([x, -y])))
+    idx = np.flatnonzero(non_dominated(np.column_stack([x, -y])))   # exact: the panel's own front
     return idx[np.argsort(x[idx], kind="stable")]
 
 
@@ -227,7 +238,8 @@ def plot_group(g: ParetoGroup, path: Path) -> Path:
     where = ("paper's weights: not among the runs" if g.paper_index is None else
              "paper's weights: non-dominated" if not g.paper_dominated_by else
              f"paper's weights: dominated by {len(g.paper_dominated_by)} run(s)")
-    fig.suptitle(f"{g.label}: {len(g.rows)} runs, {int(nd.sum())} non-dominated; {where}", fontsize=10)
+    tol = (f" (ties within {g.tolerance[0]:g} g, {g.tolerance[1]:g} in J)" if any(g.tolerance) else "")
+    fig.suptitle(f"{g.label}: {len(g.rows)} runs, {int(nd.sum())} non-dominated{tol}; {where}", fontsize=10)
     fig.tight_layout()
     with atomic_open(path, "wb", suffix=".png") as fh:
         fig.savefig(fh, format="png", dpi=DPI)

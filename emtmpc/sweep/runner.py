@@ -362,8 +362,8 @@ def run_sweep(sweep: Sweep, table: Path, executor, *, retry_failed: bool = False
             close()
         write_table(table, build_rows(sweep, records), sweep.param_names)
         if interrupted:
-            log.warning("sweep %s interrupted: %d of %d run(s) finished; run it again to resume",
-                        sweep.name, len([k for k in records if k in {r.key for r in sweep.runs}]), len(sweep))
+            log.info("sweep %s interrupted: %d of %d run(s) finished; run it again to resume",
+                     sweep.name, len(records), len(sweep))
     statuses = Counter(records[r.key].get("status") if r.key in records else "pending" for r in sweep.runs)
     failures = [{"index": r.index, "run_key": r.key, "params": r.params, "error": records[r.key].get("error")}
                 for r in sweep.runs if r.key in records and records[r.key].get("status") != "ok"]

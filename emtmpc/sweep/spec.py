@@ -67,6 +67,11 @@ class ParetoSpec(_Frozen):
     #: patterns whose mean J2, J3 are traded against corrected fuel; default: the patterns whose
     #: weights vary across the runs of a group
     patterns: list[Annotated[str, Field(pattern="^(low|medium|high)$")]] | None = None
+    #: differences below these count as ties (epsilon-dominance): a run dominates another only
+    #: if it is better by more than the tolerance in one objective and worse by no more than the
+    #: tolerance in any; 0 is exact dominance
+    tolerance_fuel_g: Annotated[float, Field(ge=0)] = 0.0
+    tolerance_j: Annotated[float, Field(ge=0)] = 0.0
 
 
 class SweepSpec(_Frozen):
@@ -194,9 +199,6 @@ def _no_field(axis: str, owner: str, name: str, choices: list[str], prefix: str 
 
 def check_axis_name(axis: str) -> None:
     """A ConfigError unless ``axis`` names a field of a RunSpec (nested ones included)."""
-    from dp_offline import DPSettings
-    from emtmpc.control.mpc import MPCConfig
-
     head, _, rest = axis.partition(".")
     fields = list(RunSpec.model_fields)
     if head not in RunSpec.model_fields:
@@ -204,10 +206,14 @@ def check_axis_name(axis: str) -> None:
     if not rest:
         return
     if head == "mpc":
+        from emtmpc.control.mpc import MPCConfig
+
         names = [n for n in MPCConfig.model_fields if n != "osqp"]
         if rest not in names:
             raise _no_field(axis, "the MPC config (mpc.*)", rest, names, "mpc.")
     elif head == "dp":
+        from dp_offline import DPSettings
+
         names = [f.name for f in dataclasses.fields(DPSettings)]
         if rest not in names:
             raise _no_field(axis, "the DP settings (dp.*)", rest, names, "dp.")
@@ -419,9 +425,13 @@ def _fill_weights(data: dict[str, Any], where: str) -> None:
 
 
 def _deep_check(spec: RunSpec) -> None:
-    """What the run will load, loaded once per distinct value (memoised)."""
-    _check_mpc(spec.mpc_config, _freeze(spec.mpc))
-    _check_dp(_freeze(spec.dp))
+    """What the run will load, loaded once per distinct value (memoised); the MPC and DP
+    modules (slow to import) only when the spec uses them."""
+    _check_strategy(spec.strategy)
+    if spec.strategy.startswith("mpc") or spec.mpc:
+        _check_mpc(spec.mpc_config, _freeze(spec.mpc))
+    if spec.dp:
+        _check_dp(_freeze(spec.dp))
     _check_vehicle(spec.vehicle, _freeze(spec.vehicle_overrides))
     if spec.ahp_weights is not None:
         _check_weights(_freeze({str(k): list(v) for k, v in spec.ahp_weights.items()}))
@@ -431,6 +441,15 @@ def _deep_check(spec: RunSpec) -> None:
 
 def _freeze(d: dict[str, Any]) -> str:
     return json.dumps(d, sort_keys=True)
+
+
+@functools.lru_cache(maxsize=64)
+def _check_strategy(name: str) -> None:
+    from emtmpc.control import is_available
+
+    ok, why = is_available(name)
+    if not ok:
+        raise ConfigError(why)
 
 
 @functools.lru_cache(maxsize=1024)
