@@ -28,7 +28,7 @@ from emtmpc.sim.plant import Plant
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 METRIC_KEYS = {"fuel_g", "fuel_l", "soc_final", "fuel_equiv_g", "soc_rms_dev", "cost_v",
                "j_mean_per_pattern", "time_per_pattern_s", "pattern_share", "shortfall_energy_kwh",
-               "shortfall_s", "constraint_violations", "controller_errors", "fallbacks",
+               "shortfall_s", "constraint_violations", "controller_errors", "fallbacks", "sources",
                "step_time_ms"}
 
 
@@ -80,8 +80,14 @@ def test_soc_and_fuel_bookkeeping_against_the_model(rule_run, short_ctx):
     assert rule_run.metrics["fuel_g"] == pytest.approx(fuel_g, rel=1e-12)
     # diesel 0.835 kg/L (vehicle config)
     assert rule_run.metrics["fuel_l"] == pytest.approx(fuel_g / 1000.0 / 0.835, rel=1e-12)
+    # SOC correction: the cycle's marginal value of charge (emtmpc.accounting; its value is
+    # tested against the DP in test_accounting.py) times the charge used
+    from emtmpc.accounting import charge_value
+
     d = rule_run.metrics
-    assert d["fuel_equiv_g"] == pytest.approx(d["fuel_g"] - 12500.0 * (d["soc_final"] - 0.5), rel=1e-12)
+    lam = charge_value(short_ctx).g_per_soc
+    assert 1e4 < lam < 1e5                     # g per unit SOC: ~100-300 g/kWh of ~100 kWh
+    assert d["fuel_equiv_g"] == pytest.approx(d["fuel_g"] + lam * (0.5 - d["soc_final"]), rel=1e-12)
 
 
 def test_balance_with_engine_lag_and_rc_battery(short_ctx):
@@ -255,6 +261,8 @@ def test_compare_writes_json_and_plots(tmp_path, capsys):
     metrics = doc["strategies"]["rule"]
     assert METRIC_KEYS <= set(metrics)
     assert set(metrics["j_mean_per_pattern"]) == {"low", "medium", "high"}
+    assert all(set(v) == {"J1", "J2", "J3"} for v in metrics["j_mean_per_pattern"].values() if v)
+    assert metrics["sources"] == {"rule": 200} and metrics["fallbacks"] == {}
     assert set(metrics["step_time_ms"]) == {"median", "p99", "max"}
     assert metrics["startup_ms"] >= 0
     for name in ("soc.png", "powers.png", "engine_map.png"):

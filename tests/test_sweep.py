@@ -160,7 +160,7 @@ base = {{ cycle = "{cycle}" }}
     ('[axes]\nseed = []', ["axis 'seed'", "at least 1"]),
     ('[axes]\nseed = 3', ["axis 'seed'", "3", "list"]),
     ('[axis]\nseed = [1]', ["axis", "did you mean 'axes'"]),
-    ('[axes]\n"dp.soc_points" = [5]', ["dp.soc_points", "5", "11..20001"]),
+    ('[axes]\n"dp.soc_points" = [5]', ["dp.soc_points", "5", "11"]),
     ('[axes]\n"mpc.horizon" = ["x"]', ["mpc.horizon", "'x'"]),
     ('[axes]\n"ahp_weights.low" = [[0.5, 0.5, 0.5]]', ["ahp_weights.low", "summing to 1"]),
     ('[axes]\nseed = { simplex = 3 }', ["seed", "simplex"]),
@@ -225,26 +225,44 @@ def test_local_pool_table(local_table, cycle):
     # the same spec in this process gives bit-identical metrics (a run is deterministic)
     here = simulate(sw.runs[3].spec).metrics
     assert rows[3]["metrics.fuel_g"] == here["fuel_g"]
-    assert rows[3]["metrics.j_mean_per_pattern.low.1"] == here["j_mean_per_pattern"]["low"][1]
+    j2 = [v for k, v in rows[3].items() if k in ("metrics.j_mean_per_pattern.low.1",    # list form
+                                                  "metrics.j_mean_per_pattern.low.J2")]  # dict form
+    assert j2 == [j_triple(here["j_mean_per_pattern"]["low"])[1]]
     # the axes change the results, so comparing tables below compares something
     assert len({r["metrics.fuel_equiv_g"] for r in rows}) == 4
     assert rows[0]["vehicle_overrides.battery.capacity_ah"] == 60.0 and rows[0]["plant.engine_lag"] is False
     assert json.loads(rows[2]["spec"])["vehicle_overrides"] == {"battery.capacity_ah": 88.0}
 
 
-def test_dask_local_cluster_gives_the_local_table(local_table, tmp_path):
-    distributed = pytest.importorskip("distributed")
-    from emtmpc.sweep.runner import DaskPool
+DASK_SCRIPT = """
+import os, sys
+from pathlib import Path
+from distributed import Client, LocalCluster
+from emtmpc.sweep import load_sweep
+from emtmpc.sweep.runner import DaskPool, run_sweep
 
+spec, table = sys.argv[1:3]
+with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                  dashboard_address="127.0.0.1:0") as cluster, Client(cluster) as client:
+    summary = run_sweep(load_sweep(spec), Path(table), DaskPool(client=client))
+    pids = sorted(client.run(os.getpid).values())
+print(summary.executed, summary.ok, *pids)
+"""
+
+
+def test_dask_local_cluster_gives_the_local_table(local_table, tmp_path):
+    """A Dask LocalCluster (2 worker processes, 127.0.0.1), in a process of its own: Dask keeps
+    threads of its own alive for the life of a process that used it."""
+    pytest.importorskip("distributed")
     sw, rows, _ = local_table
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                  dashboard_address="127.0.0.1:0") as cluster, \
-            distributed.Client(cluster) as client:
-        summary = run_sweep(sw, tmp_path / "dask.parquet", DaskPool(client=client))
-        workers = {str(p) for p in client.run(os.getpid).values()}
-    assert summary.executed == 4 and summary.ok == 4
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run([sys.executable, "-c", DASK_SCRIPT, str(sw.path), str(tmp_path / "dask.parquet")],
+                          capture_output=True, text=True, cwd=tmp_path, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    executed, ok, *workers = proc.stdout.split()
+    assert (executed, ok) == ("4", "4")
     dask_rows = read_table(tmp_path / "dask.parquet")
-    assert {r["worker"].rsplit(":", 1)[1] for r in dask_rows} <= workers
+    assert {r["worker"].rsplit(":", 1)[1] for r in dask_rows} <= set(workers)    # ran on the cluster
     assert _strip_timing(dask_rows) == _strip_timing(rows)
 
 
@@ -402,12 +420,10 @@ patterns = ["low"]
     assert [r["dominated_by"] for r in read_table(written[0])] == [0, 1, 0, 0, 2]
 
 
-def test_real_dask_scheduler_and_worker(tmp_path, local_table):
+def test_real_dask_scheduler_and_worker(tmp_path, local_table, listening_sockets):
     """`dask scheduler` and `dask worker` started as processes, as a user would; only 127.0.0.1."""
     psutil = pytest.importorskip("psutil")
     pytest.importorskip("distributed")
-    from emtmpc.cli import main
-
     sw, rows, _ = local_table
     info = tmp_path / "scheduler.json"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -425,13 +441,15 @@ def test_real_dask_scheduler_and_worker(tmp_path, local_table):
                                       env=env, cwd=tmp_path, stdout=subprocess.DEVNULL,
                                       stderr=subprocess.DEVNULL, start_new_session=True))
         table = tmp_path / "cli.parquet"
-        with pytest.raises(SystemExit) as exc:
-            main(["sweep", str(sw.path), "--scheduler", address, "--out", str(table), "--json"])
-        assert exc.value.code == 0
+        cli = subprocess.run([sys.executable, "-c", "from emtmpc.cli import main; main()", "sweep", str(sw.path),
+                              "--scheduler", address, "--out", str(table), "--json"],
+                             capture_output=True, text=True, cwd=tmp_path, env=env, timeout=600)
+        assert cli.returncode == 0, cli.stderr[-2000:]
+        assert json.loads(cli.stdout)["summary"]["executed"] == 4
         assert _strip_timing(read_table(table)) == _strip_timing(rows)
-        listening = [c.laddr.ip for p in procs for pp in [psutil.Process(p.pid), *psutil.Process(p.pid).children(True)]
-                     for c in pp.net_connections(kind="inet") if c.status == psutil.CONN_LISTEN]
-        assert listening and set(listening) == {"127.0.0.1"}
+        pids = [q.pid for p in procs for q in [psutil.Process(p.pid), *psutil.Process(p.pid).children(True)]]
+        addresses = {a for pid in pids for _, a, _ in listening_sockets(pid)}
+        assert addresses == {"127.0.0.1"}       # scheduler, nanny and worker: 127.0.0.1 only
     finally:
         for p in reversed(procs):
             os.killpg(p.pid, signal.SIGTERM)

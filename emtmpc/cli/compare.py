@@ -11,17 +11,19 @@ always go to stderr.
 from __future__ import annotations
 
 import sys
+import textwrap
 from pathlib import Path
 from typing import Any, Optional
 
 import typer
 
-from emtmpc.cli._common import dumps, prepare_out
+from emtmpc.cli._common import ProgressReporter, dumps, prepare_out, print_table
 from emtmpc.io import write_atomic
+from emtmpc.provenance import display_path, provenance
 from emtmpc.errors import ConfigError, EmtError
 
 #: strategies run by default, in this order, when their modules are importable
-DEFAULT_STRATEGIES = ("dp", "dp-fuel", "mpc", "mpc-oracle", "rule")
+DEFAULT_STRATEGIES = ("dp", "mpc", "mpc-oracle", "ecms", "rule", "rule-paper")
 #: figures of the paper (§6.2) quoted beside the results, never used as results
 PAPER_REFERENCE = {"paper_dp_l": 68.69, "paper_rule_l": 81.38,
                    "paper_saving_pct": round((81.38 - 68.69) / 81.38 * 100.0, 2),
@@ -78,35 +80,6 @@ def _check_choice(option: str, value: str, allowed: tuple[str, ...]) -> str:
     return value
 
 
-class _Progress:
-    """A rich progress bar on stderr (disabled when stderr is not a terminal)."""
-
-    def __init__(self) -> None:
-        from rich.console import Console
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-        console = Console(stderr=True)
-        self.progress = Progress(TextColumn("{task.description}"), BarColumn(),
-                                 TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),
-                                 console=console, transient=True, disable=not console.is_terminal)
-
-    def __enter__(self) -> "_Progress":
-        self.progress.__enter__()
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.progress.__exit__(*exc)
-
-    def callback(self, name: str, total: int):
-        task = self.progress.add_task(name, total=total)
-
-        def update(k: int, n: int) -> None:
-            if k == n or k % 25 == 0:
-                self.progress.update(task, completed=k, total=n)
-
-        return update
-
-
 PLANT_KEYS = ("engine_lag", "rc_battery", "sensor_noise")
 
 
@@ -129,7 +102,8 @@ def build_spec(spec_file: Optional[Path] = None, **options: Any):
 
 
 def _results_json(ctx, metrics: dict[str, dict[str, Any]], options: dict[str, Any],
-                  files: list[str]) -> dict[str, Any]:
+                  files: list[str], spec_hashes: dict[str, str] | None = None,
+                  base_hash: str | None = None) -> dict[str, Any]:
     dp = metrics.get("dp")
     vs_dp = {n: (100.0 * (m["fuel_g"] - dp["fuel_g"]) / dp["fuel_g"] if dp else None)
              for n, m in metrics.items()}
@@ -137,7 +111,7 @@ def _results_json(ctx, metrics: dict[str, dict[str, Any]], options: dict[str, An
                     if dp else None) for n, m in metrics.items()}
     return {
         "cycle": ctx.cycle.name,
-        "cycle_path": str(ctx.cycle.path),
+        "cycle_path": display_path(ctx.cycle.path),
         "vehicle": ctx.vehicle_name,
         "ahp": ctx.ahp_name,
         "n_stages": ctx.n,
@@ -147,59 +121,66 @@ def _results_json(ctx, metrics: dict[str, dict[str, Any]], options: dict[str, An
         "fuel_vs_dp_pct": vs_dp,
         "fuel_equiv_vs_dp_pct": vs_dp_eq,
         "reference": PAPER_REFERENCE,
-        "against_paper": _against_paper(metrics),
+        "against_paper": _against_paper(metrics, ctx, options.get("objective", "paper")),
         "files": files,
+        "spec_hashes": spec_hashes or {},
+        "provenance": provenance(base_hash),
     }
 
 
-def _against_paper(metrics: dict[str, dict[str, Any]]) -> dict[str, Any]:
-    """DP (both modes) against the rule-based strategy in litres and per cent (paper §6.2)."""
-    rule = metrics.get("rule")
-    out: dict[str, Any] = {}
-    if rule is None:
-        return out
-    out["rule_l"] = rule["fuel_l"]
-    for name in ("dp", "dp-fuel"):
-        m = metrics.get(name)
-        if m is not None:
-            out[f"{name}_l"] = m["fuel_l"]
-            out[f"{name}_saving_pct"] = 100.0 * (rule["fuel_l"] - m["fuel_l"]) / rule["fuel_l"]
-            out[f"{name}_saving_equiv_pct"] = (100.0 * (rule["fuel_equiv_g"] - m["fuel_equiv_g"])
-                                              / rule["fuel_equiv_g"])
+def _against_paper(metrics: dict[str, dict[str, Any]], ctx, objective: str) -> dict[str, Any]:
+    """The paper's comparison (§6.2: DP against a rule-based strategy) on this cycle, in
+    SOC-corrected fuel: each DP run of the comparison against each rule, and the lossless floor
+    (the cycle's traction and electric energy at the engine's best BSFC: no strategy beats it)."""
+    from emtmpc.accounting import lossless_floor_g
+    from emtmpc.units import fuel_g_to_l
+
+    density = ctx.vehicle_cfg.objective.diesel_density_kg_l
+    floor = lossless_floor_g(ctx)
+    out: dict[str, Any] = {"lossless_floor_g": floor, "lossless_floor_l": float(fuel_g_to_l(floor, density)),
+                           "comparisons": []}
+    dp_label = {"dp": f"DP ({'fuel only' if objective == 'fuel' else 'V, the paper'})", "dp-fuel": "DP (fuel only)"}
+    for d in ("dp", "dp-fuel"):
+        for r in ("rule-paper", "rule"):
+            md, mr = metrics.get(d), metrics.get(r)
+            if md is None or mr is None or md.get("fuel_equiv_g") is None or mr.get("fuel_equiv_g") is None:
+                continue
+            out["comparisons"].append({
+                "dp": d, "dp_label": dp_label[d], "rule": r, "dp_l": md["fuel_l"], "rule_l": mr["fuel_l"],
+                "saving_equiv_pct": 100.0 * (mr["fuel_equiv_g"] - md["fuel_equiv_g"]) / mr["fuel_equiv_g"]})
     return out
 
 
 def _table(doc: dict[str, Any], title: str) -> None:
-    from rich import box
-    from rich.console import Console
-    from rich.table import Table
+    from emtmpc.report import comparison_table
 
-    table = Table(title=title, box=box.SIMPLE_HEAD)
-    for col in ("strategy", "fuel g", "fuel L", "SOC-corr. g", "ΔSOC end", "V-cost", "vs DP",
-                "shortfall kWh", "errors", "step ms med/p99"):
-        table.add_column(col, justify="left" if col == "strategy" else "right", no_wrap=True)
-    for name, m in doc["strategies"].items():
-        vs = doc["fuel_vs_dp_pct"].get(name)
-        st = m["step_time_ms"]
-        table.add_row(name, f"{m['fuel_g']:.0f}", f"{m['fuel_l']:.2f}", f"{m['fuel_equiv_g']:.0f}",
-                      f"{m['delta_soc']:+.4f}", f"{m['cost_v']:.2f}",
-                      "—" if vs is None else f"{vs:+.1f} %", f"{m['shortfall_energy_kwh']:.3f}",
-                      str(m["controller_errors"]), f"{st['median']:.2f}/{st['p99']:.2f}")
+    headers, rows, _ = comparison_table(doc)
+    for row, name in zip(rows, doc["strategies"]):
+        if not doc["strategies"][name].get("charge_sustaining", True):
+            row[0] = name + " *"
+    print_table(headers, rows, title=title)
+    lines = []
+    if any(not m.get("charge_sustaining", True) for m in doc["strategies"].values()):
+        lines.append("* ends outside SOC_0 ± 0.01: not charge-sustaining (the SOC correction "
+                     "carries the difference)")
     ref = doc["reference"]
-    console = Console()
-    if not console.is_terminal:   # piped: do not squeeze the table into 80 columns
-        console = Console(width=max(console.width, 130))
-    console.print(table)
     ap = doc.get("against_paper", {})
-    here = []
-    for name, label in (("dp", "DP (V, the paper's objective)"), ("dp-fuel", "DP (fuel only)")):
-        if f"{name}_l" in ap:
-            here.append(f"{label} {ap[name + '_l']:.2f} L vs rule-based {ap['rule_l']:.2f} L "
-                        f"({ap[name + '_saving_pct']:+.1f} % saving)")
-    if here:
-        console.print("here: " + "; ".join(here), highlight=False)
-    console.print(f"paper (§6.2, its own vehicle and cycle): DP {ref['paper_dp_l']} L, rule-based "
-                  f"{ref['paper_rule_l']} L ({ref['paper_saving_pct']} % saving)", highlight=False)
+    for c in ap.get("comparisons", []):
+        lines.append(f"here: {c['dp_label']} {c['dp_l']:.2f} L vs {c['rule']} {c['rule_l']:.2f} L: "
+                     f"{c['saving_equiv_pct']:+.1f} % saving in SOC-corrected fuel")
+    if "lossless_floor_l" in ap:
+        lines.append(f"lossless floor of this cycle (traction + electric load at the best BSFC): "
+                     f"{ap['lossless_floor_l']:.2f} L")
+    lines.append(f"paper (§6.2, its own vehicle and cycle): DP {ref['paper_dp_l']} L, rule-based "
+                 f"{ref['paper_rule_l']} L ({ref['paper_saving_pct']} % saving)")
+    for line in lines:
+        typer.echo(textwrap.fill(line, width=_width(), subsequent_indent="  "))
+
+
+def _width() -> int:
+    import shutil
+
+    return max(40, min(shutil.get_terminal_size((100, 24)).columns, 100))
 
 
 def _run_options():
@@ -211,7 +192,7 @@ def _run_options():
         estimator=typer.Option(None, "--estimator", help="SOC the controllers see: truth (default), ekf or ukf."),
         preview=typer.Option(None, "--preview",
             help="auto (default: the oracle strategies perfect, the causal ones predicted), perfect or predicted."),
-        horizon=typer.Option(None, "--horizon", min=1, max=500, help="Preview and MPC horizon in stages (default 20)."),
+        horizon=typer.Option(None, "--horizon", min=1, max=500, help="Preview and MPC horizon [stages] (default 20)."),
         vehicle=typer.Option(None, "--vehicle",
             help="Vehicle config: shipped name or TOML path (default heavy_tracked)."),
         ahp=typer.Option(None, "--ahp", help="AHP preset: shipped name or TOML path (default paper)."),
@@ -247,7 +228,7 @@ def _check_files(spec) -> None:
 def compare_command(
     strategies: Optional[str] = typer.Option(
         None, "--strategies", help="Comma-separated strategies (default: every available one of "
-                                   "dp, dp-fuel, mpc, mpc-oracle, rule)."),
+                                   "dp, mpc, mpc-oracle, ecms, rule, rule-paper)."),
     out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default "
                                                            "results/compare-<cycle>)."),
     cycle: Optional[str] = _O["cycle"], objective: Optional[str] = _O["objective"],
@@ -258,9 +239,16 @@ def compare_command(
     sensor_noise: Optional[bool] = _O["sensor_noise"], engine_lag: Optional[bool] = _O["engine_lag"],
     rc_battery: Optional[bool] = _O["rc_battery"], seed: Optional[int] = _O["seed"],
     spec_file: Optional[Path] = _O["spec_file"],
+    report: bool = typer.Option(False, "--report",
+        help="Also write report.html: one self-contained interactive page (works offline)."),
     as_json: bool = typer.Option(False, "--json", help="Print the results JSON on stdout."),
 ) -> None:
-    """Run strategies in closed loop on one cycle; table, plots and results.json."""
+    """Strategies in closed loop on one cycle: table, plots, JSON.
+
+    Runs each strategy through the one closed loop on the same cycle, prints one table (SOC-
+    corrected fuel against the DP) and writes results.json, soc.png, powers.png,
+    engine_map.png (and report.html with --report) into the output folder.
+    """
     from emtmpc.plots import write_plots
     from emtmpc.sim.build import build_context
     from emtmpc.sim.loop import simulate
@@ -273,6 +261,7 @@ def compare_command(
     _check_files(base)
     names = _choose_strategies(strategies)
     specs = {n: base.replace(strategy=n) for n in names}
+    hashes = {n: sp.spec_hash() for n, sp in specs.items()}
     ctx = build_context(base)
     out_dir = prepare_out(out, Path("results") / f"compare-{ctx.cycle.name}")
     options = dict(base.to_dict())
@@ -280,11 +269,11 @@ def compare_command(
     results: dict[str, Any] = {}
     metrics: dict[str, dict[str, Any]] = {}
     json_path = out_dir / "results.json"
-    with _Progress() as bar:
+    with ProgressReporter() as bar:
         for name, spec in specs.items():
             _note(f"running {name} on {ctx.cycle.name} ({ctx.n} stages)")
             try:
-                res = simulate(spec, ctx=ctx, progress=bar.callback(name, ctx.n))
+                res = simulate(spec, ctx=ctx, progress=bar.task(f"{name} [stages]", ctx.n))
             except EmtError as exc:
                 if strategies is not None:
                     raise
@@ -292,11 +281,18 @@ def compare_command(
                 continue
             results[name] = res
             metrics[name] = res.metrics
-            write_atomic(json_path, dumps(_results_json(ctx, metrics, options, ["results.json"])))
+            write_atomic(json_path, dumps(_results_json(ctx, metrics, options, ["results.json"],
+                                                        hashes, base.spec_hash())))
     if not results:
         raise ConfigError("no strategy could be run")
     files = [p.name for p in write_plots(results, ctx.model, out_dir)] + ["results.json"]
-    doc = _results_json(ctx, metrics, options, files)
+    if report:
+        files.append("report.html")
+    doc = _results_json(ctx, metrics, options, files, hashes, base.spec_hash())
+    if report:
+        from emtmpc.report import write_report
+
+        write_report(out_dir / "report.html", doc, results, model=ctx.model)
     text = dumps(doc)
     write_atomic(json_path, text)
     _note(f"wrote {', '.join(str(out_dir / f) for f in files)}")
@@ -350,8 +346,8 @@ def simulate_command(
         make_link = make_dbc_link
     if write_spec is not None:
         write_atomic(write_spec, spec.to_toml())
-    with _Progress() as bar:
-        res = simulate(spec, make_link=make_link, progress=bar.callback(spec.label, 0))
+    with ProgressReporter() as bar:
+        res = simulate(spec, make_link=make_link, progress=bar.task(f"{spec.label} [stages]", 0))
     doc = {"cycle": res.cycle, "vehicle": res.vehicle, "strategy": spec.label, "link": link,
            "spec": spec.to_dict(), "spec_hash": spec.spec_hash(),
            "options": dict(res.options), "metrics": res.metrics}
@@ -359,12 +355,12 @@ def simulate_command(
         typer.echo(dumps(doc))
         return
     m = doc["metrics"]
-    _table({"strategies": {spec.label: m}, "fuel_vs_dp_pct": {}, "reference": PAPER_REFERENCE},
+    _table({"strategies": {spec.label: m}, "reference": PAPER_REFERENCE},
            f"{res.cycle}: {m['n_stages']} stages, vehicle {res.vehicle}, estimator {spec.estimator}")
     cv = m["constraint_violations"]
     print(f"SOC {m['soc_initial']:.3f} -> {m['soc_final']:.4f} (range {m['soc_min']:.4f}-"
           f"{m['soc_max']:.4f}), projections {cv['projections']}, SOC outside window "
-          f"{cv['soc_outside_window_s']:.0f} s, sources {m['fallbacks']}")
+          f"{cv['soc_outside_window_s']:.0f} s, sources {m['sources']}")
 
 
 def register(app: typer.Typer) -> None:

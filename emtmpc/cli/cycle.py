@@ -68,7 +68,11 @@ def show(
     vehicle: str = typer.Option("heavy_tracked", "--vehicle", help="Vehicle config (name or path)."),
     patterns: str = typer.Option("default", "--patterns", help="Pattern config (name or path)."),
 ) -> None:
-    """Duration, distance, speeds, electric demand, and time and energy per driving pattern."""
+    """Figures of one cycle: distance, speeds, energies per pattern.
+
+    Duration, distance, mean and maximum speed, electric demand, and the time and traction
+    and braking energy of each driving pattern.
+    """
     cyc, st = _load(name_or_path, vehicle, patterns)
     s = summary(cyc, st)
     if json_out:
@@ -102,7 +106,7 @@ def list_cycles(
 ) -> None:
     """The shipped cycles with their duration, distance and maximum speed."""
     body = load_vehicle(vehicle).vehicle
-    rows = []
+    rows: list[dict[str, Any]] = []
     for name in shipped_names("cycles"):
         cyc = load_cycle(name, max_accel_m_s2=body.max_accel_m_s2,
                          max_decel_m_s2=body.max_decel_m_s2, max_speed_kmh=body.max_speed_kmh)

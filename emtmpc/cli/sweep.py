@@ -97,28 +97,28 @@ def _print_rows(sweep, table: Path) -> None:
     from emtmpc.sweep.table import read_table
 
     rows = read_table(table)
-    t = Table(title=f"sweep {sweep.name}: {len(rows)} runs", box=box.SIMPLE_HEAD)
+    t = Table(title=f"sweep {sweep.name}: {len(rows)} runs", box=box.SIMPLE_HEAD, pad_edge=False,
+              collapse_padding=True)
     cols = ["index", *sweep.param_names, "status", "metrics.fuel_equiv_g", "metrics.cost_v", "run_time_s"]
-    heads = {"metrics.fuel_equiv_g": "SOC-corr. g", "metrics.cost_v": "V-cost", "run_time_s": "run s"}
-    for c in cols:
-        t.add_column(heads.get(c, c), justify="right" if c not in ("status",) else "left", no_wrap=True)
+    heads = {"index": "#", "metrics.fuel_equiv_g": "corr. g", "metrics.cost_v": "V-cost",
+             "run_time_s": "run s"}
+    digits = {"metrics.fuel_equiv_g": 0, "metrics.cost_v": 2, "run_time_s": 1}
+    for c in cols:     # a dotted parameter by its last part: the table fits 80 columns
+        t.add_column(heads.get(c, c.rsplit(".", 1)[-1]), justify="left" if c == "status" else "right")
 
-    def cell(v: Any) -> str:
+    def cell(c: str, v: Any) -> str:
         if v is None or v == "":
             return "—"
         if isinstance(v, float):
-            return f"{v:.6g}"
+            return f"{v:.{digits[c]}f}" if c in digits else f"{v:.6g}"
         if isinstance(v, list):
             return "[" + ", ".join(f"{x:.3g}" if isinstance(x, float) else str(x) for x in v) + "]"
         s = str(v)
-        return Path(s).stem if len(s) > 40 and ("/" in s) else s
+        return Path(s).stem if "/" in s else s
 
     for r in rows:
-        t.add_row(*[cell(r.get(c)) for c in cols])
-    console = Console()
-    if not console.is_terminal:
-        console = Console(width=max(console.width, 160))
-    console.print(t)
+        t.add_row(*[cell(c, r.get(c)) for c in cols])
+    Console().print(t)
 
 
 def sweep_command(

@@ -125,6 +125,9 @@ def pareto_view(sweep: Sweep, records: dict[str, dict[str, Any]],
         rec = records.get(run.key)
         if rec is None or rec.get("status") != "ok" or not rec.get("metrics"):
             continue
+        if rec["metrics"].get("fuel_equiv_g") is None:   # no marginal value of charge: no corrected fuel
+            log.warning("pareto: run %d has no SOC-corrected fuel; left out", run.index)
+            continue
         gp = {k: v for k, v in run.params.items() if not _is_weight_param(k)}
         gk = json.dumps(gp, sort_keys=True, default=str)
         gparams[gk] = gp

@@ -30,7 +30,6 @@ or of an input file computes it again.
 
 from __future__ import annotations
 
-import dataclasses
 import difflib
 import functools
 import hashlib
@@ -117,7 +116,7 @@ class Sweep:
 @functools.lru_cache(maxsize=1)
 def code_version() -> str:
     """Hash of the package version and every source a run executes (the package without its
-    CLI, sweep and plotting modules, and ``dp_offline``): an edit of any of them recomputes."""
+    CLI, sweep, plot and report modules, and ``dp_offline``): an edit of any of them recomputes."""
     import importlib.util
 
     import emtmpc
@@ -126,7 +125,7 @@ def code_version() -> str:
     pkg = Path(emtmpc.__file__).parent
     skip = {pkg / "cli", pkg / "sweep"}
     files = [(pkg.parent, f) for f in pkg.rglob("*.py")
-             if not any(s in f.parents for s in skip) and f.name != "plots.py"]
+             if not any(s in f.parents for s in skip) and f.name not in ("plots.py", "report.py")]
     found = importlib.util.find_spec("dp_offline")      # located, not imported (numba is slow to import)
     if found is None or found.origin is None:
         raise EmtError("package dp_offline not found")
@@ -214,7 +213,7 @@ def check_axis_name(axis: str) -> None:
     elif head == "dp":
         from dp_offline import DPSettings
 
-        names = [f.name for f in dataclasses.fields(DPSettings)]
+        names = list(DPSettings.model_fields)
         if rest not in names:
             raise _no_field(axis, "the DP settings (dp.*)", rest, names, "dp.")
     elif head == "ahp_weights":
@@ -466,11 +465,7 @@ def _check_mpc(config: str, overrides: str) -> None:
 def _check_dp(overrides: str) -> None:
     from dp_offline import DPSettings
 
-    ov = json.loads(overrides)
-    try:
-        DPSettings(**ov)
-    except TypeError as exc:
-        raise ConfigError(f"dp {ov}: {exc}") from None
+    DPSettings(**json.loads(overrides))      # a ConfigError naming the key, value and limit
 
 
 @functools.lru_cache(maxsize=1024)

@@ -10,7 +10,7 @@ The table has one row per run of the sweep, in the sweep's order: ``index``, ``r
 ``spec_hash``, the parameters that vary (by their dotted names), ``status`` (``ok``, ``error`` or
 ``pending``), ``error``, ``run_time_s``, ``worker``, ``finished_at``, the metrics flattened with
 the keys of ``emt simulate --json`` (``metrics.fuel_g``, ``metrics.constraint_violations.
-projections``, list items by position: ``metrics.j_mean_per_pattern.low.1``), and the full
+projections``, ``metrics.j_mean_per_pattern.low.J2``; list items by position), and the full
 ``spec`` as JSON. :func:`is_timing_column` tells the columns that depend on the wall clock.
 """
 

@@ -1,0 +1,98 @@
+"""The controller node's process loop: a :class:`~hil.endpoints.ControllerEndpoint` on a bus.
+
+:func:`serve` announces the node (EMS_Alive every ``heartbeat_s`` until the plant starts the
+run), then answers every status set until the plant says the run is over. It records, per
+answered stage, the strategy's step time and the node's processing time (PLANT_Clock in ->
+reply out), the figures of ``emt hil bench``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+
+from emtmpc.errors import CANError
+from hil.dbc import CLOCK, COMMAND, crc_ok
+from hil.endpoints import ControllerEndpoint
+from hil.link import Interrupted
+from hil.transport import BusPort
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ServeStats:
+    stage: list[int] = field(default_factory=list)
+    step_time_s: list[float] = field(default_factory=list)      # the strategy's step
+    processing_s: list[float] = field(default_factory=list)     # clock frame in -> command sent
+
+
+def serve(port: BusPort, ep: ControllerEndpoint, *, heartbeat_s: float = 0.1,
+          idle_timeout_s: float = 600.0, parent_pid: int | None = None,
+          stop: threading.Event | None = None) -> ServeStats:
+    """Run the controller's end of the protocol on ``port`` until the plant ends the run.
+
+    Raises :class:`CANError` when nothing comes from the plant for ``idle_timeout_s`` and
+    :class:`~hil.link.Interrupted` when ``stop`` is set or the parent process is gone."""
+    stats = ServeStats()
+    clock_id = ep.codec.db.frame_id(CLOCK)
+    command_id = ep.codec.db.frame_id(COMMAND)
+    last_heard = time.monotonic()
+    next_beat = 0.0
+    next_watch = 0.0
+    while not ep.finished:
+        now = time.monotonic()
+        if not ep.started and now >= next_beat:
+            port.send(ep.alive_frame("ready"))
+            next_beat = now + heartbeat_s
+        msg = port.recv(0.05)
+        if msg is not None:
+            last_heard = time.monotonic()
+            batch = [msg]
+            while (more := port.recv(0.0)) is not None:   # all that is queued, in order
+                batch.append(more)
+            if ep.realtime:
+                ep.newest_clock = max([ep.newest_clock] + [_clock_stage(ep, m, clock_id)
+                                                           for m in batch])
+            for m in batch:
+                _answer(port, ep, m, stats, clock_id, command_id)
+            continue
+        now = time.monotonic()
+        if now - last_heard > idle_timeout_s:
+            raise CANError(f"no frame from the plant for {idle_timeout_s:g} s on "
+                           f"{port.config.describe()}")
+        if stop is not None and stop.is_set():
+            raise Interrupted("stop requested")
+        if parent_pid is not None and now >= next_watch:
+            next_watch = now + 0.5
+            if os.getppid() != parent_pid:
+                raise Interrupted("parent process gone")
+    log.info("controller: run %s after %d answered, %d held, %d unanswered stage(s)",
+             ep.finished, ep.answered, ep.held, ep.unanswered)
+    return stats
+
+
+def _clock_stage(ep: ControllerEndpoint, msg, clock_id: int) -> int:
+    if msg.arbitration_id != clock_id or not crc_ok(msg.data, clock_id):
+        return -1
+    return ep.codec.decode(msg).stage
+
+
+def _answer(port: BusPort, ep: ControllerEndpoint, msg, stats: ServeStats, clock_id: int,
+            command_id: int) -> None:
+    """One frame through the endpoint; what it answers goes out; the timing of a step."""
+    t_in = time.perf_counter()
+    answered = ep.answered
+    t_out = None
+    for f in ep.on_frame(msg):
+        port.send(f)
+        if t_out is None and f.arbitration_id == command_id:
+            t_out = time.perf_counter()
+    if msg.arbitration_id == clock_id and ep.answered > answered and t_out is not None:
+        stats.stage.append(ep.closed)
+        diag = ep.node.last_diag          # type: ignore[attr-defined]
+        stats.step_time_s.append(float(diag.step_time_s) if diag else float("nan"))
+        stats.processing_s.append(t_out - t_in)
