@@ -43,9 +43,9 @@ def _root(
 
 
 def _register() -> None:
-    from emtmpc.cli import ahp, bench, cache, compare, crossval, cycle, dp, estimate, hil  # noqa: F401
+    from emtmpc.cli import ahp, bench, cache, compare, crossval, cycle, dp, estimate, hil, sweep  # noqa: F401
 
-    for mod in (cycle, ahp, dp, compare, crossval, estimate, bench, cache, hil):
+    for mod in (cycle, ahp, dp, compare, crossval, estimate, bench, cache, hil, sweep):
         mod.register(app)
     for group in app.registered_groups:      # sub-command groups render their help alike
         if group.typer_instance is not None:
