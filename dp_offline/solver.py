@@ -75,7 +75,7 @@ class DPProblem:
 
     settings: DPSettings
     model: EMTModel
-    stages: object
+    stages: Any                  # emtmpc.cycles.Stages (not imported: the kernel layer)
     weights: np.ndarray          # (N, 3) per-stage weights actually used
     w_e: np.ndarray              # (D,) decision engine speed
     u: np.ndarray                # (D,) decision torque fraction

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import gc
 import logging
+from typing import Any
 import os
 import platform
 import time
@@ -125,8 +126,9 @@ def _closed_loop(ctx, H: int, preview: str, terminal, objective: str, solver: st
     from emtmpc.control.mpc import MPCController, load_mpc_config
     from emtmpc.sim.loop import run_on_context
 
-    over = {"horizon": int(H)} | ({"solver": solver} if solver else {})
-    mpc = MPCController(ctx, load_mpc_config(**over), terminal, name=f"mpc-H{H}", objective=objective)
+    over: dict[str, Any] = {"horizon": int(H)} | ({"solver": solver} if solver else {})
+    mpc = MPCController(ctx, load_mpc_config(**over), terminal, name=f"mpc-H{H}",
+                        objective=objective)  # type: ignore[arg-type]
     rec = _Recorder(mpc)
     gc.collect()
     with gc_off():
@@ -151,7 +153,7 @@ def terminal_for(ctx, kind: str):
 
 
 # ----------------------------------------------------------------------------- cvxpy
-def _objective(layout, d, x, p_diagonal) -> float:
+def _objective(layout: Any, d: Any, x: Any, p_diagonal: Any) -> float:
     pd = p_diagonal(layout, d.c2)
     return 0.5 * float(pd @ (x * x)) + float(d.q @ x)
 
@@ -302,6 +304,7 @@ def compare_solvers(qp_sets: Sequence[tuple[str, object, list]], solvers: Sequen
     out: dict[str, dict] = {}
     per: dict[str, dict[str, list]] = {s: {"ms": [], "cpu": [], "setup": [], "du": [], "dobj": [], "fail": []}
                                        for s in solvers}
+    L: Any
     for label, L, captured in qp_sets:
         M = _QPMatrices(L)
         fns = _solver_fns(L, M, osqp_settings)
@@ -458,7 +461,7 @@ def bench_mpc(cycle: str = "reference", horizons=(20, 50), preview: str = "predi
         log.info("H=%d: step median %.3f ms p99 %.3f ms (%.0fx calibration)", H,
                  chosen["step"]["median_ms"], chosen["step"]["p99_ms"], chosen["p99_over_calibration"])
     h20 = next((r for r in runs if r["horizon"] == 20), None)
-    doc = {"benchmark": "mpc", "cycle": cycle, "preview": preview, "terminal": terminal,
+    doc: dict[str, Any] = {"benchmark": "mpc", "cycle": cycle, "preview": preview, "terminal": terminal,
            "solver": cfg.solver, "targets": {"p99_over_calibration": TARGET_P99_OVER_CALIBRATION,
                                              "cvxpy_ratio_p99_h20": TARGET_CVXPY_RATIO_P99},
            "target_met": None if h20 is None else bool(

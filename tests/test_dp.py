@@ -264,7 +264,7 @@ def test_grid_refinement_changes_fuel_little():
         sol = solve(build_problem(ctx.model, ctx.stages, ctx.weights, ctx.vehicle_cfg.objective, s))
         fuel[name] = run_on_context(ctx, DPReplay(sol)).metrics["fuel_equiv_g"]
     ref = fuel["1001"]
-    for name, f in fuel.items():
+    for f in fuel.values():
         assert abs(f - ref) <= 0.005 * ref, fuel
 
 

@@ -60,7 +60,8 @@ def bench_mpc(
                                  help="none (default: no training), causal (trains three DPs first) or oracle."),
     repeats: int = typer.Option(1, "--repeats", help="Identical runs per horizon; the median-p99 run is reported."),
     solvers: str = typer.Option("", "--solvers",
-                                help="Compare QP solvers on captured closed-loop QPs, e.g. chain,osqp,daqp,piqp,clarabel "
+                                help="Compare QP solvers on captured closed-loop QPs, "
+                                     "e.g. chain,osqp,daqp,piqp,clarabel "
                                      "(takes minutes)."),
     other_cycle: str = typer.Option("us06_tracked", "--other-cycle", help="Second cycle of the solver comparison."),
     plot: str = typer.Option("bench_mpc_latency.png", "--plot", help="Histogram and CDF PNG ('' for none)."),

@@ -141,7 +141,7 @@ class QPData:
 
     c2: np.ndarray
     q: np.ndarray
-    l: np.ndarray
+    l: np.ndarray  # noqa: E741 -- the QP's lower bound, as OSQP names it
     u: np.ndarray
 
     def copy(self) -> QPData:

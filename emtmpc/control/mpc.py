@@ -213,10 +213,10 @@ class MPCController:
         st.accepted_max_iter += int(out.inexact)
         hull = self._stage0(preview, float(obs.soc))
         L = self.layout
-        if out.failure is None:
+        if out.failure is None and out.x is not None:
             self._plan = np.array(out.x[L.iu:L.iu + L.H])
             return self.selector.select(hull, float(self._plan[0]), "qp")
-        self._count(st.failures, out.failure)
+        self._count(st.failures, out.failure or "unknown")
         log.info("MPC step %d: solve failed (%s)", obs.k, out.failure)
         if self._plan is not None and self._plan.size > 1:
             self._plan = self._plan[1:]

@@ -28,6 +28,7 @@ solves and the plain-cvxpy benchmark.
 from __future__ import annotations
 
 import logging
+from typing import Any
 from dataclasses import dataclass
 
 import numpy as np
@@ -157,7 +158,7 @@ class OSQPProblem:
         self.A = build_matrices(L)
         self.settings = dict(settings)
         self._pdiag: np.ndarray | None = None
-        self.solver = None
+        self.solver: Any = None
         self.refactorisations = 0
 
     def _setup(self, d, q, lo, hi) -> None:

@@ -78,7 +78,7 @@ class OSQPBackend:
         self.L = L
         self.problem = OSQPProblem(L, settings)
         self.policy = policy
-        self._y = None
+        self._y: np.ndarray | None = None
 
     def solve(self, d: QPData):
         import osqp
@@ -107,7 +107,8 @@ class OSQPBackend:
         return res.x, bad, int(info.iter), inexact
 
     def accepted(self, x: np.ndarray) -> None:
-        self.problem.warm_start(*shift_solution(self.L, x, self._y))
+        if self._y is not None:
+            self.problem.warm_start(*shift_solution(self.L, x, self._y))
 
     def failed(self) -> None:
         self.problem.reset_state()

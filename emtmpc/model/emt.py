@@ -295,6 +295,6 @@ def decision_grid(model: "EMTModel", n_speed: int, n_torque: int):
     eng = model.engine
     w = np.linspace(eng.w_min, eng.w_max, n_speed)
     u = np.linspace(0.0, 1.0, n_torque)
-    W, U = np.meshgrid(w, u, indexing="ij")
-    W, U = W.ravel(), U.ravel()
+    W2, U2 = np.meshgrid(w, u, indexing="ij")
+    W, U = W2.ravel(), U2.ravel()
     return W, U, U * eng.t_max(W)

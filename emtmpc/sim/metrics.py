@@ -3,7 +3,8 @@
 Conventions: fuel in g and L (diesel density from the vehicle config, 0.835 kg/L);
 ``fuel_equiv_g = fuel_g + lambda (SOC_0 - SOC_final)`` with ``lambda`` the cycle's marginal value
 of charge from the fuel-optimal DP (:mod:`emtmpc.accounting`: a net discharge costs fuel, a net
-charge is credited at what charge is worth on that cycle, so ending charged earns nothing); ``cost_v = sum_k V_k dt`` with the weights of the OFFLINE pattern of each
+charge is credited at what charge is worth on that cycle, so ending charged earns nothing);
+``cost_v = sum_k V_k dt`` with the weights of the OFFLINE pattern of each
 stage, the same yardstick for every strategy (the DP's value is its lower bound on the same
 cycle and model).
 """
