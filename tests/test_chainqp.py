@@ -98,7 +98,7 @@ def test_mpc_qps_equal_clarabel():
     from emtmpc.control.costtogo import ZeroTerminal
     from emtmpc.control.mpc import MPCController, load_mpc_config
     from emtmpc.control.preview import PerfectPreview
-    from emtmpc.sim.context import make_context
+    from emtmpc.context import make_context
 
     ctx = make_context("reference")
     for objective in ("paper", "fuel"):
@@ -112,11 +112,11 @@ def test_mpc_qps_equal_clarabel():
 def test_bench_solver_adapters_pose_the_same_qp():
     """The solver comparison of `emt bench mpc --solvers` hands each solver the same QP: on a
     few of the controller's QPs every adapter's solution has the tight reference's objective."""
-    from emtmpc.control.bench import compare_solvers
+    from emtmpc.bench_mpc import compare_solvers
     from emtmpc.control.costtogo import ZeroTerminal
     from emtmpc.control.mpc import MPCController, load_mpc_config
     from emtmpc.control.preview import PerfectPreview
-    from emtmpc.sim.context import make_context
+    from emtmpc.context import make_context
 
     ctx = make_context("reference")
     mpc = MPCController(ctx, load_mpc_config(horizon=8), ZeroTerminal())
