@@ -80,19 +80,25 @@ def _calibration_us() -> float:
 # ----------------------------------------------------------------------------- capture
 class _Recorder:
     """Wraps a controller's QP stage: copies every QP it is given (and the solution used) and
-    the thread CPU time of each controller step. The controller itself has no benchmark
-    hooks."""
+    the thread CPU time of each controller step; the copying's own time is taken off the
+    step's. The controller itself has no benchmark hooks."""
 
     def __init__(self, mpc) -> None:
         self.mpc = mpc
         self.inner = mpc.qp
         self.qps: list = []
         self.cpu_ms: list[float] = []
+        self.copy_s: list[float] = []       # the copying's own wall time, taken off the step's
+        self.copy_cpu_ms: list[float] = []
+        self.step_copy_ms: list[float] = []
         mpc.qp = self
 
     def solve(self, d):
         out = self.inner.solve(d)
+        c0, t0 = time.thread_time_ns(), time.perf_counter()
         self.qps.append((d.copy(), None if out.x is None else np.array(out.x)))
+        self.copy_s.append(time.perf_counter() - t0)
+        self.copy_cpu_ms.append((time.thread_time_ns() - c0) / 1e6)
         return out
 
     def __getattr__(self, name):
@@ -111,9 +117,12 @@ class _CpuTimed:
         self._mpc.reset(soc0)
 
     def step(self, obs, preview):
+        n = len(self._rec.copy_s)
         t0 = time.thread_time_ns()
         cmd = self._mpc.step(obs, preview)
-        self._rec.cpu_ms.append((time.thread_time_ns() - t0) / 1e6)
+        cpu = (time.thread_time_ns() - t0) / 1e6
+        self._rec.cpu_ms.append(cpu - sum(self._rec.copy_cpu_ms[n:]))
+        self._rec.step_copy_ms.append(1e3 * sum(self._rec.copy_s[n:]))
         return cmd
 
     def report(self) -> dict:
@@ -411,7 +420,8 @@ def bench_mpc(cycle: str = "reference", horizons=(20, 50), preview: str = "predi
         note(f"H={H}: closed-loop run {rep + 1}/{repeats} on {cycle} ({ctx.n} steps)")
         calibration = _calibration_us()      # the machine's speed just before this run
         mpc, rec, res = _closed_loop(ctx, H, preview, term, "paper")
-        wall = res.trace.step_time_s * 1e3
+        # the loop's wall time of each step, less the benchmark's own copying of the QP
+        wall = res.trace.step_time_s * 1e3 - np.asarray(rec.step_copy_ms)
         cpu = np.asarray(rec.cpu_ms)
         build_ms = np.asarray(mpc.stats.build_ms)
         solve_ms = np.asarray(mpc.stats.solve_ms)

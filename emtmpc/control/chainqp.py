@@ -158,18 +158,23 @@ def _add(T1, Y1, n1, d1, T2, Y2, n2, d2, To, Yo, do):
 def _add_continuous(T1, Y1, n1, d1, T2, Y2, n2, d2, To, Yo, do):
     """Sum of two continuous nondecreasing piecewise-linear functions on all of R (no vertical
     pieces or ends: the inverse derivative graphs of strictly convex functions), a plain merge
-    of the breakpoints (written out: this is the solver's inner loop). Returns n, or -2 if To
-    is too short."""
+    of the breakpoints (written out: this is the solver's inner loop). Equal breakpoints of the
+    two give one vertex; round-off cannot break monotonicity. Returns n, or -2 if To is too
+    short."""
     if n1 + n2 > To.shape[0]:
         return -2
+    s1 = d1[3] / d1[2]
+    s2 = d2[3] / d2[2]
     i = 0
     j = 0
     k = 0
-    while i < n1 and j < n2:
-        if T1[i] <= T2[j]:
+    while i < n1 or j < n2:
+        if j >= n2 or (i < n1 and T1[i] <= T2[j]):
             t = T1[i]
             if j == 0:
                 y = Y2[0] - (T2[0] - t) * (d2[1] / d2[0])
+            elif j == n2:
+                y = Y2[n2 - 1] + (t - T2[n2 - 1]) * s2
             else:
                 w = T2[j] - T2[j - 1]
                 y = Y2[j] if w <= 0.0 else Y2[j - 1] + (Y2[j] - Y2[j - 1]) * ((t - T2[j - 1]) / w)
@@ -179,44 +184,26 @@ def _add_continuous(T1, Y1, n1, d1, T2, Y2, n2, d2, To, Yo, do):
             t = T2[j]
             if i == 0:
                 y = Y1[0] - (T1[0] - t) * (d1[1] / d1[0])
+            elif i == n1:
+                y = Y1[n1 - 1] + (t - T1[n1 - 1]) * s1
             else:
                 w = T1[i] - T1[i - 1]
                 y = Y1[i] if w <= 0.0 else Y1[i - 1] + (Y1[i] - Y1[i - 1]) * ((t - T1[i - 1]) / w)
             y += Y2[j]
             j += 1
+        if k > 0:
+            if t == To[k - 1]:
+                Yo[k - 1] = max(Yo[k - 1], y)
+                continue
+            y = max(y, Yo[k - 1])
         To[k] = t
         Yo[k] = y
         k += 1
-    s2 = d2[3] / d2[2]
-    while i < n1:
-        t = T1[i]
-        To[k] = t
-        Yo[k] = Y1[i] + Y2[n2 - 1] + (t - T2[n2 - 1]) * s2
-        i += 1
-        k += 1
-    s1 = d1[3] / d1[2]
-    while j < n2:
-        t = T2[j]
-        To[k] = t
-        Yo[k] = Y2[j] + Y1[n1 - 1] + (t - T1[n1 - 1]) * s1
-        j += 1
-        k += 1
-    # round-off must not break monotonicity; equal breakpoints of the two graphs give one vertex
-    m = 1
-    for i in range(1, k):
-        t = To[i]
-        y = max(Yo[i], Yo[m - 1])
-        if t == To[m - 1]:
-            Yo[m - 1] = y
-            continue
-        To[m] = t
-        Yo[m] = y
-        m += 1
     do[0] = 1.0
     do[1] = d1[1] / d1[0] + d2[1] / d2[0]
     do[2] = 1.0
     do[3] = s1 + s2
-    return m
+    return k
 
 
 @njit(cache=True, error_model="numpy")
@@ -307,11 +294,14 @@ def _limits(T, Y, n, d, t):
 def _restrict_line(T, Y, n, d, slope, lo, hi, To, Yo, do):
     """The graph plus the line ``slope * t``, restricted to ``[lo, hi]`` (vertical ends), into
     (To, Yo, do): a function plus ``slope t^2 / 2`` plus the indicator of the interval. One
-    pass, no merge (the line has no vertices). Returns n, or -1 if the domains do not meet."""
+    pass, no merge (the line has no vertices). Returns n, -1 if the domains do not meet, -2 if
+    To is too short."""
     a = max(lo, T[0] if d[0] == 0.0 else -_INF)
     b = min(hi, T[n - 1] if d[2] == 0.0 else _INF)
     if a > b:
         return -1
+    if n + 2 > To.shape[0]:
+        return -2
     do[0] = 0.0
     do[1] = 1.0
     do[2] = 0.0
@@ -415,7 +405,6 @@ def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd
     rb = 4 * H + 1                    # first variable-bound row (the u bounds)
     z_now = lo[H]
     zt0 = lo[4 * H]
-    C = store.shape[2]
     Ta = work[0]
     Ya = work[1]
     Tb = work[2]
@@ -426,6 +415,7 @@ def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd
     db = np.empty(4)
     dc = np.empty(4)
     dcur = np.empty(4)
+    dW_inv = np.empty(4)
     dF = np.empty(4)
     Tp = np.empty(4)
     Yp = np.empty(4)
@@ -445,7 +435,7 @@ def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd
         dF[3] = 1.0
         n1 = _restrict_line(FY[j], FT[j], nF, dF, reg_u, u_lo, u_hi, Ta, Ya, da)
         if n1 < 0:
-            return EMPTY_DOMAIN
+            return EMPTY_DOMAIN if n1 == -1 else CAPACITY
         if n1 > fT.shape[1]:
             return CAPACITY
         # (df_j)^-1 is (Ya -> Ta); reflected: p -> -(df_j)^-1(-p)
@@ -484,7 +474,7 @@ def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd
         zmax = hi[3 * H + j]
         n1 = _restrict_line(cur_T, cur_Y, nw, dcur, a, r_lo[j], r_hi[j], Ta, Ya, da)
         if n1 < 0:
-            return EMPTY_DOMAIN
+            return EMPTY_DOMAIN if n1 == -1 else CAPACITY
         WT = Ta
         WY = Ya
         dW = da
@@ -509,7 +499,6 @@ def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd
             WY = Yc
             dW = dc
         # (dW_j)^-1 is (WY -> WT); (dQ_j)^-1 = (dW_j)^-1 + reflected (df_j)^-1
-        dW_inv = np.empty(4)
         dW_inv[0] = dW[1]
         dW_inv[1] = dW[0]
         dW_inv[2] = dW[3]
@@ -551,8 +540,6 @@ def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd
     for i in range(x.shape[0]):
         if not np.isfinite(x[i]):
             return NOT_FINITE
-    if C < 0:
-        return CAPACITY
     return OK
 
 
