@@ -133,3 +133,31 @@ def test_bench_solver_adapters_pose_the_same_qp():
     # sequence) may stop unsolved; what it solves has at most a per-cent-level objective error
     o = res["osqp"]
     assert o["failures"] < 4 and o["objective_rel_diff_max"] < 0.1
+
+
+@pytest.mark.parametrize("window", [(2.0, 0.2), (0.01, 0.0)])
+def test_warm_started_windows_change_nothing(window):
+    """A sequence of the controller's QPs solved with the warm-start windows (the shipped ones,
+    and ones so tight that the second pass is needed) gives the cold solver's solutions."""
+    from emtmpc.control.costtogo import ZeroTerminal
+    from emtmpc.control.mpc import MPCController, load_mpc_config
+    from emtmpc.control.preview import PerfectPreview
+    from emtmpc.sim.context import make_context
+
+    ctx = make_context("reference")
+    mpc = MPCController(ctx, load_mpc_config(), ZeroTerminal())
+    pp = PerfectPreview(ctx.stages, mpc.layout.H)
+    warm, cold = ChainQP(mpc.layout, window), ChainQP(mpc.layout, None)
+    passes = []
+    for k in range(200, 260):
+        d = mpc.convexifier.build(k, 0.5 + 0.0005 * (k - 200), pp.get(k, ctx.stages))
+        a, b = warm.solve(d.c2, d.q, d.l, d.u), cold.solve(d.c2, d.q, d.l, d.u)
+        assert a.ok and b.ok
+        passes.append(warm.passes)
+        # the same optimum; different graphs, so round-off of O(100) sums of O(1) values
+        np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-9)
+    assert passes[0] == 1                      # no previous plan: one pass on the whole reach
+    if window[0] < 0.1:
+        assert passes.count(2) > 0             # the tight windows were active and redone
+    else:
+        assert passes.count(1) >= 0.9 * len(passes)

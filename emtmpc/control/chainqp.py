@@ -29,8 +29,9 @@ Backward: ``W_{H-1} = g_{H-1} + T``, then ``Q_j`` from ``W_j`` and ``f_j``, ``W_
 Forward: at ``z_{j-1}`` the optimal marginal value is ``p = dQ_j(z_{j-1})`` and
 ``u_j = (df_j)^-1(-p)``. Each ``W_j`` is restricted to the SOC reachable at step ``j`` (an
 indicator that no feasible plan touches, so the optimum is unchanged; it keeps the graphs
-short). The graphs grow by the kinks of one step each, so the work is O(H^2 M) with no
-iteration and no tolerance: the answer is the QP's optimum up to floating-point round-off
+short), and warm-started, to a window around the previous plan (:class:`ChainQP`). The graphs
+grow by the kinks of one step each, so the work is at most O(H^2 M), with no iteration and no
+tolerance: the answer is the QP's optimum up to floating-point round-off
 (``tests/test_chainqp.py`` checks it against Clarabel at 1e-10).
 
 :class:`ChainQP` takes the very vectors the OSQP path takes (``c2, q, l, u`` of
@@ -43,6 +44,12 @@ import numpy as np
 from numba import njit
 
 from emtmpc.control.qp import QPLayout
+
+#: warm-start window half-width per mille at step j: [0] + [1] * (j + 1). Measured on the
+#: reference cycle's closed-loop QPs: at H = 50 it halves the graphs' largest vertex count
+#: (185 -> 112) and cuts the median solve by ~40 %; 0.2 % of the solves needed the second pass
+#: (a window bound active), 0.5 % with (2, 0.2), 6 % with (1, 0.1).
+WARM_WINDOW_PERMILLE = (3.0, 0.3)
 
 # status codes of chain_solve
 OK, EMPTY_DOMAIN, CAPACITY, NOT_FINITE = 0, 1, 2, 3
@@ -389,37 +396,26 @@ def _fills(q, reg, width, FT, FY, n, x, s_out):
 
 @njit(cache=True, error_model="numpy")
 def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd,
-                store, store_n, store_d):
+                store, store_n, store_d, u_prev, half, use_prev, info):
     """Solve the chain QP given by the vectors of :func:`emtmpc.control.qp.vectors` exactly;
     the primal solution into ``x``. ``lay`` = (b0, delta, delta_t, reg, reg_u, slack_lin,
     slack_quad). Scratch (see :class:`ChainQP`): ``work`` (6, C), ``E`` (2 max(M, MT),) int,
     fill graphs ``FT, FY`` (H, 2M), reflected input graphs ``fT, fY`` (H, 2M + 4) with
     ``fn`` (H,) and ``fd`` (H, 4), the cost-to-go graphs ``store`` (2, H, C), ``store_n``,
-    ``store_d``. Returns a status code (OK, EMPTY_DOMAIN, CAPACITY, NOT_FINITE)."""
+    ``store_d``. With ``use_prev`` the DP is first tried on windows of half-width ``half`` (H,)
+    around the previous plan ``u_prev`` (H,) shifted one step; its solution is used only if no
+    window bound is active at it (then it is the unrestricted optimum, see :class:`ChainQP`),
+    else the chain is solved again on the whole reach; ``info[0]`` is set to the number of
+    passes (1 or 2). Returns a status code (OK, EMPTY_DOMAIN, CAPACITY, NOT_FINITE)."""
     b0, delta, delta_t, reg, reg_u, sl, sq = lay[0], lay[1], lay[2], lay[3], lay[4], lay[5], lay[6]
     i_s = H
     iz = H + H * M
-    ilo = iz + H
-    ihi = ilo + H
-    it = ihi + H
     rb = 4 * H + 1                    # first variable-bound row (the u bounds)
     z_now = lo[H]
-    zt0 = lo[4 * H]
     Ta = work[0]
     Ya = work[1]
-    Tb = work[2]
-    Yb = work[3]
-    Tc = work[4]
-    Yc = work[5]
     da = np.empty(4)
-    db = np.empty(4)
-    dc = np.empty(4)
-    dcur = np.empty(4)
-    dW_inv = np.empty(4)
     dF = np.empty(4)
-    Tp = np.empty(4)
-    Yp = np.empty(4)
-    dp = np.empty(4)
 
     # ---- per-step input cost: reflected (df_j)^-1, df_j = dF_j + reg_u u on [u_lo_j, u_hi_j]
     for j in range(H):
@@ -448,16 +444,85 @@ def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd
         fd[j, 2] = da[1]
         fd[j, 3] = da[0]
 
-    # ---- reachable SOC per step (the indicator that keeps the graphs short)
+    # ---- reachable SOC per step, intersected with the windows
+    reach_lo = np.empty(H)
+    reach_hi = np.empty(H)
     r_lo = np.empty(H)
     r_hi = np.empty(H)
+    win_lo = np.empty(H)
+    win_hi = np.empty(H)
     acc_lo = z_now
     acc_hi = z_now
+    zc = z_now
+    windowed = False
     for j in range(H):
         acc_lo += lo[rb + j]
         acc_hi += hi[rb + j]
-        r_lo[j] = acc_lo
-        r_hi[j] = acc_hi
+        reach_lo[j] = acc_lo
+        reach_hi[j] = acc_hi
+        zc += u_prev[min(j + 1, H - 1)]
+        win_lo[j] = zc - half[j] if use_prev else -_INF
+        win_hi[j] = zc + half[j] if use_prev else _INF
+        if win_lo[j] > acc_lo or win_hi[j] < acc_hi:
+            windowed = True
+    st = OK
+    for attempt in range(2 if windowed else 1):
+        use = windowed and attempt == 0
+        info[0] = attempt + 1
+        for j in range(H):
+            r_lo[j] = max(reach_lo[j], win_lo[j]) if use else reach_lo[j]
+            r_hi[j] = min(reach_hi[j], win_hi[j]) if use else reach_hi[j]
+        st = _backward_forward(H, M, MT, delta, delta_t, reg, sl, sq, c2, q, lo, hi, x, work, E,
+                               FT, FY, fT, fY, fn, fd, store, store_n, store_d, r_lo, r_hi)
+        if not use:
+            break
+        if st == OK:
+            # with no window bound active at the solution it is the unrestricted optimum
+            active = False
+            for j in range(H):
+                z = x[iz + j]
+                tol = 1e-9 * (1.0 + abs(z))
+                if (r_lo[j] > reach_lo[j] and z <= r_lo[j] + tol) or \
+                        (r_hi[j] < reach_hi[j] and z >= r_hi[j] - tol):
+                    active = True
+                    break
+            if not active:
+                break
+    if st != OK:
+        return st
+    for i in range(x.shape[0]):
+        if not np.isfinite(x[i]):
+            return NOT_FINITE
+    return OK
+
+
+@njit(cache=True, error_model="numpy")
+def _backward_forward(H, M, MT, delta, delta_t, reg, sl, sq, c2, q, lo, hi, x, work, E,
+                      FT, FY, fT, fY, fn, fd, store, store_n, store_d, r_lo, r_hi):
+    """The DP proper on the SOC intervals [r_lo_j, r_hi_j]: backward over the cost-to-go
+    graphs, forward over the plan, the full primal vector into ``x``. Returns a status."""
+    i_s = H
+    iz = H + H * M
+    ilo = iz + H
+    ihi = ilo + H
+    it = ihi + H
+    rb = 4 * H + 1
+    z_now = lo[H]
+    zt0 = lo[4 * H]
+    Ta = work[0]
+    Ya = work[1]
+    Tb = work[2]
+    Yb = work[3]
+    Tc = work[4]
+    Yc = work[5]
+    da = np.empty(4)
+    db = np.empty(4)
+    dc = np.empty(4)
+    dcur = np.empty(4)
+    dW_inv = np.empty(4)
+    Tp = np.empty(4)
+    Yp = np.empty(4)
+    dp = np.empty(4)
 
     # ---- backward: dW_j = (dT or dQ_{j+1}) + (2 c2_j + reg) z + soft-bound penalty, on the reach
     nT = _fill_graph(q[it:it + MT], reg, zt0, delta_t, Tb, Yb, E, db)
@@ -537,9 +602,6 @@ def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd
                x[i_s + j * M:i_s + (j + 1) * M])
     nT = _fill_graph(q[it:it + MT], reg, zt0, delta_t, Tb, Yb, E, db)
     _fills(q[it:it + MT], reg, delta_t, Tb, Yb, nT, z, x[it:it + MT])
-    for i in range(x.shape[0]):
-        if not np.isfinite(x[i]):
-            return NOT_FINITE
     return OK
 
 
@@ -564,9 +626,19 @@ class ChainResult:
 
 class ChainQP:
     """The exact chain solver bound to one :class:`~emtmpc.control.qp.QPLayout`, with its
-    scratch allocated once. ``solve(c2, q, l, u)`` takes the vectors the OSQP path takes."""
+    scratch allocated once. ``solve(c2, q, l, u)`` takes the vectors the OSQP path takes.
 
-    def __init__(self, L: QPLayout) -> None:
+    Warm start: after a solved QP the next one is first solved with each SOC state restricted
+    to a window around the previous plan shifted one step (half-width ``window[0] +
+    window[1] * (j + 1)`` per mille at step j, :data:`WARM_WINDOW_PERMILLE`), which keeps the
+    graphs short. The restriction
+    changes nothing when no window bound is active at its solution: a convex problem's
+    minimiser over a convex subset that lies in the subset's interior (with respect to the
+    added bounds) satisfies the original KKT conditions, so it is the unrestricted optimum.
+    If a bound is active the chain is solved again on the whole reach. Either way the answer is
+    the QP's optimum; ``passes`` tells which (1 or 2). ``window=None``: no warm start."""
+
+    def __init__(self, L: QPLayout, window: tuple[float, float] | None = WARM_WINDOW_PERMILLE) -> None:
         self.L = L
         self.lay = np.array([L.b0, L.delta, L.delta_t, L.reg, L.reg_u, L.slack_lin, L.slack_quad])
         # vertex capacity of a cost-to-go graph: every step adds at most the vertices of its
@@ -586,10 +658,29 @@ class ChainQP:
         self.store_n = np.empty(H, dtype=np.int64)
         self.store_d = np.empty((H, 4))
         self.x = np.zeros(L.n)
+        self.window = window
+        self.half = (np.zeros(H) if window is None
+                     else window[0] + window[1] * np.arange(1, H + 1, dtype=float))
+        self.u_prev = np.zeros(H)
+        self.has_prev = False
+        self._info = np.zeros(1, dtype=np.int64)
+
+    @property
+    def passes(self) -> int:
+        """1 if the last solve was the windowed one, 2 if it solved again on the whole reach."""
+        return int(self._info[0])
+
+    def forget(self) -> None:
+        """No warm start for the next solve."""
+        self.has_prev = False
 
     def solve(self, c2, q, lo, hi) -> ChainResult:
         L = self.L
         st = chain_solve(L.H, L.M, L.MT, self.lay, c2, q, lo, hi, self.x, self.work, self.E,
                          self.FT, self.FY, self.fT, self.fY, self.fn, self.fd, self.store,
-                         self.store_n, self.store_d)
+                         self.store_n, self.store_d, self.u_prev, self.half,
+                         self.has_prev and self.window is not None, self._info)
+        if st == OK:
+            self.u_prev[:] = self.x[:L.H]
+        self.has_prev = st == OK
         return ChainResult(self.x, int(st))

@@ -64,10 +64,10 @@ class ChainBackend:
         return res.x, None if res.ok else res.status_name, 0, False
 
     def accepted(self, x: np.ndarray) -> None:
-        pass
+        pass                        # the solver keeps its own solution for the next warm start
 
     def failed(self) -> None:
-        pass
+        self.solver.forget()
 
 
 class OSQPBackend:
