@@ -6,8 +6,9 @@ x engine torque). Each feasible decision d gives a SOC increment ``dsoc_d`` and 
 exactly, plus the shortfall penalty). The MPC's stage cost is the lower convex hull of the
 points ``(dsoc_d, c_d)``: the convexification of J1bar (fuel along the best engine operating
 points) together with J2bar and J3bar, which enter through the same decisions. The hull is
-exact at its vertices, which are real decisions; :func:`nearest_vertex` maps the QP's SOC
-increment back to a decision.
+exact at its vertices, which are real decisions; :mod:`emtmpc.control.command` maps the QP's
+SOC increment back to the nearest one. These numpy forms are the reference of the compiled ones
+in :mod:`emtmpc.control.envelope_batch`.
 """
 
 from __future__ import annotations
@@ -60,12 +61,6 @@ def hull_at(xv, yv, b):
     out = np.where(b < xv[0], yv[0] + s_lo * (b - xv[0]), out)
     out = np.where(b > xv[-1], yv[-1] + s_hi * (b - xv[-1]), out)
     return out
-
-
-def nearest_vertex(xv, hull_idx, u):
-    """The hull vertex (a real decision index) whose SOC increment is nearest to ``u``."""
-    j = int(np.argmin(np.abs(xv - u)))
-    return int(hull_idx[j])
 
 
 def clamp_slopes(slopes, breaks, u_lo, u_hi):

@@ -1,5 +1,5 @@
 """Compiled pieces of one MPC step (numba): stage costs on the decision grid, their convex
-hulls as segment slopes, the terminal slopes, and the stage-0 decision.
+hulls as segment slopes, the terminal slopes, and the stage-0 hull vertices.
 
 Each mirrors a numpy reference kept beside it for the tests: :func:`stage_cost_grid` is
 ``objectives.normalised`` + ``comprehensive`` + the shortfall penalty; :func:`envelopes` is
@@ -317,8 +317,8 @@ def stage0_hull_into(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v,
                      dt, gamma1, j1max, sf_pen_per_w, ignore_bits, x_tol, px, py, pidx, order,
                      counts, hull, hull_d, hull_x):
     """Row 0's hull vertices as decision indices (``hull_d``) and SOC increments (``hull_x``),
-    by increasing increment: what :func:`hull_vertices_into` gives from stage_cost_into's
-    output. Returns their number."""
+    by increasing increment: the lower hull (envelope.lower_hull) of the points
+    stage_cost_into selects and prices. Returns their number."""
     n = row_points_into(0, dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
                         w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, px, py, pidx)
     m = lower_hull_into(px, py, n, x_tol, order, counts, hull)
@@ -344,32 +344,6 @@ def convex_slopes(x, y):
 
 
 @njit(cache=True)
-def hull_vertices_into(x, y, feasible, x_tol, idx, hull_d, hull_x):
-    """The lower convex hull of the feasible (x, y) (every point if none is feasible), by
-    increasing x: decision indices into ``hull_d``, their x into ``hull_x``; ``idx`` (D,) is
-    scratch. Returns the number of vertices."""
-    D = x.size
-    cnt = 0
-    for d in range(D):
-        if feasible[d]:
-            cnt += 1
-    use_all = cnt == 0
-    if use_all:
-        cnt = D
-    c = 0
-    for d in range(D):
-        if use_all or feasible[d]:
-            idx[c] = d
-            c += 1
-    sel = idx[:cnt]
-    h = lower_hull(x[sel], y[sel], x_tol)
-    for t in range(h.size):
-        hull_d[t] = sel[h[t]]
-        hull_x[t] = x[sel[h[t]]]
-    return h.size
-
-
-@njit(cache=True)
 def nearest_of(hull_x, hull_d, n, u0):
     """The decision of the first vertex (in hull order) whose x is nearest to ``u0``."""
     best = hull_d[0]
@@ -380,14 +354,3 @@ def nearest_of(hull_x, hull_d, n, u0):
             bd = dist
             best = hull_d[t]
     return best
-
-
-@njit(cache=True)
-def nearest_vertex_decision(x, y, feasible, u0, x_tol=1e-6):
-    """Index of the decision on the lower convex hull of the feasible (x, y) whose x is nearest
-    to ``u0`` (every decision if none is feasible)."""
-    D = x.size
-    hull_d = np.empty(D, dtype=np.int64)
-    hull_x = np.empty(D)
-    n = hull_vertices_into(x, y, feasible, x_tol, np.empty(D, dtype=np.int64), hull_d, hull_x)
-    return nearest_of(hull_x, hull_d, n, u0)
