@@ -41,6 +41,16 @@ def _short_cycle(tmp: Path, seconds: int = 100) -> Path:
     return path
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _resource_tracker():
+    """The local pool spawns its workers; multiprocessing then starts its resource tracker, a
+    child process that lives as long as this one. Started here, before any test's check for
+    leftover processes, it is not mistaken for one."""
+    from multiprocessing import resource_tracker
+
+    resource_tracker.ensure_running()
+
+
 @pytest.fixture(scope="module")
 def cycle(tmp_path_factory) -> Path:
     return _short_cycle(tmp_path_factory.mktemp("cyc"))
@@ -300,23 +310,30 @@ def test_interrupt_then_resume_recomputes_nothing(tmp_path, cycle):
     assert all(r["status"] == "ok" for r in read_table(table))
 
 
-def test_killed_sweep_resumes(tmp_path, cycle):
-    """A real kill (SIGKILL to the CLI's process group, workers included) mid-sweep."""
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["kill", "ctrl-c"])
+def test_killed_or_interrupted_sweep_resumes(tmp_path, cycle, sig):
+    """A real kill (SIGKILL to the CLI's process group, workers included), or Ctrl-C (SIGINT to
+    the group, as a terminal sends it), mid-sweep; then a resume."""
     spec = _four_runs(tmp_path, cycle)
     table = tmp_path / "k.csv"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen([sys.executable, "-c", "from emtmpc.cli import main; main()", "sweep", str(spec),
                              "--workers", "1", "--out", str(table)], cwd=tmp_path, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and not list(runs_dir(table).glob("*.json")) and proc.poll() is None:
             time.sleep(0.05)
     finally:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
+        os.killpg(proc.pid, sig)
+        stderr = proc.communicate(timeout=60)[1]
+    if sig == signal.SIGINT:
+        assert proc.returncode == 130 and "run the same command again to resume" in stderr
+        assert "Traceback" not in stderr
+        assert sorted(r["status"] for r in read_table(table)).count("pending") >= 1
     done = {p.stem for p in runs_dir(table).glob("*.json")}
-    assert 1 <= len(done) <= 4
+    assert 1 <= len(done) <= 3
     sw = load_sweep(spec)
     pool = CountingExecutor(LocalPool(1))
     try:

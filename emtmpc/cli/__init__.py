@@ -89,7 +89,7 @@ _USAGE = _classes("ClickException")
 
 def main(argv: list[str] | None = None) -> None:
     try:
-        app(args=argv, prog_name="emt", standalone_mode=False)
+        code = app(args=argv, prog_name="emt", standalone_mode=False)
     except _EXIT as exc:
         sys.exit(getattr(exc, "exit_code", 0))
     except _ABORT:
@@ -104,4 +104,7 @@ def main(argv: list[str] | None = None) -> None:
     except OSError as exc:  # unreadable or unwritable path given by the user
         print(f"emt: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
         sys.exit(2)
-    sys.exit(0)
+    # non-standalone typer returns typer.Exit's code, and Ctrl-C as 130, instead of raising
+    if code == 130:
+        print("emt: aborted", file=sys.stderr)
+    sys.exit(code if isinstance(code, int) else 0)

@@ -90,21 +90,14 @@ def _table_path(out: Optional[Path], name: str, create: bool) -> Path:
 
 
 def _print_rows(sweep, table: Path) -> None:
-    from rich import box
-    from rich.console import Console
-    from rich.table import Table
-
+    """The table's main columns, through the CLI's one table printer (fits the console)."""
+    from emtmpc.cli._common import print_table
     from emtmpc.sweep.table import read_table
 
-    rows = read_table(table)
-    t = Table(title=f"sweep {sweep.name}: {len(rows)} runs", box=box.SIMPLE_HEAD, pad_edge=False,
-              collapse_padding=True)
     cols = ["index", *sweep.param_names, "status", "metrics.fuel_equiv_g", "metrics.cost_v", "run_time_s"]
-    heads = {"index": "#", "metrics.fuel_equiv_g": "corr. g", "metrics.cost_v": "V-cost",
+    heads = {"index": "#", "metrics.fuel_equiv_g": "corr. fuel g", "metrics.cost_v": "V-cost",
              "run_time_s": "run s"}
     digits = {"metrics.fuel_equiv_g": 0, "metrics.cost_v": 2, "run_time_s": 1}
-    for c in cols:     # a dotted parameter by its last part: the table fits 80 columns
-        t.add_column(heads.get(c, c.rsplit(".", 1)[-1]), justify="left" if c == "status" else "right")
 
     def cell(c: str, v: Any) -> str:
         if v is None or v == "":
@@ -116,9 +109,11 @@ def _print_rows(sweep, table: Path) -> None:
         s = str(v)
         return Path(s).stem if "/" in s else s
 
-    for r in rows:
-        t.add_row(*[cell(c, r.get(c)) for c in cols])
-    Console().print(t)
+    rows = read_table(table)
+    print_table([heads.get(c, c.rsplit(".", 1)[-1]) for c in cols],      # a dotted name by its last part
+                [[cell(c, r.get(c)) for c in cols] for r in rows],
+                title=f"sweep {sweep.name}: {len(rows)} runs",
+                right=[c not in ("status",) for c in cols])
 
 
 def sweep_command(
