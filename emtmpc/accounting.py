@@ -40,15 +40,14 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
-import tempfile
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
-from emtmpc.errors import ConfigError
+from emtmpc.cache import cache_dir, source_digest
+from emtmpc.errors import ConfigError, EmtError
+from emtmpc.io import write_atomic
 
 log = logging.getLogger(__name__)
 
@@ -163,37 +162,16 @@ def best_bsfc_g_per_kwh(engine, n_speed: int = 3601, n_torque: int = 201) -> flo
 
 
 # ----------------------------------------------------------------------------- disk cache
-def cache_dir() -> Path:
-    """Where computed values are cached: ``$EMTMPC_CACHE_DIR`` or platformdirs' user cache dir."""
-    env = os.environ.get("EMTMPC_CACHE_DIR")
-    if env:
-        return Path(env)
-    import platformdirs
-
-    return Path(platformdirs.user_cache_dir("emtmpc"))
-
-
-def source_digest(modules: tuple[str, ...]) -> str:
-    """Hash of the source files of ``modules``: a cached value computed by older code is not
-    reused (a model fix changes every number derived from the model)."""
-    import importlib.util
-
-    h = hashlib.sha256()
-    for name in modules:
-        spec = importlib.util.find_spec(name)
-        origin = getattr(spec, "origin", None)
-        h.update(name.encode())
-        if origin and os.path.exists(origin):
-            h.update(Path(origin).read_bytes())
-    return h.hexdigest()[:16]
-
-
 def json_cache(kind: str, key: dict[str, Any], compute: Callable[[], dict[str, Any]]) -> dict[str, Any]:
     """``compute()`` cached as JSON under ``cache_dir()/kind/<sha256(key)>.json``. The key is
     stored beside the value and compared on load (a hash collision or a hand-edited file is
     recomputed). A cache that cannot be written only logs a warning."""
     blob = json.dumps(key, sort_keys=True, default=str)
-    path = cache_dir() / kind / (hashlib.sha256(blob.encode()).hexdigest()[:24] + ".json")
+    try:
+        path = cache_dir(kind) / (hashlib.sha256(blob.encode()).hexdigest()[:24] + ".json")
+    except OSError as exc:      # no cache folder: compute, as an unwritable cache does
+        log.warning("%s: no cache folder (%s)", kind, exc)
+        return compute()
     try:
         doc = json.loads(path.read_text())
         if doc.get("key") == json.loads(blob):
@@ -203,11 +181,7 @@ def json_cache(kind: str, key: dict[str, Any], compute: Callable[[], dict[str, A
         pass
     value = compute()
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-        with os.fdopen(fd, "w") as fh:
-            json.dump({"key": json.loads(blob), "value": value}, fh, indent=1)
-        os.replace(tmp, path)
-    except OSError as exc:
+        write_atomic(path, json.dumps({"key": json.loads(blob), "value": value}, indent=1))
+    except (OSError, EmtError) as exc:
         log.warning("%s: cannot write the cache %s (%s)", kind, path, exc)
     return value

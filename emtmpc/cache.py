@@ -126,3 +126,19 @@ def clear(kind: str | None = None) -> list[KindInfo]:
 
 __all__ = ["ENV_ROOT", "KNOWN_KINDS", "KindInfo", "cache_dir", "cache_root", "clear", "info",
            "numba_cache_dir"]
+
+
+def source_digest(modules: tuple[str, ...]) -> str:
+    """Hash of the source files of ``modules``: a cache key part, so that a value computed by
+    older code is not reused (a model fix changes every number derived from the model)."""
+    import hashlib
+    import importlib.util
+
+    h = hashlib.sha256()
+    for name in modules:
+        spec = importlib.util.find_spec(name)
+        origin = getattr(spec, "origin", None)
+        h.update(name.encode())
+        if origin and Path(origin).is_file():
+            h.update(Path(origin).read_bytes())
+    return h.hexdigest()[:16]

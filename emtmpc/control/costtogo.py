@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from emtmpc.errors import ArtifactError
+from emtmpc.cache import cache_dir, source_digest
 from emtmpc.io import atomic_open
 
 log = logging.getLogger(__name__)
@@ -119,26 +120,14 @@ def fit_causal(solutions_and_patterns, exclude_end_s: float = 300.0, dt: float =
 
 
 # ---------------------------------------------------------------------- training, cached
-def _code_version() -> str:
-    """Hash of the package version and the sources a cost-to-go depends on (model, objectives,
-    DP, this module): a change of any of them retrains."""
-    import emtmpc
-    import dp_offline
-
-    h = hashlib.sha256(emtmpc.__version__.encode())
-    roots = [Path(emtmpc.__file__).parent / "model", Path(dp_offline.__file__).parent]
-    files = sorted(f for r in roots for f in r.glob("*.py"))
-    files += [Path(emtmpc.__file__).parent / "objectives.py", Path(__file__)]
-    for f in files:
-        h.update(f.name.encode())
-        h.update(f.read_bytes())
-    return h.hexdigest()[:16]
+#: the sources a cost-to-go depends on: a change of any of them retrains
+_SOURCES = ("emtmpc.model.emt", "emtmpc.model.components", "emtmpc.model.fast", "emtmpc.model.longitudinal",
+            "emtmpc.cycles", "emtmpc.objectives", "dp_offline.solver", "dp_offline.kernel",
+            "emtmpc.control.costtogo")
 
 
 def causal_cache_dir() -> Path:
     """The folder of cached causal cost-to-go artifacts (the user's cache folder)."""
-    from emtmpc.cache import cache_dir
-
     return cache_dir("costtogo")
 
 
@@ -171,7 +160,7 @@ def causal_terminal_for(setup, exclude_cycle: str | None = None, train: list[str
         "patterns": setup.pattern_cfg.model_dump(),
         "settings": repr(settings),
         "exclude_end_s": float(fit_exclude_end_s),
-        "code": _code_version(),
+        "code": source_digest(_SOURCES),
     }
     key = hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:24]
     if key in _CAUSAL_MEMO:
