@@ -125,7 +125,7 @@ def test_json_cache_reuses_and_refuses(tmp_path, monkeypatch):
     json_cache("t", {"a": 2}, compute)                 # another key: computed
     assert len(calls) == 2
     # a file whose stored key does not match (hand-edited, collision) is recomputed
-    (path,) = [p for p in (tmp_path / "t").iterdir() if json.loads(p.read_text())["key"] == {"a": 1}]
+    (path,) = [p for p in (tmp_path / "t").glob("*.json") if json.loads(p.read_text())["key"] == {"a": 1}]
     doc = json.loads(path.read_text())
     doc["key"] = {"a": 99}
     path.write_text(json.dumps(doc))
