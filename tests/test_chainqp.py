@@ -142,7 +142,7 @@ def test_warm_started_windows_change_nothing(window):
     from emtmpc.control.costtogo import ZeroTerminal
     from emtmpc.control.mpc import MPCController, load_mpc_config
     from emtmpc.control.preview import PerfectPreview
-    from emtmpc.sim.context import make_context
+    from emtmpc.context import make_context
 
     ctx = make_context("reference")
     mpc = MPCController(ctx, load_mpc_config(), ZeroTerminal())
