@@ -59,6 +59,12 @@ TARGET_CVXPY_RATIO_P99 = 10.0
 SOLVERS = ("chain", "osqp", "daqp", "piqp", "clarabel")
 
 
+def _rule_fallback(ctx):
+    from emtmpc.control.rule import RuleController, load_rule_config
+
+    return RuleController(ctx.model, load_rule_config(), source="fallback-rule")
+
+
 def _stats(ms) -> dict[str, float]:
     ms = np.asarray(ms, dtype=float)
     return {"median_ms": round(float(np.median(ms)), 4), "p99_ms": round(float(np.percentile(ms, 99)), 4),
@@ -137,7 +143,7 @@ def _closed_loop(ctx, H: int, preview: str, terminal, objective: str, solver: st
 
     over: dict[str, Any] = {"horizon": int(H)} | ({"solver": solver} if solver else {})
     mpc = MPCController(ctx, load_mpc_config(**over), terminal, name=f"mpc-H{H}",
-                        objective=objective)  # type: ignore[arg-type]
+                        objective=objective, fallback=_rule_fallback(ctx))  # type: ignore[arg-type]
     rec = _Recorder(mpc)
     gc.collect()
     with gc_off():

@@ -229,9 +229,9 @@ def read_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
 
 
-def load_model(model: type[M], path: Path, data: dict[str, Any] | None = None) -> M:
+def load_model(model: type[M], path: str | Path, data: dict[str, Any] | None = None) -> M:
     """Validate ``data`` (or the TOML at ``path``) against ``model``; one-line error on failure."""
-    data = read_toml(path) if data is None else data
+    data = read_toml(Path(path)) if data is None else data
     try:
         return model.model_validate(data)
     except ValidationError as exc:

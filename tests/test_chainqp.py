@@ -21,6 +21,12 @@ CLARABEL = {"solver": cp.CLARABEL, "tol_gap_abs": 1e-10, "tol_gap_rel": 1e-12, "
             "tol_ktratio": 1e-10, "max_iter": 400}
 
 
+def _rule_fallback(ctx):
+    from emtmpc.control.rule import RuleController, load_rule_config
+
+    return RuleController(ctx.model, load_rule_config(), source="fallback-rule")
+
+
 def _objective(L, c2, q, x):
     d = p_diagonal(L, c2)
     return 0.5 * float(d @ (x * x)) + float(q @ x)
@@ -102,7 +108,8 @@ def test_mpc_qps_equal_clarabel():
 
     ctx = make_context("reference")
     for objective in ("paper", "fuel"):
-        mpc = MPCController(ctx, load_mpc_config(), ZeroTerminal(), objective=objective)
+        mpc = MPCController(ctx, load_mpc_config(), ZeroTerminal(), objective=objective,
+                            fallback=_rule_fallback(ctx))
         pp = PerfectPreview(ctx.stages, mpc.layout.H)
         for k, soc in ((10, 0.5), (300, 0.31), (700, 0.79), (900, 0.27), (1200, 0.83)):
             d = mpc.convexifier.build(k, soc, pp.get(k, ctx.stages)).copy()
@@ -119,7 +126,7 @@ def test_bench_solver_adapters_pose_the_same_qp():
     from emtmpc.context import make_context
 
     ctx = make_context("reference")
-    mpc = MPCController(ctx, load_mpc_config(horizon=8), ZeroTerminal())
+    mpc = MPCController(ctx, load_mpc_config(horizon=8), ZeroTerminal(), fallback=_rule_fallback(ctx))
     pp = PerfectPreview(ctx.stages, 8)
     qps = [(mpc.convexifier.build(k, soc, pp.get(k, ctx.stages)).copy(), None)
            for k, soc in ((20, 0.5), (400, 0.33), (800, 0.78), (1100, 0.5))]
@@ -145,7 +152,7 @@ def test_warm_started_windows_change_nothing(window):
     from emtmpc.context import make_context
 
     ctx = make_context("reference")
-    mpc = MPCController(ctx, load_mpc_config(), ZeroTerminal())
+    mpc = MPCController(ctx, load_mpc_config(), ZeroTerminal(), fallback=_rule_fallback(ctx))
     pp = PerfectPreview(ctx.stages, mpc.layout.H)
     warm, cold = ChainQP(mpc.layout, window), ChainQP(mpc.layout, None)
     passes = []

@@ -83,3 +83,57 @@ def test_patterns_bounds_checked(tmp_path):
     with pytest.raises(ConfigError, match="low_max_kmh=70.0 must be below medium_max_kmh=60.0"):
         load_patterns(p)
     assert load_patterns().low_max_kmh == 35.0
+
+
+# -- controller configs: bounds, Literals, overrides (issue 10 item 5) ---------------------------
+@pytest.mark.parametrize("override, key, limit", [
+    ({"horizon": 0}, "horizon", "ge 1"),
+    ({"n_segments": -3}, "n_segments", "ge 1"),
+    ({"time_budget_ms": -1}, "time_budget_ms", "gt 0"),
+    ({"reg_u": 0.0}, "reg_u", "gt 0"),
+    ({"osqp.max_iter": 0}, "osqp.max_iter", "ge 1"),
+    ({"osqp.adaptive_rho_interval": 0}, "osqp.adaptive_rho_interval", "ge 1"),
+])
+def test_mpc_override_out_of_range_is_one_config_error(override, key, limit):
+    from emtmpc.control.mpc import load_mpc_config
+
+    with pytest.raises(ConfigError, match=re.escape(f"key '{key}'") + ".*" + re.escape(limit)):
+        load_mpc_config(**override)
+
+
+def test_mpc_literals_and_unknown_keys():
+    from emtmpc.control.mpc import load_mpc_config
+
+    with pytest.raises(ConfigError, match="'causal', 'oracle' or 'none'"):
+        load_mpc_config(terminal="causl")
+    with pytest.raises(ConfigError, match="'chain' or 'osqp'"):
+        load_mpc_config(solver="cvxpy")
+    with pytest.raises(ConfigError, match="did you mean 'horizon'"):
+        load_mpc_config(horizn=3)
+    with pytest.raises(ConfigError, match="did you mean 'eps_abs'"):
+        load_mpc_config(**{"osqp.epsabs": 1e-3})
+    with pytest.raises(ConfigError, match="'foo' is not a section"):
+        load_mpc_config(**{"foo.bar": 1})
+
+
+def test_mpc_nested_override_applies_and_leaves_the_rest():
+    from emtmpc.control.mpc import load_mpc_config
+
+    base = load_mpc_config()
+    cfg = load_mpc_config(**{"osqp.max_iter": 333, "horizon": 7})
+    assert (cfg.osqp.max_iter, cfg.horizon) == (333, 7)
+    assert cfg.osqp.eps_abs == base.osqp.eps_abs and cfg.n_segments == base.n_segments
+
+
+def test_ecms_override_is_validated():
+    from emtmpc.control.ecms import load_ecms_config
+
+    with pytest.raises(ConfigError, match="key 's_min' = -1"):
+        load_ecms_config(s_min=-1)
+
+
+def test_frozen_tables_are_tuples():
+    veh = load_vehicle()
+    assert isinstance(veh.engine.full_load_torque_nm, tuple)
+    with pytest.raises(AttributeError):
+        veh.engine.full_load_torque_nm.append(1.0)    # type: ignore[attr-defined]

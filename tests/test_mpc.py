@@ -20,6 +20,12 @@ from emtmpc.context import make_context
 from emtmpc.sim.loop import run_on_context
 
 
+def _rule_fallback(ctx):
+    from emtmpc.control.rule import RuleController, load_rule_config
+
+    return RuleController(ctx.model, load_rule_config(), source="fallback-rule")
+
+
 @pytest.fixture(scope="module")
 def short_ctx():
     ctx = make_context("reference")
@@ -41,7 +47,7 @@ def oracle(short_ctx):
 def _mpc(ctx, sol, objective="paper", realtime=False, **over):
     cfg = load_mpc_config(**over)
     return MPCController(ctx, cfg, OracleTerminal(sol), name="mpc-test", objective=objective,
-                         realtime=realtime)
+                         realtime=realtime, fallback=_rule_fallback(ctx))
 
 
 def _preview(ctx, mpc, k):

@@ -82,8 +82,12 @@ class ECMSConfig(_Frozen):
 
 
 def load_ecms_config(name_or_path: str | Path = "ecms", **overrides: Any) -> ECMSConfig:
-    cfg = load_model(ECMSConfig, resolve("controllers", name_or_path))
-    return cfg.model_copy(update=overrides) if overrides else cfg
+    """The ECMS config file, then ``overrides``, validated together (one ConfigError)."""
+    path = resolve("controllers", name_or_path)
+    cfg = load_model(ECMSConfig, path)
+    if not overrides:
+        return cfg
+    return load_model(ECMSConfig, f"{path} with overrides {overrides}", {**cfg.model_dump(), **overrides})
 
 
 @dataclass(frozen=True)

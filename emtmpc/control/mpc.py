@@ -26,9 +26,10 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
+from pydantic import Field
 
 from emtmpc.config import _Frozen, load_model
 from emtmpc.control.base import Command, Observation, Preview
@@ -43,54 +44,77 @@ log = logging.getLogger(__name__)
 
 
 class OSQPSettings(_Frozen):
-    eps_abs: float = 3e-3
-    eps_rel: float = 3e-3
-    max_iter: int = 120
+    """OSQP's settings for ``solver = "osqp"`` (configs/controllers/mpc.toml gives the reasons)."""
+
+    eps_abs: Annotated[float, Field(gt=0, le=1)] = 3e-3       # per-mille SOC
+    eps_rel: Annotated[float, Field(ge=0, le=1)] = 3e-3
+    max_iter: Annotated[int, Field(ge=1, le=100_000)] = 120
     polishing: bool = False
     warm_starting: bool = True
     adaptive_rho: bool = True
-    adaptive_rho_interval: int = 25
+    #: >= 1: OSQP's 0 adapts rho on measured time, which makes a simulated run depend on the clock
+    adaptive_rho_interval: Annotated[int, Field(ge=1, le=100_000)] = 25
     verbose: bool = False
 
 
 class MPCConfig(_Frozen):
-    horizon: int = 20
-    n_speed: int = 11
-    n_torque: int = 15
-    n_speed_cmd: int = 19
-    n_torque_cmd: int = 21
-    u_range_permille: float = 1.2
-    n_segments: int = 8
-    n_terminal_segments: int = 12
-    cost_scale: float = 100.0
-    shortfall_penalty_per_kw: float = 10.0
-    slack_penalty: float = 100.0
-    time_budget_ms: float = 50.0
-    terminal: str = "causal"
+    """The receding-horizon MPC; every field is explained in configs/controllers/mpc.toml.
+
+    The bounds are what the formulation can mean, not tuning advice: grids need two points per
+    axis for a hull, a horizon is 1..500 stages (500 s: past that the preview is noise and the
+    QP's size grows for nothing), and the quadratic weights must stay positive for the QP to be
+    strictly convex."""
+
+    horizon: Annotated[int, Field(ge=1, le=500)] = 20
+    n_speed: Annotated[int, Field(ge=2, le=201)] = 11
+    n_torque: Annotated[int, Field(ge=2, le=201)] = 15
+    n_speed_cmd: Annotated[int, Field(ge=2, le=401)] = 19
+    n_torque_cmd: Annotated[int, Field(ge=2, le=401)] = 21
+    #: per-mille SOC per 1 s step; eq (11) at the battery's power limits is ~1.1
+    u_range_permille: Annotated[float, Field(gt=0, le=20)] = 1.2
+    n_segments: Annotated[int, Field(ge=1, le=64)] = 8
+    n_terminal_segments: Annotated[int, Field(ge=1, le=256)] = 12
+    cost_scale: Annotated[float, Field(gt=0, le=1e6)] = 100.0
+    shortfall_penalty_per_kw: Annotated[float, Field(ge=0, le=1e6)] = 10.0
+    slack_penalty: Annotated[float, Field(gt=0, le=1e9)] = 100.0
+    #: acts only under a real-time clock (the CAN HIL); 60 s is far beyond any stage period
+    time_budget_ms: Annotated[float, Field(gt=0, le=60_000)] = 50.0
+    terminal: Literal["causal", "oracle", "none"] = "causal"
     causal_file: str = ""
     blend_weights: bool = False
-    fit_exclude_end_s: float = 300.0
-    reg: float = 0.01
-    reg_u: float = 1.0
+    fit_exclude_end_s: Annotated[float, Field(ge=0, le=100_000)] = 300.0
+    reg: Annotated[float, Field(gt=0, le=1e3)] = 0.01
+    reg_u: Annotated[float, Field(gt=0, le=1e3)] = 1.0
     solver: Literal["chain", "osqp"] = "chain"
     accept_max_iter: bool = True
-    accept_prim_res: float = 1e-2
-    accept_dual_res: float = 1.0
-    slope_cap: float = 100.0
+    accept_prim_res: Annotated[float, Field(ge=0, le=1e3)] = 1e-2
+    accept_dual_res: Annotated[float, Field(ge=0, le=1e9)] = 1.0
+    slope_cap: Annotated[float, Field(gt=0, le=1e6)] = 100.0
     fast_model: bool = True
     osqp: OSQPSettings = OSQPSettings()
 
 
 def load_mpc_config(name_or_path: str | Path = "mpc", **overrides: Any) -> MPCConfig:
-    cfg = load_model(MPCConfig, resolve("controllers", name_or_path))
-    if overrides:
-        cfg = MPCConfig.model_validate({**cfg.model_dump(), **overrides})
-    if not 1 <= cfg.horizon <= 500:
-        raise ConfigError(f"mpc horizon={cfg.horizon} outside 1..500")
-    if cfg.terminal not in ("causal", "oracle", "none"):
-        raise ConfigError(f"mpc terminal={cfg.terminal!r}; allowed: causal, oracle, none")
-    return cfg
-
+    """The MPC config file, then ``overrides`` (``horizon=8``; nested keys dotted:
+    ``**{"osqp.max_iter": 200}`` or ``osqp={"max_iter": 200}``). Any bad value or unknown key is one :class:`ConfigError`."""
+    path = resolve("controllers", name_or_path)
+    cfg = load_model(MPCConfig, path)
+    if not overrides:
+        return cfg
+    data = cfg.model_dump()
+    for key, value in overrides.items():
+        node = data
+        *heads, last = str(key).split(".")
+        for head in heads:
+            if not isinstance(node.get(head), dict):
+                raise ConfigError(f"mpc override '{key}': '{head}' is not a section of the MPC "
+                                  f"config (sections: osqp)")
+            node = node[head]
+        if isinstance(value, dict) and isinstance(node.get(last), dict):
+            node[last] = {**node[last], **value}      # osqp={...} changes only the keys it gives
+        else:
+            node[last] = value
+    return load_model(MPCConfig, f"{path} with overrides {overrides}", data)
 
 @dataclass
 class MPCStats:
@@ -114,16 +138,15 @@ class MPCController:
     (numpy model, :meth:`Convexifier.reference`) instead of the compiled pass.
     """
 
-    def __init__(self, ctx, cfg: MPCConfig, terminal, name: str = "mpc", fallback=None, *,
+    def __init__(self, ctx, cfg: MPCConfig, terminal, name: str = "mpc", *, fallback,
                  objective: Objective = "paper", realtime: bool = False) -> None:
-        from emtmpc.control.rule import RuleController, load_rule_config
-
         self.name = name
         self.cfg = cfg
         self.objective = objective
         self.model = ctx.model
         self.terminal = terminal
-        self.fallback = fallback or RuleController(ctx.model, load_rule_config(), source="fallback-rule")
+        #: the controller node's one fallback policy (a RuleController), passed in, never loaded here
+        self.fallback = fallback
         H, M = cfg.horizon, cfg.n_segments
         ur = cfg.u_range_permille
         self.layout = QPLayout(H=H, M=M, MT=cfg.n_terminal_segments, b0=-ur, delta=2 * ur / M,
@@ -267,7 +290,17 @@ def make_causal_mpc(setup, options: dict | None = None) -> MPCController:
             terminal = OracleTerminal(run(setup.require_oracle("mpc with terminal = oracle"),
                                           _dp_settings(setup)))
     return MPCController(setup, cfg, terminal, name=options.get("name", "mpc"),
-                         fallback=options.get("fallback"), objective=getattr(setup, "objective", "paper"))
+                         fallback=_fallback(setup, options), objective=getattr(setup, "objective", "paper"))
+
+
+def _fallback(setup, options: dict):
+    """The fallback the controller node passed; built from the setup's rule config otherwise
+    (direct use of the factory, e.g. in tests), never from a file loaded here."""
+    if options.get("fallback") is not None:
+        return options["fallback"]
+    from emtmpc.control.rule import RuleController
+
+    return RuleController(setup.model, setup.rule_cfg, source="fallback-rule")
 
 
 def make_oracle_mpc(setup, options: dict | None = None) -> MPCController:
@@ -279,4 +312,4 @@ def make_oracle_mpc(setup, options: dict | None = None) -> MPCController:
     cfg = _config(options)
     sol = options.get("solution") or run(setup.require_oracle("mpc-oracle"), _dp_settings(setup))
     return MPCController(setup, cfg, OracleTerminal(sol), name=options.get("name", "mpc-oracle"),
-                         fallback=options.get("fallback"), objective=getattr(setup, "objective", "paper"))
+                         fallback=_fallback(setup, options), objective=getattr(setup, "objective", "paper"))

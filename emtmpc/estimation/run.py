@@ -31,10 +31,11 @@ from typing import Any, Literal
 import numpy as np
 from scipy.stats import chi2
 
+from emtmpc.config import load_model
 from emtmpc.errors import CycleError, EstimationError
 from emtmpc.model.battery_rc import RCBattery
 from emtmpc.estimation.ekf import EstimatorConfig, TruthEstimator, make_estimator
-from emtmpc.estimation.sensors import BatterySensors
+from emtmpc.estimation.sensors import BatterySensors, SensorConfig
 from emtmpc.model.components import Battery
 
 log = logging.getLogger(__name__)
@@ -116,7 +117,8 @@ def run_estimation(profile, battery: Battery, cfg: EstimatorConfig, *,
     if not (0.0 <= soc_true0 <= 1.0 and 0.0 <= guess <= 1.0):
         raise EstimationError(f"initial SOC {soc_true0} with guess error {soc0_error} gives a guess "
                               f"{guess:.3f} outside [0, 1]")
-    scfg = cfg.sensors if bias_a is None else cfg.sensors.model_copy(update={"current_bias_a": float(bias_a)})
+    scfg = cfg.sensors if bias_a is None else load_model(
+        SensorConfig, "sensor bias", {**cfg.sensors.model_dump(), "current_bias_a": float(bias_a)})
     bias_true = scfg.current_bias_a
     mask = None if drop_mask is None else np.asarray(drop_mask, dtype=bool).ravel()
     if mask is not None and mask.size != prof.size:

@@ -455,10 +455,7 @@ def _check_strategy(name: str) -> None:
 def _check_mpc(config: str, overrides: str) -> None:
     from emtmpc.control.mpc import load_mpc_config
 
-    try:
-        load_mpc_config(config, **json.loads(overrides))
-    except ValidationError as exc:
-        raise ConfigError(format_validation("mpc", exc, json.loads(overrides))) from None
+    load_mpc_config(config, **json.loads(overrides))    # a ConfigError naming the key and limit
 
 
 @functools.lru_cache(maxsize=1024)
