@@ -151,7 +151,7 @@ def _closed_loop(ctx, H: int, preview: str, terminal, objective: str, solver: st
     return mpc, rec, res
 
 
-def terminal_for(ctx, kind: str):
+def terminal_for(ctx, kind: str, progress: Callable[[str], None] | None = None):
     """The terminal cost of the benchmark runs (built before any timing)."""
     if kind == "none":
         from emtmpc.control.costtogo import ZeroTerminal
@@ -164,7 +164,7 @@ def terminal_for(ctx, kind: str):
         return OracleTerminal(run(ctx))
     from emtmpc.control.costtogo import causal_terminal_for
 
-    return causal_terminal_for(ctx, exclude_cycle=ctx.cycle.name)
+    return causal_terminal_for(ctx, exclude_cycle=ctx.cycle.name, progress=progress)
 
 
 # ----------------------------------------------------------------------------- cvxpy
@@ -420,7 +420,7 @@ def bench_mpc(cycle: str = "reference", horizons=(20, 50), preview: str = "predi
     note = progress or (lambda msg: None)
     ctx = make_context(cycle)
     note(f"terminal cost ({terminal}) for {cycle}")
-    term = terminal_for(ctx, terminal)
+    term = terminal_for(ctx, terminal, progress=progress)
     cfg = load_mpc_config()
     step_ms: dict[int, np.ndarray] = {}
     cpu_ms: dict[int, np.ndarray] = {}
@@ -491,7 +491,7 @@ def bench_mpc(cycle: str = "reference", horizons=(20, 50), preview: str = "predi
         sets = []
         for cyc in dict.fromkeys((cycle, other_cycle)):
             c = ctx if cyc == cycle else make_context(cyc)
-            t = term if cyc == cycle else terminal_for(c, terminal)
+            t = term if cyc == cycle else terminal_for(c, terminal, progress=progress)
             for objective in ("paper", "fuel"):
                 note(f"solvers: capturing the QPs of {cyc} ({objective}, H=20)")
                 mpc, rec, _ = _closed_loop(c, 20, preview, t, objective)

@@ -336,6 +336,8 @@ def test_cli_show_reference_json(capsys):
 def test_cli_show_human_table(capsys):
     code, out, _ = run_cli(["cycle", "show", "hwfet_tracked"], capsys)
     assert code == 0 and "medium" in out and "distance" in out
+    # a shipped cycle is titled by its name, not by where the package is installed
+    assert "cycle hwfet_tracked" in out and "configs" not in out and ".csv" not in out
 
 
 def test_cli_list(capsys):

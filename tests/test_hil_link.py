@@ -17,25 +17,18 @@ from test_nodes import TIMING, check_conformance
 
 from emtmpc.context import make_context
 from emtmpc.control import known_strategies
-from emtmpc.resources import resolve
 from emtmpc.sim.loop import simulate
 from emtmpc.sim.spec import RunSpec
 from hil.faults import FaultProfile, FrameFaults, NodeStop
 from hil.link import Lockstep, make_dbc_link
 from hil.local import can_link_factory
 from hil.receive import FAULT_CLASSES, FRAME_FAULTS
+from _util import short_cycle
 
 HAS_VCAN0 = Path("/sys/class/net/vcan0").exists()
 TRANSPORTS = ["virtual", "remote", pytest.param("socketcan", marks=pytest.mark.skipif(
     not HAS_VCAN0, reason="no vcan0 here (kernel without CAN: AF_CAN errno 97); set up with "
     "modprobe vcan; ip link add dev vcan0 type vcan; ip link set up vcan0"))]
-
-
-def short_cycle(folder: Path, seconds: int) -> Path:
-    lines = resolve("cycles", "reference").read_text().splitlines()
-    path = folder / f"ref{seconds}.csv"
-    path.write_text("\n".join(lines[: seconds + 2]) + "\n")
-    return path
 
 
 @pytest.fixture(scope="module")

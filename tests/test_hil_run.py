@@ -18,7 +18,7 @@ from pathlib import Path
 
 import can
 import pytest
-from test_hil_link import short_cycle
+from _util import short_cycle
 from test_nodes import TIMING
 
 from emtmpc.sim.loop import simulate

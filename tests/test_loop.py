@@ -7,7 +7,6 @@ fast; the SOC-window test runs the whole reference cycle once.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,10 +19,10 @@ from emtmpc.control.setup import setup_from_context
 from emtmpc.cycles import Stages
 from emtmpc.errors import ConfigError
 from emtmpc.messages import Command
-from emtmpc.resources import resolve
 from emtmpc.sim.loop import run_on_context
 from emtmpc.sim.metrics import energy_balance
 from emtmpc.sim.plant import Plant
+from _util import short_cycle
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 METRIC_KEYS = {"fuel_g", "fuel_l", "soc_final", "fuel_equiv_g", "soc_rms_dev", "cost_v",
@@ -32,16 +31,9 @@ METRIC_KEYS = {"fuel_g", "fuel_l", "soc_final", "fuel_equiv_g", "soc_rms_dev", "
                "step_time_ms"}
 
 
-def _short_cycle(tmp: Path, seconds: int = 200) -> Path:
-    lines = resolve("cycles", "reference").read_text().splitlines()
-    path = tmp / "ref200.csv"
-    path.write_text("\n".join(lines[: seconds + 2]) + "\n")
-    return path
-
-
 @pytest.fixture(scope="module")
 def short_ctx(tmp_path_factory):
-    return make_context(_short_cycle(tmp_path_factory.mktemp("cyc")))
+    return make_context(short_cycle(tmp_path_factory.mktemp("cyc"), 200))
 
 
 @pytest.fixture(scope="module")
@@ -246,7 +238,7 @@ def _run_cli(argv: list[str]) -> int:
 
 
 def test_compare_writes_json_and_plots(tmp_path, capsys):
-    cyc = _short_cycle(tmp_path)
+    cyc = short_cycle(tmp_path, 200)
     out = tmp_path / "out"
     code = _run_cli(["compare", "--cycle", str(cyc), "--strategies", "rule", "--out", str(out),
                      "--json"])

@@ -9,7 +9,6 @@ from __future__ import annotations
 import gc
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,27 +18,20 @@ from emtmpc.control import known_strategies
 from emtmpc.cycles import Cycle
 from emtmpc.errors import ConfigError
 from emtmpc.messages import Command, PlantStatus
-from emtmpc.resources import resolve
 from emtmpc.sim.build import build_controller_node, build_plant_node
 from emtmpc.sim.link import InProcessLink
 from emtmpc.sim.loop import run_loop, simulate
 from emtmpc.sim.plant import Plant
 from emtmpc.sim.plant_node import PlantNode
 from emtmpc.sim.spec import RunSpec
+from _util import short_cycle
 
 TIMING = ("step_time_ms", "startup_ms", "controller")
 
 
-def _short_cycle(tmp: Path, seconds: int = 120) -> Path:
-    lines = resolve("cycles", "reference").read_text().splitlines()
-    path = tmp / "ref120.csv"
-    path.write_text("\n".join(lines[: seconds + 2]) + "\n")
-    return path
-
-
 @pytest.fixture(scope="module")
 def short(tmp_path_factory):
-    path = _short_cycle(tmp_path_factory.mktemp("cyc"))
+    path = short_cycle(tmp_path_factory.mktemp("cyc"), 120)
     return RunSpec(cycle=str(path)), make_context(path)
 
 

@@ -26,20 +26,13 @@ from emtmpc.report import (
     provenance,
     render_report,
 )
-from emtmpc.resources import resolve
 from emtmpc.context import make_context
 from emtmpc.sim.loop import run_on_context
+from _util import short_cycle
 
 CHROMIUM_FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                   "--disable-background-networking", "--disable-component-update",
                   "--disable-sync"]
-
-
-def _short_cycle(tmp: Path, seconds: int = 200) -> Path:
-    lines = resolve("cycles", "reference").read_text().splitlines()
-    path = tmp / "ref200.csv"
-    path.write_text("\n".join(lines[: seconds + 2]) + "\n")
-    return path
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +41,7 @@ def run(tmp_path_factory):
     report is the one the command wrote, results.json its own."""
     from emtmpc.cli import main
 
-    cyc = _short_cycle(tmp_path_factory.mktemp("cyc"))
+    cyc = short_cycle(tmp_path_factory.mktemp("cyc"), 200)
     out = tmp_path_factory.mktemp("report")
     with pytest.raises(SystemExit) as exc:
         main(["compare", "--cycle", str(cyc), "--strategies", "rule", "--out", str(out), "--report"])

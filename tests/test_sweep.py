@@ -29,16 +29,10 @@ from emtmpc.sweep.pareto import j_triple, non_dominated, pareto_view, write_pare
 from emtmpc.sweep.runner import LocalPool, run_sweep
 from emtmpc.sweep.spec import run_key, simplex_grid
 from emtmpc.sweep.table import is_timing_column, read_table, runs_dir
+from _util import short_cycle
 
 ROOT = Path(__file__).resolve().parent.parent
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-
-
-def _short_cycle(tmp: Path, seconds: int = 100) -> Path:
-    lines = resolve("cycles", "reference").read_text().splitlines()
-    path = tmp / f"ref{seconds}.csv"
-    path.write_text("\n".join(lines[: seconds + 2]) + "\n")
-    return path
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -53,7 +47,7 @@ def _resource_tracker():
 
 @pytest.fixture(scope="module")
 def cycle(tmp_path_factory) -> Path:
-    return _short_cycle(tmp_path_factory.mktemp("cyc"))
+    return short_cycle(tmp_path_factory.mktemp("cyc"), 100)
 
 
 def _spec(tmp: Path, text: str, name: str = "sweep.toml") -> Path:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -79,7 +80,9 @@ def show(
         echo_json(s)
         return
     console = Console()
-    head = Table(title=escape(f"cycle {s['name']} ({cyc.path})"), show_header=False)
+    # a shipped cycle by its name; a file as the user gave it (the install path helps no one)
+    shown = s["name"] if not Path(name_or_path).is_file() else f"{s['name']} ({name_or_path})"
+    head = Table(title=escape(f"cycle {shown}"), show_header=False)
     head.add_column("figure")
     head.add_column("value", justify="right")
     head.add_row("duration", f"{s['duration_s']:.0f} s ({s['n_stages']} stages of {cyc.dt:g} s)")

@@ -15,6 +15,7 @@ import hashlib
 import json
 import logging
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -132,7 +133,8 @@ def causal_cache_dir() -> Path:
 
 
 def causal_terminal_for(setup, exclude_cycle: str | None = None, train: list[str] | None = None,
-                        settings=None, fit_exclude_end_s: float = 300.0) -> CausalTerminal:
+                        settings=None, fit_exclude_end_s: float = 300.0,
+                        progress: Callable[[str], None] | None = None) -> CausalTerminal:
     """The stationary per-pattern cost-to-go fitted from the DP (``settings``, default
     ``DPSettings()``; mode ``fuel`` under the fuel objective) on the ``train`` cycles — by default
     the shipped cycles other than ``exclude_cycle``.
@@ -141,7 +143,8 @@ def causal_terminal_for(setup, exclude_cycle: str | None = None, train: list[str
     :class:`~emtmpc.control.setup.ControllerSetup` or a context). The result is cached in
     memory and on disk (:func:`causal_cache_dir`), keyed by everything it depends on: the
     training cycles' contents, the vehicle configuration, the weights, the pattern config, the
-    DP settings, ``fit_exclude_end_s`` and the code version.
+    DP settings, ``fit_exclude_end_s`` and the code version. Training (one DP per cycle, tens
+    of seconds each) is announced through ``progress(message)`` and the log.
     """
     from dp_offline import DPSettings, artifact, run
     from emtmpc.context import make_context
@@ -175,7 +178,11 @@ def causal_terminal_for(setup, exclude_cycle: str | None = None, train: list[str
         except ArtifactError as exc:
             log.warning("cached cost-to-go %s unreadable (%s); training again", path, exc)
     items = []
-    for name in train:
+    for i, name in enumerate(train):
+        msg = f"training the causal cost-to-go: DP on {name} ({i + 1}/{len(train)})"
+        log.info(msg)
+        if progress:
+            progress(msg)
         c = make_context(name, vehicle=setup.vehicle_cfg, ahp=setup.ahp_name,
                          patterns=setup.pattern_cfg, ahp_weights=setup.ahp_weights,
                          vehicle_name=setup.vehicle_name)
