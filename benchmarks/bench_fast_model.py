@@ -18,14 +18,19 @@ import json
 import os
 import platform
 import sys
+from pathlib import Path
 
-import numba
-import numpy as np
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:          # run from a checkout: the checkout's package first
+    sys.path.insert(0, str(ROOT))
 
-from emtmpc.config import load_vehicle
-from emtmpc.model import EMTModel, decision_grid
-from emtmpc.model.fast import FastGrid, evaluate_grid, pack
-from emtmpc.timing import time_calls
+import numba  # noqa: E402 -- after the checkout is put first on sys.path
+import numpy as np  # noqa: E402
+
+from emtmpc.config import load_vehicle  # noqa: E402
+from emtmpc.model import EMTModel, decision_grid  # noqa: E402
+from emtmpc.model.fast import FastGrid, evaluate_grid, pack  # noqa: E402
+from emtmpc.timing import time_calls  # noqa: E402
 
 TARGET_US = 150.0   # H=20 x D=221 on one core
 H = 20

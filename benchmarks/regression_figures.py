@@ -15,6 +15,10 @@ import math
 import sys
 from pathlib import Path
 
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:          # run from a checkout: the checkout's package first
+    sys.path.insert(0, str(ROOT))
+
 STRATEGIES = ("dp", "dp-fuel", "mpc", "mpc-oracle", "rule")
 CYCLES = ("reference", "hwfet_tracked", "udds_tracked", "us06_tracked")
 EXTRA = (("rule", "reference", "ekf"), ("mpc", "reference", "ekf"))
