@@ -274,14 +274,17 @@ def test_dp_v_cost_is_no_worse_than_every_other_strategy(reference_dp):
     rule-based, the DP of mode fuel, the oracle MPC (its terminal cost is this DP's V*)."""
     from emtmpc.control.mpc import make_oracle_mpc
     from emtmpc.control.replay import DPReplay
+    from emtmpc.control.rule import RuleController, load_rule_config
     from emtmpc.sim.loop import run_on_context
 
     ctx, sol = reference_dp
+    fallback = RuleController(ctx.model, load_rule_config(), source="fallback-rule")
     dp = run_on_context(ctx, DPReplay(sol)).metrics
     others = {
         "rule": run_on_context(ctx, "rule").metrics,
         "dp-fuel": run_on_context(ctx, "dp-fuel").metrics,
-        "mpc-oracle": run_on_context(ctx, make_oracle_mpc(ctx, {"solution": sol}), preview="perfect").metrics,
+        "mpc-oracle": run_on_context(ctx, make_oracle_mpc(ctx, {"solution": sol, "fallback": fallback}),
+                                     preview="perfect").metrics,
     }
     lo, hi = ctx.soc0 - 0.01, ctx.soc0 + 0.01
     for name, m in others.items():

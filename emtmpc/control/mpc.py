@@ -298,6 +298,9 @@ def _fallback(setup, options: dict):
     (direct use of the factory, e.g. in tests), never from a file loaded here."""
     if options.get("fallback") is not None:
         return options["fallback"]
+    if getattr(setup, "rule_cfg", None) is None:
+        raise ConfigError("the MPC needs a fallback policy: pass options['fallback'] (a "
+                          "RuleController) or a ControllerSetup, whose rule_cfg builds one")
     from emtmpc.control.rule import RuleController
 
     return RuleController(setup.model, setup.rule_cfg, source="fallback-rule")
