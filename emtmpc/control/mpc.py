@@ -96,7 +96,8 @@ class MPCConfig(_Frozen):
 
 def load_mpc_config(name_or_path: str | Path = "mpc", **overrides: Any) -> MPCConfig:
     """The MPC config file, then ``overrides`` (``horizon=8``; nested keys dotted:
-    ``**{"osqp.max_iter": 200}`` or ``osqp={"max_iter": 200}``). Any bad value or unknown key is one :class:`ConfigError`."""
+    ``**{"osqp.max_iter": 200}`` or ``osqp={"max_iter": 200}``). Any bad value or unknown key
+    is one :class:`ConfigError`."""
     path = resolve("controllers", name_or_path)
     cfg = load_model(MPCConfig, path)
     if not overrides:
