@@ -138,24 +138,32 @@ def _alive(pid: int) -> bool:
 
 def _start_long_run(tmp: Path, log: Path) -> tuple[subprocess.Popen, int, int]:
     """A real-time run long enough to be interrupted; returns it with its plant and controller
-    pids once both run and the controller is connected."""
+    pids once both run and the plant has reported its first 100 stages (so that frames have
+    been logged, however loaded the machine). The run's stderr goes to ``tmp/hil-stderr.txt``:
+    read it with :func:`_stderr`."""
     cycle = short_cycle(tmp, 600)
-    proc = subprocess.Popen([*EMT, "hil", "run", "--strategy", "rule", "--cycle", str(cycle),
-                             "--clock", "realtime", "--period-ms", "50", "--log", str(log)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
-                            cwd=ROOT, start_new_session=True)
-    deadline = time.monotonic() + 120
+    err_path = tmp / "hil-stderr.txt"
+    with open(err_path, "w") as err_file:
+        proc = subprocess.Popen([*EMT, "hil", "run", "--strategy", "rule", "--cycle", str(cycle),
+                                 "--clock", "realtime", "--period-ms", "50", "--log", str(log)],
+                                stdout=subprocess.PIPE, stderr=err_file, text=True, env=ENV,
+                                cwd=ROOT, start_new_session=True)
+    proc.err_path = err_path              # type: ignore[attr-defined]
+    deadline = time.monotonic() + 180
     plant = ctrl = 0
     while time.monotonic() < deadline and proc.poll() is None:
         kids = _children(proc.pid)
         plant = next((p for p, c in kids.items() if " plant " in c), 0)
         ctrl = next((p for p, c in kids.items() if " controller " in c), 0)
-        if plant and ctrl and _established(ctrl):
+        if plant and ctrl and _established(ctrl) and "plant: stage" in err_path.read_text():
             break
         time.sleep(0.1)
-    assert plant and ctrl, proc.communicate(timeout=30)
-    time.sleep(2.0)                       # some stages run
+    assert plant and ctrl and "plant: stage" in err_path.read_text(), (proc.poll(), _stderr(proc))
     return proc, plant, ctrl
+
+
+def _stderr(proc: subprocess.Popen) -> str:
+    return proc.err_path.read_text()      # type: ignore[attr-defined]
 
 
 def _established(pid: int) -> bool:
@@ -193,12 +201,12 @@ def test_signal_stops_everything_and_only_loopback_listens(tmp_path, listening_s
         for pid, ss in socks.items():
             assert all(addr == "127.0.0.1" for _, addr, _ in ss), (pid, ss)
         proc.send_signal(sig)
-        _, err = proc.communicate(timeout=60)
+        proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
-    assert proc.returncode == 130, err[-2000:]
+    assert proc.returncode == 130, _stderr(proc)[-2000:]
     _wait_gone(plant, ctrl)
     assert _check_log(log) > 0            # flushed and closed: a BLF is readable only then
 
@@ -208,13 +216,13 @@ def test_controller_crash_stops_the_plant_and_closes_the_log(tmp_path):
     proc, plant, ctrl = _start_long_run(tmp_path, log)
     try:
         os.kill(ctrl, signal.SIGKILL)
-        _, err = proc.communicate(timeout=60)
+        proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
     assert proc.returncode == 2
-    assert "controller process ended with signal 9" in err
+    assert "controller process ended with signal 9" in _stderr(proc)
     _wait_gone(plant)
     assert _check_log(log) > 0
 
