@@ -117,6 +117,7 @@ def load_mpc_config(name_or_path: str | Path = "mpc", **overrides: Any) -> MPCCo
             node[last] = value
     return load_model(MPCConfig, f"{path} with overrides {overrides}", data)
 
+
 @dataclass
 class MPCStats:
     solves: int = 0
