@@ -45,12 +45,23 @@ class BusRecorder:
             self.port.close()
             raise CANError(f"--log {self.path}: cannot write: {exc}") from None
         self.frames = 0
+        self.write_errors = 0
+        self.first_error = ""
         self._notifier = can.Notifier(self.port.bus, [self._on_message], timeout=0.1)
         self._closed = False
 
     def _on_message(self, msg: can.Message) -> None:
         self.frames += 1
-        self.writer.on_message_received(msg)
+        # One bus is logged: the writer's own channel (1) labels it. The bus's channel name
+        # would be parsed for a number (python-can's channel2int takes the trailing digits):
+        # a virtual channel such as 'emt-159d93c71640' gave 71640, which BLF's 16-bit channel
+        # field cannot hold, and the writer then lost every frame of the run.
+        msg.channel = None
+        try:
+            self.writer.on_message_received(msg)
+        except Exception as exc:  # noqa: BLE001 -- reported by close(), never lost silently
+            self.write_errors += 1
+            self.first_error = self.first_error or f"{type(exc).__name__}: {exc}"
 
     def close(self) -> None:
         """Stop, drain, flush and close (idempotent)."""
@@ -68,6 +79,9 @@ class BusRecorder:
             self.writer.stop()
             self.port.close()
         log.info("log %s: %d frames", self.path, self.frames)
+        if self.write_errors:
+            raise CANError(f"--log {self.path}: {self.write_errors} of {self.frames} frames could "
+                           f"not be written ({self.first_error})")
 
     def __enter__(self) -> "BusRecorder":
         return self

@@ -184,10 +184,11 @@ def _wait_gone(*pids: int, timeout: float = 20.0) -> None:
     assert not any(_alive(p) for p in pids), [p for p in pids if _alive(p)]
 
 
-def _check_log(log: Path) -> int:
+def _check_log(log: Path, stderr: str = "") -> int:
     with can.LogReader(str(log)) as reader:
         frames = list(reader)
-    assert frames and all(crc_ok(m.data, m.arbitration_id) for m in frames)
+    assert frames, f"{log}: no frame ({log.stat().st_size} bytes); the run's stderr:\n{stderr[-3000:]}"
+    assert all(crc_ok(m.data, m.arbitration_id) for m in frames)
     return len(frames)
 
 
@@ -208,7 +209,7 @@ def test_signal_stops_everything_and_only_loopback_listens(tmp_path, listening_s
             proc.communicate()
     assert proc.returncode == 130, _stderr(proc)[-2000:]
     _wait_gone(plant, ctrl)
-    assert _check_log(log) > 0            # flushed and closed: a BLF is readable only then
+    assert _check_log(log, _stderr(proc)) > 0     # flushed and closed: a BLF is readable only then
 
 
 def test_controller_crash_stops_the_plant_and_closes_the_log(tmp_path):

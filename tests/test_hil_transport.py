@@ -78,10 +78,13 @@ def test_virtual_channels_are_private():
 
 
 @pytest.mark.parametrize("suffix", [".asc", ".blf"])
-def test_log_round_trips_through_logreader(tmp_path, suffix):
+@pytest.mark.parametrize("name", ["random", "emt-159d93c71640"])
+def test_log_round_trips_through_logreader(tmp_path, suffix, name):
     """Every frame both nodes send is in the log, in order, and every control frame in it
-    decodes with the DBC and passes its E2E check."""
-    channel = new_virtual_channel()
+    decodes with the DBC and passes its E2E check. The second channel name is one a run drew:
+    python-can reads its trailing digits as channel 71640, more than BLF's 16-bit field holds
+    (the BLF writer then failed on every frame and the log came out empty)."""
+    channel = new_virtual_channel() if name == "random" else name
     cfg = BusConfig("virtual", channel)
     pc, ec = Codec(sender=PLANT), Codec(sender=EMS)
     path = tmp_path / f"run{suffix}"
@@ -122,3 +125,19 @@ def test_socketcan_vcan0_carries_frames():
         plant.send(f)
         got = ems.recv(1.0)
         assert got is not None and bytes(got.data) == bytes(f.data)
+
+
+def test_a_frame_the_writer_refuses_is_reported_not_lost_silently(tmp_path):
+    cfg = BusConfig("virtual", new_virtual_channel())
+    rec = BusRecorder(cfg, tmp_path / "run.blf")
+
+    def refuse(msg):
+        raise ValueError("no room")
+
+    rec.writer.on_message_received = refuse          # type: ignore[method-assign]
+    with open_bus(cfg, PLANT) as plant:
+        for f in Codec(sender=PLANT).status_frames(_status(0)):
+            plant.send(f)
+    with pytest.raises(CANError, match=r"frames could not be written \(ValueError: no room\)"):
+        rec.close()
+    assert rec.write_errors == rec.frames > 0

@@ -304,6 +304,13 @@ def test_interrupt_then_resume_recomputes_nothing(tmp_path, cycle):
     assert all(r["status"] == "ok" for r in read_table(table))
 
 
+def _default_sigint() -> None:
+    """SIGINT as a terminal's foreground job has it. A test run started in the background by a
+    non-interactive shell inherits SIGINT ignored, and so would the CLI: Ctrl-C would then not
+    be what the test sends."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["kill", "ctrl-c"])
 def test_killed_or_interrupted_sweep_resumes(tmp_path, cycle, sig):
     """A real kill (SIGKILL to the CLI's process group, workers included), or Ctrl-C (SIGINT to
@@ -314,7 +321,7 @@ def test_killed_or_interrupted_sweep_resumes(tmp_path, cycle, sig):
     proc = subprocess.Popen([sys.executable, "-c", "from emtmpc.cli import main; main()", "sweep", str(spec),
                              "--workers", "1", "--out", str(table)], cwd=tmp_path, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_default_sigint)
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and not list(runs_dir(table).glob("*.json")) and proc.poll() is None:
