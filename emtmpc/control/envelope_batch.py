@@ -70,14 +70,48 @@ def _hull_value(xv, yv, m, xb):
     return yv[k] * (1.0 - t) + yv[k + 1] * t
 
 
+@njit(cache=True, error_model="numpy")
+def _row_slopes(j, xv, yv, m, breaks, slope_cap, slopes, u_lo, u_hi, vals):
+    """Row ``j`` from its hull vertices ``(xv, yv)[:m]``: the feasible range clipped to the
+    breakpoints into ``u_lo[j], u_hi[j]``; the hull's segment slopes between breakpoints into
+    ``slopes[j]``, those outside the range replaced by the nearest in-range slope, all clipped
+    to ``+-slope_cap``; ``vals`` (B,) is scratch. Shared by both compiled passes."""
+    B = breaks.size
+    M = B - 1
+    lo = min(max(xv[0], breaks[0]), breaks[M])
+    hi = min(max(xv[m - 1], breaks[0]), breaks[M])
+    u_lo[j] = lo
+    u_hi[j] = hi
+    for b in range(B):
+        vals[b] = _hull_value(xv, yv, m, breaks[b])
+    first = -1
+    last = -1
+    for s in range(M):
+        slopes[j, s] = (vals[s + 1] - vals[s]) / (breaks[s + 1] - breaks[s])
+        if breaks[s + 1] > lo + 1e-12 and breaks[s] < hi - 1e-12:
+            if first < 0:
+                first = s
+            last = s
+    if first < 0:          # zero-width range: one segment's slope everywhere
+        s0 = 0
+        while s0 < M - 1 and breaks[s0 + 1] <= lo:
+            s0 += 1
+        first = s0
+        last = s0
+    for s in range(first):
+        slopes[j, s] = slopes[j, first]
+    for s in range(last + 1, M):
+        slopes[j, s] = slopes[j, last]
+    for s in range(M):
+        slopes[j, s] = min(max(slopes[j, s], -slope_cap), slope_cap)
+
+
 @njit(cache=True)
 def envelopes_into(dsoc, cost, feasible, breaks, x_tol, slope_cap, slopes, u_lo, u_hi, nv, xs, ys):
     """:func:`envelopes` written into preallocated ``slopes`` (H, B-1), ``u_lo``, ``u_hi``,
     ``nv`` (H,), with ``xs``, ``ys`` (D,) as scratch."""
     H, D = dsoc.shape
-    B = breaks.size
-    M = B - 1
-    vals = np.empty(B)
+    vals = np.empty(breaks.size)
     for j in range(H):
         cnt = 0
         for d in range(D):
@@ -99,32 +133,7 @@ def envelopes_into(dsoc, cost, feasible, breaks, x_tol, slope_cap, slopes, u_lo,
         nv[j] = m
         xv = x[h]
         yv = y[h]
-        lo = min(max(xv[0], breaks[0]), breaks[M])
-        hi = min(max(xv[m - 1], breaks[0]), breaks[M])
-        u_lo[j] = lo
-        u_hi[j] = hi
-        for b in range(B):
-            vals[b] = _hull_value(xv, yv, m, breaks[b])
-        first = -1
-        last = -1
-        for s in range(M):
-            slopes[j, s] = (vals[s + 1] - vals[s]) / (breaks[s + 1] - breaks[s])
-            if breaks[s + 1] > lo + 1e-12 and breaks[s] < hi - 1e-12:
-                if first < 0:
-                    first = s
-                last = s
-        if first < 0:          # zero-width range: one segment's slope everywhere
-            s0 = 0
-            while s0 < M - 1 and breaks[s0 + 1] <= lo:
-                s0 += 1
-            first = s0
-            last = s0
-        for s in range(first):
-            slopes[j, s] = slopes[j, first]
-        for s in range(last + 1, M):
-            slopes[j, s] = slopes[j, last]
-        for s in range(M):
-            slopes[j, s] = min(max(slopes[j, s], -slope_cap), slope_cap)
+        _row_slopes(j, xv, yv, m, breaks, slope_cap, slopes, u_lo, u_hi, vals)
 
 
 @njit(cache=True)
@@ -274,8 +283,6 @@ def envelope_rows_into(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, 
     above), with every array preallocated: ``px, py, xv, yv`` (D,) float, ``pidx, order, hull``
     (D,) and ``counts`` (D + 1,) int, ``vals`` (B,)."""
     H = dsoc.shape[0]
-    B = breaks.size
-    M = B - 1
     for j in range(H):
         n = row_points_into(j, dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force,
                             pc, w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, px, py, pidx)
@@ -284,32 +291,7 @@ def envelope_rows_into(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, 
         for t in range(m):
             xv[t] = px[hull[t]]
             yv[t] = py[hull[t]]
-        lo = min(max(xv[0], breaks[0]), breaks[M])
-        hi = min(max(xv[m - 1], breaks[0]), breaks[M])
-        u_lo[j] = lo
-        u_hi[j] = hi
-        for b in range(B):
-            vals[b] = _hull_value(xv, yv, m, breaks[b])
-        first = -1
-        last = -1
-        for s in range(M):
-            slopes[j, s] = (vals[s + 1] - vals[s]) / (breaks[s + 1] - breaks[s])
-            if breaks[s + 1] > lo + 1e-12 and breaks[s] < hi - 1e-12:
-                if first < 0:
-                    first = s
-                last = s
-        if first < 0:
-            s0 = 0
-            while s0 < M - 1 and breaks[s0 + 1] <= lo:
-                s0 += 1
-            first = s0
-            last = s0
-        for s in range(first):
-            slopes[j, s] = slopes[j, first]
-        for s in range(last + 1, M):
-            slopes[j, s] = slopes[j, last]
-        for s in range(M):
-            slopes[j, s] = min(max(slopes[j, s], -slope_cap), slope_cap)
+        _row_slopes(j, xv, yv, m, breaks, slope_cap, slopes, u_lo, u_hi, vals)
 
 
 @njit(cache=True, error_model="numpy")
