@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 
 import typer
 
@@ -51,6 +51,20 @@ class _Bar:
     def __call__(self, k: int, n: int) -> None:
         if k == n or k % self.every == 0:
             _note(f"{self.label}: stage {k}/{n}")
+
+
+def _node_report(doc: dict[str, Any], stats: Optional[Path], as_json: bool,
+                 summary: Callable[[], str]) -> None:
+    """A node's report: to ``--stats`` (for the ``hil run`` parent), as JSON on stdout with
+    ``--json``, else its one summary line when nothing else was asked for."""
+    from hil.process import write_json
+
+    if stats is not None:
+        write_json(stats, doc)
+    if as_json:
+        typer.echo(dumps(doc))
+    elif stats is None:
+        typer.echo(summary())
 
 
 def _bus(interface: Optional[str], channel: Optional[str], bus_kwargs: Optional[list[str]]):
@@ -159,7 +173,7 @@ def plant_command(
     """The plant node (vehicle side) on a CAN bus."""
     from emtmpc.sim.spec import RunSpec
     from hil.link import Interrupted
-    from hil.process import PlantOptions, plant_main, write_json
+    from hil.process import PlantOptions, plant_main
 
     spec = RunSpec.load(spec_file)
     bus = _bus(interface, channel, bus_kwargs)
@@ -183,15 +197,13 @@ def plant_command(
                          on_hub=lambda hub: _note(f"hub: {hub.url}"))
     except Interrupted as exc:
         _interrupted(exc)
-    if stats is not None:
-        write_json(stats, doc)
-    if as_json:
-        typer.echo(dumps(doc))
-    elif stats is None:
-        p, m = doc["plant"], doc["metrics"]
-        typer.echo(f"plant: {p['n_stages']} stages ({p['clock']}) in {p['wall_s']:.1f} s, fuel "
-                   f"{m['fuel_g']:.1f} g, deadline misses {sum(p['deadline_misses'].values())}, "
-                   f"faults detected {p['detected'] or 'none'}")
+    _node_report(doc, stats, as_json, lambda: _plant_line(doc["plant"], doc["metrics"]))
+
+
+def _plant_line(p: dict[str, Any], m: dict[str, Any]) -> str:
+    return (f"plant: {p['n_stages']} stages ({p['clock']}) in {p['wall_s']:.1f} s, fuel "
+            f"{m['fuel_g']:.1f} g, deadline misses {sum(p['deadline_misses'].values())}, "
+            f"faults detected {p['detected'] or 'none'}")
 
 
 @hil_app.command("controller")
@@ -212,7 +224,7 @@ def controller_command(
     """The controller node (EMS) on a CAN bus."""
     from emtmpc.sim.spec import RunSpec
     from hil.link import Interrupted
-    from hil.process import ControllerOptions, controller_main, write_json
+    from hil.process import ControllerOptions, controller_main
 
     spec = RunSpec.load(spec_file)
     bus = _bus(interface, channel, bus_kwargs)
@@ -222,14 +234,10 @@ def controller_command(
                                                       parent_pid=parent_pid, warm_up=warm))
     except Interrupted as exc:
         _interrupted(exc)
-    if stats is not None:
-        write_json(stats, doc)
-    if as_json:
-        typer.echo(dumps(doc))
-    elif stats is None:
-        typer.echo(f"controller: run {doc['end']}; {doc['answered']} stages answered, "
-                   f"{doc['held']} held, {doc['restarts']} restart(s), faults detected "
-                   f"{doc['detected'] or 'none'}")
+    _node_report(doc, stats, as_json, lambda: (
+        f"controller: run {doc['end']}; {doc['answered']} stages answered, "
+        f"{doc['held']} held, {doc['restarts']} restart(s), faults detected "
+        f"{doc['detected'] or 'none'}"))
 
 
 @hil_app.command("replay")
