@@ -14,3 +14,11 @@ def short_cycle(folder: Path, seconds: int) -> Path:
     path = Path(folder) / f"ref{seconds}.csv"
     path.write_text("\n".join(lines[: seconds + 2]) + "\n")
     return path
+
+
+def rule_fallback(ctx):
+    """The rule-based fallback an MPC built directly on a context needs (the controller node
+    passes its own; see emtmpc.control.mpc.MPCController)."""
+    from emtmpc.control.rule import RuleController, load_rule_config
+
+    return RuleController(ctx.model, load_rule_config(), source="fallback-rule")

@@ -15,16 +15,11 @@ from emtmpc.control.qp import (
     set_cvxpy_params,
     vectors,
 )
+from _util import rule_fallback
 
 # Clarabel at gap 1e-10 absolute / 1e-12 relative, feasibility 1e-11
 CLARABEL = {"solver": cp.CLARABEL, "tol_gap_abs": 1e-10, "tol_gap_rel": 1e-12, "tol_feas": 1e-11,
             "tol_ktratio": 1e-10, "max_iter": 400}
-
-
-def _rule_fallback(ctx):
-    from emtmpc.control.rule import RuleController, load_rule_config
-
-    return RuleController(ctx.model, load_rule_config(), source="fallback-rule")
 
 
 def _objective(L, c2, q, x):
@@ -109,7 +104,7 @@ def test_mpc_qps_equal_clarabel():
     ctx = make_context("reference")
     for objective in ("paper", "fuel"):
         mpc = MPCController(ctx, load_mpc_config(), ZeroTerminal(), objective=objective,
-                            fallback=_rule_fallback(ctx))
+                            fallback=rule_fallback(ctx))
         pp = PerfectPreview(ctx.stages, mpc.layout.H)
         for k, soc in ((10, 0.5), (300, 0.31), (700, 0.79), (900, 0.27), (1200, 0.83)):
             d = mpc.convexifier.build(k, soc, pp.get(k, ctx.stages)).copy()
@@ -126,7 +121,7 @@ def test_bench_solver_adapters_pose_the_same_qp():
     from emtmpc.context import make_context
 
     ctx = make_context("reference")
-    mpc = MPCController(ctx, load_mpc_config(horizon=8), ZeroTerminal(), fallback=_rule_fallback(ctx))
+    mpc = MPCController(ctx, load_mpc_config(horizon=8), ZeroTerminal(), fallback=rule_fallback(ctx))
     pp = PerfectPreview(ctx.stages, 8)
     qps = [(mpc.convexifier.build(k, soc, pp.get(k, ctx.stages)).copy(), None)
            for k, soc in ((20, 0.5), (400, 0.33), (800, 0.78), (1100, 0.5))]
@@ -152,7 +147,7 @@ def test_warm_started_windows_change_nothing(window):
     from emtmpc.context import make_context
 
     ctx = make_context("reference")
-    mpc = MPCController(ctx, load_mpc_config(), ZeroTerminal(), fallback=_rule_fallback(ctx))
+    mpc = MPCController(ctx, load_mpc_config(), ZeroTerminal(), fallback=rule_fallback(ctx))
     pp = PerfectPreview(ctx.stages, mpc.layout.H)
     warm, cold = ChainQP(mpc.layout, window), ChainQP(mpc.layout, None)
     passes = []

@@ -18,12 +18,7 @@ from emtmpc.control.qp import OSQPProblem, cvxpy_problem, set_cvxpy_params
 from emtmpc.cycles import Cycle
 from emtmpc.context import make_context
 from emtmpc.sim.loop import run_on_context
-
-
-def _rule_fallback(ctx):
-    from emtmpc.control.rule import RuleController, load_rule_config
-
-    return RuleController(ctx.model, load_rule_config(), source="fallback-rule")
+from _util import rule_fallback
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +42,7 @@ def oracle(short_ctx):
 def _mpc(ctx, sol, objective="paper", realtime=False, **over):
     cfg = load_mpc_config(**over)
     return MPCController(ctx, cfg, OracleTerminal(sol), name="mpc-test", objective=objective,
-                         realtime=realtime, fallback=_rule_fallback(ctx))
+                         realtime=realtime, fallback=rule_fallback(ctx))
 
 
 def _preview(ctx, mpc, k):
