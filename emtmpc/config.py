@@ -238,6 +238,30 @@ def load_model(model: type[M], path: str | Path, data: dict[str, Any] | None = N
         raise ConfigError(format_validation(path, exc, data, model)) from None
 
 
+def load_with_overrides(model: type[M], path: Path, overrides: dict[str, Any]) -> M:
+    """The config file at ``path``, then ``overrides`` on top, validated together: one
+    :class:`ConfigError` names the key, the value and the limit. A nested key is dotted
+    (``osqp.max_iter``), or a dict that changes only the keys it gives (``osqp={...}``)."""
+    cfg = load_model(model, path)
+    if not overrides:
+        return cfg
+    data = cfg.model_dump()
+    for key, value in overrides.items():
+        node = data
+        *heads, last = str(key).split(".")
+        for head in heads:
+            if not isinstance(node.get(head), dict):
+                sections = [k for k, v in data.items() if isinstance(v, dict)]
+                raise ConfigError(f"{path}: override '{key}': '{head}' is not a section "
+                                  f"(sections: {', '.join(sections) or 'none'})")
+            node = node[head]
+        if isinstance(value, dict) and isinstance(node.get(last), dict):
+            node[last] = {**node[last], **value}
+        else:
+            node[last] = value
+    return load_model(model, f"{path} with overrides {overrides}", data)
+
+
 def load_vehicle(name_or_path: str | Path = "heavy_tracked",
                  overrides: dict[str, Any] | None = None) -> VehicleConfig:
     """The vehicle config; ``overrides`` replace dotted keys (``battery.capacity_ah``) first."""

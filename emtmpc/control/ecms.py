@@ -38,7 +38,7 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import Field, model_validator
 
-from emtmpc.config import _Frozen, load_model
+from emtmpc.config import _Frozen, load_with_overrides
 from emtmpc.errors import ConfigError
 from emtmpc.messages import Command
 from emtmpc.model.emt import BATT_CHARGE, BATT_DISCHARGE, SOC_WINDOW, EMTModel, decision_grid
@@ -83,11 +83,7 @@ class ECMSConfig(_Frozen):
 
 def load_ecms_config(name_or_path: str | Path = "ecms", **overrides: Any) -> ECMSConfig:
     """The ECMS config file, then ``overrides``, validated together (one ConfigError)."""
-    path = resolve("controllers", name_or_path)
-    cfg = load_model(ECMSConfig, path)
-    if not overrides:
-        return cfg
-    return load_model(ECMSConfig, f"{path} with overrides {overrides}", {**cfg.model_dump(), **overrides})
+    return load_with_overrides(ECMSConfig, resolve("controllers", name_or_path), overrides)
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import Field
 
-from emtmpc.config import _Frozen, load_model
+from emtmpc.config import _Frozen, load_with_overrides
 from emtmpc.control.base import Command, Observation, Preview
 from emtmpc.control.command import CommandSelector
 from emtmpc.control.convexify import Convexifier, Objective
@@ -98,24 +98,7 @@ def load_mpc_config(name_or_path: str | Path = "mpc", **overrides: Any) -> MPCCo
     """The MPC config file, then ``overrides`` (``horizon=8``; nested keys dotted:
     ``**{"osqp.max_iter": 200}`` or ``osqp={"max_iter": 200}``). Any bad value or unknown key
     is one :class:`ConfigError`."""
-    path = resolve("controllers", name_or_path)
-    cfg = load_model(MPCConfig, path)
-    if not overrides:
-        return cfg
-    data = cfg.model_dump()
-    for key, value in overrides.items():
-        node = data
-        *heads, last = str(key).split(".")
-        for head in heads:
-            if not isinstance(node.get(head), dict):
-                raise ConfigError(f"mpc override '{key}': '{head}' is not a section of the MPC "
-                                  f"config (sections: osqp)")
-            node = node[head]
-        if isinstance(value, dict) and isinstance(node.get(last), dict):
-            node[last] = {**node[last], **value}      # osqp={...} changes only the keys it gives
-        else:
-            node[last] = value
-    return load_model(MPCConfig, f"{path} with overrides {overrides}", data)
+    return load_with_overrides(MPCConfig, resolve("controllers", name_or_path), overrides)
 
 
 @dataclass
