@@ -1,6 +1,6 @@
 """Drive cycles: CSV loading with validation, and the per-stage demand the strategies consume.
 
-File format (DESIGN.md, "Interfaces"): a header line, then one row per sample::
+File format: a header line, then one row per sample::
 
     t_s,speed_kmh,resistance_coeff,grade_pct,p_elec_kw
 

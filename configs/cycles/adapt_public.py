@@ -1,8 +1,8 @@
 """Adapt the public EPA cycles shipped with NREL FASTSim 2.1.5 to the tracked vehicle.
 
 Sources: ``udds.csv``, ``hwfet.csv``, ``us06.csv`` (columns ``cycSecs, cycMps, cycGrade,
-cycRoadType``; Apache-2.0, see LICENSE-fastsim), by default from ``/work/shared/data/cycles``
-(``--source`` elsewhere). Writes ``<name>_tracked.csv`` beside this file. Deterministic rules,
+cycRoadType``; Apache-2.0, see LICENSE-fastsim), read from the folder given as ``--source``
+(the cycle folder of the ``fastsim`` 2.1.5 wheel). Writes ``<name>_tracked.csv`` beside this file. Deterministic rules,
 documented in README.md:
 
 1. speed scaled by ``k = 0.92 * 72 km/h / max(speed)`` so the cycle tops out at 66.24 km/h
@@ -22,7 +22,7 @@ documented in README.md:
 Each file is then reloaded with :func:`emtmpc.cycles.load_cycle` under the vehicle's limits,
 checked against the hard bounds and its figures printed.
 
-Run: ``python configs/cycles/adapt_public.py [--source DIR]``.
+Run: ``python configs/cycles/adapt_public.py --source DIR``.
 """
 
 from __future__ import annotations
@@ -39,7 +39,6 @@ from emtmpc.model.longitudinal import Longitudinal
 from make_reference import F_AIM_N, PD_AIM_W, PTOT_AIM_W, figures  # same folder
 
 HERE = Path(__file__).resolve().parent
-DEFAULT_SOURCE = Path("/work/shared/data/cycles")
 SOURCES = ("udds", "hwfet", "us06")
 SEEDS = {"udds": 1369, "hwfet": 765, "us06": 600}   # the cycles' durations, for memorability
 TOP_FRACTION = 0.92
@@ -142,7 +141,8 @@ def adapt(name: str, source: Path, out_dir: Path) -> Path:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--source", type=Path, default=DEFAULT_SOURCE)
+    ap.add_argument("--source", type=Path, required=True,
+                    help="folder holding FASTSim's udds.csv, hwfet.csv and us06.csv")
     ap.add_argument("--out-dir", type=Path, default=HERE)
     args = ap.parse_args()
     for name in SOURCES:

@@ -1,4 +1,4 @@
-"""Metrics of one closed-loop run (the results JSON of DESIGN.md) and the energy balance.
+"""Metrics of one closed-loop run (the results JSON, docs/results_schema.md) and the energy balance.
 
 Conventions: fuel in g and L (diesel density from the vehicle config, 0.835 kg/L);
 ``fuel_equiv_g = fuel_g + lambda (SOC_0 - SOC_final)`` with ``lambda`` the cycle's marginal value
