@@ -19,13 +19,13 @@ comparable); ``p99_over_calibration`` is the step p99 in units of it, the stable
 shared VM whose speed varies by 2x.
 
 **cvxpy.** Every QP is captured and afterwards re-solved in order through the cvxpy twin
-(:func:`emtmpc.control.qp.cvxpy_problem`, DPP parameters, OSQP with the configured settings,
+(:func:`emtmpc.control.mpc.qp.cvxpy_problem`, DPP parameters, OSQP with the configured settings,
 cvxpy's warm start): ``cvxpy_step`` = ``build`` + the ``solve()`` call + the command selection,
 what the controller would cost with cvxpy in its solve path.
 
 **Solvers** (``solvers=...``): the QPs of whole closed-loop runs on ``cycle`` and
 ``other_cycle`` under both objectives (paper, fuel) are solved by each solver in the order the
-controller met them: ``chain`` (the exact DP of :mod:`emtmpc.control.chainqp`), ``osqp``
+controller met them: ``chain`` (the exact DP of :mod:`emtmpc.control.mpc.chainqp`), ``osqp``
 (direct, set up once, warm-started from the previous solution shifted: the controller's OSQP
 path), ``daqp`` (dense dual active set), ``piqp`` (sparse proximal interior point),
 ``clarabel`` (sparse interior point, default tolerances). Per solver: median, p99 and max solve
@@ -154,15 +154,15 @@ def _closed_loop(ctx, H: int, preview: str, terminal, objective: str, solver: st
 def terminal_for(ctx, kind: str, progress: Callable[[str], None] | None = None):
     """The terminal cost of the benchmark runs (built before any timing)."""
     if kind == "none":
-        from emtmpc.control.costtogo import ZeroTerminal
+        from emtmpc.control.mpc import ZeroTerminal
 
         return ZeroTerminal()
     if kind == "oracle":
         from dp_offline import run
-        from emtmpc.control.costtogo import OracleTerminal
+        from emtmpc.control.mpc import OracleTerminal
 
         return OracleTerminal(run(ctx))
-    from emtmpc.control.costtogo import causal_terminal_for
+    from emtmpc.control.mpc import causal_terminal_for
 
     return causal_terminal_for(ctx, exclude_cycle=ctx.cycle.name, progress=progress)
 
@@ -180,7 +180,7 @@ def _cvxpy_resolve(layout, captured, osqp_settings: dict) -> tuple[np.ndarray, d
 
     import cvxpy as cp
 
-    from emtmpc.control.qp import cvxpy_problem, p_diagonal, set_cvxpy_params
+    from emtmpc.control.mpc.qp import cvxpy_problem, p_diagonal, set_cvxpy_params
 
     prob, params, x = cvxpy_problem(layout)
     settings = {k: v for k, v in osqp_settings.items() if k not in ("time_limit", "verbose")}
@@ -214,7 +214,7 @@ class _QPMatrices:
     split into equalities and inequalities (Clarabel, PIQP), dense (DAQP)."""
 
     def __init__(self, L) -> None:
-        from emtmpc.control.qp import build_matrices, row_groups
+        from emtmpc.control.mpc.qp import build_matrices, row_groups
 
         self.L = L
         self.A = build_matrices(L).tocsc()
@@ -233,8 +233,8 @@ class _QPMatrices:
 
 def _solver_fns(L, M: _QPMatrices, osqp_settings: dict) -> dict[str, Callable]:
     """name -> solve(c2, q, lo, hi) -> (x or None, ok), each with its state set up once."""
-    from emtmpc.control.chainqp import ChainQP
-    from emtmpc.control.qp import OSQPProblem, p_diagonal, shift_solution
+    from emtmpc.control.mpc.chainqp import ChainQP
+    from emtmpc.control.mpc.qp import OSQPProblem, p_diagonal, shift_solution
 
     fns: dict[str, Callable] = {}
     chain = ChainQP(L)
@@ -314,7 +314,7 @@ def compare_solvers(qp_sets: Sequence[tuple[str, object, list]], solvers: Sequen
                     progress: Callable[[str], None] | None = None) -> dict:
     """Solve every captured QP of every set (label, layout, [(QPData, x), ...]) with each solver
     in order; per solver the figures of the module docstring."""
-    from emtmpc.control.qp import p_diagonal
+    from emtmpc.control.mpc.qp import p_diagonal
 
     out: dict[str, dict] = {}
     per: dict[str, dict[str, list]] = {s: {"ms": [], "cpu": [], "setup": [], "du": [], "dobj": [], "fail": []}

@@ -6,8 +6,8 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from emtmpc.control.chainqp import OK, ChainQP
-from emtmpc.control.qp import (
+from emtmpc.control.mpc.chainqp import OK, ChainQP
+from emtmpc.control.mpc.qp import (
     QPLayout,
     build_matrices,
     cvxpy_problem,
@@ -96,7 +96,7 @@ def test_soc_outside_the_window_pays_the_soft_bound():
 def test_mpc_qps_equal_clarabel():
     """The QPs the controller builds (reference cycle, causal-free oracle-free: zero terminal)
     at SOCs across and beyond the window."""
-    from emtmpc.control.costtogo import ZeroTerminal
+    from emtmpc.control.mpc import ZeroTerminal
     from emtmpc.control.mpc import MPCController, load_mpc_config
     from emtmpc.control.preview import PerfectPreview
     from emtmpc.context import make_context
@@ -115,7 +115,7 @@ def test_bench_solver_adapters_pose_the_same_qp():
     """The solver comparison of `emt bench mpc --solvers` hands each solver the same QP: on a
     few of the controller's QPs every adapter's solution has the tight reference's objective."""
     from emtmpc.bench_mpc import compare_solvers
-    from emtmpc.control.costtogo import ZeroTerminal
+    from emtmpc.control.mpc import ZeroTerminal
     from emtmpc.control.mpc import MPCController, load_mpc_config
     from emtmpc.control.preview import PerfectPreview
     from emtmpc.context import make_context
@@ -141,7 +141,7 @@ def test_bench_solver_adapters_pose_the_same_qp():
 def test_warm_started_windows_change_nothing(window):
     """A sequence of the controller's QPs solved with the warm-start windows (the shipped ones,
     and ones so tight that the second pass is needed) gives the cold solver's solutions."""
-    from emtmpc.control.costtogo import ZeroTerminal
+    from emtmpc.control.mpc import ZeroTerminal
     from emtmpc.control.mpc import MPCController, load_mpc_config
     from emtmpc.control.preview import PerfectPreview
     from emtmpc.context import make_context

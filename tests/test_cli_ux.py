@@ -153,10 +153,10 @@ def _env(**extra: str) -> dict[str, str]:
 
 CACHE_PATHS = """
 import json, sys
-import dp_offline.kernel, emtmpc.model.fast, emtmpc.control.envelope, emtmpc.control.envelope_batch
+import dp_offline.kernel, emtmpc.model.fast, emtmpc.control.mpc.envelope, emtmpc.control.mpc.envelope_batch
 from numba.core.caching import FunctionCache
 out = {}
-for mod in (dp_offline.kernel, emtmpc.model.fast, emtmpc.control.envelope, emtmpc.control.envelope_batch):
+for mod in (dp_offline.kernel, emtmpc.model.fast, emtmpc.control.mpc.envelope, emtmpc.control.mpc.envelope_batch):
     for name in dir(mod):
         cache = getattr(getattr(mod, name), "_cache", None)
         if isinstance(cache, FunctionCache):

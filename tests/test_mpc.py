@@ -8,13 +8,13 @@ import pytest
 
 from dp_offline import DPSettings, build_problem, solve
 from emtmpc.control.base import Observation
-from emtmpc.control.convexify import HULL_X_TOL, QPData
-from emtmpc.control.costtogo import OracleTerminal, fit_causal
-from emtmpc.control.envelope import clamp_slopes, hull_at, lower_hull
-from emtmpc.control.envelope_batch import envelopes
+from emtmpc.control.mpc.convexify import HULL_X_TOL, QPData
+from emtmpc.control.mpc import OracleTerminal, fit_causal
+from emtmpc.control.mpc.envelope import clamp_slopes, hull_at, lower_hull
+from emtmpc.control.mpc.envelope_batch import envelopes
 from emtmpc.control.mpc import MPCController, load_mpc_config
 from emtmpc.control.preview import PerfectPreview
-from emtmpc.control.qp import OSQPProblem, cvxpy_problem, set_cvxpy_params
+from emtmpc.control.mpc.qp import OSQPProblem, cvxpy_problem, set_cvxpy_params
 from emtmpc.cycles import Cycle
 from emtmpc.context import make_context
 from emtmpc.sim.loop import run_on_context

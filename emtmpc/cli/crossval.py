@@ -35,7 +35,7 @@ def _pct(a: float, b: float) -> float:
 
 def crossval(cycles: list[str], objective: str = "paper", progress=None) -> dict[str, Any]:
     from emtmpc.control import is_available
-    from emtmpc.control.costtogo import causal_terminal_for
+    from emtmpc.control.mpc import causal_terminal_for
     from emtmpc.resources import shipped_names
     from emtmpc.sim.build import build_context, build_setup
     from emtmpc.sim.loop import simulate

@@ -113,8 +113,8 @@ def _train_list(train: Optional[str], export_causal: Optional[Path], settings) -
 
 
 def _export_causal(path: Path, ctx, names: list[str] | None, settings) -> dict:
-    """Fit the stationary per-pattern cost-to-go (emtmpc.control.costtogo) and save it."""
-    from emtmpc.control.costtogo import causal_terminal_for
+    """Fit the stationary per-pattern cost-to-go (emtmpc.control.mpc.terminal) and save it."""
+    from emtmpc.control.mpc import causal_terminal_for
 
     if settings.mode != "multi":
         raise ConfigError(f"--export-causal needs --mode multi (the MPC's objective), not {settings.mode!r}")

@@ -33,8 +33,8 @@ CONTROLLERS: dict[str, Factory] = {}
 LAZY_CONTROLLERS: dict[str, str] = {
     "dp": "emtmpc.control.replay:make_dp_replay",
     "dp-fuel": "emtmpc.control.replay:make_dp_fuel_replay",
-    "mpc": "emtmpc.control.mpc:make_causal_mpc",
-    "mpc-oracle": "emtmpc.control.mpc:make_oracle_mpc",
+    "mpc": "emtmpc.control.mpc.controller:make_causal_mpc",
+    "mpc-oracle": "emtmpc.control.mpc.controller:make_oracle_mpc",
     "ecms": "emtmpc.control.ecms:make_ecms",
     "rule-paper": "emtmpc.control.rule:make_rule_paper",
 }

@@ -1,4 +1,4 @@
-"""An exact solver for the MPC's chain QP (:mod:`emtmpc.control.qp`), by dynamic programming
+"""An exact solver for the MPC's chain QP (:mod:`emtmpc.control.mpc.qp`), by dynamic programming
 on derivative graphs.
 
 Why a solver of our own: the QP has one state (the SOC ``z``) and per step one input (the SOC
@@ -35,7 +35,7 @@ tolerance: the answer is the QP's optimum up to floating-point round-off
 (``tests/test_chainqp.py`` checks it against Clarabel at 1e-10).
 
 :class:`ChainQP` takes the very vectors the OSQP path takes (``c2, q, l, u`` of
-:func:`emtmpc.control.qp.vectors`) and returns the full primal vector.
+:func:`emtmpc.control.mpc.qp.vectors`) and returns the full primal vector.
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from emtmpc.control.qp import QPLayout
+from emtmpc.control.mpc.qp import QPLayout
 
 #: warm-start window half-width per mille at step j: [0] + [1] * (j + 1). Measured on the
 #: reference cycle's closed-loop QPs: at H = 50 it halves the graphs' largest vertex count
@@ -397,7 +397,7 @@ def _fills(q, reg, width, FT, FY, n, x, s_out):
 @njit(cache=True, error_model="numpy")
 def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd,
                 store, store_n, store_d, u_prev, half, use_prev, info):
-    """Solve the chain QP given by the vectors of :func:`emtmpc.control.qp.vectors` exactly;
+    """Solve the chain QP given by the vectors of :func:`emtmpc.control.mpc.qp.vectors` exactly;
     the primal solution into ``x``. ``lay`` = (b0, delta, delta_t, reg, reg_u, slack_lin,
     slack_quad). Scratch (see :class:`ChainQP`): ``work`` (6, C), ``E`` (2 max(M, MT),) int,
     fill graphs ``FT, FY`` (H, 2M), reflected input graphs ``fT, fY`` (H, 2M + 4) with
@@ -625,7 +625,7 @@ class ChainResult:
 
 
 class ChainQP:
-    """The exact chain solver bound to one :class:`~emtmpc.control.qp.QPLayout`, with its
+    """The exact chain solver bound to one :class:`~emtmpc.control.mpc.qp.QPLayout`, with its
     scratch allocated once. ``solve(c2, q, l, u)`` takes the vectors the OSQP path takes.
 
     Warm start: after a solved QP the next one is first solved with each SOC state restricted

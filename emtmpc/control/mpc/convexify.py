@@ -6,18 +6,18 @@ shortfall penalty; objective ``"fuel"``: fuel alone) against the SOC increment i
 its lower convex hull, evaluated at fixed breakpoints as segment slopes. The terminal cost on
 SOC_H (values of the DP-derived cost-to-go around the current SOC) is convexified the same way.
 Together with the gamma2 weights on the SOC states they give the QP's ``c2, q, l, u``
-(:mod:`emtmpc.control.qp`); A never changes.
+(:mod:`emtmpc.control.mpc.qp`); A never changes.
 
 :meth:`Convexifier.build` does all of it in ONE compiled pass (:func:`linearise_step`): the
 horizon grid through the compiled model (:func:`emtmpc.model.fast.grid_rows_into`), stage costs,
 hulls, terminal slopes and the QP vectors, written into arrays allocated once, with no Python
 between the stages. The same pass takes the stage-0 hull on the finer command grid, from which
-:mod:`emtmpc.control.command` picks the command after the solve. Only the terminal's values
+:mod:`emtmpc.control.mpc.command` picks the command after the solve. Only the terminal's values
 (a Python object: oracle, causal or none) are computed before the pass.
 
 :meth:`Convexifier.reference` is the earlier path, kept as the cross-check: the numpy model
 (:meth:`EMTModel.evaluate`) and :mod:`emtmpc.objectives` (or the compiled model), the
-separate hull function, the terminal slopes and :func:`emtmpc.control.qp.vectors` in numpy.
+separate hull function, the terminal slopes and :func:`emtmpc.control.mpc.qp.vectors` in numpy.
 ``tests/test_mpc.py`` checks that both give the same q, l, u.
 """
 
@@ -30,14 +30,14 @@ import numpy as np
 from numba import njit
 
 from emtmpc.control.base import Preview
-from emtmpc.control.envelope_batch import (
+from emtmpc.control.mpc.envelope_batch import (
     convex_slopes,
     envelope_rows_into,
     envelopes,
     stage0_hull_into,
     stage_cost_grid,
 )
-from emtmpc.control.qp import QPLayout, vectors
+from emtmpc.control.mpc.qp import QPLayout, vectors
 from emtmpc.model.emt import SOC_WINDOW, decision_grid
 from emtmpc.model.fast import (
     N_OUT,

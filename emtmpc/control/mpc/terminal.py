@@ -124,7 +124,7 @@ def fit_causal(solutions_and_patterns, exclude_end_s: float = 300.0, dt: float =
 #: the sources a cost-to-go depends on: a change of any of them retrains
 _SOURCES = ("emtmpc.model.emt", "emtmpc.model.components", "emtmpc.model.fast", "emtmpc.model.longitudinal",
             "emtmpc.cycles", "emtmpc.objectives", "dp_offline.solver", "dp_offline.kernel",
-            "emtmpc.control.costtogo")
+            "emtmpc.control.mpc.terminal")
 
 
 def causal_cache_dir() -> Path:

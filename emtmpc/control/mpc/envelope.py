@@ -6,9 +6,9 @@ x engine torque). Each feasible decision d gives a SOC increment ``dsoc_d`` and 
 exactly, plus the shortfall penalty). The MPC's stage cost is the lower convex hull of the
 points ``(dsoc_d, c_d)``: the convexification of J1bar (fuel along the best engine operating
 points) together with J2bar and J3bar, which enter through the same decisions. The hull is
-exact at its vertices, which are real decisions; :mod:`emtmpc.control.command` maps the QP's
+exact at its vertices, which are real decisions; :mod:`emtmpc.control.mpc.command` maps the QP's
 SOC increment back to the nearest one. These numpy forms are the reference of the compiled ones
-in :mod:`emtmpc.control.envelope_batch`.
+in :mod:`emtmpc.control.mpc.envelope_batch`.
 """
 
 from __future__ import annotations

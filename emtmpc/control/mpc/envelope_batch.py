@@ -4,7 +4,7 @@ hulls as segment slopes, the terminal slopes, and the stage-0 hull vertices.
 Each mirrors a numpy reference kept beside it for the tests: :func:`stage_cost_grid` is
 ``objectives.normalised`` + ``comprehensive`` + the shortfall penalty; :func:`envelopes` is
 ``envelope.lower_hull`` + ``hull_at`` + ``envelope.clamp_slopes``. The ``*_into`` forms write
-into preallocated arrays; the compiled step (:mod:`emtmpc.control.convexify`) calls them.
+into preallocated arrays; the compiled step (:mod:`emtmpc.control.mpc.convexify`) calls them.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from emtmpc.control.envelope import lower_hull
+from emtmpc.control.mpc.envelope import lower_hull
 
 
 @njit(cache=True)
@@ -158,7 +158,7 @@ def envelopes(dsoc, cost, feasible, breaks, x_tol=1e-6, slope_cap=np.inf):
 
 
 # ----------------------------------------------------------------------------- the fused rows
-# The compiled MPC step (emtmpc.control.convexify) takes each row's hull in one pass: the
+# The compiled MPC step (emtmpc.control.mpc.convexify) takes each row's hull in one pass: the
 # feasibility rule and the stage cost of stage_cost_into evaluated only at the points that
 # enter the hull (the same float64 expressions), the hull by a counting sort on x plus an
 # insertion pass (numba's argsort of 60-160 points costs ~60 ns a point, this ~15)
@@ -218,7 +218,7 @@ def sort_by_x(x, n, order, counts):
 
 @njit(cache=True, error_model="numpy")
 def lower_hull_into(x, y, n, x_tol, order, counts, hull):
-    """:func:`emtmpc.control.envelope.lower_hull` of the first n points without allocating:
+    """:func:`emtmpc.control.mpc.envelope.lower_hull` of the first n points without allocating:
     vertex indices into ``hull``; returns their number."""
     sort_by_x(x, n, order, counts)
     m = 0

@@ -3,17 +3,17 @@ SOC terminal cost (docs/mpc.md).
 
 :class:`MPCController` composes three parts, one module each:
 
-1. **Convexification** (:class:`~emtmpc.control.convexify.Convexifier`): for every horizon
+1. **Convexification** (:class:`~emtmpc.control.mpc.convexify.Convexifier`): for every horizon
    step the model is evaluated on a grid of the two free decisions; the stage cost (V of eq 16
    with the step's pattern weights without the SOC-only gamma2 term, plus the shortfall
    penalty; objective ``"fuel"``: fuel alone) against the SOC increment is replaced by its
    lower convex hull at fixed breakpoints (only q changes); the terminal cost on SOC_H (the
    DP-derived cost-to-go: oracle V*(k+H, .) of the same cycle, or the causal per-pattern fit)
    is convexified the same way. One compiled pass per step.
-2. **The QP with its status policy** (:class:`~emtmpc.control.qpsolve.QPStage`): the exact
+2. **The QP with its status policy** (:class:`~emtmpc.control.mpc.qpsolve.QPStage`): the exact
    chain solver (default) or OSQP (iteration-bounded, warm-started); which results are used,
    and the time budget only under a real-time clock.
-3. **Command selection** (:class:`~emtmpc.control.command.CommandSelector`): the stage-0 hull
+3. **Command selection** (:class:`~emtmpc.control.mpc.command.CommandSelector`): the stage-0 hull
    vertex (a real decision) nearest to the planned SOC increment.
 
 On failure: the previous plan shifted by one step, else the rule-based command. Counted,
@@ -33,10 +33,10 @@ from pydantic import Field
 
 from emtmpc.config import _Frozen, load_with_overrides
 from emtmpc.control.base import Command, Observation, Preview
-from emtmpc.control.command import CommandSelector
-from emtmpc.control.convexify import Convexifier, Objective
-from emtmpc.control.qp import QPLayout
-from emtmpc.control.qpsolve import QPStage
+from emtmpc.control.mpc.command import CommandSelector
+from emtmpc.control.mpc.convexify import Convexifier, Objective
+from emtmpc.control.mpc.qp import QPLayout
+from emtmpc.control.mpc.qpsolve import QPStage
 from emtmpc.errors import ConfigError
 from emtmpc.resources import resolve
 
@@ -200,8 +200,8 @@ class MPCController:
     def _stage0(self, preview: Preview, soc: float):
         if self.cfg.fast_model:
             return self.convexifier.stage0()
-        from emtmpc.control.convexify import HULL_X_TOL, Stage0Hull
-        from emtmpc.control.envelope import lower_hull
+        from emtmpc.control.mpc.convexify import HULL_X_TOL, Stage0Hull
+        from emtmpc.control.mpc.envelope import lower_hull
 
         x, cost, feas, _ = self.convexifier.reference_stage_costs(preview, soc, "cmd", 1, True)
         idx = np.flatnonzero(feas[0]) if feas[0].any() else np.arange(x.shape[1])
@@ -252,7 +252,7 @@ def make_causal_mpc(setup, options: dict | None = None) -> MPCController:
     cost-to-go trained on the shipped cycles other than the one under test, or loaded from
     ``options["causal_file"]`` / ``cfg.causal_file``; ``none``; ``oracle``: V* of the same cycle,
     which needs the setup's oracle input)."""
-    from emtmpc.control.costtogo import CausalTerminal, OracleTerminal, ZeroTerminal, causal_terminal_for
+    from emtmpc.control.mpc.terminal import CausalTerminal, OracleTerminal, ZeroTerminal, causal_terminal_for
 
     options = dict(options or {})
     cfg = _config(options)
@@ -294,7 +294,7 @@ def _fallback(setup, options: dict):
 def make_oracle_mpc(setup, options: dict | None = None) -> MPCController:
     """The oracle MPC: V* of the same cycle as terminal cost (the setup's oracle input)."""
     from dp_offline import run
-    from emtmpc.control.costtogo import OracleTerminal
+    from emtmpc.control.mpc.terminal import OracleTerminal
 
     options = dict(options or {})
     cfg = _config(options)

@@ -4,7 +4,7 @@ The QP plans in SOC increments on the convexified stage cost; its u_0 generally 
 hull vertices. The command is the vertex of the stage-0 hull on the finer command grid nearest
 to u_0 — a decision the model has evaluated as feasible at this demand and SOC, never an
 interpolated one. The hull is taken in the same compiled pass as the QP
-(:meth:`emtmpc.control.convexify.Convexifier.stage0`), so selecting is a scan of its vertices.
+(:meth:`emtmpc.control.mpc.convexify.Convexifier.stage0`), so selecting is a scan of its vertices.
 """
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ from __future__ import annotations
 import numpy as np
 
 from emtmpc.control.base import Command
-from emtmpc.control.convexify import Stage0Hull
-from emtmpc.control.envelope_batch import nearest_of
+from emtmpc.control.mpc.convexify import Stage0Hull
+from emtmpc.control.mpc.envelope_batch import nearest_of
 
 
 class CommandSelector:

@@ -7,7 +7,7 @@ for a horizon of H steps, M stage-cost segments and MT terminal segments::
 
 * stage cost: convex piecewise linear in ``u_j`` with FIXED breakpoints ``b_0 + m*Delta`` and
   segment fills ``s_jm in [0, 1]`` (``u_j = b_0 + sum_m Delta s_jm``); the segment slopes (from
-  :mod:`emtmpc.control.envelope`) are nondecreasing, so the LP fills segments in order and only
+  :mod:`emtmpc.control.mpc.envelope`) are nondecreasing, so the LP fills segments in order and only
   ``q`` carries them;
 * SOC dynamics ``z_1 = z_0 + u_0``, ``z_{j+1} = z_j + u_j`` (the battery's eq 11 is in the
   envelope: ``u_j`` is the SOC increment itself, so the dynamics are exact and fixed);

@@ -1,10 +1,10 @@
 """The MPC's QP solve with its status policy: which solver, which results are used.
 
-Two solvers take the same QP (:class:`~emtmpc.control.convexify.QPData`, the vectors of
-:mod:`emtmpc.control.qp`):
+Two solvers take the same QP (:class:`~emtmpc.control.mpc.convexify.QPData`, the vectors of
+:mod:`emtmpc.control.mpc.qp`):
 
 * ``"chain"`` (the default, chosen by ``emt bench mpc --solvers``, docs/mpc.md):
-  :class:`~emtmpc.control.chainqp.ChainQP`, exact dynamic programming on the chain; no
+  :class:`~emtmpc.control.mpc.chainqp.ChainQP`, exact dynamic programming on the chain; no
   iterations, no tolerance, a fixed amount of work per step.
 * ``"osqp"``: OSQP called directly (set up once, vectors updated in place, warm-started from
   the previous plan shifted one step), iteration-bounded; the reference path.
@@ -29,9 +29,9 @@ from typing import Literal
 
 import numpy as np
 
-from emtmpc.control.chainqp import ChainQP
-from emtmpc.control.convexify import QPData
-from emtmpc.control.qp import OSQPProblem, QPLayout, shift_solution
+from emtmpc.control.mpc.chainqp import ChainQP
+from emtmpc.control.mpc.convexify import QPData
+from emtmpc.control.mpc.qp import OSQPProblem, QPLayout, shift_solution
 
 log = logging.getLogger(__name__)
 
