@@ -167,6 +167,15 @@ def _parse(path: Path, header: list[str], rows: list[tuple[int, list[str]]]) -> 
     return cols
 
 
+def _step_problem(step: float, dt: float) -> str:
+    """Name a step that differs from ``dt``: a gap (a whole number of steps missing, as between
+    the trips of a day log) or a non-uniform step (a trace to resample)."""
+    ratio = step / dt
+    if ratio > 1.5 and abs(ratio - round(ratio)) * dt <= STEP_TOL_S:
+        return f"a gap of {step:g} s ({int(round(ratio)) - 1} sample(s) of {dt:g} s missing)"
+    return f"a non-uniform step of {step:g} s"
+
+
 def _validate(path: Path, cols: dict[str, np.ndarray], lines: list[int], max_accel: float | None,
               max_decel: float | None, max_speed_kmh: float | None) -> float:
     """Check the values; return the constant step [s]."""
@@ -188,9 +197,9 @@ def _validate(path: Path, cols: dict[str, np.ndarray], lines: list[int], max_acc
     bad = np.flatnonzero(np.abs(steps - dt) > STEP_TOL_S)
     if bad.size:
         i = int(bad[0]) + 1
-        raise CycleError(f"{at(i, 't_s')}: value {t[i]:g} s makes a step of {steps[i - 1]:g} s; the "
-                         f"step must be constant, {dt:g} s as in the first step "
-                         f"(tolerance {STEP_TOL_S:g} s)")
+        raise CycleError(f"{at(i, 't_s')}: {_step_problem(steps[i - 1], dt)} from t_s = "
+                         f"{t[i - 1]:g} s (line {lines[i - 1]}) to {t[i]:g} s; the step must be "
+                         f"constant, {dt:g} s as in the first step (tolerance {STEP_TOL_S:g} s)")
 
     def range_check(column: str, lo: float | None, hi: float | None, unit: str, what: str) -> None:
         x = cols[column]

@@ -131,8 +131,39 @@ def test_time_not_increasing(tmp_path, t2):
 
 def test_non_constant_step(tmp_path):
     rejects(write(tmp_path, [HEADER, "0,0,0.1,0,0", "1,1,0.1,0,0", "2.5,1,0.1,0,0"]),
-            "line 4 (data row 3)", "column 't_s'", "value 2.5 s", "step of 1.5 s", "1 s",
-            "tolerance 1e-06 s")
+            "line 4 (data row 3)", "column 't_s'", "a non-uniform step of 1.5 s",
+            "from t_s = 1 s (line 3) to 2.5 s", "1 s as in the first step", "tolerance 1e-06 s")
+
+
+def test_gap_names_line_and_gap(tmp_path):
+    """A day log's gap between two trips (t jumps 2 -> 600 s, blank line and all) is named as a
+    gap: its length, the samples missing, both lines and both times."""
+    rows = ["0,0,0.1,0,0", "1,1,0.1,0,0", "2,0,0.1,0,0", "", "600,0,0.1,0,0", "601,1,0.1,0,0"]
+    rejects(write(tmp_path, [HEADER, *rows]), "line 6 (data row 4)", "column 't_s'",
+            "a gap of 598 s (597 sample(s) of 1 s missing)", "from t_s = 2 s (line 4) to 600 s")
+
+
+def test_first_step_non_uniform_named(tmp_path):
+    """The truck schedule's raw shape: a first step of 69.5 s, then 1 s: the second step is the
+    one that differs from the first, and it is not a whole number of first steps (not a gap)."""
+    rejects(write(tmp_path, [HEADER, "0,0,0.1,0,0", "69.5,1,0.1,0,0", "70.5,1,0.1,0,0"]),
+            "line 4 (data row 3)", "a non-uniform step of 1 s", "from t_s = 69.5 s (line 3)",
+            "69.5 s as in the first step")
+
+
+def test_gap_cli_one_line_exit_2(tmp_path):
+    """The CLI as a real process: one line on stderr naming file, line and gap; exit 2."""
+    import subprocess
+    import sys
+
+    path = write(tmp_path, [HEADER, "0,0,0.1,0,0", "1,1,0.1,0,0", "31428,0,0.1,0,0"])
+    proc = subprocess.run([sys.executable, "-c", "from emtmpc.cli import main; main()", "cycle",
+                           "show", str(path)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert str(path) in lines[0] and "line 4" in lines[0] and "a gap of 31427 s" in lines[0]
+    assert "Traceback" not in proc.stderr and proc.stdout == ""
 
 
 def test_step_jitter_within_tolerance_accepted(tmp_path):
@@ -259,7 +290,9 @@ SHIPPED = shipped_names("cycles")
 
 
 def test_expected_cycles_are_shipped():
-    assert {"reference", "udds_tracked", "hwfet_tracked", "us06_tracked"} <= set(SHIPPED)
+    assert {"reference", "udds_tracked", "hwfet_tracked", "us06_tracked", "nrel13_tracked",
+            "hhddt_cruise_tracked", "tsdc42648_tracked", "cmap4107032_tracked",
+            "cmap4109114_tracked", "cmap4112082_tracked"} <= set(SHIPPED)
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -270,7 +303,9 @@ def test_shipped_cycle_valid_and_feasible(name):
     assert np.max(np.abs(st.force)) <= 110e3
     assert np.max(st.p_d) <= 650e3
     assert np.max(st.p_d + st.p_c) <= 800e3
-    assert np.max(np.abs(st.a)) <= 1.6  # smooth/scaled traces: |a| well inside the vehicle's limits
+    # Scaled traces: accelerations power-limited, well inside the vehicle's 3 m/s^2; braking as
+    # recorded (scaled) up to the 105 kN force margin, 105 kN / 55 t + f g < 3 m/s^2 (f <= 0.1).
+    assert np.max(st.a) <= 1.6 and -np.min(st.a) <= 3.0
     assert cyc.speed_m_s[0] == 0.0 and cyc.speed_m_s[-1] == 0.0  # start and end at rest, exact
 
 
@@ -370,3 +405,58 @@ def test_pattern_config_is_used(tmp_path):
     st = make_stages(load_cycle(write(tmp_path, [HEADER, *rows])), LON,
                      PatternConfig(low_max_kmh=45.0, medium_max_kmh=60.0))
     assert st.pattern.tolist() == [0]
+
+
+# --- the adaptation of public traces (configs/cycles/adapt_public.py) ---------------------------
+
+def _adapt_module():
+    import importlib.util
+    import sys
+
+    folder = Path(__file__).resolve().parent.parent / "configs" / "cycles"
+    sys.path.insert(0, str(folder))           # the script imports make_reference from its folder
+    try:
+        spec = importlib.util.spec_from_file_location("adapt_public", folder / "adapt_public.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+    finally:
+        sys.path.remove(str(folder))
+    return mod
+
+
+def test_join_day_keeps_short_stops_caps_parking_bridges_dropouts():
+    mod = _adapt_module()
+    cap = mod.IDLE_CAP_S
+    # trip 1 (t 0..3), a 30 s wait at rest, trip 2 (33..35), a 5000 s parking, trip 3 with a
+    # 4 s GPS dropout while moving at 10 -> 6 m/s
+    sec = np.array([0, 1, 2, 3, 33, 34, 35, 5035, 5036, 5037, 5041, 5042, 5043], dtype=float)
+    v = np.array([0, 5, 5, 0, 0, 4, 0, 0, 8, 10, 6, 3, 0], dtype=float)
+    t, speed, gaps = mod.join_day(sec, v)
+    # shipped length counted by hand: 12 steps of which 3 are gaps (30 kept, 5000 -> cap, 4)
+    assert t[-1] == (12 - 3) + 30 + cap + 4
+    np.testing.assert_array_equal(np.diff(t), 1.0)   # exact: an arange of whole seconds
+    assert [g[2] for g in gaps] == ["stop kept", "stop capped", "bridged"]
+    i = int(np.flatnonzero(speed == 10)[0])
+    # the dropout bridged linearly: 10, 9, 8, 7, 6 m/s (exact in binary for these values)
+    np.testing.assert_array_equal(speed[i:i + 5], [10, 9, 8, 7, 6])
+    assert np.all(speed[4:4 + 30] == 0.0) and speed.size == t.size
+
+
+def test_resample_non_uniform_trace(tmp_path):
+    mod = _adapt_module()
+    p = tmp_path / "h.csv"
+    p.write_text("\ufeffcycSecs,cycMps,cycGrade,cycRoadType\n0,0,0,0\n69.5,1.39,0,0\n70.5,2.39,0,0\n"
+                 "71.5,0,0,0\n")
+    t, v, g = mod.read_fastsim_resampled(p)
+    np.testing.assert_array_equal(t, np.arange(72.0))
+    # linear interpolation, independently: 69 s is 69/69.5 of the way to 1.39; 70 s halfway
+    # between 1.39 and 2.39 (1e-12: a few float operations)
+    assert abs(v[69] - 1.39 * 69 / 69.5) <= 1e-12 and abs(v[70] - 1.89) <= 1e-12
+    assert np.all(g == 0.0)
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_cycle_length_fits_a_ci_dp(name):
+    """Every shipped cycle is at most 3600 stages: the DP costs 15-25 ms per stage here, so one
+    DP stays within about 1.5 min (configs/cycles/README.md)."""
+    assert load_cycle(name).n_stages <= 3600
