@@ -205,6 +205,8 @@ def _run_options():
         rc_battery=typer.Option(None, "--rc-battery/--no-rc-battery",
             help="Plant: 1-RC battery (default: on with ekf/ukf, off with truth)."),
         seed=typer.Option(None, "--seed", min=0, help="Sensor-noise seed (default 0)."),
+        soc0=typer.Option(None, "--soc0",
+            help="Initial SOC of the run, inside the vehicle's SOC window (default: the vehicle's soc0)."),
         spec_file=typer.Option(None, "--spec", help="A run spec (TOML or JSON); the options above override it."),
     )
 
@@ -238,7 +240,7 @@ def compare_command(
     rule_config: Optional[str] = _O["rule_config"], causal: Optional[str] = _O["causal"],
     sensor_noise: Optional[bool] = _O["sensor_noise"], engine_lag: Optional[bool] = _O["engine_lag"],
     rc_battery: Optional[bool] = _O["rc_battery"], seed: Optional[int] = _O["seed"],
-    spec_file: Optional[Path] = _O["spec_file"],
+    soc0: Optional[float] = _O["soc0"], spec_file: Optional[Path] = _O["spec_file"],
     report: bool = typer.Option(False, "--report",
         help="Also write report.html: one self-contained interactive page (works offline)."),
     as_json: bool = typer.Option(False, "--json", help="Print the results JSON on stdout."),
@@ -257,7 +259,7 @@ def compare_command(
                       preview=preview, horizon=horizon, vehicle=vehicle, ahp=ahp,
                       mpc_config=mpc_config, rule_config=rule_config, causal=causal,
                       sensor_noise=sensor_noise, engine_lag=engine_lag, rc_battery=rc_battery,
-                      seed=seed)
+                      seed=seed, soc0=soc0)
     _check_files(base)
     names = _choose_strategies(strategies)
     specs = {n: base.replace(strategy=n) for n in names}
@@ -313,7 +315,7 @@ def simulate_command(
     rule_config: Optional[str] = _O["rule_config"], causal: Optional[str] = _O["causal"],
     sensor_noise: Optional[bool] = _O["sensor_noise"], engine_lag: Optional[bool] = _O["engine_lag"],
     rc_battery: Optional[bool] = _O["rc_battery"], seed: Optional[int] = _O["seed"],
-    spec_file: Optional[Path] = _O["spec_file"],
+    soc0: Optional[float] = _O["soc0"], spec_file: Optional[Path] = _O["spec_file"],
     link: str = typer.Option("inproc", "--link",
         help="inproc (a direct call) or dbc (every message encoded and decoded through "
              "configs/can/emt.dbc: what CAN quantisation alone does)."),
@@ -331,7 +333,7 @@ def simulate_command(
                       estimator=estimator, preview=preview, horizon=horizon, vehicle=vehicle,
                       ahp=ahp, mpc_config=mpc_config, rule_config=rule_config, causal=causal,
                       sensor_noise=sensor_noise, engine_lag=engine_lag, rc_battery=rc_battery,
-                      seed=seed)
+                      seed=seed, soc0=soc0)
     _check_files(spec)
     _check_choice("--link", link, ("inproc", "dbc"))
     ok, why = is_available(spec.strategy)

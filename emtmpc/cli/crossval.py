@@ -33,42 +33,89 @@ def _pct(a: float, b: float) -> float:
     return 100.0 * (a - b) / abs(b)
 
 
-def crossval(cycles: list[str], objective: str = "paper", progress=None) -> dict[str, Any]:
-    from emtmpc.control import is_available
-    from emtmpc.control.mpc import causal_terminal_for
+def content_hash(name_or_path: str | Path) -> str:
+    """The content hash of a cycle: SHA-256 of its arrays (time, speed, resistance, grade,
+    electric demand), so a renamed or reformatted copy has the same hash."""
+    from dp_offline.artifact import cycle_hash
+    from emtmpc.cycles import load_cycle
+
+    return cycle_hash(load_cycle(name_or_path))
+
+
+def training_set(test: str | Path, pool: list[str] | None = None) -> list[tuple[str, str]]:
+    """``(name, content hash)`` of the cycles of ``pool`` (default: every shipped cycle) whose
+    CONTENT differs from the test cycle's: a copy of the test cycle under another name is left
+    out too, and two shipped cycles of equal content are both left out."""
     from emtmpc.resources import shipped_names
-    from emtmpc.sim.build import build_context, build_setup
-    from emtmpc.sim.loop import simulate
-    from emtmpc.sim.spec import RunSpec
+
+    test_hash = content_hash(test)
+    pool = shipped_names("cycles") if pool is None else pool
+    return [(n, h) for n in pool if (h := content_hash(n)) != test_hash]
+
+
+def crossval(cycles: list[str], objective: str = "paper", progress=None,
+             soc0: float | None = None) -> dict[str, Any]:
+    import shutil
+    import tempfile
+
+    from emtmpc.control import is_available
+    from emtmpc.resources import shipped_names
 
     shipped = shipped_names("cycles")
     names = [s for s in STRATEGIES if is_available(s)[0]]
     rows = []
-    for name in cycles:
-        base = RunSpec(cycle=name, objective=objective)      # type: ignore[arg-type]
-        ctx = build_context(base)
-        # trained on the shipped cycles other than this one (what the mpc strategy does)
-        term = causal_terminal_for(build_setup(base, ctx, oracle=False), exclude_cycle=name)
-        specs = {s: base.replace(strategy=s) for s in names}
-        for label, change in ABLATIONS.items():
-            specs[label] = base.replace(strategy="mpc", name=label, **change)
-        res = {}
-        for label, spec in specs.items():
-            if progress:
-                progress(f"{label} on {name} (objective {objective})")
-            res[label] = simulate(spec, ctx=ctx).metrics
-        dp = res["dp"]
-        rows.append({
-            "cycle": name, "trained_on": list(term.meta.get("trained_on", [])),
-            "test_cycle_in_training": name in term.meta.get("trained_on", []),
-            "n_stages": ctx.n,
-            "metrics": {s: {k: m.get(k) for k in KEYS} for s, m in res.items()},
-            "fuel_equiv_vs_dp_pct": {s: _pct(m["fuel_equiv_g"], dp["fuel_equiv_g"]) for s, m in res.items()},
-            "cost_v_vs_dp_pct": {s: _pct(m["cost_v"], dp["cost_v"]) for s, m in res.items()},
-        })
-    return {"analysis": "leave-one-cycle-out: causal strategies trained or tuned on the other cycles",
+    tmp = Path(tempfile.mkdtemp(prefix="emt-crossval-"))
+    try:
+        for name in cycles:
+            rows.append(_one_cycle(name, objective, soc0, shipped, names, tmp, progress))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return {"analysis": "leave-one-cycle-out: causal strategies trained or tuned on the other cycles "
+                        "(excluded by content hash)",
             "objective": objective, "shipped_cycles": shipped,
             "strategies": [*names, *ABLATIONS], "rows": rows, "targets": targets(rows)}
+
+
+def _one_cycle(name: str, objective: str, soc0: float | None, shipped: list[str], names: list[str],
+               tmp: Path, progress) -> dict[str, Any]:
+    """One test cycle: the causal MPC's cost-to-go and A-ECMS trained on ``training_set``, both
+    handed to the runs (a cost-to-go file, an ECMS object), so no default exclusion by name acts."""
+    from emtmpc.control import make_controller
+    from emtmpc.control.mpc import causal_terminal_for
+    from emtmpc.sim.build import build_context, build_setup
+    from emtmpc.sim.loop import simulate
+    from emtmpc.sim.spec import RunSpec
+
+    base = RunSpec(cycle=name, objective=objective, soc0=soc0)      # type: ignore[arg-type]
+    ctx = build_context(base)
+    # trained on the shipped cycles whose content differs from this one's (by hash, not name)
+    train = training_set(name, shipped)
+    train_names = [n for n, _ in train]
+    setup = build_setup(base, ctx, oracle=False)
+    term = causal_terminal_for(setup, train=train_names)
+    term_file = term.save(tmp / f"causal-{len(list(tmp.iterdir()))}.npz")
+    specs = {s: base.replace(strategy=s) for s in names}
+    if "mpc" in specs:
+        specs["mpc"] = specs["mpc"].replace(causal=str(term_file))
+    for label, change in ABLATIONS.items():
+        specs[label] = base.replace(strategy="mpc", name=label, **change)
+    res = {}
+    for label, spec in specs.items():
+        if progress:
+            progress(f"{label} on {name} (objective {objective})")
+        strategy = make_controller("ecms", setup, train=train_names) if label == "ecms" else None
+        res[label] = simulate(spec, ctx=ctx, strategy=strategy).metrics
+    dp = res["dp"]
+    test_hash = content_hash(name)
+    return {
+        "cycle": name, "cycle_sha256": test_hash, "soc0": float(ctx.soc0),
+        "trained_on": [{"cycle": n, "sha256": h} for n, h in train],
+        "test_cycle_in_training": any(h == test_hash for _, h in train),
+        "n_stages": ctx.n,
+        "metrics": {s: {k: m.get(k) for k in KEYS} for s, m in res.items()},
+        "fuel_equiv_vs_dp_pct": {s: _pct(m["fuel_equiv_g"], dp["fuel_equiv_g"]) for s, m in res.items()},
+        "cost_v_vs_dp_pct": {s: _pct(m["cost_v"], dp["cost_v"]) for s, m in res.items()},
+    }
 
 
 def targets(rows: list[dict]) -> dict[str, Any]:
@@ -98,6 +145,9 @@ def crossval_command(
                                          help="Comma-separated test cycles (default: every shipped cycle)."),
     objective: str = typer.Option("paper", "--objective",
                                   help="paper (V of eq 16) or fuel (fuel only, charge-sustaining)."),
+    soc0: Optional[float] = typer.Option(None, "--soc0",
+        help="Initial SOC of every run, inside the vehicle's SOC window (default: the vehicle's "
+             "soc0); charge-sustaining and the SOC correction are relative to it."),
     out: Optional[Path] = typer.Option(None, "--out", help="Also write the JSON to this file."),
     as_json: bool = typer.Option(False, "--json", help="Print the JSON on stdout."),
 ) -> None:
@@ -117,9 +167,14 @@ def crossval_command(
         resolve("cycles", n)
     if objective not in ("paper", "fuel"):
         raise ConfigError(f"--objective {objective!r}: choose paper or fuel")
+    if soc0 is not None:
+        from emtmpc.sim.spec import spec_from_dict
+
+        spec_from_dict({"soc0": soc0}, where="--soc0")      # the SOC window, before any work
     if out is not None and not Path(out).parent.is_dir():
         raise ConfigError(f"--out {out}: folder {Path(out).parent} does not exist")
-    doc = crossval(names, objective, progress=lambda msg: typer.echo(f"emt: running {msg}", err=True))
+    doc = crossval(names, objective, progress=lambda msg: typer.echo(f"emt: running {msg}", err=True),
+                   soc0=soc0)
     if out is not None:
         write_atomic(out, dumps(doc))
     if as_json:

@@ -27,9 +27,16 @@ log = logging.getLogger(__name__)
 
 
 def build_context(spec: RunSpec) -> StrategyContext:
-    """Cycle, vehicle (with its overrides), pattern config and weights of ``spec``."""
+    """Cycle, vehicle (with its overrides), pattern config and weights of ``spec``.
+
+    The spec's ``soc0`` becomes the vehicle's ``battery.soc0``: the run's own SOC_0 is then the
+    one of every part (the DP and its final window, the marginal value of charge, the MPC's
+    reference and its trained cost-to-go, A-ECMS's tuning), not only the plant's start."""
+    overrides = dict(spec.vehicle_overrides)
+    if spec.soc0 is not None:
+        overrides["battery.soc0"] = spec.soc0
     return make_context(spec.cycle, vehicle=spec.vehicle, ahp=spec.ahp, patterns=spec.patterns,
-                        vehicle_overrides=spec.vehicle_overrides or None,
+                        vehicle_overrides=overrides or None,
                         ahp_weights={str(k): v for k, v in spec.ahp_weights.items()} if spec.ahp_weights else None)
 
 
@@ -68,13 +75,25 @@ def build_plant_node(spec: RunSpec, ctx: StrategyContext | None = None) -> Plant
                      safe_speed_rpm=spec.plant.safe_speed_rpm)
 
 
-def strategy_options(spec: RunSpec, fallback: RuleController) -> dict[str, Any]:
-    """The options the spec gives the strategy's factory."""
+def run_horizon(spec: RunSpec, n_stages: int) -> int:
+    """The preview and MPC horizon of the run: the spec's, clipped to the cycle's ``n_stages``
+    with a warning (a horizon past the cycle's end would plan over stages that do not exist)."""
+    h = spec.effective_horizon
+    if h > n_stages:
+        log.warning("horizon %d is longer than the cycle %s (%d stages): clipped to %d",
+                    h, spec.cycle, n_stages, n_stages)
+        return int(n_stages)
+    return h
+
+
+def strategy_options(spec: RunSpec, fallback: RuleController, horizon: int | None = None) -> dict[str, Any]:
+    """The options the spec gives the strategy's factory (``horizon``: the run's, see
+    :func:`run_horizon`; default the spec's)."""
     name = spec.strategy
     if name.startswith("mpc"):
         from emtmpc.control.mpc import load_mpc_config
 
-        overrides = {**spec.mpc, "horizon": spec.effective_horizon}
+        overrides = {**spec.mpc, "horizon": spec.effective_horizon if horizon is None else horizon}
         opts: dict[str, Any] = {"config": load_mpc_config(spec.mpc_config, **overrides),
                                 "fallback": fallback}
         if spec.causal:
@@ -95,8 +114,9 @@ def build_controller_node(spec: RunSpec, ctx: StrategyContext | None = None, *,
     ctx = ctx or build_context(spec)
     setup = build_setup(spec, ctx, oracle=oracle)
     fallback = RuleController(setup.model, setup.rule_cfg, source="fallback-rule")
+    horizon = run_horizon(spec, ctx.n)
     if strategy is None:
-        strategy = make_controller(spec.strategy, setup, **strategy_options(spec, fallback))
+        strategy = make_controller(spec.strategy, setup, **strategy_options(spec, fallback, horizon))
     if spec.name:
         strategy.name = spec.name
     estimator = None
@@ -109,6 +129,6 @@ def build_controller_node(spec: RunSpec, ctx: StrategyContext | None = None, *,
     guess = soc0 if spec.soc0_guess is None else spec.soc0_guess
     if spec.preview_kind not in ("perfect", "predicted"):
         raise ConfigError(f"preview {spec.preview!r} unknown")
-    return ControllerNode(strategy, setup, preview=spec.preview_kind, horizon=spec.effective_horizon,
+    return ControllerNode(strategy, setup, preview=spec.preview_kind, horizon=horizon,
                           estimator=estimator, soc0_guess=guess, fallback=fallback,
                           name=spec.label, realtime=realtime)

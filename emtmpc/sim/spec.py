@@ -18,7 +18,7 @@ import json
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 from emtmpc.config import _Frozen, format_validation, read_toml
 from emtmpc.errors import ConfigError
@@ -82,6 +82,30 @@ class RunSpec(_Frozen):
         known = known_strategies()
         if v not in known:
             raise ValueError(f"unknown strategy {v!r}{_nearest(v, known)}; known: {', '.join(known)}")
+        return v
+
+    @field_validator("soc0")
+    @classmethod
+    def _soc0_in_window(cls, v: float | None, info: ValidationInfo) -> float | None:
+        """The plant's initial SOC lies inside the vehicle's SOC window (strictly, as the vehicle
+        config's own soc0 must): a run started outside it would spend its first stages there."""
+        if v is None:
+            return v
+        from emtmpc.config import load_vehicle
+
+        vehicle = info.data.get("vehicle", "heavy_tracked")
+        overrides = dict(info.data.get("vehicle_overrides") or {})
+        given = overrides.pop("battery.soc0", None)
+        if given is not None and float(given) != float(v):
+            raise ValueError(f"soc0 = {v} and vehicle_overrides battery.soc0 = {given} disagree; give one")
+        try:
+            bat = load_vehicle(vehicle, overrides or None).battery
+        except ConfigError:
+            return v          # the vehicle itself is bad: building the run names that
+        if not bat.soc_min < v < bat.soc_max:
+            raise ValueError(f"outside the SOC window ({bat.soc_min:g}, {bat.soc_max:g}) of "
+                             f"vehicle {vehicle}: need battery.soc_min {bat.soc_min:g} < soc0 < "
+                             f"battery.soc_max {bat.soc_max:g}")
         return v
 
     @model_validator(mode="after")
