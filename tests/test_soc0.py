@@ -106,3 +106,47 @@ def test_horizon_longer_than_cycle_is_clipped_with_warning(tmp_path, caplog):
     assert any("clipped to 5" in r.getMessage() for r in caplog.records)
     assert res.options["horizon"] == 5 and res.metrics["controller_errors"] == 0
     assert res.trace.soc.size == 5
+
+
+def test_soc0_sweep_script_on_two_short_cycles(tmp_path):
+    """benchmarks/soc0_sweep.py end to end on two 60-stage cycles (each trained on the other),
+    at two SOC_0: every row at its own SOC_0, the figures consistent with each other."""
+    import json
+
+    from _util import short_cycle as _short
+
+    a = _short(tmp_path, 60)
+    b = tmp_path / "udds60.csv"
+    from emtmpc.resources import resolve
+
+    b.write_text("\n".join(resolve("cycles", "udds_tracked").read_text().splitlines()[:62]) + "\n")
+    out = tmp_path / "out"
+    pair = f"{a},{b}"
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "soc0_sweep.py"), "--cycles", pair,
+                           "--pool", pair, "--soc0", "0.4,0.6", "--out-dir", str(out)],
+                          capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads((out / "soc0.json").read_text())
+    assert [(r["soc0"], Path(r["cycle"]).name) for r in doc["rows"]] == [
+        (0.4, a.name), (0.4, b.name), (0.6, a.name), (0.6, b.name)]
+    for r in doc["rows"]:
+        other = b if Path(r["cycle"]) == a else a
+        assert r["trained_on"] == [str(other)]            # leave-one-out within the pool
+        assert r["dp"]["fuel_equiv_vs_dp_pct"] == 0.0      # the DP against itself, exactly
+        for s in ("dp", "mpc", "ecms"):
+            m = r[s]
+            # delta_soc is relative to the run's own SOC_0 (1e-12: one float subtraction)
+            assert abs(m["delta_soc"] - (m["soc_final"] - r["soc0"])) <= 1e-12
+            assert m["charge_sustaining"] == (abs(m["delta_soc"]) <= 0.01 + 1e-9)
+        assert r["dp"]["charge_sustaining"]                # the DP's final window SOC_0 +- 0.01
+    assert doc["summary"]["all"]["n_runs"] == 4
+    md = (out / "soc0.md").read_text()
+    assert md.count(f"| `{a.stem}` |") == 2 and "| all | 4 |" in md
+
+
+def test_soc0_sweep_script_refuses_soc0_outside_window(tmp_path):
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "soc0_sweep.py"), "--soc0",
+                           "0.5,0.9", "--out-dir", str(tmp_path)], capture_output=True, text=True,
+                          timeout=120, cwd=ROOT)
+    assert proc.returncode == 2 and WINDOW in proc.stderr and "0.9" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and not list(tmp_path.iterdir())

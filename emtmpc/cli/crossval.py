@@ -54,30 +54,36 @@ def training_set(test: str | Path, pool: list[str] | None = None) -> list[tuple[
 
 
 def crossval(cycles: list[str], objective: str = "paper", progress=None,
-             soc0: float | None = None) -> dict[str, Any]:
+             soc0: float | None = None, strategies: tuple[str, ...] | None = None,
+             pool: list[str] | None = None) -> dict[str, Any]:
+    """The leave-one-out comparison on ``cycles``: every run at ``soc0`` (default the vehicle's);
+    ``strategies`` restricts the runs (the DP always runs; no ablations then); ``pool`` is where
+    the training cycles come from (default every shipped cycle)."""
     import shutil
     import tempfile
 
     from emtmpc.control import is_available
     from emtmpc.resources import shipped_names
 
-    shipped = shipped_names("cycles")
-    names = [s for s in STRATEGIES if is_available(s)[0]]
+    shipped = shipped_names("cycles") if pool is None else list(pool)
+    names = [s for s in STRATEGIES if is_available(s)[0] and (strategies is None or s in strategies
+                                                             or s == "dp")]
+    ablations = ABLATIONS if strategies is None else {}
     rows = []
     tmp = Path(tempfile.mkdtemp(prefix="emt-crossval-"))
     try:
         for name in cycles:
-            rows.append(_one_cycle(name, objective, soc0, shipped, names, tmp, progress))
+            rows.append(_one_cycle(name, objective, soc0, shipped, names, ablations, tmp, progress))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return {"analysis": "leave-one-cycle-out: causal strategies trained or tuned on the other cycles "
                         "(excluded by content hash)",
-            "objective": objective, "shipped_cycles": shipped,
-            "strategies": [*names, *ABLATIONS], "rows": rows, "targets": targets(rows)}
+            "objective": objective, "shipped_cycles": shipped_names("cycles"), "training_pool": shipped,
+            "strategies": [*names, *ablations], "rows": rows, "targets": targets(rows)}
 
 
 def _one_cycle(name: str, objective: str, soc0: float | None, shipped: list[str], names: list[str],
-               tmp: Path, progress) -> dict[str, Any]:
+               ablations: dict[str, dict[str, Any]], tmp: Path, progress) -> dict[str, Any]:
     """One test cycle: the causal MPC's cost-to-go and A-ECMS trained on ``training_set``, both
     handed to the runs (a cost-to-go file, an ECMS object), so no default exclusion by name acts."""
     from emtmpc.control import make_controller
@@ -92,12 +98,12 @@ def _one_cycle(name: str, objective: str, soc0: float | None, shipped: list[str]
     train = training_set(name, shipped)
     train_names = [n for n, _ in train]
     setup = build_setup(base, ctx, oracle=False)
-    term = causal_terminal_for(setup, train=train_names)
-    term_file = term.save(tmp / f"causal-{len(list(tmp.iterdir()))}.npz")
     specs = {s: base.replace(strategy=s) for s in names}
     if "mpc" in specs:
+        term = causal_terminal_for(setup, train=train_names)
+        term_file = term.save(tmp / f"causal-{len(list(tmp.iterdir()))}.npz")
         specs["mpc"] = specs["mpc"].replace(causal=str(term_file))
-    for label, change in ABLATIONS.items():
+    for label, change in ablations.items():
         specs[label] = base.replace(strategy="mpc", name=label, **change)
     res = {}
     for label, spec in specs.items():
