@@ -194,18 +194,19 @@ def _print(doc: dict[str, Any]) -> None:
     typer.echo(f"SOC-corrected fuel against the DP, % (objective {doc['objective']}; causal "
                f"strategies trained on the other cycles; * = not charge-sustaining)")
     width = max(9, *(len(s) + 1 for s in strategies))
-    typer.echo(f"{'cycle':14s} {'DP g':>7s}" + "".join(f"{s:>{width}s}" for s in strategies))
+    cw = max(14, *(len(r["cycle"]) for r in doc["rows"])) if doc["rows"] else 14
+    typer.echo(f"{'cycle':{cw}s} {'DP g':>7s}" + "".join(f"{s:>{width}s}" for s in strategies))
     for r in doc["rows"]:
         cells = []
         for s in strategies:
             v = r["fuel_equiv_vs_dp_pct"].get(s)
             star = "" if r["metrics"][s].get("charge_sustaining", True) else "*"
             cells.append(f"{'—' if v is None else f'{v:+.2f}' + star:>{width}s}")
-        typer.echo(f"{r['cycle']:14s} {r['metrics']['dp']['fuel_equiv_g']:7.0f}" + "".join(cells))
+        typer.echo(f"{r['cycle']:{cw}s} {r['metrics']['dp']['fuel_equiv_g']:7.0f}" + "".join(cells))
     if doc["objective"] == "paper":
         typer.echo("V-cost against the DP, %")
         for r in doc["rows"]:
-            typer.echo(f"{r['cycle']:14s} {'':7s}" + "".join(
+            typer.echo(f"{r['cycle']:{cw}s} {'':7s}" + "".join(
                 f"{r['cost_v_vs_dp_pct'][s]:>+{width}.2f}" for s in strategies))
     t = doc["targets"]
     typer.echo(f"causal MPC: worst {t['mpc_max_vs_dp_pct']:+.2f} %, mean {t['mpc_mean_vs_dp_pct']:+.2f} %; "
