@@ -33,6 +33,13 @@ the cycle, the DP settings and the source of the model and the DP, so a comparis
 seen the cycle before costs nothing.
 
 A run is **charge sustaining** when ``|SOC_final - SOC_0| <= 0.01`` (the DP's final window).
+
+**A plant that is not the controller's model** (``[plant.truth]``, docs/robustness.md): the
+lower bound of a run is the fuel-mode DP solved on the TRUE plant's model and cycle
+(:func:`dp_reference`), and every run's correction is priced at the true plant's own marginal
+value of charge (the same DP's ``-dV*/dSOC``). Both come from the plant's context, never the
+controller's: a controller is blamed only for what its wrong beliefs cost, not for what physics
+changed.
 """
 
 from __future__ import annotations
@@ -185,3 +192,78 @@ def json_cache(kind: str, key: dict[str, Any], compute: Callable[[], dict[str, A
     except (OSError, EmtError) as exc:
         log.warning("%s: cannot write the cache %s (%s)", kind, path, exc)
     return value
+
+
+# ----------------------------------------------------------------------------- true-plant DP
+REFERENCE_METHOD = "fuel-dp-rollout+dV/dSOC@SOC0+-0.01/v1"
+
+
+@dataclass(frozen=True)
+class DPReference:
+    """The fuel-optimal DP of one (true) plant and cycle: the lower bound of a run on that plant,
+    with the marginal value of charge that prices every run's SOC change on it."""
+
+    dp_fuel_g: float            # fuel of the DP's forward rollout on the model [g]
+    dp_soc_final: float         # its final SOC (within SOC_0 +- the DP's final window)
+    dp_fuel_equiv_g: float      # dp_fuel_g corrected at g_per_soc
+    g_per_soc: float            # the plant's marginal value of charge [g per unit SOC]
+    g_per_kwh: float
+    soc0: float
+    cycle: str
+    method: str = REFERENCE_METHOD
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def dp_rollout(solution, model, stages, soc0: float) -> tuple[float, float]:
+    """Fuel [g] and final SOC of the DP's policy rolled forward on ``model`` from ``soc0``: the
+    Bellman step at the off-grid SOC each stage (as the DP replay takes it), the model's own SOC
+    update."""
+    soc, fuel = float(soc0), 0.0
+    dt = np.broadcast_to(np.asarray(stages.dt, dtype=float), stages.v.shape)
+    for k in range(stages.n):
+        w_e, t_e = solution.decision(k, soc)
+        op = model.evaluate(float(stages.v[k]), float(stages.force[k]), float(stages.p_c[k]), soc,
+                            w_e, t_e, float(dt[k]))
+        fuel += float(op.fuel_rate) * float(dt[k])
+        soc = float(op.soc_next)
+    return fuel, soc
+
+
+def dp_reference(ctx, settings=None, *, use_cache: bool = True) -> DPReference:
+    """The fuel-mode DP (``settings``, default ``DPSettings(mode="fuel")``) on ``ctx`` -- for a
+    mismatched plant, the plant's TRUE context -- rolled out on the same model: its fuel, final
+    SOC, corrected fuel, and the marginal value of charge of the same solution. Disk-cached by
+    the vehicle, the cycle, the settings and the source, like :func:`charge_value`."""
+    from dp_offline import DPSettings, artifact, run
+
+    settings = settings or DPSettings(mode="fuel")
+    if settings.mode != "fuel":
+        settings = DPSettings(**{**settings.model_dump(), "mode": "fuel"})
+    bat = ctx.model.battery
+    soc0 = float(bat.soc0)
+    key = {"method": REFERENCE_METHOD, "vehicle": artifact.vehicle_hash(ctx.vehicle_cfg),
+           "cycle": artifact.cycle_hash(ctx.cycle), "settings": settings.model_dump(), "soc0": soc0,
+           "source": source_digest(("emtmpc.model.emt", "emtmpc.model.components", "emtmpc.model.longitudinal",
+                                    "emtmpc.cycles", "dp_offline.solver", "dp_offline.kernel",
+                                    "emtmpc.accounting"))}
+
+    def compute() -> dict[str, Any]:
+        sol = run(ctx, settings)
+        fuel, soc_f = dp_rollout(sol, ctx.model, ctx.stages, soc0)
+        return {"g_per_soc": value_from_solution(sol), "dp_fuel_g": fuel, "dp_soc_final": soc_f}
+
+    data = json_cache("dp-reference", key, compute) if use_cache else compute()
+    g = float(data["g_per_soc"])
+    return DPReference(dp_fuel_g=float(data["dp_fuel_g"]), dp_soc_final=float(data["dp_soc_final"]),
+                       dp_fuel_equiv_g=fuel_equiv_g(data["dp_fuel_g"], soc0, data["dp_soc_final"], g),
+                       g_per_soc=g, g_per_kwh=_g_per_kwh(bat, g, soc0), soc0=soc0, cycle=ctx.cycle.name)
+
+
+def gap_pct(fuel_equiv: float | None, reference_fuel_equiv: float | None) -> float | None:
+    """The gap of a corrected fuel to its reference, in percent of the reference (None if
+    either is missing)."""
+    if fuel_equiv is None or reference_fuel_equiv is None or not reference_fuel_equiv > 0:
+        return None
+    return 100.0 * (float(fuel_equiv) - float(reference_fuel_equiv)) / float(reference_fuel_equiv)

@@ -614,5 +614,43 @@ def write_report(path: Path | str, doc: Mapping[str, Any], results: Mapping[str,
     return out
 
 
+# ------------------------------------------------------------------------ robustness matrix
+def write_robustness_report(path: Path | str, doc: Mapping[str, Any]) -> Path:
+    """The case matrix of ``emt robustness`` (its JSON document) as one self-contained HTML
+    page: the heatmap of the gaps to each case's true-plant DP, the targets, every record."""
+    import plotly.io as pio
+    import plotly.offline
+
+    from emtmpc.robustness import heatmap_figure
+
+    div = pio.to_html(heatmap_figure(dict(doc)), include_plotlyjs=False, full_html=False,
+                      div_id="plot-robustness", config=_PLOTLY_CONFIG, default_width="100%")
+    title = f"emtmpc robustness — {doc.get('matrix', '')} on {doc.get('cycle', '')}"
+    targets = "".join(f"<tr><td>{_e({True: 'holds', False: 'FAILS', None: 'n/a'}[t['holds']])}</td>"
+                      f"<td>{_e(t['target'])}</td><td>{_e(t['detail'])}</td></tr>" for t in doc.get("targets", []))
+    keys = ("case", "strategy", "status", "fuel_equiv_g", "dp_fuel_equiv_g", "gap_to_true_dp", "delta_soc",
+            "charge_sustaining", "controller_errors", "infeasible_stages", "fallback_stages")
+    rows = "".join("<tr>" + "".join(f"<td>{_e(_scalar(r.get(k)))}</td>" for k in keys) + "</tr>"
+                   for r in doc.get("records", []))
+    parts = [
+        "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
+        f"<title>{_e(title)}</title><style>{_CSS}</style>",
+        f'<script type="text/javascript">{plotly.offline.get_plotlyjs()}</script>', "</head><body>",
+        f"<h1>{_e(title)}</h1>",
+        f'<section id="provenance"><h2>Provenance</h2>{_kv_table(provenance())}</section>',
+        '<section id="robustness"><h2>Gap to each case\'s true-plant DP</h2>',
+        ('<p class="note">Each case\'s reference is the fuel-optimal DP solved on that case\'s true '
+         "plant; each run's SOC change is priced at that plant's own marginal value of charge. "
+         "* marks a run that did not sustain charge (|ΔSOC| &gt; 0.01).</p>"), div, "</section>",
+        f'<section id="targets"><h2>Targets</h2><table class="kv">{targets}</table></section>',
+        '<section id="records"><h2>Records</h2><table class="kv"><tr>'
+        + "".join(f"<th>{_e(k)}</th>" for k in keys) + f"</tr>{rows}</table></section>",
+        "</body></html>",
+    ]
+    out = write_atomic(Path(path), "\n".join(parts))
+    log.info("wrote %s", out)
+    return out
+
+
 __all__ = ["COLUMNS", "OBJECTIVES", "PLOT_IDS", "Column", "comparison_table", "git_commit",
-           "j_per_pattern", "provenance", "render_report", "write_report"]
+           "j_per_pattern", "provenance", "render_report", "write_report", "write_robustness_report"]

@@ -14,7 +14,8 @@ from pathlib import Path
 from emtmpc.errors import ConfigError
 
 _EXT = {"vehicle": ".toml", "cycles": ".csv", "ahp": ".toml", "controllers": ".toml",
-        "patterns": ".toml", "estimator": ".toml", "can": ".dbc", "hil": ".toml"}
+        "patterns": ".toml", "estimator": ".toml", "can": ".dbc", "hil": ".toml",
+        "robustness": ".toml"}
 
 
 def configs_dir() -> Path:

@@ -44,8 +44,9 @@ def _root(
 
 def _register() -> None:
     from emtmpc.cli import ahp, bench, cache, compare, crossval, cycle, dp, estimate, hil, sweep  # noqa: F401
+    from emtmpc.cli import robustness
 
-    for mod in (cycle, ahp, dp, compare, crossval, estimate, bench, cache, hil, sweep):
+    for mod in (cycle, ahp, dp, compare, crossval, estimate, bench, cache, hil, sweep, robustness):
         mod.register(app)
     for group in app.registered_groups:      # sub-command groups render their help alike
         if group.typer_instance is not None:

@@ -19,7 +19,7 @@ from emtmpc.control.rule import RuleController, load_rule_config
 from emtmpc.control.setup import ControllerSetup, setup_from_context
 from emtmpc.errors import ConfigError
 from emtmpc.sim.controller_node import ControllerNode
-from emtmpc.sim.plant import PlantOptions
+from emtmpc.sim.plant import PlantOptions, true_context
 from emtmpc.sim.plant_node import PlantNode
 from emtmpc.sim.spec import RunSpec
 
@@ -53,7 +53,12 @@ def plant_options(spec: RunSpec) -> PlantOptions:
 
 
 def build_plant_node(spec: RunSpec, ctx: StrategyContext | None = None) -> PlantNode:
+    """The plant node of ``spec`` on ``ctx`` (the spec's context: the controller's vehicle);
+    with ``[plant.truth]`` the node runs on the true context (:func:`true_context`) and reports
+    the calibrated electric demand of ``ctx`` and the biased SOC sensor."""
     ctx = ctx or build_context(spec)
+    truth = spec.plant.truth
+    plant_ctx = true_context(ctx, truth)
     options = plant_options(spec)
     if spec.estimator != "truth" and not options.rc_battery:
         log.warning("estimator %r on a quasi-static plant: its 1-RC model does not match the "
@@ -63,9 +68,11 @@ def build_plant_node(spec: RunSpec, ctx: StrategyContext | None = None) -> Plant
         from emtmpc.estimation import BatterySensors, load_estimator_config
 
         sensors = BatterySensors(load_estimator_config(spec.estimator_config).sensors, seed=spec.seed)
-    return PlantNode(ctx, options, soc0=spec.soc0, sensors=sensors,
+    return PlantNode(plant_ctx, options, soc0=spec.soc0, sensors=sensors,
                      send_soc_true=spec.estimator == "truth", hold_stages=spec.plant.hold_stages,
-                     safe_speed_rpm=spec.plant.safe_speed_rpm)
+                     safe_speed_rpm=spec.plant.safe_speed_rpm,
+                     reported_p_c=None if plant_ctx is ctx else ctx.stages.p_c,
+                     soc_sensor_bias=0.0 if truth is None else truth.soc_sensor_bias)
 
 
 def strategy_options(spec: RunSpec, fallback: RuleController) -> dict[str, Any]:

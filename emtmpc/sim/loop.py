@@ -112,7 +112,11 @@ def assemble(spec: RunSpec, ctx: StrategyContext, plant: PlantNode,
                                     plant=plant.plant.options.model_dump(),
                                     sensor_noise=spec.plant.sensor_noise, seed=spec.seed),
                        soc_window=(bat.soc_min, bat.soc_max), spec=spec)
-    result.metrics = compute_metrics(result, obj, _charge_value(ctx))
+    # the SOC change is priced by the plant's own marginal value of charge (the true plant's,
+    # when the plant is not the controller's model; else the same context)
+    result.metrics = compute_metrics(result, obj, _charge_value(plant.ctx))
+    if spec.plant.truth is not None:
+        _true_dp(result.metrics, plant.ctx)
     if rec.safe_stages:
         result.metrics["plant_safe_stages"] = rec.safe_stages
     if report is not None:        # a controller's own figures (the MPC's solver statistics)
@@ -139,6 +143,22 @@ def run_on_context(ctx: StrategyContext, strategy: str | Controller, **spec_fiel
         obj = strategy
     spec = spec_from_dict(apply_dotted(base, spec_fields), where="run_on_context")
     return simulate(spec, ctx=ctx, strategy=obj)
+
+
+def _true_dp(metrics: dict[str, Any], plant_ctx: StrategyContext) -> None:
+    """``metrics["true_dp"]``: the fuel DP of the plant the run drove (docs/robustness.md), and
+    the run's gap to it in percent (``gap_to_true_dp_pct``); a DP that cannot be solved is a
+    warning and no entry."""
+    from emtmpc.accounting import dp_reference, gap_pct
+    from emtmpc.errors import EmtError
+
+    try:
+        ref = dp_reference(plant_ctx)
+    except EmtError as exc:
+        log.warning("no true-plant DP for %s: %s", plant_ctx.cycle.name, exc)
+        return
+    metrics["true_dp"] = ref.to_dict()
+    metrics["gap_to_true_dp_pct"] = gap_pct(metrics.get("fuel_equiv_g"), ref.dp_fuel_equiv_g)
 
 
 def _charge_value(ctx: StrategyContext):

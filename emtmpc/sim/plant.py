@@ -31,21 +31,29 @@ records what it did (``projected``, ``violation``):
 
 Demand beyond capability is not a projection: the model evaluates the point at maximum delivery
 and the unmet power is ``shortfall`` in the record.
+
+A plant that is not the controller's model (``[plant.truth]``, :class:`~emtmpc.sim.spec.PlantTruth`)
+is a :class:`Plant` on the true context of :func:`true_context`: the calibrated vehicle with the
+truth's scales and offsets, the cycle's electric load scaled. The controller side never sees it.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Annotated, Any
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, ValidationError
 
-from emtmpc.config import _Frozen
+from emtmpc.config import VehicleConfig, _Frozen, format_validation
+from emtmpc.context import StrategyContext, stage_weights
+from emtmpc.cycles import make_stages
+from emtmpc.errors import ConfigError
 from emtmpc.messages import Command
 from emtmpc.model.emt import EMTModel, OperatingPoint, reasons
+from emtmpc.sim.spec import PlantTruth
 
 log = logging.getLogger(__name__)
 
@@ -266,3 +274,52 @@ def _as_float(x) -> float:
         return float(x)
     except (TypeError, ValueError):
         return float("nan")
+
+
+# ----------------------------------------------------------------------------- the true plant
+def true_vehicle(cfg: VehicleConfig, truth: PlantTruth) -> VehicleConfig:
+    """The vehicle config of the true plant: ``cfg`` with ``truth``'s scales and offsets.
+
+    * capacity ``C_b x battery_capacity_scale``; every point of ``R_b(SOC) x
+      battery_resistance_scale`` (the RC battery's R0 and R1 split it by the same fraction);
+      every point of ``V_oc(SOC) + ocv_offset_v``;
+    * the fuel map: the Willans efficiency ``e(w) = e_max - e_q x^2`` divided by
+      ``fuel_rate_scale``, i.e. fuel power and fuel rate x ``fuel_rate_scale`` at every point;
+    * ``mass_kg x mass_scale`` (the tractive force of the cycle follows in the stages).
+
+    The result is validated as any vehicle config; a truth that makes it invalid is one
+    ConfigError naming the truth."""
+    data = cfg.model_dump()
+    bat, eng = data["battery"], data["engine"]
+    bat["capacity_ah"] *= truth.battery_capacity_scale
+    bat["r_internal_ohm"] = [r * truth.battery_resistance_scale for r in bat["r_internal_ohm"]]
+    bat["ocv_v"] = [v + truth.ocv_offset_v for v in bat["ocv_v"]]
+    eng["willans_e_max"] /= truth.fuel_rate_scale
+    eng["willans_e_quad"] /= truth.fuel_rate_scale
+    data["vehicle"]["mass_kg"] *= truth.mass_scale
+    try:
+        return VehicleConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(format_validation(f"plant.truth {truth.model_dump()} gives a true vehicle that",
+                                            exc, data, VehicleConfig)) from None
+
+
+def true_context(ctx: StrategyContext, truth: PlantTruth | None) -> StrategyContext:
+    """The context the plant runs on: ``ctx`` itself when ``truth`` changes no physics, else a
+    copy with the true vehicle (:func:`true_vehicle`), its model, the cycle's electric load x
+    ``electric_load_scale`` and the stages rebuilt from both (same pattern config and weights)."""
+    if truth is None or not truth.changes_physics:
+        return ctx
+    vcfg = true_vehicle(ctx.vehicle_cfg, truth)
+    model = EMTModel.from_config(vcfg)
+    cycle = ctx.cycle
+    if truth.electric_load_scale != 1.0:
+        p_elec = np.asarray(cycle.p_elec_w, dtype=float) * truth.electric_load_scale
+        p_elec.setflags(write=False)
+        cycle = replace(cycle, p_elec_w=p_elec)
+    stages = make_stages(cycle, model.longitudinal, ctx.pattern_cfg)
+    weights = stage_weights(stages.pattern, ctx.ahp_weights)
+    weights.setflags(write=False)
+    log.info("true plant: %s", {k: v for k, v in truth.model_dump().items()
+                                if v != PlantTruth.model_fields[k].default})
+    return replace(ctx, vehicle_cfg=vcfg, model=model, cycle=cycle, stages=stages, weights=weights)

@@ -10,6 +10,12 @@ link), the plant applies its own safe policy and counts it: the last command is 
 ``hold_stages`` stages, then the engine runs at ``safe_speed_rpm`` with the largest torque the
 plant allows there (the plant's projection keeps the point feasible). The in-process link never
 misses.
+
+A true plant that is not the controller's model (``[plant.truth]``): the node runs on the true
+context (:func:`emtmpc.sim.plant.true_context`). Its status reports the driver's traction
+demand as the true vehicle needs it (the pedal follows the speed trace), but the electric demand
+as announced (``reported_p_c``: the nominal load; the extra draw shows only in the battery's
+current and voltage), and the ideal SOC sensor's reading with its bias (``soc_sensor_bias``).
 """
 
 from __future__ import annotations
@@ -47,7 +53,8 @@ class PlantNode:
 
     def __init__(self, ctx: StrategyContext, options: PlantOptions, *, soc0: float | None = None,
                  sensors=None, send_soc_true: bool = False, hold_stages: int = 2,
-                 safe_speed_rpm: float = 3000.0) -> None:
+                 safe_speed_rpm: float = 3000.0, reported_p_c: np.ndarray | None = None,
+                 soc_sensor_bias: float = 0.0) -> None:
         self.ctx = ctx
         self.model = ctx.model
         self.stages = ctx.stages
@@ -60,6 +67,11 @@ class PlantNode:
         self.send_soc_true = send_soc_true
         self.hold_stages = int(hold_stages)
         self.safe_speed = rpm_to_rad_s(safe_speed_rpm)
+        #: the electric demand the status reports per stage (default: what the plant draws)
+        self.reported_p_c = self.stages.p_c if reported_p_c is None else np.asarray(reported_p_c, dtype=float)
+        if self.reported_p_c.shape != (self.n_stages,):
+            raise ValueError(f"reported_p_c has shape {self.reported_p_c.shape}, the cycle {self.n_stages} stages")
+        self.soc_sensor_bias = float(soc_sensor_bias)
         self.reset()
 
     # ------------------------------------------------------------------ protocol
@@ -86,12 +98,13 @@ class PlantNode:
         i_m, v_m, ok = self._meas
         self.record.w_e_meas[k] = w_e
         demand = DriverDemand(v=float(s.v[k]), a=float(s.a[k]), force=float(s.force[k]),
-                              p_d=float(s.p_d[k]), p_c=float(s.p_c[k]),
+                              p_d=float(s.p_d[k]), p_c=float(self.reported_p_c[k]),
                               grade_pct=float(s.grade_pct[k]), resistance_coeff=float(s.f[k]))
         return PlantStatus(k=k, t=float(self.cycle.t_s[k]), v=v_meas, w_e=float(w_e),
                            w_a=float(w_a), w_b=float(w_b), i_batt=i_m if ok else 0.0,
                            v_batt=v_m if ok else 0.0, batt_valid=ok, speed_valid=True,
-                           demand=demand, soc_true=self.plant.soc if self.send_soc_true else None)
+                           demand=demand,
+                           soc_true=self.plant.soc + self.soc_sensor_bias if self.send_soc_true else None)
 
     def apply(self, command: Command | None) -> PlantStatus | None:
         """Run the current stage with ``command`` (None: no valid command arrived in time)."""

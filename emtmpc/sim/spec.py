@@ -28,6 +28,35 @@ Weights3 = tuple[Annotated[float, Field(ge=0)], Annotated[float, Field(ge=0)],
 PATTERN_KEYS = ("low", "medium", "high")
 
 
+class PlantTruth(_Frozen):
+    """How the true plant differs from the vehicle config the controller was calibrated on.
+
+    Every entry reaches the plant node alone (:func:`emtmpc.sim.plant.true_context`); the
+    controller side keeps the spec's vehicle (and ``vehicle_overrides``, which change both).
+    The defaults are the identity. Bounds: a scale is > 0 (0 or below is refused, the field
+    named) and at most the upper bound given, chosen to keep the true vehicle a valid config
+    (docs/robustness.md).
+    """
+
+    battery_capacity_scale: Annotated[float, Field(gt=0, le=2)] = 1.0    # C_b x (ageing < 1)
+    battery_resistance_scale: Annotated[float, Field(gt=0, le=5)] = 1.0  # R_b(SOC) x (ageing > 1)
+    ocv_offset_v: Annotated[float, Field(ge=-100, le=100)] = 0.0         # V_oc(SOC) + offset [V]
+    #: the whole fuel map x (fuel power and fuel rate at every operating point)
+    fuel_rate_scale: Annotated[float, Field(gt=0, le=1.5)] = 1.0
+    mass_scale: Annotated[float, Field(gt=0, le=3)] = 1.0                # vehicle mass x (payload)
+    #: the electric load the plant draws x; the status still reports the nominal demand
+    electric_load_scale: Annotated[float, Field(gt=0, le=5)] = 1.0
+    #: added to the SOC the ideal SOC sensor (estimator "truth") reports
+    soc_sensor_bias: Annotated[float, Field(ge=-0.2, le=0.2)] = 0.0
+
+    @property
+    def changes_physics(self) -> bool:
+        """Whether the true plant's physics differ from the calibrated vehicle's (the SOC
+        sensor's bias does not: the true-plant DP is then the nominal one)."""
+        return any(getattr(self, f) != PlantTruth.model_fields[f].default
+                   for f in PlantTruth.model_fields if f != "soc_sensor_bias")
+
+
 class PlantSpec(_Frozen):
     """Options of the software plant (see :mod:`emtmpc.sim.plant`)."""
 
@@ -41,6 +70,9 @@ class PlantSpec(_Frozen):
     #: this many stages, then the engine runs at safe_speed_rpm with the torque the plant allows
     hold_stages: Annotated[int, Field(ge=0, le=100)] = 2
     safe_speed_rpm: Annotated[float, Field(gt=0, le=10000)] = 3000.0
+    #: ``[plant.truth]``: the true plant's scales and offsets (None: the plant is the
+    #: controller's model; ``{}``: the same, but the run reports its true-plant DP reference)
+    truth: PlantTruth | None = None
 
 
 class RunSpec(_Frozen):
@@ -89,6 +121,12 @@ class RunSpec(_Frozen):
         h = self.mpc.get("horizon")
         if h is not None and self.horizon is not None and int(h) != self.horizon:
             raise ValueError(f"horizon={self.horizon} and mpc.horizon={h} disagree; give one")
+        truth = self.plant.truth
+        if truth is not None and truth.soc_sensor_bias != 0 and self.estimator != "truth":
+            raise ValueError(f"plant.truth.soc_sensor_bias = {truth.soc_sensor_bias} biases the ideal "
+                             f"SOC sensor of estimator 'truth', but the estimator is "
+                             f"{self.estimator!r} (its sensor errors are the estimator config's "
+                             f"[sensors], e.g. current_bias_a)")
         return self
 
     # ------------------------------------------------------------------ derived
