@@ -116,7 +116,7 @@ class Sweep:
 @functools.lru_cache(maxsize=1)
 def code_version() -> str:
     """Hash of the package version and every source a run executes (the package without its
-    CLI, sweep, plot and report modules, and ``dp_offline``): an edit of any of them recomputes."""
+    CLI, sweep, plot, report and robustness modules, and ``dp_offline``): an edit of any of them recomputes."""
     import importlib.util
 
     import emtmpc
@@ -125,7 +125,7 @@ def code_version() -> str:
     pkg = Path(emtmpc.__file__).parent
     skip = {pkg / "cli", pkg / "sweep"}
     files = [(pkg.parent, f) for f in pkg.rglob("*.py")
-             if not any(s in f.parents for s in skip) and f.name not in ("plots.py", "report.py")]
+             if not any(s in f.parents for s in skip) and f.name not in ("plots.py", "report.py", "robustness.py")]
     found = importlib.util.find_spec("dp_offline")      # located, not imported (numba is slow to import)
     if found is None or found.origin is None:
         raise EmtError("package dp_offline not found")
