@@ -213,6 +213,8 @@ def format_validation(where: str | Path, exc: ValidationError, data: dict[str, A
         return f"{where}: unknown key '{loc}' (value {value!r}){hint}{listing}{extra}"
     if err["type"] == "missing":
         return f"{where}: missing key '{loc}'{extra}"
+    if not err["loc"]:       # a check across keys (a model validator): its message names them
+        return f"{where}: {msg.removeprefix('Value error, ')}{extra}"
     ctx = err.get("ctx") or {}
     limit = ", ".join(f"{k} {v}" for k, v in ctx.items() if k in ("gt", "ge", "lt", "le"))
     limit_s = f" (allowed: {limit})" if limit else ""

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import Field, ValidationError
+from pydantic import Field, ValidationError, model_validator
 
 from emtmpc.config import _Frozen, format_validation, read_toml
 from emtmpc.errors import ConfigError
@@ -62,13 +62,20 @@ class Case(_Frozen):
     #: the estimator's initial SOC (default: the plant's SOC_0)
     soc0_guess: Annotated[float, Field(ge=0, le=1)] | None = None
 
+    @model_validator(mode="after")
+    def _check(self) -> "Case":
+        if self.truth.soc_sensor_bias != 0 and self.estimator not in (None, "truth"):
+            raise ValueError(f"truth.soc_sensor_bias = {self.truth.soc_sensor_bias} biases the ideal SOC "
+                             f"sensor of estimator 'truth', but the case sets estimator = {self.estimator!r}")
+        return self
+
 
 class CaseFile(_Frozen):
     """A case file as written (see the module docstring)."""
 
     name: str = ""
     about: str = ""
-    cases: list[Case] = Field(default_factory=list)
+    cases: list[dict[str, Any]] = Field(default_factory=list)   # each validated as a Case
 
 
 @dataclass(frozen=True)
@@ -99,13 +106,20 @@ def parse_cases(data: dict[str, Any], *, where: str = "cases", path: Path | None
     if not doc.cases:
         raise ConfigError(f"{where}: the matrix is empty: give at least one [[cases]] table "
                           f"(e.g. name = \"{NOMINAL}\")")
+    cases: list[Case] = []
+    for i, raw in enumerate(doc.cases):     # one by one: the message names the case and its key
+        label = f"{where}: cases[{i}]" + (f" ('{raw['name']}')" if isinstance(raw.get("name"), str) else "")
+        try:
+            cases.append(Case.model_validate(raw))
+        except ValidationError as exc:
+            raise ConfigError(format_validation(label, exc, raw, Case)) from None
     seen: dict[str, int] = {}
-    for i, c in enumerate(doc.cases):
+    for i, c in enumerate(cases):
         if c.name in seen:
             raise ConfigError(f"{where}: cases[{i}]: duplicate case name '{c.name}' (also cases[{seen[c.name]}]); "
                               f"names must be unique")
         seen[c.name] = i
-    return Matrix(name=doc.name or (path.stem if path else "cases"), path=path, cases=tuple(doc.cases))
+    return Matrix(name=doc.name or (path.stem if path else "cases"), path=path, cases=tuple(cases))
 
 
 def parse_strategies(text: str) -> list[str]:
@@ -141,7 +155,7 @@ def build_sweep(matrix: Matrix, cycle: str, strategies: list[str], *, estimator:
     for s in strategies:
         for c in matrix.cases:
             point: dict[str, Any] = {"strategy": s, "name": run_name(c.name, s),
-                                     "plant.truth": c.truth.model_dump(),
+                                     "plant.truth": c.truth.model_dump(exclude_defaults=True),
                                      "estimator": c.estimator or estimator}
             if c.soc0_guess is not None:
                 point["soc0_guess"] = c.soc0_guess
@@ -152,19 +166,18 @@ def build_sweep(matrix: Matrix, cycle: str, strategies: list[str], *, estimator:
     try:
         return expand(data, where=where, default_name=data["name"])
     except ConfigError as exc:
-        raise ConfigError(_case_named(str(exc), runs, strategies, matrix)) from None
+        raise ConfigError(_case_named(str(exc), where, runs)) from None
 
 
-def _case_named(msg: str, runs: list[dict[str, Any]], strategies: list[str], matrix: Matrix) -> str:
-    """A sweep error names its run by index; say which case it is."""
-    import re
-
-    m = re.search(r"runs\[(\d+)\]|run (\d+) \(", msg)
-    if not m:
-        return msg
-    i = int(m.group(1) or m.group(2))
-    if 0 <= i < len(runs):
-        return f"case '{runs[i]['name'].split(':')[0]}': {msg}"
+def _case_named(msg: str, where: str, runs: list[dict[str, Any]]) -> str:
+    """A sweep error names its run by index and every parameter; name the case and strategy."""
+    for i, p in enumerate(runs):
+        label = ", ".join(f"{k}={v!r}" for k, v in p.items())
+        for prefix in (f"{where}: run {i} ({label}): ", f"{where}: run ({label}): "):
+            if msg.startswith(prefix):
+                case, strategy = p["name"].split(":", 1)
+                tail = msg[len(prefix):].removeprefix("run.toml: ")
+                return f"{where}: case '{case}', strategy '{strategy}': {tail}"
     return msg
 
 

@@ -300,7 +300,8 @@ def true_vehicle(cfg: VehicleConfig, truth: PlantTruth) -> VehicleConfig:
     try:
         return VehicleConfig.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(format_validation(f"plant.truth {truth.model_dump()} gives a true vehicle that",
+        given = truth.model_dump(exclude_defaults=True)
+        raise ConfigError(format_validation(f"plant.truth {given} gives a true vehicle that",
                                             exc, data, VehicleConfig)) from None
 
 

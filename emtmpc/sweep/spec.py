@@ -45,7 +45,7 @@ from pydantic import Field, ValidationError
 from emtmpc.config import VehicleConfig, _Frozen, format_validation, read_toml
 from emtmpc.errors import EmtError
 from emtmpc.errors import ConfigError
-from emtmpc.sim.spec import PATTERN_KEYS, PlantSpec, RunSpec, apply_dotted, spec_from_dict
+from emtmpc.sim.spec import PATTERN_KEYS, PlantSpec, PlantTruth, RunSpec, apply_dotted, spec_from_dict
 
 log = logging.getLogger(__name__)
 
@@ -432,6 +432,8 @@ def _deep_check(spec: RunSpec) -> None:
     if spec.dp:
         _check_dp(_freeze(spec.dp))
     _check_vehicle(spec.vehicle, _freeze(spec.vehicle_overrides))
+    if spec.plant.truth is not None:
+        _check_truth(spec.vehicle, _freeze(spec.vehicle_overrides), _freeze(spec.plant.truth.model_dump()))
     if spec.ahp_weights is not None:
         _check_weights(_freeze({str(k): list(v) for k, v in spec.ahp_weights.items()}))
     else:
@@ -470,6 +472,14 @@ def _check_vehicle(vehicle: str, overrides: str) -> None:
     from emtmpc.config import load_vehicle
 
     load_vehicle(vehicle, json.loads(overrides) or None)
+
+
+@functools.lru_cache(maxsize=1024)
+def _check_truth(vehicle: str, overrides: str, truth: str) -> None:
+    from emtmpc.config import load_vehicle
+    from emtmpc.sim.plant import true_vehicle
+
+    true_vehicle(load_vehicle(vehicle, json.loads(overrides) or None), PlantTruth(**json.loads(truth)))
 
 
 @functools.lru_cache(maxsize=4096)
