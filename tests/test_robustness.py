@@ -121,7 +121,10 @@ def _reachable(root, limit: int = 200_000):
 @pytest.mark.parametrize("strategy", ["rule", "mpc"])
 def test_the_controller_nodes_model_is_untouched_by_the_truth(short, strategy):
     spec, ctx = short
-    spec = spec.replace(strategy=strategy, **{"plant.truth": {**AGED, "mass_scale": 1.1, "fuel_rate_scale": 1.03}})
+    # objective paper: the causal MPC's cost-to-go is then the one tests/test_nodes.py trains on
+    # the same short cycle (one training per cache)
+    spec = spec.replace(strategy=strategy, objective="paper",
+                        **{"plant.truth": {**AGED, "mass_scale": 1.1, "fuel_rate_scale": 1.03}})
     node = build_controller_node(spec, ctx)
     plant = build_plant_node(spec, ctx)
     run_loop(plant, InProcessLink(node))          # after a whole run, not only at construction
@@ -201,7 +204,9 @@ def test_a_fuel_map_scale_leaves_the_gap_of_a_fuel_blind_strategy_unchanged(shor
 
 def test_a_plant_only_scale_and_the_same_override_differ_for_an_mpc(short):
     spec, ctx = short
-    spec = spec.replace(strategy="mpc")
+    # the oracle MPC: its terminal cost is the DP of the cycle under test (seconds), where the
+    # causal one would train on every shipped cycle for each believed vehicle (minutes)
+    spec = spec.replace(strategy="mpc-oracle")
     cap = ctx.vehicle_cfg.battery.capacity_ah * 0.8
     plant_only = simulate(spec.replace(**{"plant.truth": {"battery_capacity_scale": 0.8}}), ctx=ctx)
     believed = simulate(spec.replace(**{"vehicle_overrides.battery.capacity_ah": cap, "plant.truth": {}}))
