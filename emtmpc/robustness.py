@@ -300,33 +300,46 @@ def matrix_arrays(records: list[dict[str, Any]]) -> tuple[list[str], list[str], 
     return cases, strategies, gap, cs
 
 
+def _shade(cases: list[str], gap: np.ndarray) -> tuple[np.ndarray, str]:
+    """What the heatmap's colour shows: each strategy's gap minus its own nominal gap (what the
+    mismatch costs it, in points), or the gap itself where the matrix has no nominal case. (The
+    gaps themselves differ by strategy far more than by case: coloured alike, a rule 4 points
+    above the DP would hide every difference of the others.)"""
+    if NOMINAL in cases:
+        return gap - gap[cases.index(NOMINAL)][None, :], "gap - own nominal gap [points]"
+    return gap, "gap to true-plant DP [%]"
+
+
 def heatmap_png(doc: dict[str, Any], path: Path) -> Path:
-    """The matrix as a heatmap PNG (matplotlib, Agg): rows cases, columns strategies, colour and
-    number the gap to the case's true-plant DP [%], ``*`` where the run did not sustain charge."""
+    """The matrix as a heatmap PNG (matplotlib, Agg): rows cases, columns strategies; the number is
+    the gap to the case's true-plant DP [%] (``*``: the run did not sustain charge), the colour
+    what the mismatch costs (:func:`_shade`)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.colors import TwoSlopeNorm
     from matplotlib.figure import Figure
 
     from emtmpc.io import write_atomic
 
     cases, strategies, gap, cs = matrix_arrays(doc["records"])
-    fig = Figure(figsize=(1.6 + 1.3 * len(strategies), 1.0 + 0.36 * len(cases)), layout="constrained")
+    shade, label = _shade(cases, gap)
+    fig = Figure(figsize=(2.4 + 1.2 * len(strategies), 1.2 + 0.36 * len(cases)), layout="constrained")
     ax = fig.add_subplot()
-    finite = gap[np.isfinite(gap)]
-    vmax = float(np.max(finite)) if finite.size else 1.0
-    im = ax.imshow(np.ma.masked_invalid(gap), cmap="magma_r", aspect="auto",
-                   vmin=min(0.0, float(np.min(finite)) if finite.size else 0.0), vmax=vmax)
+    finite = shade[np.isfinite(shade)]
+    span = max(float(np.max(np.abs(finite))) if finite.size else 0.0, 0.05)
+    im = ax.imshow(np.ma.masked_invalid(shade), cmap="RdBu_r", aspect="auto",
+                   norm=TwoSlopeNorm(vcenter=0.0, vmin=-span, vmax=span))
     for i in range(len(cases)):
         for j in range(len(strategies)):
             g = gap[i, j]
             txt = "—" if not np.isfinite(g) else f"{g:.2f}{'' if cs[i, j] else '*'}"
-            dark = np.isfinite(g) and g > 0.55 * vmax
-            ax.text(j, i, txt, ha="center", va="center", fontsize=8, color="white" if dark else "black")
+            ax.text(j, i, txt, ha="center", va="center", fontsize=8,
+                    color="white" if np.isfinite(shade[i, j]) and abs(shade[i, j]) > 0.6 * span else "black")
     ax.set_xticks(range(len(strategies)), strategies)
     ax.set_yticks(range(len(cases)), cases, fontsize=8)
     ax.xaxis.tick_top()
-    fig.colorbar(im, ax=ax, label="gap to true DP [%]")
-    ax.set_title(f"{doc.get('cycle', '')}, estimator {doc.get('estimator', '')}: * = not charge-sustaining",
-                 fontsize=9, pad=22)
+    fig.colorbar(im, ax=ax, label=label)
+    ax.set_title(f"{doc.get('cycle', '')}, estimator {doc.get('estimator', '')}: gap to the case's "
+                 "true-plant DP [%]\n(* not charge-sustaining)", fontsize=9, pad=24)
     FigureCanvasAgg(fig)
     out = write_atomic(Path(path), lambda fh: fig.savefig(fh, format="png", dpi=110))
     log.info("wrote %s", out)
@@ -334,19 +347,23 @@ def heatmap_png(doc: dict[str, Any], path: Path) -> Path:
 
 
 def heatmap_figure(doc: dict[str, Any]):
-    """The matrix as a plotly heatmap (the HTML report's figure; hover gives every figure)."""
+    """The matrix as a plotly heatmap (the HTML report's figure): the number is the gap, the
+    colour what the mismatch costs (:func:`_shade`); hover gives both."""
     import plotly.graph_objects as go
 
     cases, strategies, gap, cs = matrix_arrays(doc["records"])
+    shade, label = _shade(cases, gap)
     text = [[("—" if not np.isfinite(gap[i, j]) else f"{gap[i, j]:.2f}{'' if cs[i, j] else '*'}")
              for j in range(len(strategies))] for i in range(len(cases))]
-    z = np.where(np.isfinite(gap), gap, None).tolist()
+    finite = shade[np.isfinite(shade)]
+    span = max(float(np.max(np.abs(finite))) if finite.size else 0.0, 0.05)
+    z = np.where(np.isfinite(shade), shade, None).tolist()
     fig = go.Figure(go.Heatmap(z=z, x=strategies, y=cases, text=text, texttemplate="%{text}",
-                               colorscale="Magma", reversescale=True,
-                               colorbar={"title": {"text": "gap to true-plant DP [%]"}},
-                               hovertemplate="%{y} / %{x}: %{z:.3f} %<extra></extra>"))
+                               colorscale="RdBu", reversescale=True, zmin=-span, zmax=span,
+                               colorbar={"title": {"text": label}},
+                               hovertemplate="%{y} / %{x}: gap %{text} %, shade %{z:.3f}<extra></extra>"))
     fig.update_yaxes(autorange="reversed")
     fig.update_layout(height=160 + 28 * len(cases), margin={"l": 120, "r": 20, "t": 40, "b": 40},
-                      title={"text": f"{doc.get('cycle', '')}: gap to each case's true-plant DP "
+                      title={"text": f"{doc.get('cycle', '')}: gap to each case's true-plant DP [%] "
                                      "(* not charge-sustaining)"})
     return fig
