@@ -160,11 +160,12 @@ def build_sweep(matrix: Matrix, cycle: str, strategies: list[str], *, estimator:
             if c.soc0_guess is not None:
                 point["soc0_guess"] = c.soc0_guess
             runs.append(point)
-    data = {"name": f"robustness-{matrix.name}", "base": {"objective": "fuel", "cycle": cycle, **(base or {})},
-            "runs": runs}
+    name = f"robustness-{matrix.name}"
+    data: dict[str, Any] = {"name": name, "base": {"objective": "fuel", "cycle": cycle, **(base or {})},
+                            "runs": runs}
     where = str(matrix.path or matrix.name)
     try:
-        return expand(data, where=where, default_name=data["name"])
+        return expand(data, where=where, default_name=name)
     except ConfigError as exc:
         raise ConfigError(_case_named(str(exc), where, runs)) from None
 
@@ -248,10 +249,10 @@ def check_targets(records: list[dict[str, Any]], mpc: str = "mpc", ecms: str = "
                         "over in: " + ", ".join(f"{c} ({_pct(g)})" for c, g in over)})
     if m_rows and any(r["strategy"] == ecms for r in records):
         pairs = [(c, gap.get((c, mpc)), gap.get((c, ecms))) for c in cases]
-        over = [(c, g, e) for c, g, e in pairs if g is None or e is None or g > e + TARGET_VS_ECMS_PTS + 1e-9]
+        worse = [(c, g, e) for c, g, e in pairs if g is None or e is None or g > e + TARGET_VS_ECMS_PTS + 1e-9]
         out.append({"target": f"{mpc} gap <= {ecms} gap + {TARGET_VS_ECMS_PTS} point in every case",
-                    "holds": not over, "detail": "every case" if not over else
-                    "over in: " + ", ".join(f"{c} ({_pct(g)} vs {_pct(e)})" for c, g, e in over)})
+                    "holds": not worse, "detail": "every case" if not worse else
+                    "over in: " + ", ".join(f"{c} ({_pct(g)} vs {_pct(e)})" for c, g, e in worse)})
         gm = [g for _, g, _ in pairs if g is not None]
         ge = [e for _, _, e in pairs if e is not None]
         if len(gm) == len(pairs) and len(ge) == len(pairs):
@@ -259,11 +260,12 @@ def check_targets(records: list[dict[str, Any]], mpc: str = "mpc", ecms: str = "
             out.append({"target": f"{mpc} below {ecms} on the mean gap over the cases", "holds": mm < me,
                         "detail": f"mean gap {mpc} {mm:.3f} %, {ecms} {me:.3f} %"})
     refs = {r["case"]: r.get("dp_fuel_equiv_g") for r in records}
-    if NOMINAL in refs and "aged" in refs and refs[NOMINAL] is not None and refs["aged"] is not None:
-        d = refs["aged"] - refs[NOMINAL]
+    nom_ref, aged_ref = refs.get(NOMINAL), refs.get("aged")
+    if nom_ref is not None and aged_ref is not None:
+        d = float(aged_ref) - float(nom_ref)
         out.append({"target": "the aged case's true-plant DP differs from the nominal DP",
-                    "holds": abs(d) > 1e-6 * abs(refs[NOMINAL]),
-                    "detail": f"{refs['aged']:.1f} g vs {refs[NOMINAL]:.1f} g ({d:+.1f} g)"})
+                    "holds": abs(d) > 1e-6 * abs(float(nom_ref)),
+                    "detail": f"{aged_ref:.1f} g vs {nom_ref:.1f} g ({d:+.1f} g)"})
     return out
 
 
@@ -357,7 +359,7 @@ def heatmap_figure(doc: dict[str, Any]):
              for j in range(len(strategies))] for i in range(len(cases))]
     finite = shade[np.isfinite(shade)]
     span = max(float(np.max(np.abs(finite))) if finite.size else 0.0, 0.05)
-    z = np.where(np.isfinite(shade), shade, None).tolist()
+    z = [[float(v) if np.isfinite(v) else None for v in row] for row in shade]
     fig = go.Figure(go.Heatmap(z=z, x=strategies, y=cases, text=text, texttemplate="%{text}",
                                colorscale="RdBu", reversescale=True, zmin=-span, zmax=span,
                                colorbar={"title": {"text": label}},
