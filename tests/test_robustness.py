@@ -263,6 +263,19 @@ def test_the_heatmap_is_drawn_from_the_records(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_the_report_page_holds_the_heatmap_the_targets_and_every_record(tmp_path):
+    from emtmpc.report import write_robustness_report
+    from emtmpc.robustness import check_targets
+
+    recs = [_rec("nominal", "mpc", 1.0), _rec("nominal", "ecms", 0.5), _rec("aged", "mpc", 1.2, cs=False),
+            _rec("aged", "ecms", 0.6, dp=1001.0)]
+    html = write_robustness_report(tmp_path / "m.html", {"records": recs, "targets": check_targets(recs),
+                                                        "cycle": "c", "matrix": "m"}).read_text()
+    assert 'id="plot-robustness"' in html and "<script src=" not in html          # offline
+    assert html.count("<tr><td>") == len(recs) + len(check_targets(recs))         # a row each
+    assert "FAILS" in html and "1.2*" in html                                     # MPC not CS in aged
+
+
 # ----------------------------------------------------------------------------- the CLI
 def _emt(*args, cwd, timeout=300):
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
