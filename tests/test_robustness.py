@@ -79,6 +79,7 @@ def test_the_true_vehicle_is_the_calibrated_one_with_the_truth_applied(short):
     # an independent route for the scalar keys: the vehicle loader's own dotted overrides
     via_overrides = load_vehicle("heavy_tracked", {"battery.capacity_ah": nom.battery.capacity_ah * 0.8,
                                                    "vehicle.mass_kg": nom.vehicle.mass_kg * 1.1})
+    # exact: the same one product of two floats on both routes
     assert true.vehicle_cfg.battery.capacity_ah == via_overrides.battery.capacity_ah
     assert true.vehicle_cfg.vehicle.mass_kg == via_overrides.vehicle.mass_kg
     rng = np.random.default_rng(0)
@@ -128,7 +129,7 @@ def test_the_controller_nodes_model_is_untouched_by_the_truth(short, strategy):
     node = build_controller_node(spec, ctx)
     plant = build_plant_node(spec, ctx)
     run_loop(plant, InProcessLink(node))          # after a whole run, not only at construction
-    # the plant runs on the true vehicle ...
+    # the plant runs on the true vehicle ... (1e-12: the Ah -> As conversion's round-off)
     assert plant.model.battery.capacity_as == pytest.approx(0.8 * ctx.model.battery.capacity_as, rel=1e-12)
     # ... the controller on the calibrated one: equal to a context loaded without any truth
     fresh = make_context(ctx.cycle.path)
@@ -165,6 +166,7 @@ def test_an_identity_truth_reproduces_the_run_without_one(short):
     spec, ctx = short
     a = simulate(spec, ctx=ctx)
     b = simulate(spec.replace(**{"plant.truth": {}}), ctx=ctx)
+    # bit-identical: a simulated run is deterministic, and the identity truth changes nothing
     np.testing.assert_array_equal(a.trace.soc_next, b.trace.soc_next)
     assert a.metrics["fuel_g"] == b.metrics["fuel_g"] and "true_dp" in b.metrics and "true_dp" not in a.metrics
 
@@ -197,7 +199,8 @@ def test_a_fuel_map_scale_leaves_the_gap_of_a_fuel_blind_strategy_unchanged(shor
     spec, ctx = short
     g0 = simulate(spec.replace(**{"plant.truth": {}}), ctx=ctx).metrics
     g1 = simulate(spec.replace(**{"plant.truth": {"fuel_rate_scale": 1.03}}), ctx=ctx).metrics
-    assert g1["fuel_g"] == pytest.approx(1.03 * g0["fuel_g"], rel=1e-12)   # the same trajectory
+    # the same trajectory, every fuel rate x 1.03 (1e-12: round-off of the sum over stages)
+    assert g1["fuel_g"] == pytest.approx(1.03 * g0["fuel_g"], rel=1e-12)
     # 1e-3 points: the DP's near-tie decisions may break differently under the scaled values
     assert g1["gap_to_true_dp_pct"] == pytest.approx(g0["gap_to_true_dp_pct"], abs=1e-3)
 
@@ -211,6 +214,7 @@ def test_a_plant_only_scale_and_the_same_override_differ_for_an_mpc(short):
     plant_only = simulate(spec.replace(**{"plant.truth": {"battery_capacity_scale": 0.8}}), ctx=ctx)
     believed = simulate(spec.replace(**{"vehicle_overrides.battery.capacity_ah": cap, "plant.truth": {}}))
     # the same physics on both plants; only the controller's belief differs
+    # the same DP on the same true vehicle, built by two routes (1e-12: round-off)
     assert plant_only.metrics["true_dp"]["dp_fuel_g"] == pytest.approx(believed.metrics["true_dp"]["dp_fuel_g"],
                                                                        rel=1e-12)
     assert not np.array_equal(plant_only.trace.plant["t_e"], believed.trace.plant["t_e"])
@@ -327,7 +331,8 @@ def test_emt_robustness_runs_the_matrix_and_resumes(tmp_path):
         for k in ("case", "strategy", "fuel_equiv_g", "dp_fuel_equiv_g", "gap_to_true_dp", "delta_soc",
                   "charge_sustaining", "controller_errors"):
             assert k in r and r[k] is not None, k
-        # the gap is the corrected fuel against the case's DP, in percent (recomputed here)
+        # the gap is the corrected fuel against the case's DP, in percent (recomputed here; 1e-9:
+        # the JSON round trip and the order of the float operations)
         assert r["gap_to_true_dp"] == pytest.approx(100 * (r["fuel_equiv_g"] / r["dp_fuel_equiv_g"] - 1),
                                                     rel=1e-9)
     nominal, aged = doc["records"]
