@@ -146,8 +146,9 @@ def _print(doc: dict[str, Any]) -> None:
         ref = next((by[(c, s)].get("dp_fuel_equiv_g") for s in names if by[(c, s)].get("dp_fuel_equiv_g")), None)
         rows.append([c, *(cell(by[(c, s)]) for s in names), "—" if ref is None else f"{ref:.0f}"])
     print_table(["case", *names, "true DP g"], rows,
-                title=f"gap to the true-plant DP [%], {doc['cycle']}, {doc['estimator']} "
-                      "(* not charge-sustaining, ! not clean)")
+                title=f"{doc['cycle']} ({doc['estimator']}): gap to true-plant DP [%]")
+    print("* not charge-sustaining (|dSOC| > 0.01), ! not clean (controller error, infeasible stage "
+          "or fallback); true DP g: the case's true-plant DP, SOC-corrected")
     for t in doc["targets"]:
         mark = {True: "holds", False: "FAILS", None: "n/a"}[t["holds"]]
         print(f"{mark:5s}  {t['target']}: {t['detail']}")
