@@ -46,14 +46,14 @@ class _Progress:
 
 
 def robustness_command(
-    cycle: str = typer.Option("reference", "--cycle", metavar="<str>",
+    cycle: str = typer.Option("reference", "--cycle", metavar="<str>", show_default=False,
                               help="Cycle: a shipped name or a CSV path (default reference)."),
-    strategies: str = typer.Option("mpc,ecms,rule", "--strategies", metavar="<list>",
+    strategies: str = typer.Option("mpc,ecms,rule", "--strategies", metavar="<list>", show_default=False,
                                    help="Comma-separated strategies, the table's columns (default mpc,ecms,rule)."),
-    cases: str = typer.Option("default", "--cases", metavar="<file>",
+    cases: str = typer.Option("default", "--cases", metavar="<file>", show_default=False,
                               help="Case file (TOML): a shipped name under configs/robustness or a path "
                                    "(default: the shipped matrix)."),
-    estimator: str = typer.Option("truth", "--estimator", metavar="<str>",
+    estimator: str = typer.Option("truth", "--estimator", metavar="<str>", show_default=False,
                                   help="SOC the controllers see where a case names none: truth (default), ekf or ukf."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", metavar="<address>",
                                             help="A running Dask scheduler (tcp://HOST:PORT); default: a local "
