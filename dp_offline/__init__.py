@@ -25,7 +25,12 @@ def run(ctx, settings: DPSettings | None = None, progress=None):
     key = (artifact.vehicle_hash(ctx.vehicle_cfg), artifact.cycle_hash(ctx.cycle),
            None if weights is None else artifact.weights_hash(weights), settings)
     if key not in _MEMO:
+        from emtmpc import progress as ambient
+
+        if progress is None:      # the front end's reporter, if it installed one
+            progress = ambient.task(f"DP {settings.mode} on {ctx.cycle.name} [stages]", ctx.n)
         problem = build_problem(ctx.model, ctx.stages, ctx.weights, ctx.vehicle_cfg.objective, settings)
         _MEMO.clear() if len(_MEMO) > 8 else None
         _MEMO[key] = solve(problem, progress=progress)
+        progress(ctx.n, ctx.n)
     return _MEMO[key]

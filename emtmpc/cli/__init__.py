@@ -87,24 +87,56 @@ _ABORT = _classes("Abort") + (typer.Abort,)
 _USAGE = _classes("ClickException")
 
 
+def _usage_line(exc) -> str:
+    """A click usage error (a bad option value, a missing argument, an unknown option) as the
+    one line every other error is: what is wrong, and where the help is."""
+    ctx = getattr(exc, "ctx", None)
+    where = f" (see {ctx.command_path} --help)" if ctx is not None else ""
+    message = exc.format_message()
+    cause, param = exc.__cause__, getattr(exc, "param", None)
+    errors = getattr(cause, "errors", None)
+    if param is not None and callable(errors):     # typer's pydantic coercion: value and limit
+        try:
+            first = errors()[0]
+            opts = getattr(param, "opts", None) or [getattr(param, "name", "?")]
+            name = max(opts, key=len)
+            msg = str(first["msg"])
+            message = f"{name} {first['input']}: {msg[:1].lower()}{msg[1:]}"
+        except (IndexError, KeyError, TypeError):
+            pass
+    return f"emt: error: {message}{where}"
+
+
 def main(argv: list[str] | None = None) -> None:
+    """Run the command line. SIGINT and SIGTERM end any command with ``emt: aborted`` and exit
+    130 or 143 (see :mod:`emtmpc.interrupt`); bad input with one line and exit 2."""
+    from emtmpc import interrupt
+
+    with interrupt.handlers():
+        code = _run(argv)
+    if code == 130:
+        code = interrupt.exit_code()
+    sys.exit(code)
+
+
+def _run(argv: list[str] | None) -> int:
     try:
         code = app(args=argv, prog_name="emt", standalone_mode=False)
     except _EXIT as exc:
-        sys.exit(getattr(exc, "exit_code", 0))
-    except _ABORT:
+        return int(getattr(exc, "exit_code", 0) or 0)
+    except (*_ABORT, KeyboardInterrupt):
         print("emt: aborted", file=sys.stderr)
-        sys.exit(130)
+        return 130
     except _USAGE as exc:
-        exc.show()
-        sys.exit(2)
+        print(_usage_line(exc), file=sys.stderr)
+        return 2
     except EmtError as exc:
         print(f"emt: error: {exc}", file=sys.stderr)
-        sys.exit(2)
+        return 2
     except OSError as exc:  # unreadable or unwritable path given by the user
         print(f"emt: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
-        sys.exit(2)
+        return 2
     # non-standalone typer returns typer.Exit's code, and Ctrl-C as 130, instead of raising
     if code == 130:
         print("emt: aborted", file=sys.stderr)
-    sys.exit(code if isinstance(code, int) else 0)
+    return code if isinstance(code, int) else 0

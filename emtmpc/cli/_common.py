@@ -8,6 +8,7 @@ import os
 import sys
 import textwrap
 import time
+from pathlib import Path
 from collections.abc import Callable, Iterable, Sequence
 from types import TracebackType
 from typing import Any, Literal, TextIO
@@ -43,25 +44,115 @@ def echo_json(obj: Any) -> None:
     typer.echo(dumps(obj))
 
 
-def prepare_out(out, default):
-    """The output folder: ``default`` (created with its parents) when ``out`` is None, else
-    ``out`` itself, created if missing but never its parents (a typo must not create folders
-    elsewhere). A ConfigError when ``out`` is a file or its parent does not exist."""
-    from pathlib import Path
+def _probe(option: str, shown: Path, folder: Path) -> None:
+    """A ConfigError naming ``option`` unless a file can be created in ``folder``."""
+    import tempfile
 
     from emtmpc.errors import ConfigError
 
-    if out is None:
-        path = Path(default)
-        path.mkdir(parents=True, exist_ok=True)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".emt-probe-", dir=folder)
+    except OSError as exc:
+        raise ConfigError(f"{option} {shown}: cannot write in {folder} "
+                          f"({exc.strerror or exc})") from None
+    os.close(fd)
+    os.unlink(tmp)
+
+
+def check_out_dir(option: str, path: Path | str) -> Path:
+    """Before any work: ``path`` is a writable folder, or does not exist and its parent is a
+    writable folder (a typo must not create folders elsewhere). Creates nothing."""
+    from emtmpc.errors import ConfigError
+
+    path = Path(path)
+    if path.exists():
+        if not path.is_dir():
+            raise ConfigError(f"{option} {path}: exists and is not a folder")
+        _probe(option, path, path)
         return path
-    path = Path(out)
-    if path.exists() and not path.is_dir():
-        raise ConfigError(f"--out {path}: exists and is not a folder")
     if not path.parent.is_dir():
-        raise ConfigError(f"--out {path}: parent folder {path.parent} does not exist")
-    path.mkdir(exist_ok=True)
+        raise ConfigError(f"{option} {path}: parent folder {path.parent} does not exist")
+    _probe(option, path, path.parent)
     return path
+
+
+def check_out_file(option: str, path: Path | str) -> Path:
+    """Before any work: file ``path`` can be written (its folder exists and is writable; it is
+    not a folder). Creates nothing."""
+    from emtmpc.errors import ConfigError
+
+    path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"{option} {path}: is a folder; give a file name")
+    if not path.parent.is_dir():
+        raise ConfigError(f"{option} {path}: folder {path.parent} does not exist")
+    _probe(option, path, path.parent)
+    return path
+
+
+class OutputFolder:
+    """An output folder that holds only whole results.
+
+    Files are written into a hidden staging folder inside it (:attr:`stage`); :meth:`commit`
+    renames each into place (``os.replace``: a reader sees the old file or the new one, never
+    half of one). If the command stops first (an error, Ctrl-C), the staging folder is removed,
+    and the output folder too when this run created it and it is left empty: every file that
+    was complete before stays as it was.
+
+    ``default`` folders (the user gave no ``--out``) are created with their parents.
+    """
+
+    def __init__(self, option: str, path: Path | str, *, default: bool = False) -> None:
+        self.option = option
+        self.path = Path(path)
+        self.default = default
+        if not default:
+            check_out_dir(option, self.path)
+        self._created: list[Path] = []
+        self._stage: Path | None = None
+        self.existing = {p.name for p in self.path.iterdir()} if self.path.is_dir() else set()
+
+    @property
+    def stage(self) -> Path:
+        """The staging folder (created on first use, with the output folder if needed)."""
+        import tempfile
+
+        if self._stage is None:
+            missing = [p for p in [self.path, *self.path.parents] if not p.exists()]
+            self.path.mkdir(parents=self.default, exist_ok=True)
+            self._created = missing         # deepest first
+            self._stage = Path(tempfile.mkdtemp(prefix=".emt-partial-", dir=self.path))
+        return self._stage
+
+    def commit(self, names: Iterable[str] | None = None) -> list[Path]:
+        """Move the staged files (``names``, default all) into the output folder."""
+        stage = self.stage
+        moved = []
+        for name in (list(names) if names is not None else sorted(os.listdir(stage))):
+            os.replace(stage / name, self.path / name)
+            moved.append(self.path / name)
+        return moved
+
+    def close(self) -> None:
+        """Remove the staging folder and whatever this run created that is left empty."""
+        import shutil
+
+        if self._stage is not None:
+            shutil.rmtree(self._stage, ignore_errors=True)
+            self._stage = None
+        for p in self._created:
+            try:
+                p.rmdir()       # only if empty
+            except OSError:
+                break
+
+    def __enter__(self) -> OutputFolder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 # ------------------------------------------------------------------------------------ tables
 Layout = Literal["wide", "compact", "transposed", "vertical"]
 LAYOUTS: tuple[Layout, ...] = ("wide", "compact", "transposed", "vertical")
@@ -210,12 +301,17 @@ class ProgressReporter:
                                       console=Console(file=self.stream), transient=True)
 
     def __enter__(self) -> ProgressReporter:
+        from emtmpc.progress import reporting
+
         if self._progress is not None:
             self._progress.__enter__()
+        self._ambient = reporting(self.task)     # the library's long phases report here too
+        self._ambient.__enter__()
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
+        self._ambient.__exit__(exc_type, exc, tb)
         if self._progress is not None:
             self._progress.__exit__(exc_type, exc, tb)
 

@@ -17,7 +17,7 @@ from typing import Any, Optional
 
 import typer
 
-from emtmpc.cli._common import ProgressReporter, dumps, prepare_out, print_table
+from emtmpc.cli._common import OutputFolder, ProgressReporter, check_out_file, dumps, print_table
 from emtmpc.io import write_atomic
 from emtmpc.provenance import display_path, provenance
 from emtmpc.errors import ConfigError, EmtError
@@ -103,13 +103,14 @@ def build_spec(spec_file: Optional[Path] = None, **options: Any):
 
 def _results_json(ctx, metrics: dict[str, dict[str, Any]], options: dict[str, Any],
                   files: list[str], spec_hashes: dict[str, str] | None = None,
-                  base_hash: str | None = None) -> dict[str, Any]:
+                  base_hash: str | None = None, complete: bool = True) -> dict[str, Any]:
     dp = metrics.get("dp")
     vs_dp = {n: (100.0 * (m["fuel_g"] - dp["fuel_g"]) / dp["fuel_g"] if dp else None)
              for n, m in metrics.items()}
     vs_dp_eq = {n: (100.0 * (m["fuel_equiv_g"] - dp["fuel_equiv_g"]) / dp["fuel_equiv_g"]
                     if dp else None) for n, m in metrics.items()}
     return {
+        "complete": complete,
         "cycle": ctx.cycle.name,
         "cycle_path": display_path(ctx.cycle.path),
         "vehicle": ctx.vehicle_name,
@@ -263,44 +264,66 @@ def compare_command(
     specs = {n: base.replace(strategy=n) for n in names}
     hashes = {n: sp.spec_hash() for n, sp in specs.items()}
     ctx = build_context(base)
-    out_dir = prepare_out(out, Path("results") / f"compare-{ctx.cycle.name}")
+    # checked before any work; written only whole (a staging folder inside, renamed at the end)
+    folder = OutputFolder("--out", out if out is not None else Path("results") / f"compare-{ctx.cycle.name}",
+                          default=out is None)
     options = dict(base.to_dict())
     options.pop("strategy", None)
     results: dict[str, Any] = {}
     metrics: dict[str, dict[str, Any]] = {}
-    json_path = out_dir / "results.json"
-    with ProgressReporter() as bar:
-        for name, spec in specs.items():
-            _note(f"running {name} on {ctx.cycle.name} ({ctx.n} stages)")
-            try:
-                res = simulate(spec, ctx=ctx, progress=bar.task(f"{name} [stages]", ctx.n))
-            except EmtError as exc:
-                if strategies is not None:
-                    raise
-                _note(f"strategy {name!r} failed and is skipped: {exc}")
-                continue
-            results[name] = res
-            metrics[name] = res.metrics
-            write_atomic(json_path, dumps(_results_json(ctx, metrics, options, ["results.json"],
-                                                        hashes, base.spec_hash())))
-    if not results:
-        raise ConfigError("no strategy could be run")
-    files = [p.name for p in write_plots(results, ctx.model, out_dir)] + ["results.json"]
-    if report:
-        files.append("report.html")
-    doc = _results_json(ctx, metrics, options, files, hashes, base.spec_hash())
-    if report:
-        from emtmpc.report import write_report
+    with folder:
+        try:
+            with ProgressReporter() as bar:
+                for i, (name, spec) in enumerate(specs.items()):
+                    _note(f"strategy {i + 1}/{len(specs)}: {name} on {ctx.cycle.name} ({ctx.n} stages)")
+                    try:
+                        res = simulate(spec, ctx=ctx, progress=bar.task(f"{name} [stages]", ctx.n))
+                    except EmtError as exc:
+                        if strategies is not None:
+                            raise
+                        _note(f"strategy {name!r} failed and is skipped: {exc}")
+                        continue
+                    results[name] = res
+                    metrics[name] = res.metrics
+            if not results:
+                raise ConfigError("no strategy could be run")
+            files = [p.name for p in write_plots(results, ctx.model, folder.stage)] + ["results.json"]
+            if report:
+                files.append("report.html")
+            doc = _results_json(ctx, metrics, options, files, hashes, base.spec_hash())
+            if report:
+                from emtmpc.report import write_report
 
-        write_report(out_dir / "report.html", doc, results, model=ctx.model)
-    text = dumps(doc)
-    write_atomic(json_path, text)
-    _note(f"wrote {', '.join(str(out_dir / f) for f in files)}")
+                write_report(folder.stage / "report.html", doc, results, model=ctx.model)
+            text = dumps(doc)
+            write_atomic(folder.stage / "results.json", text)
+            folder.commit()
+        except BaseException:
+            _save_partial(folder, ctx, metrics, options, hashes, base.spec_hash())
+            raise
+    _note(f"wrote {', '.join(str(folder.path / f) for f in files)}")
     if as_json:
         typer.echo(text)
     else:
         _table(doc, f"{ctx.cycle.name}: {ctx.n} stages, vehicle {ctx.vehicle_name}, "
                     f"estimator {base.estimator}, objective {base.objective}")
+
+
+def _save_partial(folder, ctx, metrics, options, hashes, base_hash) -> None:
+    """After an error or an interrupt: the strategies that finished, whole, in a results.json
+    that says ``"complete": false`` (``results.partial.json`` when a results.json from an earlier
+    run is there: a complete file is never replaced by a partial one). Nothing when none did."""
+    if not metrics:
+        return
+    name = "results.partial.json" if "results.json" in folder.existing else "results.json"
+    try:
+        doc = _results_json(ctx, metrics, options, [name], hashes, base_hash, complete=False)
+        write_atomic(folder.stage / name, dumps(doc))
+        folder.commit([name])
+    except (OSError, EmtError, KeyboardInterrupt) as exc:     # never hide the first error
+        _note(f"could not save the partial results: {exc}")
+        return
+    _note(f"stopped: {', '.join(metrics)} finished, in {folder.path / name} (\"complete\": false)")
 
 
 def simulate_command(
@@ -345,7 +368,7 @@ def simulate_command(
             raise ConfigError(f"--link dbc is not available: {exc}") from None
         make_link = make_dbc_link
     if write_spec is not None:
-        write_atomic(write_spec, spec.to_toml())
+        write_atomic(check_out_file("--write-spec", write_spec), spec.to_toml())
     with ProgressReporter() as bar:
         res = simulate(spec, make_link=make_link, progress=bar.task(f"{spec.label} [stages]", 0))
     doc = {"cycle": res.cycle, "vehicle": res.vehicle, "strategy": spec.label, "link": link,

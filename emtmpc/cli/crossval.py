@@ -17,7 +17,7 @@ from typing import Any, Optional
 
 import typer
 
-from emtmpc.cli._common import dumps, echo_json
+from emtmpc.cli._common import ProgressReporter, check_out_file, dumps, echo_json
 from emtmpc.errors import ConfigError
 
 #: strategies of the comparison, in order (those not available are left out, with a note)
@@ -55,7 +55,8 @@ def crossval(cycles: list[str], objective: str = "paper", progress=None) -> dict
         res = {}
         for label, spec in specs.items():
             if progress:
-                progress(f"{label} on {name} (objective {objective})")
+                progress(f"running {label} on {name} (cycle {cycles.index(name) + 1}/{len(cycles)}, "
+                         f"objective {objective})")
             res[label] = simulate(spec, ctx=ctx).metrics
         dp = res["dp"]
         rows.append({
@@ -117,9 +118,10 @@ def crossval_command(
         resolve("cycles", n)
     if objective not in ("paper", "fuel"):
         raise ConfigError(f"--objective {objective!r}: choose paper or fuel")
-    if out is not None and not Path(out).parent.is_dir():
-        raise ConfigError(f"--out {out}: folder {Path(out).parent} does not exist")
-    doc = crossval(names, objective, progress=lambda msg: typer.echo(f"emt: running {msg}", err=True))
+    if out is not None:
+        check_out_file("--out", out)
+    with ProgressReporter() as bar:
+        doc = crossval(names, objective, progress=bar.note)
     if out is not None:
         write_atomic(out, dumps(doc))
     if as_json:

@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from emtmpc.cli._common import ProgressReporter, dumps, echo_json, prepare_out
+from emtmpc.cli._common import OutputFolder, ProgressReporter, check_out_file, dumps, echo_json
 from emtmpc.errors import ConfigError
 
 
@@ -43,15 +43,14 @@ def dp_command(
 
     settings = DPSettings(soc_points=soc_grid, n_speed=n_speed, n_torque=n_torque, mode=mode)
     train_names = _train_list(train, export_causal, settings)     # checked before any work
-    if export_causal is not None and not Path(export_causal).parent.is_dir():
-        raise ConfigError(f"--export-causal {export_causal}: folder {Path(export_causal).parent} "
-                          f"does not exist")
+    if export_causal is not None:
+        check_out_file("--export-causal", export_causal)
     spec = spec_from_dict({"strategy": "dp", "cycle": cycle, "vehicle": vehicle, "ahp": ahp,
                            "objective": "fuel" if mode == "fuel" else "paper"}, where="options")
     ctx = build_context(spec)
-    default_out = Path("results") / f"dp-{ctx.cycle.name}-{mode}"
-    if out is not None:
-        prepare_out(out, default_out)       # refuse a bad --out before the DP runs
+    # checked before the DP runs; written only whole (staged inside, renamed at the end)
+    folder = OutputFolder("--out", out if out is not None else Path("results") / f"dp-{ctx.cycle.name}-{mode}",
+                          default=out is None)
     t0 = time.perf_counter()
     with ProgressReporter() as bar:
         backward = bar.task("DP backward [stages]", ctx.n)
@@ -60,8 +59,8 @@ def dp_command(
         backward(ctx.n, ctx.n)
         t_dp = time.perf_counter() - t0
         res = simulate(spec, ctx=ctx, strategy=DPReplay(sol), progress=bar.task("rollout [stages]", ctx.n))
-    out = prepare_out(out, default_out)
-    path = artifact.save(out / "value.npz", sol, ctx)
+    out = folder.path
+    path = out / "value.npz"
     m = res.metrics
     soc0 = ctx.soc0
     v0 = float(__import__("numpy").interp(soc0, problem.soc_grid, sol.value[0]))
@@ -81,7 +80,10 @@ def dp_command(
     if export_causal is not None:
         typer.echo("emt: fitting the causal cost-to-go (one DP per training cycle)", err=True)
         doc["causal_costtogo"] = _export_causal(export_causal, ctx, train_names, settings)
-    write_atomic(out / "dp.json", dumps(doc))
+    with folder:
+        artifact.save(folder.stage / "value.npz", sol, ctx)
+        write_atomic(folder.stage / "dp.json", dumps(doc))
+        folder.commit()
     if as_json:
         echo_json(doc)
         return

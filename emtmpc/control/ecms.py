@@ -209,6 +209,17 @@ def _search(ctxs, cfg: ECMSConfig, progress=None) -> ECMSParams:
         items.append((c, lam, accounting.lossless_floor_g(c)))
     ctrl = ECMSController(ctxs[0].model, cfg, ECMSParams(2.5, 0.0, 0.0))
     memo: dict[tuple[float, float, float], float] = {}
+    n_coarse = int(round((cfg.s0_hi - cfg.s0_lo) / cfg.s0_coarse_step)) + 1
+    n_fine = int(round(cfg.s0_coarse_step / cfg.s0_fine_step))
+    n_total = n_coarse * len(cfg.kp_values) * len(cfg.ki_values) + 2 * n_fine + 1   # at most
+    update = None
+    if progress is None:          # the front end's reporter, if it installed one
+        from emtmpc import progress as ambient
+
+        update = ambient.task(f"A-ECMS tuning on {len(ctxs)} cycles [candidates]", n_total)
+
+        def progress(done: int) -> None:
+            update(done, n_total)      # type: ignore[misc]
 
     def score(s0: float, kp: float, ki: float) -> float:
         k = (round(s0, 9), kp, ki)
@@ -226,16 +237,16 @@ def _search(ctxs, cfg: ECMSConfig, progress=None) -> ECMSParams:
                 progress(len(memo))
         return memo[k]
 
-    n_coarse = int(round((cfg.s0_hi - cfg.s0_lo) / cfg.s0_coarse_step)) + 1
     coarse = np.linspace(cfg.s0_lo, cfg.s0_lo + (n_coarse - 1) * cfg.s0_coarse_step, n_coarse)
     best = min(((score(float(s0), kp, ki), float(s0), kp, ki)
                 for kp in cfg.kp_values for ki in cfg.ki_values for s0 in coarse))
     _, s0_best, kp, ki = best
-    n_fine = int(round(cfg.s0_coarse_step / cfg.s0_fine_step))
     fine = s0_best + cfg.s0_fine_step * np.arange(-n_fine, n_fine + 1)
     fine = fine[(fine >= cfg.s_min) & (fine <= cfg.s_max)]
     best = min([best] + [(score(float(s0), kp, ki), float(s0), kp, ki) for s0 in fine])
     _, s0, kp, ki = best
+    if update is not None:    # the fine search may stop short of its bound (the window's edge)
+        update(n_total, n_total)
     log.info("ECMS search: %d evaluations, best score %.5f", len(memo), best[0])
     return ECMSParams(round(float(s0), 9), float(kp), float(ki))     # 2.42, not 2.4200000000000004
 

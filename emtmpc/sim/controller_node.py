@@ -32,6 +32,7 @@ from emtmpc.control.rule import RuleController
 from emtmpc.control.setup import ControllerSetup
 from emtmpc.cycles import Stages
 from emtmpc.errors import ConfigError
+from emtmpc.interrupt import reraise_if_interrupted
 from emtmpc.messages import Command, ControllerDiag, PlantStatus
 from emtmpc.patterns import CausalClassifier, classify_offline
 from emtmpc.units import M_S_TO_KMH
@@ -145,7 +146,8 @@ class ControllerNode:
         try:
             out = self.strategy.step(obs, preview)
             bad = None if _valid_command(out) else f"invalid command {out!r}"
-        except Exception as exc:  # noqa: BLE001 -- the node must survive any strategy failure
+        except Exception as exc:  # noqa: BLE001 -- the node survives any strategy failure ...
+            reraise_if_interrupted(exc)    # ... but never takes the user's Ctrl-C for one
             out, bad = None, f"{type(exc).__name__}: {exc}"
         step_time = time.perf_counter() - t0
         cmd = out if (bad is None and isinstance(out, Command)) else self._fallback(k, bad or "", obs, preview)
@@ -181,6 +183,7 @@ class ControllerNode:
         try:
             return self.fallback.step(obs, preview)
         except Exception as exc:  # noqa: BLE001
+            reraise_if_interrupted(exc)
             log.error("stage %d: rule fallback failed too (%s); engine idles", k, exc)
             return Command(w_e=self.setup.model.engine.w_min, t_e=0.0, source="fallback-idle")
 

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from emtmpc.errors import EmtError
+from emtmpc.interrupt import reraise_if_interrupted
 from emtmpc.sweep.spec import Sweep, SweepRun, code_version, input_hashes
 from emtmpc.sweep.table import FORMAT, RunStore, build_rows, runs_dir, write_table
 
@@ -73,6 +74,7 @@ def execute_run(task: dict[str, Any]) -> dict[str, Any]:
         res = simulate(spec)
         rec.update(status="ok", metrics=res.metrics)
     except Exception as exc:  # noqa: BLE001 - a failed run is data, recorded with its error
+        reraise_if_interrupted(exc)     # an interrupt is not (numba may disguise it)
         rec.update(status="error", error=_one_line(exc))
         if not isinstance(exc, EmtError):
             rec["traceback"] = traceback.format_exc(limit=20)

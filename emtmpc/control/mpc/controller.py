@@ -38,6 +38,7 @@ from emtmpc.control.mpc.convexify import Convexifier, Objective
 from emtmpc.control.mpc.qp import QPLayout
 from emtmpc.control.mpc.qpsolve import QPStage
 from emtmpc.errors import ConfigError
+from emtmpc.interrupt import reraise_if_interrupted
 from emtmpc.resources import resolve
 
 log = logging.getLogger(__name__)
@@ -162,6 +163,7 @@ class MPCController:
         try:
             return self._step(obs, preview)
         except Exception as exc:  # noqa: BLE001 -- the MPC never raises inside the loop
+            reraise_if_interrupted(exc)     # except for the user's interrupt
             log.warning("MPC step %d raised %s: %s; rule-based fallback", obs.k, type(exc).__name__, exc)
             self._count(self.stats.failures, "exception")
             self._count(self.stats.fallbacks, "fallback-rule")

@@ -1,0 +1,96 @@
+"""Interrupts (SIGINT, SIGTERM) are the user's, never a controller failure.
+
+The CLI installs :func:`handlers` for the duration of a command: the first SIGINT or SIGTERM
+records the signal and raises :class:`Interrupted` (a :class:`KeyboardInterrupt`) in the main
+thread, so that every ``finally`` runs and the command can remove what it had not finished.
+
+A broad ``except Exception`` that keeps a loop alive (the controller node's strategy guard, the
+MPC's own guard, a sweep's run) must not swallow an interrupt in disguise: numba and numpy turn a
+``KeyboardInterrupt`` raised while compiled code runs into a ``SystemError`` ("... returned a
+result with an exception set"). Such guards call :func:`reraise_if_interrupted` first: if a
+signal was recorded, or the exception was caused by a ``KeyboardInterrupt``, the interrupt is
+raised again instead of the exception being taken for a failure.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import threading
+from collections.abc import Iterator
+
+#: exit codes of a command stopped by a signal (128 + the signal's number, the shell's rule)
+EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
+
+_received: int | None = None
+
+
+class Interrupted(KeyboardInterrupt):
+    """The run was stopped by signal ``signum`` (SIGINT or SIGTERM)."""
+
+    def __init__(self, signum: int = signal.SIGINT) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = int(signum)
+
+
+def received() -> int | None:
+    """The signal recorded since :func:`handlers` was entered (None: none)."""
+    return _received
+
+
+def exit_code() -> int:
+    """130 after SIGINT (or a plain KeyboardInterrupt), 143 after SIGTERM."""
+    return EXIT_CODES.get(signal.Signals(_received), 130) if _received is not None else 130
+
+
+def _caused_by_interrupt(exc: BaseException | None) -> bool:
+    seen = 0
+    while exc is not None and seen < 20:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        exc = exc.__cause__ or exc.__context__
+        seen += 1
+    return False
+
+
+def reraise_if_interrupted(exc: BaseException) -> None:
+    """Raise :class:`Interrupted` (from ``exc``) when ``exc`` is an interrupt in disguise: a
+    signal was recorded, or ``exc`` was caused by a KeyboardInterrupt. Returns otherwise."""
+    if _received is not None or _caused_by_interrupt(exc):
+        raise Interrupted(_received if _received is not None else signal.SIGINT) from exc
+
+
+@contextlib.contextmanager
+def handlers() -> Iterator[None]:
+    """SIGINT and SIGTERM raise :class:`Interrupted` in the main thread for the duration. The
+    first signal raises; a second one is recorded only (the clean-up must not be cut short); a
+    third ends the process at once (a clean-up that hangs). The old handlers come back."""
+    global _received
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    count = [0]
+
+    def handler(signum: int, frame: object) -> None:
+        global _received
+        count[0] += 1
+        if _received is None:
+            _received = signum
+        if count[0] == 1:
+            raise Interrupted(signum)
+        if count[0] >= 3:
+            os._exit(EXIT_CODES.get(signal.Signals(_received), 130))
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def reset() -> None:
+    """Forget a recorded signal (tests that run several commands in one process)."""
+    global _received
+    _received = None
