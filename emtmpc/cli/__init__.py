@@ -133,9 +133,18 @@ def _run(argv: list[str] | None) -> int:
     except EmtError as exc:
         print(f"emt: error: {exc}", file=sys.stderr)
         return 2
-    except OSError as exc:  # unreadable or unwritable path given by the user
-        print(f"emt: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
-        return 2
+    except Exception as exc:
+        from emtmpc import interrupt
+
+        try:
+            interrupt.reraise_if_interrupted(exc)   # numba's SystemError after a Ctrl-C
+        except KeyboardInterrupt:
+            print("emt: aborted", file=sys.stderr)
+            return 130
+        if isinstance(exc, OSError):   # unreadable or unwritable path given by the user
+            print(f"emt: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
+        raise
     # non-standalone typer returns typer.Exit's code, and Ctrl-C as 130, instead of raising
     if code == 130:
         print("emt: aborted", file=sys.stderr)

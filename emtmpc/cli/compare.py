@@ -287,6 +287,7 @@ def compare_command(
                     metrics[name] = res.metrics
             if not results:
                 raise ConfigError("no strategy could be run")
+            _note(f"writing the figures{' and the report' if report else ''}")
             files = [p.name for p in write_plots(results, ctx.model, folder.stage)] + ["results.json"]
             if report:
                 files.append("report.html")

@@ -1,0 +1,275 @@
+"""Ctrl-C and SIGTERM (issue 21): never a controller failure, never a corrupt or half-written
+result. The commands run as real processes; the signal is sent when a given line appears on
+their stderr (a point of the run, not a time), so the tests are deterministic and short (a 60 s
+cycle, small grids)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from emtmpc import interrupt
+from tests._util import short_cycle
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+# ------------------------------------------------------------------ the strategy guard
+class _Raising:
+    """The real strategy for two stages, then ``exc`` from its step."""
+
+    def __init__(self, inner, exc: BaseException) -> None:
+        self.inner, self.exc, self.name = inner, exc, getattr(inner, "name", "x")
+
+    def reset(self, soc0: float) -> None:
+        self.inner.reset(soc0)
+
+    def step(self, obs, preview):
+        if obs.k >= 2:
+            raise self.exc
+        return self.inner.step(obs, preview)
+
+
+def _strategy(name: str, spec, ctx):
+    """Strategy ``name`` built as the run builds it, without a training (small horizons, the
+    A-ECMS parameters given, the MPC without the trained terminal cost)."""
+    from emtmpc.control import make_controller
+    from emtmpc.control.mpc import load_mpc_config
+    from emtmpc.control.rule import RuleController
+    from emtmpc.sim.build import build_setup, strategy_options
+
+    setup = build_setup(spec, ctx)
+    fallback = RuleController(setup.model, setup.rule_cfg, source="fallback-rule")
+    if name == "ecms":
+        return make_controller(name, setup, params={"s0": 2.5, "kp": 0.0, "ki": 0.0})
+    if name.startswith("mpc"):
+        cfg = load_mpc_config(horizon=5, **({"terminal": "none"} if name == "mpc" else {}))
+        return make_controller(name, setup, config=cfg, fallback=fallback)
+    return make_controller(name, setup, **strategy_options(spec, fallback))
+
+
+@pytest.fixture(scope="module")
+def short(tmp_path_factory):
+    return short_cycle(tmp_path_factory.mktemp("cyc"), 12)
+
+
+@pytest.fixture(autouse=True)
+def _no_signal_recorded():
+    interrupt.reset()
+    yield
+    interrupt.reset()
+
+
+def _strategies() -> list[str]:
+    from emtmpc.control import is_available, known_strategies
+
+    return [n for n in known_strategies() if is_available(n)[0]]
+
+
+@pytest.mark.parametrize("name", _strategies())
+@pytest.mark.parametrize("exc", [KeyboardInterrupt(), SystemExit(3), interrupt.Interrupted(signal.SIGTERM)],
+                         ids=["KeyboardInterrupt", "SystemExit", "Interrupted"])
+def test_guard_never_takes_an_interrupt_for_a_failure(short, name, exc):
+    from emtmpc.sim.build import build_context
+    from emtmpc.sim.loop import simulate
+    from emtmpc.sim.spec import RunSpec
+
+    spec = RunSpec(cycle=str(short), strategy=name)
+    ctx = build_context(spec)
+    strategy = _Raising(_strategy(name, spec, ctx), exc)
+    with pytest.raises(type(exc)):
+        simulate(spec, ctx=ctx, strategy=strategy)
+
+
+@pytest.mark.parametrize("name", _strategies())
+def test_guard_unmasks_an_interrupt_disguised_as_systemerror(short, name):
+    """numba turns a KeyboardInterrupt inside compiled code into a SystemError: after a signal,
+    the guard raises the interrupt again; without one, a SystemError is a controller failure
+    (the rule-based fallback, counted)."""
+    from emtmpc.sim.build import build_context
+    from emtmpc.sim.loop import simulate
+    from emtmpc.sim.spec import RunSpec
+
+    spec = RunSpec(cycle=str(short), strategy=name)
+    ctx = build_context(spec)
+    res = simulate(spec, ctx=ctx, strategy=_Raising(_strategy(name, spec, ctx), SystemError("x")))
+    assert res.metrics["controller_errors"] == ctx.n - 2        # stages 2.. fell back
+    interrupt._received = signal.SIGINT          # what the CLI's handler records
+    with pytest.raises(interrupt.Interrupted):
+        simulate(spec, ctx=ctx, strategy=_Raising(_strategy(name, spec, ctx), SystemError("x")))
+    interrupt.reset()
+    cause = SystemError("returned a result with an exception set")
+    cause.__cause__ = KeyboardInterrupt()
+    with pytest.raises(interrupt.Interrupted):
+        simulate(spec, ctx=ctx, strategy=_Raising(_strategy(name, spec, ctx), cause))
+
+
+def test_mpc_own_guard_unmasks_the_interrupt(short, monkeypatch):
+    """The MPC's own guard (exception -> its rule fallback) re-raises an interrupt too."""
+    from emtmpc.control.mpc.controller import MPCController
+    from emtmpc.sim.build import build_context
+    from emtmpc.sim.loop import simulate
+    from emtmpc.sim.spec import RunSpec
+
+    spec = RunSpec(cycle=str(short), strategy="mpc-oracle", horizon=5)
+    ctx = build_context(spec)
+
+    def broken(self, obs, preview):
+        raise SystemError("numba: returned a result with an exception set")
+
+    monkeypatch.setattr(MPCController, "_step", broken)
+    res = simulate(spec, ctx=ctx)                   # no signal: a failure, the fallback runs
+    assert res.metrics["controller"]["failures"].get("exception") == ctx.n
+    interrupt._received = signal.SIGINT
+    with pytest.raises(interrupt.Interrupted):
+        simulate(spec, ctx=ctx)
+
+
+# ------------------------------------------------------------------ real processes
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env.pop("COLUMNS", None)
+    return env
+
+
+def _interrupt(argv: list[str], when: str | None, sig: int = signal.SIGINT, cwd: Path | None = None,
+               timeout: float = 300) -> tuple[int, str]:
+    """Run ``emt argv``; send ``sig`` when a stderr line contains ``when`` (None: at once,
+    during the imports); return the exit code and the whole stderr."""
+    proc = subprocess.Popen([sys.executable, "-m", "emtmpc.entry", *argv], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=_env(), cwd=cwd or ROOT)
+    lines: list[str] = []
+    sent = False
+    try:
+        if when is None:            # during the imports (Python itself starts in ~50 ms; the
+            time.sleep(0.4)         # command line's imports take a second or more)
+            proc.send_signal(sig)
+            sent = True
+        else:
+            assert proc.stderr is not None
+            for line in proc.stderr:
+                lines.append(line)
+                if when in line:
+                    proc.send_signal(sig)
+                    sent = True
+                    break
+        _, rest = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    err = "".join(lines) + rest
+    assert sent, f"never saw {when!r}:\n{err}"
+    return proc.returncode, err
+
+
+def _aborted(code: int, err: str, expected: int = 130) -> None:
+    assert code == expected, err
+    assert err.rstrip().splitlines()[-1] == "emt: aborted", err
+    assert "Traceback" not in err and "Exception ignored" not in err, err
+
+
+def _tree(path: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def cyc(tmp_path_factory):
+    return short_cycle(tmp_path_factory.mktemp("cyc60"), 60)
+
+
+def test_sigint_during_the_imports(tmp_path):
+    code, err = _interrupt(["compare", "--out", str(tmp_path / "out")], None)
+    _aborted(code, err)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("sig,expected", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_compare_interrupted_in_the_first_strategy_leaves_no_folder(tmp_path, cyc, sig, expected):
+    out = tmp_path / "new" 
+    code, err = _interrupt(["compare", "--cycle", str(cyc), "--strategies", "dp,rule", "--out", str(out)],
+                           "DP multi on", sig)
+    _aborted(code, err, expected)
+    assert not out.exists(), list(out.rglob("*"))
+
+
+def test_compare_interrupted_later_keeps_only_whole_strategies(tmp_path, cyc):
+    out = tmp_path / "out"
+    code, err = _interrupt(["compare", "--cycle", str(cyc), "--strategies", "rule,dp", "--out", str(out)],
+                           "strategy 2/2")
+    _aborted(code, err)
+    assert sorted(p.name for p in out.iterdir()) == ["results.json"]     # no plot, no staging
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["complete"] is False
+    assert list(doc["strategies"]) == ["rule"]
+    assert doc["strategies"]["rule"]["n_stages"] == 60
+
+
+def test_compare_interrupted_never_replaces_complete_files(tmp_path, cyc):
+    out = tmp_path / "out"
+    args = ["compare", "--cycle", str(cyc), "--strategies", "rule,rule-paper", "--out", str(out)]
+    proc = subprocess.run([sys.executable, "-m", "emtmpc.entry", *args], capture_output=True,
+                          text=True, env=_env(), cwd=ROOT, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    before = _tree(out)
+    assert json.loads(before["results.json"])["complete"] is True
+    code, err = _interrupt(args, "strategy 2/2")
+    _aborted(code, err)
+    after = _tree(out)
+    partial = json.loads(after.pop("results.partial.json"))
+    assert after == before                       # byte for byte, plots and results.json
+    assert partial["complete"] is False and list(partial["strategies"]) == ["rule"]
+
+
+def test_compare_interrupted_while_writing_the_figures(tmp_path, cyc):
+    out = tmp_path / "out"
+    code, err = _interrupt(["compare", "--cycle", str(cyc), "--strategies", "rule", "--out", str(out)],
+                           "writing the figures")
+    _aborted(code, err)
+    names = sorted(p.name for p in out.iterdir()) if out.exists() else []
+    # the strategy finished: a partial results.json (or, if the signal came after the
+    # rename, the complete set); never a staging folder or a lone figure
+    assert names in (["results.json"], ["engine_map.png", "powers.png", "results.json", "soc.png"]), names
+
+
+def test_simulate_interrupted(tmp_path, cyc):
+    spec = tmp_path / "spec.toml"
+    code, err = _interrupt(["simulate", "--strategy", "dp", "--cycle", str(cyc), "--write-spec", str(spec)],
+                           "DP multi on")
+    _aborted(code, err)
+    assert spec.read_text().strip()              # written whole before the run started
+
+
+def test_dp_interrupted(tmp_path, cyc):
+    out = tmp_path / "dp"
+    code, err = _interrupt(["dp", "--cycle", str(cyc), "--soc-grid", "201", "--out", str(out)],
+                           "rollout [stages]")
+    _aborted(code, err)
+    assert not out.exists()
+
+
+def test_dp_default_folder_interrupted(tmp_path, cyc):
+    code, err = _interrupt(["dp", "--cycle", str(cyc), "--soc-grid", "201"], "DP backward", cwd=tmp_path)
+    _aborted(code, err)
+    assert list(tmp_path.iterdir()) == []        # not even results/
+
+
+def test_crossval_interrupted(tmp_path, cyc):
+    out = tmp_path / "cv.json"
+    code, err = _interrupt(["crossval", "--cycles", str(cyc), "--out", str(out)], "emt: ")
+    _aborted(code, err)
+    assert not out.exists()
+
+
+def test_bench_interrupted(tmp_path, cyc):
+    code, err = _interrupt(["bench", "dp", "--cycle", str(cyc), "--repeats", "1"], "bench dp: 1001",
+                           signal.SIGTERM, cwd=tmp_path)
+    _aborted(code, err, 143)
+    assert list(tmp_path.iterdir()) == []
