@@ -238,13 +238,50 @@ def load_model(model: type[M], path: str | Path, data: dict[str, Any] | None = N
         raise ConfigError(format_validation(path, exc, data, model)) from None
 
 
-def load_with_overrides(model: type[M], path: Path, overrides: dict[str, Any]) -> M:
+def _blame_override(where: str, prefix: str, exc: ValidationError, overrides: dict[str, Any],
+                    model: type[BaseModel]) -> str | None:
+    """The one line for an error caused by an override: ``where`` (the user's spec file, or
+    "override"), the key as the user wrote it (``prefix`` + dotted key), the user's value and the
+    limit. None when the error is not in an override (the base file itself is wrong)."""
+    import difflib
+
+    err = exc.errors()[0]
+    loc = ".".join(str(x) for x in err["loc"])
+    mine = [k for k in overrides if loc == k or loc.startswith(f"{k}.") or str(k).startswith(f"{loc}.")]
+    if not mine:
+        return None
+    key = str(mine[0])
+    value = overrides[mine[0]]
+    shown = prefix + (loc if loc.startswith(key) and loc != key else key)
+    if loc != key and loc.startswith(f"{key}.") and isinstance(value, dict):
+        for part in loc[len(key) + 1:].split("."):        # a dict override: the inner value
+            value = value.get(part, value) if isinstance(value, dict) else value
+    extra = f"; {len(exc.errors()) - 1} more error(s)" if len(exc.errors()) > 1 else ""
+    if err["type"] == "extra_forbidden":
+        allowed = _allowed_keys(model, tuple(err["loc"]))
+        close = difflib.get_close_matches(str(err["loc"][-1]), allowed, n=1)
+        hint = (f"; did you mean '{prefix}{'.'.join([*map(str, err['loc'][:-1]), close[0]])}'?" if close
+                else f"; allowed: {', '.join(allowed)}" if allowed else "")
+        return f"{where}: unknown key '{shown}' (value {value!r}){hint}{extra}"
+    ctx = err.get("ctx") or {}
+    limit = ", ".join(f"{k} {v}" for k, v in ctx.items() if k in ("gt", "ge", "lt", "le"))
+    limit_s = f" (allowed: {limit})" if limit else ""
+    return f"{where}: key '{shown}' = {value!r}: {err['msg']}{limit_s}{extra}"
+
+
+def load_with_overrides(model: type[M], path: Path, overrides: dict[str, Any], *,
+                        where: str | None = None, prefix: str = "") -> M:
     """The config file at ``path``, then ``overrides`` on top, validated together: one
     :class:`ConfigError` names the key, the value and the limit. A nested key is dotted
-    (``osqp.max_iter``), or a dict that changes only the keys it gives (``osqp={...}``)."""
+    (``osqp.max_iter``), or a dict that changes only the keys it gives (``osqp={...}``).
+
+    An error in an override names ``where`` (the file the user wrote the override in; default
+    "override") and the key as the user wrote it (``prefix`` + the key, e.g. ``mpc.horizon``),
+    never the shipped file nor keys the user did not set."""
     cfg = load_model(model, path)
     if not overrides:
         return cfg
+    where = where or "override"
     data = cfg.model_dump()
     for key, value in overrides.items():
         node = data
@@ -252,36 +289,48 @@ def load_with_overrides(model: type[M], path: Path, overrides: dict[str, Any]) -
         for head in heads:
             if not isinstance(node.get(head), dict):
                 sections = [k for k, v in data.items() if isinstance(v, dict)]
-                raise ConfigError(f"{path}: override '{key}': '{head}' is not a section "
+                raise ConfigError(f"{where}: key '{prefix}{key}': '{head}' is not a section "
                                   f"(sections: {', '.join(sections) or 'none'})")
             node = node[head]
         if isinstance(value, dict) and isinstance(node.get(last), dict):
             node[last] = {**node[last], **value}
         else:
             node[last] = value
-    return load_model(model, f"{path} with overrides {overrides}", data)
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        line = _blame_override(where, prefix, exc, overrides, model)
+        raise ConfigError(line or format_validation(path, exc, data, model)) from None
 
 
 def load_vehicle(name_or_path: str | Path = "heavy_tracked",
-                 overrides: dict[str, Any] | None = None) -> VehicleConfig:
-    """The vehicle config; ``overrides`` replace dotted keys (``battery.capacity_ah``) first."""
+                 overrides: dict[str, Any] | None = None, *, where: str | None = None,
+                 prefix: str = "") -> VehicleConfig:
+    """The vehicle config; ``overrides`` replace dotted keys (``battery.capacity_ah``) first.
+    An error in an override names ``where`` and ``prefix`` + the key (see
+    :func:`load_with_overrides`)."""
     path = resolve("vehicle", name_or_path)
     if not overrides:
         return load_model(VehicleConfig, path)
+    where = where or "vehicle override"
     data = read_toml(path)
     for key, value in overrides.items():
         node: Any = data
         parts = key.split(".")
         for p in parts[:-1]:
             if not isinstance(node, dict) or p not in node:
-                raise ConfigError(f"{path}: vehicle override '{key}': no section '{p}'; sections: "
+                raise ConfigError(f"{where}: key '{prefix}{key}': no section '{p}'; sections: "
                                   f"{', '.join(sorted(VehicleConfig.model_fields))}")
             node = node[p]
         if len(parts) < 2 or not isinstance(node, dict):
-            raise ConfigError(f"{path}: vehicle override '{key}' must name a key inside a section, "
+            raise ConfigError(f"{where}: key '{prefix}{key}' must name a key inside a section, "
                               f"e.g. 'battery.capacity_ah'")
         node[parts[-1]] = value
-    return load_model(VehicleConfig, path, data)
+    try:
+        return VehicleConfig.model_validate(data)
+    except ValidationError as exc:
+        line = _blame_override(where, prefix, exc, overrides, VehicleConfig)
+        raise ConfigError(line or format_validation(path, exc, data, VehicleConfig)) from None
 
 
 def load_patterns(name_or_path: str | Path = "default") -> PatternConfig:

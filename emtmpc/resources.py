@@ -47,9 +47,14 @@ def resolve(kind: str, name_or_path: str | Path) -> Path:
     candidate = configs_dir() / kind / f"{p.name}{'' if p.suffix else ext}"
     if candidate.is_file():
         return candidate
-    names = ", ".join(shipped_names(kind)) or "none"
-    raise ConfigError(f"{kind} '{name_or_path}': no such file and no shipped {kind} of that name "
-                      f"(shipped: {names})")
+    import difflib
+
+    shipped = shipped_names(kind)
+    close = difflib.get_close_matches(p.name, shipped, n=1)
+    hint = f"; did you mean '{close[0]}'?" if close else ""
+    names = ", ".join(shipped) or "none"
+    raise ConfigError(f"{kind} '{name_or_path}': no such file and no shipped {kind} of that name"
+                      f"{hint} (shipped: {names})")
 
 
 def file_hash(path: Path) -> str:

@@ -54,7 +54,11 @@ def _choose_strategies(requested: Optional[str]) -> list[str]:
         known = known_strategies()
         for n in names:
             if n not in known:
-                raise ConfigError(f"unknown strategy {n!r}; known strategies: {', '.join(known)}")
+                import difflib
+
+                close = difflib.get_close_matches(n, known, n=1)
+                hint = f"; did you mean {close[0]!r}?" if close else ""
+                raise ConfigError(f"--strategies: unknown strategy {n!r}{hint} (known: {', '.join(known)})")
             ok, why = is_available(n)
             if not ok:
                 raise ConfigError(why)
@@ -85,20 +89,45 @@ PLANT_KEYS = ("engine_lag", "rc_battery", "sensor_noise")
 
 def build_spec(spec_file: Optional[Path] = None, **options: Any):
     """The RunSpec of the CLI options: the spec file's (if any), then every option the user
-    gave (None: not given) on top, validated once. Plant options go into ``plant``."""
+    gave (None: not given) on top. Errors name what the user wrote: the spec file and its
+    dotted key (its overrides of the MPC, vehicle and DP files checked here, before any work),
+    or the option. Plant options go into ``plant``."""
+    from emtmpc.sim.build import check_spec
     from emtmpc.sim.spec import RunSpec, spec_from_dict
 
-    data = RunSpec.load(spec_file).to_dict() if spec_file is not None else {}
+    data: dict[str, Any] = {}
+    if spec_file is not None:
+        if not Path(spec_file).is_file():
+            raise ConfigError(f"--spec {spec_file}: no such file")
+        file_spec = RunSpec.load(spec_file)
+        check_spec(file_spec, str(spec_file))
+        data = file_spec.to_dict()
     plant = dict(data.get("plant", {}))
+    given: dict[str, Any] = {}
     for key, value in options.items():
         if value is None:
             continue
+        given[key] = value
         if key in PLANT_KEYS:
             plant[key] = value
         else:
             data[key] = value
     data["plant"] = plant
-    return spec_from_dict(data, where=str(spec_file) if spec_file else "options")
+    try:
+        return spec_from_dict(data, where=str(spec_file) if spec_file else "options")
+    except ConfigError as exc:
+        if spec_file is None:               # "options: key 'strategy' = 'x'" -> "--strategy 'x'"
+            import re
+
+            m = re.match(r"options: key '(\w+)' = (.*?): (.*)$", str(exc))
+            if m and m.group(1) in given:
+                raise ConfigError(f"--{m.group(1).replace('_', '-')} {m.group(2)}: {m.group(3)}") from None
+            raise
+        if not given:
+            raise
+        # the file alone was valid: an option (or its clash with the file) is at fault
+        shown = ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in given.items())
+        raise ConfigError(f"{exc} (with the options {shown})") from None
 
 
 def _results_json(ctx, metrics: dict[str, dict[str, Any]], options: dict[str, Any],

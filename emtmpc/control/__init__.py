@@ -60,7 +60,11 @@ def _resolve(name: str) -> Factory:
     if name in CONTROLLERS:
         return CONTROLLERS[name]
     if name not in LAZY_CONTROLLERS:
-        raise ConfigError(f"unknown strategy {name!r}; known strategies: {', '.join(known_strategies())}")
+        import difflib
+
+        close = difflib.get_close_matches(name, known_strategies(), n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise ConfigError(f"unknown strategy {name!r}{hint} (known: {', '.join(known_strategies())})")
     target = LAZY_CONTROLLERS[name]
     module_name, _, func_name = target.partition(":")
     try:

@@ -33,6 +33,39 @@ def build_context(spec: RunSpec) -> StrategyContext:
                         ahp_weights={str(k): v for k, v in spec.ahp_weights.items()} if spec.ahp_weights else None)
 
 
+def check_spec(spec: RunSpec, where: str) -> None:
+    """Validate what the spec changes in the files it names (``mpc.*`` on the MPC config,
+    ``vehicle_overrides.*`` on the vehicle, ``dp.*`` on the DP settings) before any work: one
+    ConfigError naming ``where`` (the user's spec file), the key as written there, the value
+    and the limit."""
+    from emtmpc.config import load_vehicle
+
+    if spec.vehicle_overrides:
+        load_vehicle(spec.vehicle, dict(spec.vehicle_overrides), where=where, prefix="vehicle_overrides.")
+    if spec.mpc:
+        from emtmpc.config import load_with_overrides
+        from emtmpc.control.mpc.controller import MPCConfig
+        from emtmpc.resources import resolve
+
+        load_with_overrides(MPCConfig, resolve("controllers", spec.mpc_config), dict(spec.mpc),
+                            where=where, prefix="mpc.")
+    if spec.dp:
+        from pydantic import BaseModel, ValidationError
+
+        from dp_offline import DPSettings
+        from emtmpc.config import _blame_override
+
+        class _Plain(DPSettings):              # DPSettings' own __init__ words the error itself
+            def __init__(self, **data: Any) -> None:
+                BaseModel.__init__(self, **data)
+
+        try:
+            _Plain(**dict(spec.dp))
+        except ValidationError as exc:
+            line = _blame_override(where, "dp.", exc, dict(spec.dp), DPSettings)
+            raise ConfigError(line or f"{where}: dp: {exc.errors()[0]['msg']}") from None
+
+
 def needs_oracle(spec: RunSpec) -> bool:
     """Whether the run's controller reads the cycle under test (declared, never implicit)."""
     return (spec.strategy in ORACLE_STRATEGIES or spec.preview_kind == "perfect"

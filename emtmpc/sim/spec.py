@@ -74,6 +74,25 @@ class RunSpec(_Frozen):
     causal: str = ""              # an exported causal cost-to-go (emt dp --export-causal)
     name: str = ""                # the run's label (default: the strategy)
 
+    @field_validator("vehicle_overrides", "mpc", "dp", mode="before")
+    @classmethod
+    def _dotted(cls, v: Any) -> Any:
+        """TOML's ``[vehicle_overrides] battery.soc0 = 0.6`` (or ``[mpc.osqp] max_iter = 200``)
+        is a nested table: the same keys, dotted."""
+        if not isinstance(v, dict):
+            return v
+        out: dict[str, Any] = {}
+
+        def walk(prefix: str, node: dict) -> None:
+            for k, x in node.items():
+                if isinstance(x, dict):
+                    walk(f"{prefix}{k}.", x)
+                else:
+                    out[f"{prefix}{k}"] = x
+
+        walk("", v)
+        return out
+
     @field_validator("strategy")
     @classmethod
     def _known_strategy(cls, v: str) -> str:
