@@ -84,6 +84,8 @@ def _usage(path: Path) -> tuple[int, int]:
     files = size = 0
     for root, _dirs, names in os.walk(path):
         for name in names:
+            if name == TAG_NAME:          # the tag marks the folder; it is not a cached file
+                continue
             try:
                 size += os.lstat(os.path.join(root, name)).st_size
             except OSError:
