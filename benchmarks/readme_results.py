@@ -24,9 +24,6 @@ DATA = ROOT / "docs" / "results" / "readme.json"
 README = ROOT / "README.md"
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 COMPARE = ("dp", "mpc", "mpc-oracle", "ecms", "rule", "rule-paper")
-LABELS = {"dp": "DP (the benchmark)", "mpc": "causal MPC (H = 20)", "mpc-oracle": "oracle MPC",
-          "ecms": "A-ECMS", "rule": "rule (tuned)", "rule-paper": "rule (paper §6.2)",
-          "mpc-no-terminal": "causal MPC, no terminal cost", "mpc-greedy": "greedy MPC (H = 1)"}
 
 
 def run() -> dict:
@@ -38,7 +35,7 @@ def run() -> dict:
 
     doc: dict = {"compare": {}, "crossval": {}}
     t0 = time.perf_counter()
-    for objective in ("fuel", "paper"):
+    for objective in OBJECTIVES:
         base = RunSpec(cycle="reference", objective=objective)    # type: ignore[arg-type]
         ctx = build_context(base)
         rows = {}
@@ -47,7 +44,8 @@ def run() -> dict:
                 print(f"compare {objective} {s}", file=sys.stderr, flush=True)
                 m = simulate(base.replace(strategy=s), ctx=ctx).metrics
                 rows[s] = {k: m.get(k) for k in ("fuel_l", "fuel_g", "delta_soc", "fuel_equiv_g",
-                                                  "charge_sustaining", "cost_v")}
+                                                  "charge_sustaining", "cost_v", "shortfall_energy_kwh",
+                                                  "controller_errors")}
         doc["compare"][objective] = rows
         print(f"crossval {objective}", file=sys.stderr, flush=True)
         cv = crossval(["reference", "hwfet_tracked", "udds_tracked", "us06_tracked"], objective,
@@ -60,40 +58,60 @@ def run() -> dict:
 
 
 def _pct(x) -> str:
-    return "—" if x is None else f"{x:+.2f} %"
+    from emtmpc.report import fmt_number
+
+    return "—" if x is None else fmt_number(x, "+.2f") + " %"
+
+
+#: the objectives in the CLI's order: its default (RunSpec().objective, "paper") first
+OBJECTIVES = {"paper": "the paper's V of eq (16), eq (15) weights; the CLI's default",
+              "fuel": "fuel only, charge-sustaining (the standard benchmark)"}
+
+
+def _md(cell: str) -> str:
+    return cell.replace("*", "\\*")
 
 
 def render(doc: dict) -> str:
+    """The tables as `emt compare` and `emt crossval` print them: the CLI's strategy names in the
+    CLI's order, the CLI's columns (comparison_table, the objective's own measure first)."""
+    from emtmpc.cli.compare import DEFAULT_STRATEGIES
+    from emtmpc.report import comparison_table, dp_gaps
+
     out: list[str] = []
-    for objective, title in (("fuel", "fuel only, charge-sustaining (the standard benchmark)"),
-                             ("paper", "the paper's V of eq (16), eq (15) weights")):
-        rows = doc["compare"].get(objective, {})
-        if not rows:
+    for objective, title in OBJECTIVES.items():
+        saved = doc["compare"].get(objective, {})
+        if not saved:
             continue
-        dp = rows.get("dp", {}).get("fuel_equiv_g")
-        out.append(f"**Reference cycle (1486 s), objective `{objective}`: {title}.**")
+        rows = {s: saved[s] for s in DEFAULT_STRATEGIES if s in saved}
+        table = {"options": {"objective": objective}, "strategies": rows, **dp_gaps(rows)}
+        headers, cells, _ = comparison_table(table, wide=False)
+        out.append(f"**`emt compare --objective {objective}`, reference cycle (1486 s): {title}.**")
         out.append("")
-        out.append("| strategy | fuel L | ΔSOC | SOC-corrected fuel g | vs DP (corrected) | V-cost |")
-        out.append("|---|---:|---:|---:|---:|---:|")
-        for s, m in rows.items():
-            vs = None if dp is None or s == "dp" else 100.0 * (m["fuel_equiv_g"] - dp) / dp
-            star = "" if m.get("charge_sustaining", True) else " \\*"
-            out.append(f"| {LABELS.get(s, s)}{star} | {m['fuel_l']:.2f} | {m['delta_soc']:+.4f} | "
-                       f"{m['fuel_equiv_g']:.0f} | {'—' if vs is None else f'{vs:+.2f} %'} | {m['cost_v']:.2f} |")
+        out.append("| " + " | ".join(headers) + " |")
+        out.append("|---|" + "---:|" * (len(headers) - 1))
+        for row in cells:
+            out.append("| " + " | ".join(_md(c) for c in row) + " |")
         out.append("")
-    for objective in ("fuel", "paper"):
+    for objective in OBJECTIVES:
         cv = doc["crossval"].get(objective)
         if not cv:
             continue
         strategies = [s for s in cv["strategies"] if s != "dp"]
-        out.append(f"**Leave-one-cycle-out (`emt crossval --objective {objective}`): SOC-corrected "
-                   f"fuel against the DP; each causal strategy trained or tuned on the other three "
-                   f"cycles.**")
+        paper = objective == "paper"
+        what = ("V-cost against the DP (SOC-corrected fuel against the DP beside it)" if paper
+                else "SOC-corrected fuel against the DP")
+        out.append(f"**`emt crossval --objective {objective}`: {what}; each causal strategy trained "
+                   f"or tuned on the other three cycles.**")
         out.append("")
-        out.append("| cycle | " + " | ".join(LABELS.get(s, s) for s in strategies) + " |")
+        out.append("| cycle | " + " | ".join(strategies) + " |")
         out.append("|---|" + "---:|" * len(strategies))
         for r in cv["rows"]:
-            out.append(f"| {r['cycle']} | " + " | ".join(_pct(r["vs_dp"].get(s)) for s in strategies) + " |")
+            if paper:
+                cells = [f"{_pct(r['cost_v_vs_dp'].get(s))} ({_pct(r['vs_dp'].get(s))})" for s in strategies]
+            else:
+                cells = [_pct(r["vs_dp"].get(s)) for s in strategies]
+            out.append(f"| {r['cycle']} | " + " | ".join(cells) + " |")
         out.append("")
     return "\n".join(out).rstrip() + "\n"
 

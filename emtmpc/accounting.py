@@ -70,6 +70,16 @@ class ChargeValue:
     method: str = METHOD
 
 
+def fuel_equiv_definition(g_per_kwh: float | None = None) -> str:
+    """The definition of SOC-corrected fuel as :func:`fuel_equiv_g` computes it, in words (the
+    report and the CLI print this one text, so the definition cannot drift from the number)."""
+    lam = f" (on this cycle λ = {g_per_kwh:.1f} g/kWh)" if g_per_kwh is not None else ""
+    return (f"SOC-corrected fuel: fuel + λ·(SOC_0 − SOC_end), with λ the marginal value of charge "
+            f"of the fuel-optimal DP on the same cycle, −dV*_fuel/dSOC at SOC_0 (central difference "
+            f"over SOC_0 ± {SLOPE_HALF_WIDTH:g}){lam}: a net discharge costs the fuel that charge is "
+            f"worth on this cycle, a net charge is credited at the same price; lower is better")
+
+
 def fuel_equiv_g(fuel_g: float, soc0: float, soc_final: float, g_per_soc: float) -> float:
     """SOC-corrected fuel [g]: ``fuel_g + g_per_soc * (soc0 - soc_final)`` (a net discharge
     costs fuel, a net charge is credited)."""

@@ -195,12 +195,12 @@ def plot_soc(results: Mapping[str, SimResult], path: Path,
 
     # right: zoomed on the trajectories, SOC_0, the DP's final window, the window if in view
     ax.set_ylim(y0, y1)
-    ax.set_xlim(0.0, t_end * 1.04)
+    ax.set_xlim(0.0, t_end * 1.05)
     ax.axhline(soc0, color="0.3", ls=":", lw=0.9, label=f"SOC_0 = {soc0:.2f}")
-    if dp_window is not None:     # a final condition: drawn at the end of the cycle
-        x_win = [t_end * 0.98, t_end * 1.04]
+    if dp_window is not None:     # a final condition: a bar just after the last stage, named
+        x_win = [t_end * 1.01, t_end * 1.045]          # in the legend (it covers no trajectory)
         ax.fill_between(x_win, *dp_window, color="tab:purple", alpha=0.18, lw=0,
-                        label=f"DP final window {dp_window[0]:.2f}-{dp_window[1]:.2f}")
+                        label=f"DP final window {dp_window[0]:.2f}-{dp_window[1]:.2f}\n(bar after the end)")
         for b in dp_window:
             ax.plot(x_win, [b, b], color="tab:purple", lw=1.0)
     for b in (lo, hi):
@@ -221,7 +221,8 @@ def plot_powers(results: Mapping[str, SimResult], path: Path,
     """The cycle's demand on top, then the component powers of each strategy (shared axes)."""
     facts = run_facts(results)
     n = len(results)
-    window = max(1, round(smooth_s / facts["dt"]))
+    # the average only where it helps: a cycle long enough to be a tangle at 1 s
+    window = max(1, round(smooth_s / facts["dt"])) if len(next(iter(results.values())).trace.t) > 300 else 1
     fig = Figure(figsize=(13, 2.1 * (n + 1) + 1.0), layout="constrained")
     gs = fig.add_gridspec(n + 1, 1)
     top = fig.add_subplot(gs[0])
@@ -248,9 +249,10 @@ def plot_powers(results: Mapping[str, SimResult], path: Path,
     for ax, (name, res) in zip(axes, results.items()):
         tr = res.trace
         for key, label, color in POWER_TRACES:
-            y = tr.plant[key] / KW
-            ax.plot(tr.t, y, lw=0.4, color=color, alpha=0.25)
-            ax.plot(tr.t, moving_average(y, window), lw=1.3, color=color, label=label)
+            y = tr.plant[key] / KW       # the 1 s values: what the plant did, every switch in view
+            ax.plot(tr.t, y, lw=0.6, color=color, alpha=0.9, label=label)
+            if window > 1:               # the trend, thin and dark, on top
+                ax.plot(tr.t, moving_average(y, window), lw=0.8, color=color, alpha=0.9, ls=(0, (4, 2)))
         ax.axhline(0.0, color="k", lw=0.5)
         ax.set_ylabel("power [kW]")
         fuel = (res.metrics or {}).get("fuel_l")
@@ -259,7 +261,7 @@ def plot_powers(results: Mapping[str, SimResult], path: Path,
         ax.tick_params(labelbottom=False)
     if axes:
         axes[0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False,
-                       title=f"thick: {smooth_s:g} s moving average\nfaint: 1 s values",
+                       title=f"solid: the 1 s values\ndashed: {smooth_s:g} s moving average",
                        title_fontsize=8)
         axes[-1].tick_params(labelbottom=True)
         axes[-1].set_xlabel("time [s]")
@@ -298,13 +300,14 @@ def plot_engine_map(results: Mapping[str, SimResult], model: EMTModel, path: Pat
         axes.append(ax)
         cs = ax.contour(m["rpm"], m["torque_nm"], m["bsfc"], levels=list(BSFC_LEVELS),
                         colors="0.55", linewidths=0.7, zorder=1)
-        ax.clabel(cs, fmt="%d", fontsize=7, inline=True, inline_spacing=2)
+        p = pts[name]
+        spots = _label_spots(cs, p, s_ref, (x0, x1), (-0.06 * t_top, t_top * 1.08))
+        ax.clabel(cs, fmt="%d", fontsize=7, inline=True, inline_spacing=2, manual=spots)
         ax.plot(m["rpm"], m["full_load_nm"], "k-", lw=1.6, zorder=2)
         if isinstance(band, tuple):
             ax.axvspan(band[0], band[1], color="0.5", alpha=0.08, lw=0, zorder=0)
             for b in band:
                 ax.axvline(b, color="0.35", ls="--", lw=0.8, zorder=1)
-        p = pts[name]
         load, idle = ~p["idle"], p["idle"]
         ax.scatter(p["rpm"][load], p["torque_nm"][load], s=_bubble_area(p["seconds"][load], s_ref),
                    color=f"C{i}", alpha=0.55, edgecolors="k", linewidths=0.3, zorder=3)
@@ -337,6 +340,34 @@ def plot_engine_map(results: Mapping[str, SimResult], model: EMTModel, path: Pat
     fig.suptitle(f"Engine operating points, area = time spent ({BIN_RPM:g} rpm x {BIN_NM:g} N m "
                  "bins) — " + _title_suffix(facts))
     return _save(fig, path)
+
+
+def _label_spots(cs, pts: Mapping[str, np.ndarray], s_ref: float, xlim: tuple[float, float],
+                 ylim: tuple[float, float]) -> list[tuple[float, float]]:
+    """One label position per contour level: the point of its line farthest from every
+    operating-point bubble (distance less the bubble's radius, in axes fractions) and from the
+    plot's edges, so that no label sits on a marker."""
+    px = (pts["rpm"] - xlim[0]) / (xlim[1] - xlim[0])
+    py = (np.where(pts["idle"], 0.0, pts["torque_nm"]) - ylim[0]) / (ylim[1] - ylim[0])
+    # bubble radius in axes fractions: area [pt^2] -> radius [pt], over an axes ~330 pt wide
+    pr = np.sqrt(_bubble_area(pts["seconds"], s_ref) / np.pi) / 330.0
+    spots = []
+    for segs in cs.allsegs:
+        verts = [v for v in segs if len(v) > 2]
+        if not verts:
+            continue
+        v = np.concatenate(verts)
+        vx = (v[:, 0] - xlim[0]) / (xlim[1] - xlim[0])
+        vy = (v[:, 1] - ylim[0]) / (ylim[1] - ylim[0])
+        inside = (vx > 0.06) & (vx < 0.94) & (vy > 0.06) & (vy < 0.94)
+        if not inside.any():
+            continue
+        d = np.hypot(vx[:, None] - px[None, :], vy[:, None] - py[None, :]) - pr[None, :]
+        clear = d.min(axis=1) if px.size else np.ones(vx.size)
+        clear = np.where(inside, clear, -np.inf)
+        k = int(np.argmax(clear))
+        spots.append((float(v[k, 0]), float(v[k, 1])))
+    return spots
 
 
 def _reference_seconds(s_max: float) -> list[float]:

@@ -47,6 +47,8 @@ log = logging.getLogger(__name__)
 #: the criteria of V = a1 J1 + a2 J2 + a3 J3 (paper §3.2, configs/ahp): normalised, lower is better
 OBJECTIVES = (("J1", "fuel economy"), ("J2", "power reserve"), ("J3", "generating reserve"))
 PLOT_IDS = ("plot-soc", "plot-powers", "plot-engine-map", "plot-objectives", "plot-latency")
+#: shown when the comparison has a DP and a rule run (or a lossless floor)
+OPTIONAL_PLOT_IDS = ("plot-paper",)
 _PLOTLY_CONFIG = {"displaylogo": False, "responsive": True,
                   "toImageButtonOptions": {"format": "png", "scale": 2}}
 
@@ -54,14 +56,17 @@ _PLOTLY_CONFIG = {"displaylogo": False, "responsive": True,
 # ------------------------------------------------------------------------ comparison table
 @dataclass(frozen=True)
 class Column:
-    """One column of the comparison table: where its figure is, how it is printed, what it is."""
+    """One column of the comparison table: where its figure is, how it is printed, what it is.
+    ``definition`` is a text or ``definition(doc)`` (a text with the run's own figures);
+    ``wide``: shown by the CLI only with ``--wide`` (the report shows every column)."""
 
     key: str
     header: str
     unit: str
-    definition: str
+    definition: str | Callable[[Mapping[str, Any]], str]
     get: Callable[[str, Mapping[str, Any], Mapping[str, Any]], Any]   # (name, metrics, doc)
     fmt: str
+    wide: bool = False
 
     def cell(self, name: str, m: Mapping[str, Any], doc: Mapping[str, Any]) -> str:
         try:
@@ -70,7 +75,19 @@ class Column:
             value = None
         if value is None or (isinstance(value, float) and not math.isfinite(value)):
             return "—"
-        return format(value, self.fmt)
+        return fmt_number(value, self.fmt)
+
+    def define(self, doc: Mapping[str, Any]) -> str:
+        return self.definition(doc) if callable(self.definition) else self.definition
+
+
+def fmt_number(value: Any, fmt: str) -> str:
+    """``format(value, fmt)`` without a signed zero: "-0.0" and "+0.0" print as "0.0" (a figure
+    that rounds to zero has no direction)."""
+    text = format(value, fmt)
+    if text[:1] in "+-" and not any(ch in "123456789" for ch in text):
+        return text[1:]
+    return text
 
 
 def _metric(key: str, *sub: str):
@@ -90,23 +107,47 @@ def _startup(_name, m, _doc):
     return m.get("startup_ms", m.get("step_time_ms", {}).get("startup"))
 
 
+def charge_value_g_per_kwh(doc: Mapping[str, Any]) -> float | None:
+    """λ of the comparison [g/kWh] (every strategy's metrics carry the same one)."""
+    for m in (doc.get("strategies") or {}).values():
+        if m.get("charge_value_g_per_kwh") is not None:
+            return float(m["charge_value_g_per_kwh"])
+    return None
+
+
+def _equiv_definition(doc: Mapping[str, Any]) -> str:
+    from emtmpc.accounting import fuel_equiv_definition
+
+    return fuel_equiv_definition(charge_value_g_per_kwh(doc))
+
+
+def _sustain_definition(doc: Mapping[str, Any]) -> str:
+    from emtmpc.accounting import SUSTAIN_WINDOW
+
+    return (f"SOC_end − SOC_0; a run is charge-sustaining when it ends within SOC_0 ± "
+            f"{SUSTAIN_WINDOW:g} (the DP's final window); * marks one that is not")
+
+
 COLUMNS = (
-    Column("fuel_g", "fuel", "g", "fuel burnt over the cycle; lower is better", _metric("fuel_g"), ".0f"),
-    Column("fuel_l", "fuel", "L", "the same in litres (diesel density of the vehicle config)",
-           _metric("fuel_l"), ".2f"),
-    Column("fuel_equiv_g", "SOC-corr. fuel", "g",
-           "SOC-corrected fuel: fuel plus the value of the net charge used, fuel + γ1·(SOC_end − "
-           "SOC_0) with the vehicle's γ1 < 0 (a net discharge costs fuel, a net charge earns it); "
-           "lower is better", _metric("fuel_equiv_g"), ".0f"),
-    Column("delta_soc", "ΔSOC end", "-", "SOC_end − SOC_0 (charge-sustaining: near 0)",
-           _metric("delta_soc"), "+.4f"),
+    Column("fuel_g", "fuel", "g", "fuel burnt over the cycle; lower is better", _metric("fuel_g"), ".0f",
+           wide=True),
+    Column("fuel_l", "fuel", "L", "fuel burnt over the cycle in litres (diesel density of the vehicle "
+           "config); lower is better", _metric("fuel_l"), ".2f"),
     Column("cost_v", "V-cost", "-",
            "sum over the cycle of the paper's comprehensive objective V = a1·J1 + a2·J2 + a3·J3 "
            "(normalised J, AHP weights of each stage's offline driving pattern) times dt; the "
            "same yardstick for every strategy, the DP's is its lower bound; lower is better",
            _metric("cost_v"), ".2f"),
-    Column("fuel_equiv_vs_dp_pct", "SOC-corr. vs DP", "%",
-           "SOC-corrected fuel against the DP's", _vs("fuel_equiv_vs_dp_pct"), "+.1f"),
+    Column("cost_v_vs_dp_pct", "V vs DP", "%",
+           "V-cost above the DP's, in % of |V-cost of the DP| (the paper objective's own measure: "
+           "the DP minimised V, so no run is below it but by the DP's grid error)",
+           _vs("cost_v_vs_dp_pct"), "+.2f"),
+    Column("fuel_equiv_g", "corr. fuel", "g", _equiv_definition, _metric("fuel_equiv_g"), ".0f"),
+    Column("fuel_equiv_vs_dp_pct", "corr. vs DP", "%",
+           "SOC-corrected fuel against the DP's, in % (the fuel objective's own measure; under the "
+           "paper objective the DP did not minimise fuel, and a run may burn less by spending the "
+           "power and generating reserves V also prices)", _vs("fuel_equiv_vs_dp_pct"), "+.2f"),
+    Column("delta_soc", "ΔSOC", "-", _sustain_definition, _metric("delta_soc"), "+.4f"),
     Column("shortfall_energy_kwh", "shortfall", "kWh",
            "driving energy demanded but not delivered (0: the cycle was driven)",
            _metric("shortfall_energy_kwh"), ".3f"),
@@ -114,24 +155,111 @@ COLUMNS = (
            "controller steps that raised or returned an invalid command (rule-based fallback used)",
            _metric("controller_errors"), "d"),
     Column("step_median_ms", "step median", "ms", "median wall time of one controller step",
-           _metric("step_time_ms", "median"), ".2f"),
+           _metric("step_time_ms", "median"), ".2f", wide=True),
     Column("step_p99_ms", "step p99", "ms", "99th percentile of the controller step time",
-           _metric("step_time_ms", "p99"), ".2f"),
+           _metric("step_time_ms", "p99"), ".2f", wide=True),
     Column("startup_ms", "startup", "ms",
            "the first step's set-up (solver set-up, compilation), apart from the step statistics",
-           _startup, ".1f"),
+           _startup, ".1f", wide=True),
 )
 
+#: the columns of each objective's own measure, which lead the table under that objective
+_LEAD = {"paper": ("cost_v", "cost_v_vs_dp_pct"), "fuel": ("fuel_equiv_g", "fuel_equiv_vs_dp_pct")}
 
-def comparison_table(doc: Mapping[str, Any]) -> tuple[list[str], list[list[str]], list[Column]]:
+
+def dp_gaps(metrics: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, float | None]]:
+    """Each strategy against the run named ``dp``, in %: ``fuel_vs_dp_pct``,
+    ``fuel_equiv_vs_dp_pct`` (SOC-corrected fuel) and ``cost_v_vs_dp_pct`` (V-cost, in % of
+    |V of the DP|: V is negative when reserve is left). None where there is no DP or no figure."""
+    dp = metrics.get("dp")
+
+    def gap(key: str, absolute: bool = False) -> dict[str, float | None]:
+        ref = None if dp is None else dp.get(key)
+        return {n: (100.0 * (m[key] - ref) / (abs(ref) if absolute else ref)
+                    if ref and m.get(key) is not None else None) for n, m in metrics.items()}
+
+    return {"fuel_vs_dp_pct": gap("fuel_g"), "fuel_equiv_vs_dp_pct": gap("fuel_equiv_g"),
+            "cost_v_vs_dp_pct": gap("cost_v", absolute=True)}
+
+
+def objective_of(doc: Mapping[str, Any]) -> str:
+    return str((doc.get("options") or {}).get("objective") or doc.get("objective") or "paper")
+
+
+def comparison_table(doc: Mapping[str, Any], *, wide: bool = True,
+                     ) -> tuple[list[str], list[list[str]], list[Column]]:
     """Headers (with units), rows of formatted cells and the columns used, for the strategies of
-    ``doc``. Columns no strategy has a figure for are left out. The CLI's table and the report's
-    are this one, so the two never disagree."""
+    ``doc``. The objective's own measure against the DP leads (V-cost under ``paper``, the
+    SOC-corrected fuel under ``fuel``), the other beside it. Columns no strategy has a figure
+    for are left out; ``wide=False`` leaves out the timing columns and the fuel in grams (the
+    CLI's default, to fit 80 columns). A run that is not charge-sustaining is marked ``*``. The
+    CLI's table and the report's are this one, so the two never disagree."""
     strategies = doc.get("strategies") or {}
-    cols = [c for c in COLUMNS if any(c.cell(n, m, doc) != "—" for n, m in strategies.items())]
+    lead = _LEAD.get(objective_of(doc), _LEAD["paper"])
+    ordered = sorted(COLUMNS, key=lambda c: 0 if c.key in ("fuel_g", "fuel_l") else 1 if c.key in lead else 2)
+    cols = [c for c in ordered if (wide or not c.wide)
+            and any(c.cell(n, m, doc) != "—" for n, m in strategies.items())]
     headers = ["strategy"] + [f"{c.header} {c.unit}" if c.unit != "-" else c.header for c in cols]
-    rows = [[name] + [c.cell(name, m, doc) for c in cols] for name, m in strategies.items()]
+    rows = [[name + ("" if m.get("charge_sustaining", True) else " *")]
+            + [c.cell(name, m, doc) for c in cols] for name, m in strategies.items()]
     return headers, rows, cols
+
+
+def story(doc: Mapping[str, Any]) -> list[str]:
+    """Two or three sentences that tell what the comparison found, from its own figures: the
+    objective and the benchmark's DP; who is how far from the DP in the objective's own measure
+    (V-cost under ``paper``, SOC-corrected fuel under ``fuel``), the other beside it; which runs
+    do not sustain charge; λ and where it came from."""
+    from emtmpc.accounting import SUSTAIN_WINDOW
+
+    objective = objective_of(doc)
+    paper = objective != "fuel"
+    st = doc.get("strategies") or {}
+    dp = st.get("dp")
+    cyc = doc.get("cycle") or "the cycle"
+
+    def pct(x: Any) -> str:
+        return "—" if x is None else fmt_number(float(x), "+.2f") + " %"
+
+    if paper:
+        first = (f"Objective paper: every run is measured by V = a1·J1 + a2·J2 + a3·J3 (AHP preset "
+                 f"{doc.get('ahp') or 'paper'}), which the DP minimised on {cyc}")
+    else:
+        first = (f"Objective fuel: the DP minimised fuel alone on {cyc}, ending within SOC_0 ± "
+                 f"{SUSTAIN_WINDOW:g}")
+    if dp:
+        eq = dp.get("fuel_equiv_g")
+        first += (f" (V-cost {fmt_number(dp['cost_v'], '.2f')}, SOC-corrected fuel "
+                  + (f"{eq:.0f} g, " if eq is not None else "") + f"fuel {dp['fuel_l']:.2f} L).")
+    else:
+        first += "; no DP ran in this comparison, so no gap to it is given."
+    out = [first]
+    others = [n for n in st if n != "dp"]
+    if dp and others:
+        own_key, other_key = (("cost_v_vs_dp_pct", "fuel_equiv_vs_dp_pct") if paper
+                              else ("fuel_equiv_vs_dp_pct", "cost_v_vs_dp_pct"))
+        own, other = doc.get(own_key) or {}, doc.get(other_key) or {}
+        other_name = "corrected fuel" if paper else "V-cost"
+        gaps = ", ".join(f"{n} {pct(own.get(n))} ({pct(other.get(n))} {other_name})" for n in others)
+        second = f"Against the DP in {'V-cost' if paper else 'SOC-corrected fuel'}: {gaps}."
+        below = [n for n in others if paper and (other.get(n) is not None and other[n] < 0)]
+        if below:
+            second += (f" {', '.join(below)} burn{'s' if len(below) == 1 else ''} less corrected fuel "
+                       f"than the DP without beating it: the DP minimised V, which prices the power "
+                       f"and generating reserves (J2, J3) as well as fuel.")
+        out.append(second)
+    not_cs = [f"{n} (ΔSOC {fmt_number(m['delta_soc'], '+.4f')})" for n, m in st.items()
+              if not m.get("charge_sustaining", True)]
+    third = (f"Not charge-sustaining (ending outside SOC_0 ± {SUSTAIN_WINDOW:g}): {', '.join(not_cs)}"
+             if not_cs else f"Every run sustains charge (ends within SOC_0 ± {SUSTAIN_WINDOW:g})")
+    lam = charge_value_g_per_kwh(doc)
+    if lam is not None:
+        third += (f"; λ = {lam:.1f} g/kWh, the marginal value of charge of the fuel-optimal DP on "
+                  f"this cycle, prices each run's SOC change in the corrected fuel.")
+    else:
+        third += "; no λ (the fuel DP gave no value of charge), so no corrected fuel."
+    out.append(third)
+    return out
 
 
 def j_per_pattern(metrics: Mapping[str, Any]) -> dict[str, dict[str, float]]:
@@ -194,16 +322,19 @@ def _soc_figure(results, facts, dp_window):
     for b, txt in ((lo, f"SOC window min {lo:.2f}"), (hi, f"SOC window max {hi:.2f}")):
         fig.add_hline(y=b, line={"color": "green", "width": 1.5}, annotation_text=txt,
                       annotation_position="top left" if b == lo else "bottom left")
-    fig.add_hline(y=soc0, line={"color": "grey", "width": 1, "dash": "dot"},
-                  annotation_text=f"SOC_0 = {soc0:.2f}", annotation_position="bottom right")
-    if dp_window is not None:
-        fig.add_shape(type="rect", x0=t_end * 0.98, x1=t_end * 1.04, y0=dp_window[0],
-                      y1=dp_window[1], fillcolor="purple", opacity=0.2, line_width=1,
+    # SOC_0 and the DP's final window are named in the legend, never by a label on the plot
+    # (a label there sits on the trajectories, which all start at SOC_0 and end near the window)
+    fig.add_hline(y=soc0, line={"color": "grey", "width": 1, "dash": "dot"})
+    fig.add_trace(go.Scatter(x=[None], y=[None], mode="lines", name=f"SOC_0 = {soc0:.2f}",
+                             line={"color": "grey", "width": 1, "dash": "dot"}))
+    if dp_window is not None:      # a bar just right of the last stage: where the runs end
+        fig.add_shape(type="rect", x0=t_end * 1.01, x1=t_end * 1.045, y0=dp_window[0],
+                      y1=dp_window[1], fillcolor="purple", opacity=0.25, line_width=1,
                       line_color="purple")
-        fig.add_annotation(x=t_end * 1.04, y=dp_window[1], yanchor="bottom", xanchor="right",
-                           showarrow=False,
-                           text=f"DP final window {dp_window[0]:.2f}–{dp_window[1]:.2f}",
-                           font={"color": "purple"})
+        fig.add_trace(go.Scatter(x=[None], y=[None], mode="markers",
+                                 name=f"DP final window {dp_window[0]:.2f}–{dp_window[1]:.2f} (bar at the end)",
+                                 marker={"symbol": "square", "size": 12, "color": "rgba(128,0,128,0.35)",
+                                         "line": {"color": "purple", "width": 1}}))
         s_min, s_max = min(s_min, dp_window[0]), max(s_max, dp_window[1])
     pad = max(0.004, 0.08 * (s_max - s_min))
     zoom = [s_min - pad, s_max + pad]
@@ -289,7 +420,9 @@ def _engine_figure(results, model, band_rpm):
                         subplot_titles=[f"{nm}: no load {float(pts[nm]['seconds'][pts[nm]['idle']].sum()):.0f} s"
                                         for nm in names])
     m = bsfc_map(model) if model is not None else None
-    iso = _iso_lines(m, BSFC_LEVELS) if m is not None else None
+    every = (np.concatenate([p["rpm"] for p in pts.values()]),
+             np.concatenate([np.where(p["idle"], 0.0, p["torque_nm"]) for p in pts.values()]))
+    iso = _iso_lines(m, BSFC_LEVELS, avoid=every) if m is not None else None
     sizeref = 2.0 * s_ref / 40.0 ** 2           # plotly "area" mode: the longest dwell ~40 px wide
     for i, nm in enumerate(names):
         r, c = i // cols + 1, i % cols + 1
@@ -343,10 +476,13 @@ def _engine_figure(results, model, band_rpm):
     return fig
 
 
-def _iso_lines(m: Mapping[str, np.ndarray], levels) -> dict[str, list]:
+def _iso_lines(m: Mapping[str, np.ndarray], levels,
+               avoid: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, list]:
     """BSFC contour lines as one polyline (None-separated) and a label per level. Lines rather
     than plotly contour traces: plotly spaces contour levels evenly, and one contour trace per
-    level per panel would embed the whole BSFC grid dozens of times."""
+    level per panel would embed the whole BSFC grid dozens of times. Each label sits at the
+    point of its line farthest from the operating points ``avoid`` (rpm, N m) and from the
+    edges, so that no label covers a marker."""
     import contourpy
 
     gen = contourpy.contour_generator(m["rpm"], m["torque_nm"], np.ma.masked_invalid(m["bsfc"]),
@@ -354,15 +490,26 @@ def _iso_lines(m: Mapping[str, np.ndarray], levels) -> dict[str, list]:
     xs: list = []
     ys: list = []
     lx, ly, lab = [], [], []
-    for k, level in enumerate(levels):
+    for level in levels:
         lines = [np.asarray(seg, dtype=float) for seg in gen.lines(float(level))
                  if seg is not None and len(seg) > 1]
         for seg in lines:
             xs += [*np.round(seg[:, 0], 1).tolist(), None]
             ys += [*np.round(seg[:, 1], 1).tolist(), None]
         if lines:
-            longest = max(lines, key=len)
-            at = longest[int((0.35 if k % 2 else 0.65) * (len(longest) - 1))]
+            v = np.concatenate(lines)
+            sx = float(np.ptp(m["rpm"])) or 1.0
+            sy = float(np.nanmax(m["torque_nm"])) or 1.0
+            fx = (v[:, 0] - float(m["rpm"][0])) / sx
+            fy = v[:, 1] / sy
+            inside = (fx > 0.05) & (fx < 0.95) & (fy > 0.05) & (fy < 0.95)
+            score = np.where(inside, 1.0, -1.0)
+            if avoid is not None and avoid[0].size:
+                ax_ = (avoid[0] - float(m["rpm"][0])) / sx
+                ay_ = avoid[1] / sy
+                d = np.hypot(fx[:, None] - ax_[None, :], fy[:, None] - ay_[None, :]).min(axis=1)
+                score = np.where(inside, d, -1.0 + d)
+            at = v[int(np.argmax(score))] if score.size else v[0]
             lx.append(float(at[0]))
             ly.append(float(at[1]))
             lab.append(f"{level:g}")
@@ -417,6 +564,61 @@ def _latency_figure(results):
     return fig
 
 
+def _paper_figure(doc):
+    """The paper-fidelity figures as a chart: fuel [L] of each DP and rule run of this cycle and
+    the lossless floor, beside the paper's DP and rule (its own vehicle and cycle), with the
+    saving of the DP over each rule."""
+    import plotly.graph_objects as go
+    from plotly.subplots import make_subplots
+
+    ap = doc.get("against_paper") or {}
+    ref = doc.get("reference") or {}
+    comps = ap.get("comparisons") or []
+    if not comps and "lossless_floor_l" not in ap:
+        return None
+    st = doc.get("strategies") or {}
+    here = {}
+    for c in comps:
+        here[c["dp_label"]] = c["dp_l"]
+        here[c["rule"]] = c["rule_l"]
+    names = list(here) + (["lossless floor"] if "lossless_floor_l" in ap else [])
+    values = list(here.values()) + ([ap["lossless_floor_l"]] if "lossless_floor_l" in ap else [])
+    equiv = [None] * len(names)
+    for i, nm in enumerate(names):
+        key = {"lossless floor": None}.get(nm, nm)
+        m = st.get(key) or (st.get("dp") if nm.startswith("DP (") and "fuel only" not in nm else
+                            st.get("dp-fuel") if nm.startswith("DP (fuel") else None)
+        if m and m.get("fuel_equiv_g") is not None and m.get("fuel_g"):
+            equiv[i] = m["fuel_l"] * m["fuel_equiv_g"] / m["fuel_g"]
+    fig = make_subplots(rows=1, cols=2, column_widths=[0.65, 0.35], horizontal_spacing=0.12,
+                        subplot_titles=[f"this cycle ({doc.get('cycle')})",
+                                        "the paper (§6.2, its own vehicle and cycle)"])
+    colors = ["#7f7f7f" if n == "lossless floor" else "#9467bd" if n.startswith("DP") else "#ff7f0e"
+              for n in names]
+    fig.add_trace(go.Bar(x=names, y=values, marker_color=colors, name="fuel [L]",
+                         text=[f"{v:.2f} L" for v in values], textposition="outside",
+                         hovertemplate="%{x}: %{y:.2f} L<extra></extra>"), row=1, col=1)
+    if any(e is not None for e in equiv):
+        fig.add_trace(go.Scatter(x=names, y=equiv, mode="markers", name="SOC-corrected fuel [L]",
+                                 marker={"symbol": "diamond", "size": 11, "color": "#222"},
+                                 hovertemplate="%{x}: %{y:.2f} L corrected<extra></extra>"), row=1, col=1)
+    if ref:
+        fig.add_trace(go.Bar(x=["paper DP", "paper rule-based"], y=[ref["paper_dp_l"], ref["paper_rule_l"]],
+                             marker_color=["#9467bd", "#ff7f0e"], name="paper [L]", showlegend=False,
+                             text=[f"{ref['paper_dp_l']:.2f} L", f"{ref['paper_rule_l']:.2f} L"],
+                             textposition="outside"), row=1, col=2)
+        fig.add_annotation(text=f"saving {ref['paper_saving_pct']:.1f} %", showarrow=False, row=1, col=2,
+                           x=0.5, y=ref["paper_rule_l"] * 1.12, xref="x2", yref="y2")
+    lines = [f"{c['dp_label']} vs {c['rule']}: {fmt_number(c['saving_equiv_pct'], '+.1f')} % saving "
+             "(SOC-corrected)" for c in comps]
+    top = max(values + [ref.get("paper_rule_l", 0.0)]) if values else 1.0
+    fig.update_yaxes(title_text="fuel [L]", range=[0, max(values or [1.0]) * 1.25], row=1, col=1)
+    fig.update_yaxes(range=[0, ref.get("paper_rule_l", top) * 1.25], row=1, col=2)
+    fig.update_layout(**_layout(title="<br>".join(lines) or "fuel against the paper", height=460,
+                                hovermode="closest", margin={"l": 60, "r": 20, "t": 90, "b": 60}))
+    return fig
+
+
 def _ms(x: float) -> str:
     return f"{x:.3g} ms" if x < 1000 else f"{x / 1e3:.1f} s"
 
@@ -462,7 +664,7 @@ def _comparison_html(doc) -> str:
     body = "".join("<tr>" + "".join(
         f'<td class="{"name" if j == 0 else "num"}" data-key="{_e("strategy" if j == 0 else cols[j - 1].key)}">'
         f"{_e(cell)}</td>" for j, cell in enumerate(row)) + "</tr>" for row in rows)
-    defs = "".join(f"<dt>{_e(h)}</dt><dd>{_e(c.definition)}</dd>" for h, c in zip(headers[1:], cols))
+    defs = "".join(f"<dt>{_e(h)}</dt><dd>{_e(c.define(doc))}</dd>" for h, c in zip(headers[1:], cols))
     return (f'<table id="comparison-table" class="cmp"><thead><tr>{head}</tr></thead>'
             f"<tbody>{body}</tbody></table><dl class=\"defs\">{defs}</dl>")
 
@@ -493,6 +695,8 @@ table.kv td{padding:.1em 0}dl.defs{display:grid;grid-template-columns:max-conten
 font-size:.9em}dl.defs dt{font-weight:600}dl.defs dd{margin:0}.plot{width:100%}
 details{margin:.5em 0}summary{cursor:pointer;color:#1f5fa0}pre{background:#f7f7f7;padding:1em;
 overflow:auto;font-size:.8em}.note{color:#666;font-size:.9em}
+#story{background:#f3f6fa;border-left:4px solid #1f5fa0;padding:.4em 1em;margin:1em 0}
+#story p{margin:.4em 0}.sub{color:#555;margin-top:-.6em}
 """
 
 
@@ -522,6 +726,9 @@ def render_report(doc: Mapping[str, Any], results: Mapping[str, SimResult], *,
         "plot-objectives": _objectives_figure(doc),
         "plot-latency": _latency_figure(results),
     }
+    paper_fig = _paper_figure(doc)
+    if paper_fig is not None:
+        figures["plot-paper"] = paper_fig
     div = {pid: pio.to_html(fig, include_plotlyjs=False, full_html=False, div_id=pid,
                             config=_PLOTLY_CONFIG, default_width="100%")
            for pid, fig in figures.items()}
@@ -534,7 +741,7 @@ def render_report(doc: Mapping[str, Any], results: Mapping[str, SimResult], *,
                      "taken when the report was written.</p>")
     title = f"emtmpc comparison — {facts.get('cycle') or 'cycle'}"
     run_facts = {k: v for k, v in doc.items() if not isinstance(v, (Mapping, list, tuple))}
-    known = {"strategies", "fuel_vs_dp_pct", "fuel_equiv_vs_dp_pct", "provenance"}
+    known = {"strategies", "fuel_vs_dp_pct", "fuel_equiv_vs_dp_pct", "cost_v_vs_dp_pct", "provenance"}
     others = {k: v for k, v in doc.items() if isinstance(v, (Mapping, list, tuple)) and k not in known}
     per_strategy = "".join(f"<details><summary>{_e(nm)}: every figure</summary>{_kv_table(m)}</details>"
                            for nm, m in (doc.get("strategies") or {}).items())
@@ -548,10 +755,13 @@ def render_report(doc: Mapping[str, Any], results: Mapping[str, SimResult], *,
         f'<script type="text/javascript">{plotly.offline.get_plotlyjs()}</script>',
         "</head><body>",
         f"<h1>{_e(title)}</h1>",
-        f'<section id="provenance"><h2>Provenance</h2>{_kv_table(prov)}{prov_note}</section>',
-        f'<section id="run"><h2>Run</h2>{_kv_table(run_facts)}</section>',
+        f'<p class="sub">objective <b>{_e(objective_of(doc))}</b> · {_e(doc.get("n_stages", "?"))} stages · '
+        f'vehicle {_e(doc.get("vehicle", "?"))} · estimator {_e(facts.get("estimator"))}</p>',
+        '<section id="story">' + "".join(f"<p>{_e(line)}</p>" for line in story(doc)) + "</section>",
         '<section id="comparison"><h2>Comparison</h2>', _comparison_html(doc),
         "<h3>Command sources (stages per source)</h3>", _sources_html(results), "</section>",
+        f'<section id="run"><h2>Run</h2>{_kv_table(run_facts)}</section>',
+        f'<section id="provenance"><h2>Provenance</h2>{_kv_table(prov)}{prov_note}</section>',
         '<section id="soc"><h2>State of charge</h2>', div["plot-soc"], "</section>",
         ('<section id="powers"><h2>Powers</h2><p class="note">Drag to zoom: every panel follows '
          "(one time axis, one power axis); double-click to reset; click a legend entry to hide "
@@ -562,6 +772,10 @@ def render_report(doc: Mapping[str, Any], results: Mapping[str, SimResult], *,
          "reserve, normalised as in the paper (eq 12-14); V = a1·J1 + a2·J2 + a3·J3.</p>"),
         div["plot-objectives"], "</section>",
         '<section id="latency"><h2>Step latency</h2>', div["plot-latency"], "</section>",
+        ('<section id="paper"><h2>Against the paper</h2><p class="note">The paper (§6.2) compares '
+         "its DP with a rule-based strategy on its own vehicle and cycle; here the same comparison "
+         "on this cycle, in SOC-corrected fuel, with the lossless floor no strategy can beat.</p>"
+         + div["plot-paper"] + "</section>") if "plot-paper" in div else "",
         f'<section id="details"><h2>Every figure</h2>{per_strategy}'
         + "".join(f"<details><summary>{_e(k)}</summary>{_kv_table(v) if isinstance(v, Mapping) else _e(v)}"
                   "</details>" for k, v in others.items())
@@ -614,5 +828,6 @@ def write_report(path: Path | str, doc: Mapping[str, Any], results: Mapping[str,
     return out
 
 
-__all__ = ["COLUMNS", "OBJECTIVES", "PLOT_IDS", "Column", "comparison_table", "git_commit",
+__all__ = ["COLUMNS", "OBJECTIVES", "PLOT_IDS", "Column", "comparison_table", "dp_gaps", "fmt_number",
+           "git_commit", "story",
            "j_per_pattern", "provenance", "render_report", "write_report"]

@@ -86,17 +86,17 @@ ROWS = [["dp", "53274", "63.80", "53150", "+0.0099", "-845.27", "+0.0 %", "0.000
         ["rule", "47293", "56.64", "47188", "+0.0084", "-814.59", "-11.2 %", "0.000", "0", "0.96/2.36"]]
 
 
-@pytest.mark.parametrize("width,layout", [(None, "wide"), (130, "wide"), (100, "compact"),
+@pytest.mark.parametrize("width,layout", [(None, "transposed"), (130, "wide"), (100, "compact"),
                                           (80, "transposed"), (60, "transposed"), (40, "vertical")])
-def test_table_fits_and_never_cuts_a_number(width, layout):
+def test_table_fits_and_never_cuts_a_number(width, layout, monkeypatch):
+    monkeypatch.delenv("COLUMNS", raising=False)    # None: piped output, 80 columns (issue 21)
     buf = io.StringIO()
-    console = Console(file=buf, width=width or 80, color_system=None)
+    console = Console(file=buf, width=200, color_system=None)
     used = print_table(HEADERS, ROWS, title="reference", console=console, width=width)
     text = buf.getvalue()
     assert used == layout
     assert "…" not in text
-    if width is not None:
-        assert max(len(line) for line in text.splitlines()) <= width
+    assert max(len(line) for line in text.splitlines()) <= (width or 80)
     cells = re.findall(r"\S+", text)
     for row in ROWS:                       # every figure printed whole, as one token
         for cell in row[1:]:

@@ -216,4 +216,7 @@ def test_browser_table_shows_the_figures_of_results_json(page, run):
     # the definitions of V-cost and SOC-corrected fuel are on the page, with their direction
     text = pg.locator("#comparison").inner_text()
     assert "comprehensive objective V" in text and "lower is better" in text
-    assert "value of the net charge used" in text
+    # SOC-corrected fuel defined as computed: the DP's marginal value of charge, its figure
+    assert "marginal value of charge of the fuel-optimal DP" in text and "γ1" not in text
+    lam = doc["strategies"]["rule"]["charge_value_g_per_kwh"]
+    assert f"λ = {lam:.1f} g/kWh" in text

@@ -158,13 +158,19 @@ Layout = Literal["wide", "compact", "transposed", "vertical"]
 LAYOUTS: tuple[Layout, ...] = ("wide", "compact", "transposed", "vertical")
 
 
+#: the width of piped output when ``COLUMNS`` does not say otherwise (a log, a pager, a mail)
+PIPED_WIDTH = 80
+
+
 def _output_width(console) -> int | None:
-    """The width a table must fit: the terminal's, or ``COLUMNS`` when set; ``None`` (no limit)
-    when the output is piped and ``COLUMNS`` is unset, so that logs get the wide layout."""
+    """The width a table must fit: ``COLUMNS`` when set, else the terminal's; 80
+    (:data:`PIPED_WIDTH`) when the output is piped."""
+    env = os.environ.get("COLUMNS", "")
+    if env.isdigit() and int(env) > 0:
+        return int(env)
     if console.is_terminal:
         return console.width
-    env = os.environ.get("COLUMNS", "")
-    return int(env) if env.isdigit() and int(env) > 0 else None
+    return PIPED_WIDTH
 
 
 def _build(layout: Layout, title: str | None, headers: Sequence[str], rows: Sequence[Sequence[str]],

@@ -66,7 +66,7 @@ def _print_table(results: dict[str, dict[str, Any]], labels: list[str], caption:
             table.add_row(*row, end_section=k == len(rows) - 1)
     console = Console()
     console.print(table)
-    console.print(caption, soft_wrap=True, highlight=False)
+    console.print(caption, highlight=False)       # wrapped to the console's width
 
 
 def ahp_command(
@@ -99,7 +99,7 @@ def ahp_command(
             raise AHPError(f"ahp config {config!r} has no [matrix] section to analyse")
         labels = [c.split()[0] for c in cfg.criteria]
         caption = ("criteria: " + ", ".join(cfg.criteria) + "\nRI from the paper's Table 2; "
-                   "eq (15) = reported weights, §4.2.3 = printed eigenvector and λ_max;\n"
+                   "eq (15) = reported weights;\n§4.2.3 = printed eigenvector and λ_max; "
                    f"controllers use source = {cfg.source!r}"
                    + ("" if cfg.source == "reported" else f" (method {cfg.method!r})"))
     if as_json:

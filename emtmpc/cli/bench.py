@@ -5,10 +5,12 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
+from typing import Optional
 
 import typer
 
-from emtmpc.cli._common import ProgressReporter, echo_json
+from emtmpc.cli._common import ProgressReporter, check_out_file, echo_json
 from emtmpc.errors import EmtError
 
 bench_app = typer.Typer(help="Benchmarks: wall time, throughput, latency, memory.", no_args_is_help=True)
@@ -64,14 +66,13 @@ def bench_mpc(
                                      "e.g. chain,osqp,daqp,piqp,clarabel "
                                      "(takes minutes)."),
     other_cycle: str = typer.Option("us06_tracked", "--other-cycle", help="Second cycle of the solver comparison."),
-    plot: str = typer.Option("bench_mpc_latency.png", "--plot", help="Histogram and CDF PNG ('' for none)."),
+    plot: Optional[Path] = typer.Option(None, "--plot",
+                                        help="Also write the latency histogram and CDF (PNG) to this file."),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:
     """MPC per-step latency (linearisation included) over a whole cycle per horizon, the same QPs
     re-solved by plain cvxpy problem.solve() in the same run, and optionally the QP solvers
     compared on the QPs of whole closed-loop runs."""
-    from pathlib import Path
-
     from emtmpc.bench_mpc import SOLVERS
     from emtmpc.bench_mpc import bench_mpc as run
 
@@ -91,11 +92,14 @@ def bench_mpc(
     if unknown:
         raise EmtError(f"--solvers {solvers!r}: unknown {', '.join(unknown)}; allowed {', '.join(SOLVERS)}")
 
+    if plot is not None:
+        check_out_file("--plot", plot)       # before the minutes of measurement
+
     def progress(msg: str) -> None:
         print(f"emt bench mpc: {msg}", file=sys.stderr, flush=True)
 
     doc = run(cycle, hs, preview=preview, terminal=terminal, repeats=repeats, solvers=names,
-              other_cycle=other_cycle, plot=Path(plot) if plot else None, progress=progress)
+              other_cycle=other_cycle, plot=plot, progress=progress)
     if as_json:
         echo_json(doc)
         return

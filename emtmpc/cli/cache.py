@@ -52,6 +52,7 @@ def info_command(
 def clear_command(
     kind: str | None = typer.Argument(None, metavar="KIND",
                                          help="Clear only this cache (e.g. numba); default: all."),
+    as_json: bool = typer.Option(False, "--json", help="Print what was removed as JSON."),
 ) -> None:
     """Delete the caches; they are rebuilt when needed.
 
@@ -60,6 +61,10 @@ def clear_command(
     from emtmpc import cache
 
     removed = cache.clear(kind)
+    if as_json:
+        echo_json({"root": str(cache.cache_root()), "removed": {
+            k.kind: {"path": str(k.path), "files": k.files, "bytes": k.bytes} for k in removed}})
+        return
     if not removed:
         typer.echo(f"nothing to clear in {cache.cache_root()}" + (f" for {kind!r}" if kind else ""))
         return

@@ -133,11 +133,9 @@ def build_spec(spec_file: Optional[Path] = None, **options: Any):
 def _results_json(ctx, metrics: dict[str, dict[str, Any]], options: dict[str, Any],
                   files: list[str], spec_hashes: dict[str, str] | None = None,
                   base_hash: str | None = None, complete: bool = True) -> dict[str, Any]:
-    dp = metrics.get("dp")
-    vs_dp = {n: (100.0 * (m["fuel_g"] - dp["fuel_g"]) / dp["fuel_g"] if dp else None)
-             for n, m in metrics.items()}
-    vs_dp_eq = {n: (100.0 * (m["fuel_equiv_g"] - dp["fuel_equiv_g"]) / dp["fuel_equiv_g"]
-                    if dp else None) for n, m in metrics.items()}
+    from emtmpc.report import dp_gaps
+
+    gaps = dp_gaps(metrics)
     return {
         "complete": complete,
         "cycle": ctx.cycle.name,
@@ -148,8 +146,7 @@ def _results_json(ctx, metrics: dict[str, dict[str, Any]], options: dict[str, An
         "dt_s": ctx.dt,
         "options": options,
         "strategies": metrics,
-        "fuel_vs_dp_pct": vs_dp,
-        "fuel_equiv_vs_dp_pct": vs_dp_eq,
+        **gaps,
         "reference": PAPER_REFERENCE,
         "against_paper": _against_paper(metrics, ctx, options.get("objective", "paper")),
         "files": files,
@@ -181,15 +178,12 @@ def _against_paper(metrics: dict[str, dict[str, Any]], ctx, objective: str) -> d
     return out
 
 
-def _table(doc: dict[str, Any], title: str) -> None:
-    from emtmpc.report import comparison_table
+def _table(doc: dict[str, Any], title: str, *, wide: bool = False, tell: bool = True) -> None:
+    from emtmpc.report import comparison_table, fmt_number, story
 
-    headers, rows, _ = comparison_table(doc)
-    for row, name in zip(rows, doc["strategies"]):
-        if not doc["strategies"][name].get("charge_sustaining", True):
-            row[0] = name + " *"
+    headers, rows, _ = comparison_table(doc, wide=wide)
     print_table(headers, rows, title=title)
-    lines = []
+    lines = list(story(doc)) if tell and "dp" in doc["strategies"] else []
     if any(not m.get("charge_sustaining", True) for m in doc["strategies"].values()):
         lines.append("* ends outside SOC_0 ± 0.01: not charge-sustaining (the SOC correction "
                      "carries the difference)")
@@ -197,7 +191,7 @@ def _table(doc: dict[str, Any], title: str) -> None:
     ap = doc.get("against_paper", {})
     for c in ap.get("comparisons", []):
         lines.append(f"here: {c['dp_label']} {c['dp_l']:.2f} L vs {c['rule']} {c['rule_l']:.2f} L: "
-                     f"{c['saving_equiv_pct']:+.1f} % saving in SOC-corrected fuel")
+                     f"{fmt_number(c['saving_equiv_pct'], '+.1f')} % saving in SOC-corrected fuel")
     if "lossless_floor_l" in ap:
         lines.append(f"lossless floor of this cycle (traction + electric load at the best BSFC): "
                      f"{ap['lossless_floor_l']:.2f} L")
@@ -208,9 +202,10 @@ def _table(doc: dict[str, Any], title: str) -> None:
 
 
 def _width() -> int:
+    """The width of text lines: the terminal's, or COLUMNS; 80 when piped (at most 100)."""
     import shutil
 
-    return max(40, min(shutil.get_terminal_size((100, 24)).columns, 100))
+    return max(40, min(shutil.get_terminal_size((80, 24)).columns, 100))
 
 
 def _run_options():
@@ -271,12 +266,15 @@ def compare_command(
     spec_file: Optional[Path] = _O["spec_file"],
     report: bool = typer.Option(False, "--report",
         help="Also write report.html: one self-contained interactive page (works offline)."),
+    wide: bool = typer.Option(False, "--wide",
+        help="Also the fuel in grams and the step-time columns (wider than 80 columns)."),
     as_json: bool = typer.Option(False, "--json", help="Print the results JSON on stdout."),
 ) -> None:
     """Strategies in closed loop on one cycle: table, plots, JSON.
 
-    Runs each strategy through the one closed loop on the same cycle, prints one table (SOC-
-    corrected fuel against the DP) and writes results.json, soc.png, powers.png,
+    Runs each strategy through the one closed loop on the same cycle, prints one table (the
+    objective's own measure against the DP first: V-cost under paper, SOC-corrected fuel
+    under fuel) and writes results.json, soc.png, powers.png,
     engine_map.png (and report.html with --report) into the output folder.
     """
     from emtmpc.plots import write_plots
@@ -336,7 +334,7 @@ def compare_command(
         typer.echo(text)
     else:
         _table(doc, f"{ctx.cycle.name}: {ctx.n} stages, vehicle {ctx.vehicle_name}, "
-                    f"estimator {base.estimator}, objective {base.objective}")
+                    f"estimator {base.estimator}, objective {base.objective}", wide=wide)
 
 
 def _save_partial(folder, ctx, metrics, options, hashes, base_hash) -> None:
@@ -411,9 +409,11 @@ def simulate_command(
     _table({"strategies": {spec.label: m}, "reference": PAPER_REFERENCE},
            f"{res.cycle}: {m['n_stages']} stages, vehicle {res.vehicle}, estimator {spec.estimator}")
     cv = m["constraint_violations"]
-    print(f"SOC {m['soc_initial']:.3f} -> {m['soc_final']:.4f} (range {m['soc_min']:.4f}-"
-          f"{m['soc_max']:.4f}), projections {cv['projections']}, SOC outside window "
-          f"{cv['soc_outside_window_s']:.0f} s, sources {m['sources']}")
+    sources = ", ".join(f"{k} {v}" for k, v in m["sources"].items())
+    for line in (f"SOC {m['soc_initial']:.3f} -> {m['soc_final']:.4f} (range {m['soc_min']:.4f}-"
+                 f"{m['soc_max']:.4f}), projections {cv['projections']}, SOC outside window "
+                 f"{cv['soc_outside_window_s']:.0f} s", f"command sources (stages): {sources}"):
+        typer.echo(textwrap.fill(line, width=_width(), subsequent_indent="  "))
 
 
 def register(app: typer.Typer) -> None:

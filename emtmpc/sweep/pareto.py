@@ -202,15 +202,12 @@ def write_pareto(groups: list[ParetoGroup], table: Path) -> list[Path]:
     return written
 
 
-def _front_2d(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Indices of the 2-D front of (minimise x, maximise y), by increasing x."""
-    idx = np.flatnonzero(non_dominated(np.column_stack([x, -y])))   # exact: the panel's own front
-    return idx[np.argsort(x[idx], kind="stable")]
-
-
 def plot_group(g: ParetoGroup, path: Path) -> Path:
     """Fuel against -J̄2 and -J̄3 per objective pattern: dominated runs grey, non-dominated
-    blue (the 2-D front of each panel as a step line), the paper's choice a red star."""
+    blue, the paper's choice a red star. Dominance is in every objective at once (fuel and J̄2,
+    J̄3 of each pattern), so each panel is a 2-D view of it: no front line is drawn (a 2-D
+    staircase would claim a dominance the panel does not decide), and a blue point may sit
+    behind grey ones in a panel while it is better in another objective."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -226,10 +223,9 @@ def plot_group(g: ParetoGroup, path: Path) -> Path:
         for j, obj in enumerate(("J2", "J3")):
             ax = axes[i][j]
             y = -np.array([r[f"{obj}.{p}"] for r in g.rows])
-            front = _front_2d(fuel, y)
-            ax.step(fuel[front], y[front], where="post", color="tab:blue", alpha=0.35, lw=1)
             ax.scatter(fuel[~nd], y[~nd], s=14, color="0.7", label="dominated")
-            ax.scatter(fuel[nd], y[nd], s=22, color="tab:blue", label="non-dominated")
+            ax.scatter(fuel[nd], y[nd], s=22, color="tab:blue",
+                       label=f"non-dominated in all {1 + 2 * len(g.patterns)} objectives")
             if paper.any():
                 ax.scatter(fuel[paper], y[paper], s=160, marker="*", color="tab:red", zorder=5,
                            label="paper eq (15)")
@@ -242,7 +238,9 @@ def plot_group(g: ParetoGroup, path: Path) -> Path:
              "paper's weights: non-dominated" if not g.paper_dominated_by else
              f"paper's weights: dominated by {len(g.paper_dominated_by)} run(s)")
     tol = (f" (ties within {g.tolerance[0]:g} g, {g.tolerance[1]:g} in J)" if any(g.tolerance) else "")
-    fig.suptitle(f"{g.label}: {len(g.rows)} runs, {int(nd.sum())} non-dominated{tol}; {where}", fontsize=10)
+    dims = "fuel, " + ", ".join(f"J̄2 and J̄3 {p}" for p in g.patterns)
+    fig.suptitle(f"{g.label}: {len(g.rows)} runs, {int(nd.sum())} non-dominated{tol}; {where}\n"
+                 f"dominance in ({dims}) together; each panel shows two of them", fontsize=10)
     fig.tight_layout()
     with atomic_open(path, "wb", suffix=".png") as fh:
         fig.savefig(fh, format="png", dpi=DPI)
