@@ -246,8 +246,12 @@ def _check_files(spec) -> None:
     resolve("ahp", spec.ahp)
     resolve("controllers", spec.mpc_config)
     resolve("controllers", spec.rule_config)
-    if spec.causal and not Path(spec.causal).is_file():
-        raise ConfigError(f"--causal {spec.causal}: no such file")
+    if spec.causal:
+        if not Path(spec.causal).is_file():
+            raise ConfigError(f"--causal {spec.causal}: no such file")
+        from emtmpc.control.mpc.terminal import CausalTerminal
+
+        CausalTerminal.load(spec.causal)     # a bad file is refused before any work
 
 
 def compare_command(

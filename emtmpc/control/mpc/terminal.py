@@ -73,12 +73,20 @@ class CausalTerminal:
 
     @classmethod
     def load(cls, path: str | Path) -> "CausalTerminal":
+        import zipfile
+
+        if not zipfile.is_zipfile(path):      # numpy would suggest unpickling it: never
+            raise ArtifactError(f"{path}: not a causal cost-to-go artifact (not a .npz archive; "
+                                f"write one with emt dp --export-causal FILE)")
         try:
             with np.load(path, allow_pickle=False) as z:
                 meta = json.loads(str(z["meta"]))
                 grid, phi = z["grid"], z["phi"]
-        except (OSError, KeyError, ValueError) as exc:
-            raise ArtifactError(f"{path}: not a causal cost-to-go artifact ({exc})") from None
+        except KeyError:
+            raise ArtifactError(f"{path}: not a causal cost-to-go artifact (it lacks the arrays "
+                                f"meta, grid, phi; write one with emt dp --export-causal FILE)") from None
+        except (OSError, ValueError, json.JSONDecodeError) as exc:
+            raise ArtifactError(f"{path}: not a causal cost-to-go artifact ({type(exc).__name__})") from None
         if meta.get("format") != FORMAT or phi.shape != (3, grid.size):
             raise ArtifactError(f"{path}: format {meta.get('format')!r} / shape {phi.shape} unexpected")
         return cls(grid, phi, meta)

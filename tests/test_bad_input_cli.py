@@ -1,0 +1,167 @@
+"""Bad input as a new user meets it (issue 21): every case runs ``emt`` as a real process and
+checks exit code 2, ONE line on stderr naming what the user wrote (the file, the key or option,
+the value, the limit), and that nothing was left behind (the working folder and every output path
+as they were)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _emt(argv: list[str], cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env["COLUMNS"] = "80"
+    return subprocess.run([sys.executable, "-m", "emtmpc.entry", *argv], capture_output=True,
+                          text=True, env=env, cwd=cwd, timeout=timeout)
+
+
+def _tree(path: Path) -> list[str]:
+    return sorted(str(p.relative_to(path)) for p in path.rglob("*"))
+
+
+def _one_line(argv: list[str], cwd: Path, *needles: str, absent: tuple[str, ...] = ()) -> str:
+    before = _tree(cwd)
+    proc = _emt(argv, cwd)
+    lines = proc.stderr.splitlines()
+    assert proc.returncode == 2, proc.stderr
+    assert len(lines) == 1, proc.stderr
+    line = lines[0]
+    assert line.startswith("emt: error: "), line
+    for n in needles:
+        assert n in line, (n, line)
+    for n in absent:
+        assert n not in line, (n, line)
+    assert proc.stdout == "", proc.stdout
+    assert _tree(cwd) == before, "something was left behind"
+    return line
+
+
+def _spec(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "my_run.toml"
+    path.write_text(text)
+    return path
+
+
+# ------------------------------------------------------------------ a spec names the user's file
+def test_spec_mpc_value_names_the_spec_file_key_value_and_limit(tmp_path):
+    spec = _spec(tmp_path, 'strategy = "mpc"\n[mpc]\nhorizon = -5\n')
+    _one_line(["simulate", "--spec", str(spec)], tmp_path, str(spec), "'mpc.horizon'", "-5", "ge 1",
+              absent=("site-packages", "configs/controllers", "overrides {"))
+
+
+def test_spec_typo_names_only_the_key_the_user_set(tmp_path):
+    spec = _spec(tmp_path, 'strategy = "mpc"\n[mpc]\nhorizn = 5\n')
+    line = _one_line(["compare", "--spec", str(spec), "--strategies", "mpc"], tmp_path, str(spec),
+                     "'mpc.horizn'", "did you mean 'mpc.horizon'")
+    assert "horizon': 20" not in line and "20" not in line       # a horizon the user never set
+
+
+def test_spec_nested_osqp_typo(tmp_path):
+    spec = _spec(tmp_path, 'strategy = "mpc"\n[mpc.osqp]\nmax_itr = 3\n')
+    _one_line(["simulate", "--spec", str(spec)], tmp_path, str(spec), "'mpc.osqp.max_itr'",
+              "did you mean 'mpc.osqp.max_iter'")
+
+
+def test_spec_vehicle_override_names_the_spec_not_the_shipped_vehicle(tmp_path):
+    spec = _spec(tmp_path, 'strategy = "rule"\n[vehicle_overrides]\nbattery.soc0 = 1.7\n')
+    _one_line(["simulate", "--spec", str(spec)], tmp_path, str(spec),
+              "'vehicle_overrides.battery.soc0'", "1.7", "le 1", absent=("heavy_tracked.toml",))
+
+
+def test_spec_vehicle_override_cross_field_check(tmp_path):
+    spec = _spec(tmp_path, 'strategy = "rule"\n[vehicle_overrides]\n"battery.soc0" = 0.95\n')
+    _one_line(["simulate", "--spec", str(spec)], tmp_path, str(spec),
+              "'vehicle_overrides.battery.soc0'", "0.95", "soc_max", absent=("heavy_tracked.toml",))
+
+
+def test_spec_dp_setting(tmp_path):
+    spec = _spec(tmp_path, 'strategy = "dp"\n[dp]\nsoc_points = 3\n')
+    _one_line(["simulate", "--spec", str(spec)], tmp_path, str(spec), "'dp.soc_points'", "3", "ge 11",
+              absent=("DP settings",))
+
+
+def test_missing_spec_file(tmp_path):
+    _one_line(["simulate", "--spec", str(tmp_path / "nope.toml")], tmp_path, "--spec", "nope.toml",
+              "no such file")
+
+
+# ------------------------------------------------------------------ output paths, before any work
+@pytest.mark.parametrize("argv,option", [
+    (["compare", "--strategies", "rule", "--out", "/proc/emt-x"], "--out"),
+    (["dp", "--out", "/proc/emt-x"], "--out"),
+    (["crossval", "--out", "/proc/emt-x.json"], "--out"),
+    (["simulate", "--strategy", "rule", "--write-spec", "/proc/emt-x.toml"], "--write-spec"),
+    (["dp", "--export-causal", "/proc/emt-x.npz"], "--export-causal"),
+    (["bench", "mpc", "--plot", "/proc/emt-x.png"], "--plot"),
+])
+def test_unwritable_output_fails_first_naming_the_option(tmp_path, argv, option):
+    if os.access("/proc", os.W_OK) and sys.platform != "linux":
+        pytest.skip("needs an unwritable /proc")
+    _one_line(argv, tmp_path, option, "/proc/emt-x", "cannot write")
+
+
+def test_out_that_is_a_file(tmp_path):
+    (tmp_path / "taken").write_text("mine\n")
+    _one_line(["compare", "--strategies", "rule", "--out", "taken"], tmp_path, "--out taken",
+              "not a folder")
+    assert (tmp_path / "taken").read_text() == "mine\n"
+
+
+def test_out_below_a_missing_folder(tmp_path):
+    _one_line(["compare", "--strategies", "rule", "--out", "no/such/out"], tmp_path, "--out",
+              "does not exist")
+
+
+def test_write_spec_into_a_missing_folder(tmp_path):
+    _one_line(["simulate", "--strategy", "rule", "--write-spec", "nope/s.toml"], tmp_path,
+              "--write-spec", "does not exist")
+
+
+# ------------------------------------------------------------------ typer's range errors, one line
+@pytest.mark.parametrize("argv,needle", [
+    (["compare", "--horizon", "-5"], "--horizon -5"),
+    (["compare", "--horizon", "abc"], "--horizon abc"),
+    (["dp", "--soc-grid", "x"], "--soc-grid x"),
+    (["hil", "run", "--period-ms", "0"], "--period-ms 0"),
+    (["sweep", "configs/sweeps/small.toml", "--workers", "0"], "--workers 0"),
+    (["compare", "--horizn", "5"], "--horizn"),
+])
+def test_range_errors_are_one_line(tmp_path, argv, needle):
+    if argv[0] == "sweep":
+        argv = ["sweep", str(ROOT / argv[1]), *argv[2:]]
+    _one_line(argv, tmp_path, needle)
+
+
+# ------------------------------------------------------------------ did you mean
+def test_cycle_did_you_mean(tmp_path):
+    _one_line(["compare", "--cycle", "referenc"], tmp_path, "'referenc'", "did you mean 'reference'")
+
+
+def test_strategies_did_you_mean(tmp_path):
+    _one_line(["compare", "--strategies", "rule,mcp"], tmp_path, "--strategies", "'mcp'",
+              "did you mean 'mpc'")
+
+
+def test_strategy_did_you_mean(tmp_path):
+    _one_line(["simulate", "--strategy", "mcp"], tmp_path, "--strategy 'mcp'", "did you mean 'mpc'")
+
+
+def test_option_choice_names_the_option(tmp_path):
+    _one_line(["simulate", "--strategy", "rule", "--objective", "fule"], tmp_path,
+              "--objective 'fule'", "'paper' or 'fuel'")
+
+
+# ------------------------------------------------------------------ files of the wrong kind
+def test_causal_file_that_is_no_archive(tmp_path):
+    bad = tmp_path / "ctg.npz"
+    bad.write_text("not numpy\n")
+    _one_line(["simulate", "--strategy", "mpc", "--causal", str(bad)], tmp_path, str(bad),
+              "not a causal cost-to-go artifact", absent=("allow_pickle", "pickle"))
