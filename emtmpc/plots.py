@@ -7,8 +7,8 @@ The quick look for papers and terminals; ``emtmpc.report`` is the interactive on
   named; the SOC the controllers saw dashed when it is an estimate;
 * ``powers.png``: the cycle's demand (driving demand, electric demand P_c, speed) on top, then
   engine, machine A, machine B and battery power per strategy on one shared power axis, signs
-  in the legend (outside the traces); thick lines are a centred moving average (the paper's
-  fig 9 at full resolution is a tangle over 1486 s), the 1 s values faint behind them;
+  in the legend (outside the traces); the lines are the 1 s values, what the plant did (a moving
+  average hid every switch of the strategies: ``plot_powers(smooth_s=15)`` draws one, dashed);
 * ``engine_map.png``: the engine operating points of each strategy over the BSFC map with the
   external characteristic and the rule-based speed band, every point weighted by the time the
   engine spent there (the paper's fig 10; the DP's grid decisions repeat, so unweighted dots
@@ -41,7 +41,7 @@ log = logging.getLogger(__name__)
 
 PLOT_FILES = ("soc.png", "powers.png", "engine_map.png")
 DPI = 110
-SMOOTH_S = 15.0                      # moving-average window of powers.png [s]
+SMOOTH_S = 0.0                       # moving-average window of powers.png [s]; 0: none
 BIN_RPM, BIN_NM = 25.0, 25.0         # dwell-time bins of engine_map.png
 IDLE_TORQUE_NM = 1.0                 # below this the engine counts as idling (no load)
 BSFC_LEVELS = (205, 210, 215, 220, 230, 240, 255, 275, 300, 350, 450)   # g/kWh
@@ -221,8 +221,7 @@ def plot_powers(results: Mapping[str, SimResult], path: Path,
     """The cycle's demand on top, then the component powers of each strategy (shared axes)."""
     facts = run_facts(results)
     n = len(results)
-    # the average only where it helps: a cycle long enough to be a tangle at 1 s
-    window = max(1, round(smooth_s / facts["dt"])) if len(next(iter(results.values())).trace.t) > 300 else 1
+    window = max(1, round(smooth_s / facts["dt"])) if smooth_s > 0 else 1
     fig = Figure(figsize=(13, 2.1 * (n + 1) + 1.0), layout="constrained")
     gs = fig.add_gridspec(n + 1, 1)
     top = fig.add_subplot(gs[0])
@@ -261,7 +260,8 @@ def plot_powers(results: Mapping[str, SimResult], path: Path,
         ax.tick_params(labelbottom=False)
     if axes:
         axes[0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False,
-                       title=f"solid: the 1 s values\ndashed: {smooth_s:g} s moving average",
+                       title=(f"{facts['dt']:g} s values" + (f"; dashed: {smooth_s:g} s moving average"
+                                                               if window > 1 else "")),
                        title_fontsize=8)
         axes[-1].tick_params(labelbottom=True)
         axes[-1].set_xlabel("time [s]")
@@ -300,10 +300,10 @@ def plot_engine_map(results: Mapping[str, SimResult], model: EMTModel, path: Pat
         axes.append(ax)
         cs = ax.contour(m["rpm"], m["torque_nm"], m["bsfc"], levels=list(BSFC_LEVELS),
                         colors="0.55", linewidths=0.7, zorder=1)
+        ax.plot(m["rpm"], m["full_load_nm"], "k-", lw=1.6, zorder=2)
         p = pts[name]
         spots = _label_spots(cs, p, s_ref, (x0, x1), (-0.06 * t_top, t_top * 1.08))
         ax.clabel(cs, fmt="%d", fontsize=7, inline=True, inline_spacing=2, manual=spots)
-        ax.plot(m["rpm"], m["full_load_nm"], "k-", lw=1.6, zorder=2)
         if isinstance(band, tuple):
             ax.axvspan(band[0], band[1], color="0.5", alpha=0.08, lw=0, zorder=0)
             for b in band:
@@ -351,7 +351,10 @@ def _label_spots(cs, pts: Mapping[str, np.ndarray], s_ref: float, xlim: tuple[fl
     py = (np.where(pts["idle"], 0.0, pts["torque_nm"]) - ylim[0]) / (ylim[1] - ylim[0])
     # bubble radius in axes fractions: area [pt^2] -> radius [pt], over an axes ~330 pt wide
     pr = np.sqrt(_bubble_area(pts["seconds"], s_ref) / np.pi) / 330.0
-    spots = []
+    # the full-load curve (where every line ends) is avoided too, and so are the labels placed
+    fx, fy = _full_load_fractions(cs, xlim, ylim)
+    px, py, pr = np.concatenate([px, fx]), np.concatenate([py, fy]), np.concatenate([pr, np.full(fx.size, 0.02)])
+    spots: list[tuple[float, float]] = []
     for segs in cs.allsegs:
         verts = [v for v in segs if len(v) > 2]
         if not verts:
@@ -367,7 +370,18 @@ def _label_spots(cs, pts: Mapping[str, np.ndarray], s_ref: float, xlim: tuple[fl
         clear = np.where(inside, clear, -np.inf)
         k = int(np.argmax(clear))
         spots.append((float(v[k, 0]), float(v[k, 1])))
+        px, py, pr = np.append(px, vx[k]), np.append(py, vy[k]), np.append(pr, 0.03)
     return spots
+
+
+def _full_load_fractions(cs, xlim, ylim) -> tuple[np.ndarray, np.ndarray]:
+    """The full-load curve drawn on the contour's axes (the thick black line), in axes fractions."""
+    ax = cs.axes
+    for line in ax.get_lines():
+        if line.get_linewidth() >= 1.5:
+            x, y = np.asarray(line.get_xdata(), float), np.asarray(line.get_ydata(), float)
+            return (x - xlim[0]) / (xlim[1] - xlim[0]), (y - ylim[0]) / (ylim[1] - ylim[0])
+    return np.empty(0), np.empty(0)
 
 
 def _reference_seconds(s_max: float) -> list[float]:

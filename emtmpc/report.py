@@ -503,12 +503,13 @@ def _iso_lines(m: Mapping[str, np.ndarray], levels,
             fx = (v[:, 0] - float(m["rpm"][0])) / sx
             fy = v[:, 1] / sy
             inside = (fx > 0.05) & (fx < 0.95) & (fy > 0.05) & (fy < 0.95)
-            score = np.where(inside, 1.0, -1.0)
-            if avoid is not None and avoid[0].size:
-                ax_ = (avoid[0] - float(m["rpm"][0])) / sx
-                ay_ = avoid[1] / sy
-                d = np.hypot(fx[:, None] - ax_[None, :], fy[:, None] - ay_[None, :]).min(axis=1)
-                score = np.where(inside, d, -1.0 + d)
+            # away from the operating points, the full-load curve (where the lines end) and the
+            # labels placed so far
+            ax_ = np.concatenate([avoid[0] if avoid is not None else np.empty(0), m["rpm"], lx])
+            ay_ = np.concatenate([avoid[1] if avoid is not None else np.empty(0), m["full_load_nm"], ly])
+            d = np.hypot(fx[:, None] - (ax_[None, :] - float(m["rpm"][0])) / sx,
+                         fy[:, None] - ay_[None, :] / sy).min(axis=1)
+            score = np.where(inside, d, -1.0 + d)
             at = v[int(np.argmax(score))] if score.size else v[0]
             lx.append(float(at[0]))
             ly.append(float(at[1]))
@@ -614,8 +615,9 @@ def _paper_figure(doc):
     top = max(values + [ref.get("paper_rule_l", 0.0)]) if values else 1.0
     fig.update_yaxes(title_text="fuel [L]", range=[0, max(values or [1.0]) * 1.25], row=1, col=1)
     fig.update_yaxes(range=[0, ref.get("paper_rule_l", top) * 1.25], row=1, col=2)
-    fig.update_layout(**_layout(title="<br>".join(lines) or "fuel against the paper", height=460,
-                                hovermode="closest", margin={"l": 60, "r": 20, "t": 90, "b": 60}))
+    fig.update_layout(**_layout(title={"text": "<br>".join(lines) or "fuel against the paper", "y": 0.98,
+                                       "yanchor": "top"}, height=500, hovermode="closest",
+                                margin={"l": 60, "r": 20, "t": 40 + 24 * max(1, len(lines)) + 30, "b": 60}))
     return fig
 
 

@@ -191,7 +191,7 @@ def _build(layout: Layout, title: str | None, headers: Sequence[str], rows: Sequ
     if layout in ("wide", "compact"):
         compact = layout == "compact"
         table = Table(title=title, box=box.SIMPLE_HEAD, pad_edge=not compact,
-                      collapse_padding=compact, padding=(0, 1))
+                      collapse_padding=compact, padding=(0, 1), show_edge=not compact)
         for j, (h, r) in enumerate(zip(headers, right)):
             data = max((cell_len(row[j]) for row in rows), default=0)
             column(table, h, r, wrap_to=data if compact else None)

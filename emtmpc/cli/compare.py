@@ -183,6 +183,7 @@ def _table(doc: dict[str, Any], title: str, *, wide: bool = False, tell: bool = 
 
     headers, rows, _ = comparison_table(doc, wide=wide)
     print_table(headers, rows, title=title)
+    typer.echo("")
     lines = list(story(doc)) if tell and "dp" in doc["strategies"] else []
     if any(not m.get("charge_sustaining", True) for m in doc["strategies"].values()):
         lines.append("* ends outside SOC_0 ± 0.01: not charge-sustaining (the SOC correction "
@@ -198,7 +199,16 @@ def _table(doc: dict[str, Any], title: str, *, wide: bool = False, tell: bool = 
     lines.append(f"paper (§6.2, its own vehicle and cycle): DP {ref['paper_dp_l']} L, rule-based "
                  f"{ref['paper_rule_l']} L ({ref['paper_saving_pct']} % saving)")
     for line in lines:
-        typer.echo(textwrap.fill(line, width=_width(), subsequent_indent="  "))
+        typer.echo(_fill(line))
+
+
+def _fill(line: str) -> str:
+    """``line`` wrapped to :func:`_width`, never between a number and its unit nor at a hyphen."""
+    import re
+
+    glued = re.sub(r"(\d) (%|L|g|kWh|g/kWh|s)\b", "\\1\u00a0\\2", line)
+    text = textwrap.fill(glued, width=_width(), subsequent_indent="  ", break_on_hyphens=False)
+    return text.replace("\u00a0", " ")
 
 
 def _width() -> int:
@@ -417,7 +427,7 @@ def simulate_command(
     for line in (f"SOC {m['soc_initial']:.3f} -> {m['soc_final']:.4f} (range {m['soc_min']:.4f}-"
                  f"{m['soc_max']:.4f}), projections {cv['projections']}, SOC outside window "
                  f"{cv['soc_outside_window_s']:.0f} s", f"command sources (stages): {sources}"):
-        typer.echo(textwrap.fill(line, width=_width(), subsequent_indent="  "))
+        typer.echo(_fill(line))
 
 
 def register(app: typer.Typer) -> None:
