@@ -203,7 +203,8 @@ def test_numba_imported_first_still_writes_outside_the_source_tree(tmp_path):
 
 
 def _tree_size(path: Path) -> tuple[int, int]:
-    files = [p for p in path.rglob("*") if p.is_file()]
+    """Cached files and their bytes, the CACHEDIR.TAG marker left out (it is no cached file)."""
+    files = [p for p in path.rglob("*") if p.is_file() and p.name != "CACHEDIR.TAG"]
     return len(files), sum(p.stat().st_size for p in files)
 
 

@@ -110,7 +110,7 @@ def test_mpc_literals_and_unknown_keys():
         load_mpc_config(solver="cvxpy")
     with pytest.raises(ConfigError, match="did you mean 'horizon'"):
         load_mpc_config(horizn=3)
-    with pytest.raises(ConfigError, match="did you mean 'eps_abs'"):
+    with pytest.raises(ConfigError, match="did you mean 'osqp.eps_abs'"):
         load_mpc_config(**{"osqp.epsabs": 1e-3})
     with pytest.raises(ConfigError, match="'foo' is not a section"):
         load_mpc_config(**{"foo.bar": 1})

@@ -193,7 +193,7 @@ def test_sigint_during_the_imports(tmp_path):
 
 @pytest.mark.parametrize("sig,expected", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_compare_interrupted_in_the_first_strategy_leaves_no_folder(tmp_path, cyc, sig, expected):
-    out = tmp_path / "new" 
+    out = tmp_path / "new"
     code, err = _interrupt(["compare", "--cycle", str(cyc), "--strategies", "dp,rule", "--out", str(out)],
                            "DP multi on", sig)
     _aborted(code, err, expected)
