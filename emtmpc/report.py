@@ -489,7 +489,9 @@ def _iso_lines(m: Mapping[str, np.ndarray], levels,
                                       line_type=contourpy.LineType.Separate)
     xs: list = []
     ys: list = []
-    lx, ly, lab = [], [], []
+    lx: list[float] = []
+    ly: list[float] = []
+    lab: list[str] = []
     for level in levels:
         lines = [np.asarray(seg, dtype=float) for seg in gen.lines(float(level))
                  if seg is not None and len(seg) > 1]

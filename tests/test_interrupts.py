@@ -133,9 +133,32 @@ def test_mpc_own_guard_unmasks_the_interrupt(short, monkeypatch):
 
 
 # ------------------------------------------------------------------ real processes
+@pytest.fixture(scope="module")
+def _cache(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("cache")
+
+
+_CACHE: list[Path] = []
+
+
+@pytest.fixture(autouse=True)
+def _empty_disk_cache(_cache):
+    """The DPs must run (the signals are sent at their progress lines), not come from a disk
+    cache another test or session filled; numba's compiled code is kept (minutes otherwise)."""
+    _CACHE[:] = [_cache]
+    yield
+
+
 def _env() -> dict[str, str]:
+    from emtmpc.cache import numba_cache_dir
+
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env["NUMBA_CACHE_DIR"] = os.environ.get("NUMBA_CACHE_DIR") or str(numba_cache_dir())
+    if _CACHE:
+        import tempfile
+
+        env["EMTMPC_CACHE_DIR"] = tempfile.mkdtemp(dir=_CACHE[0])
     env.pop("COLUMNS", None)
     return env
 

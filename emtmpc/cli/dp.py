@@ -78,8 +78,9 @@ def dp_command(
         "artifact": str(path), "metrics": m,
     }
     if export_causal is not None:
-        typer.echo("emt: fitting the causal cost-to-go (one DP per training cycle)", err=True)
-        doc["causal_costtogo"] = _export_causal(export_causal, ctx, train_names, settings)
+        with ProgressReporter() as bar:      # one DP per training cycle, each with its stages
+            bar.note("fitting the causal cost-to-go (one DP per training cycle)")
+            doc["causal_costtogo"] = _export_causal(export_causal, ctx, train_names, settings)
     with folder:
         artifact.save(folder.stage / "value.npz", sol, ctx)
         write_atomic(folder.stage / "dp.json", dumps(doc))
