@@ -44,6 +44,27 @@ def echo_json(obj: Any) -> None:
     typer.echo(dumps(obj))
 
 
+def text_width() -> int:
+    """The width of plain text lines: ``COLUMNS``, else the terminal's, else 80 (piped)."""
+    import shutil
+
+    env = os.environ.get("COLUMNS", "")
+    if env.isdigit() and int(env) > 0:
+        return int(env)
+    return shutil.get_terminal_size((PIPED_WIDTH, 24)).columns if sys.stdout.isatty() else PIPED_WIDTH
+
+
+def echo_wrapped(line: str, indent: str = "  ") -> None:
+    """One line of text on stdout, wrapped to :func:`text_width` (never between a number and its
+    unit, never at a hyphen); continuation lines indented."""
+    import re
+
+    glued = re.sub(r"(\d) (%|L|g|kWh|g/kWh|s|ms|us|MiB|x)\b", "\\1\u00a0\\2", line)
+    text = textwrap.fill(glued, width=max(40, text_width()), subsequent_indent=indent,
+                         break_on_hyphens=False, break_long_words=False)
+    typer.echo(text.replace("\u00a0", " "))
+
+
 def _probe(option: str, shown: Path, folder: Path) -> None:
     """A ConfigError naming ``option`` unless a file can be created in ``folder``."""
     import tempfile

@@ -10,7 +10,7 @@ from typing import Optional
 
 import typer
 
-from emtmpc.cli._common import ProgressReporter, check_out_file, echo_json
+from emtmpc.cli._common import ProgressReporter, check_out_file, echo_json, echo_wrapped, print_table
 from emtmpc.errors import EmtError
 
 bench_app = typer.Typer(help="Benchmarks: wall time, throughput, latency, memory.", no_args_is_help=True)
@@ -48,7 +48,7 @@ def bench_dp(
         echo_json(doc)
         return
     for r in runs:
-        typer.echo(f"SOC {r['soc_points']:5d} x {r['decisions']} decisions x {r['n_stages']} stages: "
+        echo_wrapped(f"SOC {r['soc_points']:5d} x {r['decisions']} decisions x {r['n_stages']} stages: "
                    f"solve {r['solve_s']:.3f} s (+ build {r['build_s']:.3f} s), "
                    f"{r['pairs_per_s']:.3g} pairs/s, peak RSS {r['peak_rss_mib']:.0f} MiB")
 
@@ -103,12 +103,12 @@ def bench_mpc(
     if as_json:
         echo_json(doc)
         return
-    typer.echo(f"MPC on {doc['cycle']} ({terminal} terminal, {preview} preview, solver {doc['solver']}), "
+    echo_wrapped(f"MPC on {doc['cycle']} ({terminal} terminal, {preview} preview, solver {doc['solver']}), "
                f"load {doc['loadavg_1min']}")
     for r in doc["runs"]:
         st, cv = r["step"], r["cvxpy_step"]
         tgt = r["target_p99_over_calibration"]
-        typer.echo(f"H={r['horizon']:3d}: step median {st['median_ms']:.3f} ms, p99 {st['p99_ms']:.3f} ms "
+        echo_wrapped(f"H={r['horizon']:3d}: step median {st['median_ms']:.3f} ms, p99 {st['p99_ms']:.3f} ms "
                    f"({r['p99_over_calibration']:.0f}x calibration {r['calibration_us']:.2f} us"
                    + (f", target {tgt:.0f}x: {'met' if r['target_met'] else 'missed'}" if tgt else "")
                    + f"), max {st['max_ms']:.3f} ms, cpu p99 {r['step_cpu']['p99_ms']:.3f} ms | set-up (step 0) "
@@ -119,16 +119,15 @@ def bench_mpc(
         typer.echo(f"latency histogram and CDF: {doc['plot']}")
     cmp_ = doc.get("solver_comparison")
     if cmp_:
-        typer.echo(f"solvers on {', '.join(cmp_['sets'])}; reference {cmp_['reference']}")
-        typer.echo(f"{'solver':9s} {'median ms':>10s} {'p99 ms':>9s} {'max ms':>9s} {'cpu p99':>8s} "
-                   f"{'failures':>8s} {'|dobj| max':>11s} {'|du0| max':>10s}")
-        for name, s in cmp_["solvers"].items():
-            def fmt(v) -> str:
-                return "-" if v is None else f"{v:.1e}"
+        echo_wrapped(f"solvers on {', '.join(cmp_['sets'])}; reference {cmp_['reference']}")
+        def fmt(v) -> str:
+            return "-" if v is None else f"{v:.1e}"
 
-            typer.echo(f"{name:9s} {s['median_ms']:10.3f} {s['p99_ms']:9.3f} {s['max_ms']:9.3f} "
-                       f"{s['cpu_p99_ms']:8.3f} {s['failures']:8d} "
-                       f"{fmt(s['objective_rel_diff_max']):>11s} {fmt(s['u0_diff_permille_max']):>10s}")
+        print_table(["solver", "median ms", "p99 ms", "max ms", "cpu p99 ms", "failures", "|dobj| max",
+                     "|du0| max"],
+                    [[name, f"{s['median_ms']:.3f}", f"{s['p99_ms']:.3f}", f"{s['max_ms']:.3f}",
+                      f"{s['cpu_p99_ms']:.3f}", str(s["failures"]), fmt(s["objective_rel_diff_max"]),
+                      fmt(s["u0_diff_permille_max"])] for name, s in cmp_["solvers"].items()])
         typer.echo(f"best p99 among the never-failing: {cmp_['best_p99_never_failing']}")
 
 
@@ -146,7 +145,7 @@ def bench_ekf(
         echo_json(doc)
         return
     g = doc.get("filterpy_generic_update", {})
-    typer.echo(f"EKF step: median {doc['median_us']:.1f} us, p99 {doc['p99_us']:.1f} us "
+    echo_wrapped(f"EKF step: median {doc['median_us']:.1f} us, p99 {doc['p99_us']:.1f} us "
                f"(target {doc['target_us']:.0f} us: {'met' if doc['target_met'] else 'missed'}); "
                f"filterpy generic update: median {g.get('median_us', float('nan')):.1f} us; load {doc['loadavg_1min']}")
 

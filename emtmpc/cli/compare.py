@@ -11,13 +11,12 @@ always go to stderr.
 from __future__ import annotations
 
 import sys
-import textwrap
 from pathlib import Path
 from typing import Any, Optional
 
 import typer
 
-from emtmpc.cli._common import OutputFolder, ProgressReporter, check_out_file, dumps, print_table
+from emtmpc.cli._common import OutputFolder, ProgressReporter, check_out_file, dumps, echo_wrapped, print_table
 from emtmpc.io import write_atomic
 from emtmpc.provenance import display_path, provenance
 from emtmpc.errors import ConfigError, EmtError
@@ -199,23 +198,7 @@ def _table(doc: dict[str, Any], title: str, *, wide: bool = False, tell: bool = 
     lines.append(f"paper (§6.2, its own vehicle and cycle): DP {ref['paper_dp_l']} L, rule-based "
                  f"{ref['paper_rule_l']} L ({ref['paper_saving_pct']} % saving)")
     for line in lines:
-        typer.echo(_fill(line))
-
-
-def _fill(line: str) -> str:
-    """``line`` wrapped to :func:`_width`, never between a number and its unit nor at a hyphen."""
-    import re
-
-    glued = re.sub(r"(\d) (%|L|g|kWh|g/kWh|s)\b", "\\1\u00a0\\2", line)
-    text = textwrap.fill(glued, width=_width(), subsequent_indent="  ", break_on_hyphens=False)
-    return text.replace("\u00a0", " ")
-
-
-def _width() -> int:
-    """The width of text lines: the terminal's, or COLUMNS; 80 when piped (at most 100)."""
-    import shutil
-
-    return max(40, min(shutil.get_terminal_size((80, 24)).columns, 100))
+        echo_wrapped(line)
 
 
 def _run_options():
@@ -427,7 +410,7 @@ def simulate_command(
     for line in (f"SOC {m['soc_initial']:.3f} -> {m['soc_final']:.4f} (range {m['soc_min']:.4f}-"
                  f"{m['soc_max']:.4f}), projections {cv['projections']}, SOC outside window "
                  f"{cv['soc_outside_window_s']:.0f} s", f"command sources (stages): {sources}"):
-        typer.echo(_fill(line))
+        echo_wrapped(line)
 
 
 def register(app: typer.Typer) -> None:

@@ -17,7 +17,7 @@ from typing import Any, Optional
 
 import typer
 
-from emtmpc.cli._common import ProgressReporter, check_out_file, dumps, echo_json
+from emtmpc.cli._common import ProgressReporter, check_out_file, dumps, echo_json, echo_wrapped, print_table
 from emtmpc.errors import ConfigError
 
 #: strategies of the comparison, in order (those not available are left out, with a note)
@@ -131,30 +131,37 @@ def crossval_command(
 
 
 def _print(doc: dict[str, Any]) -> None:
+    """The tables of the JSON: the objective's own measure against the DP first (V-cost under
+    paper, SOC-corrected fuel under fuel), the other after it; tables that fit the width."""
+    from emtmpc.report import fmt_number
+
     strategies = [s for s in doc["strategies"] if s != "dp"]
-    typer.echo(f"SOC-corrected fuel against the DP, % (objective {doc['objective']}; causal "
-               f"strategies trained on the other cycles; * = not charge-sustaining)")
-    width = max(9, *(len(s) + 1 for s in strategies))
-    typer.echo(f"{'cycle':14s} {'DP g':>7s}" + "".join(f"{s:>{width}s}" for s in strategies))
-    for r in doc["rows"]:
-        cells = []
-        for s in strategies:
-            v = r["fuel_equiv_vs_dp_pct"].get(s)
-            star = "" if r["metrics"][s].get("charge_sustaining", True) else "*"
-            cells.append(f"{'—' if v is None else f'{v:+.2f}' + star:>{width}s}")
-        typer.echo(f"{r['cycle']:14s} {r['metrics']['dp']['fuel_equiv_g']:7.0f}" + "".join(cells))
-    if doc["objective"] == "paper":
-        typer.echo("V-cost against the DP, %")
+    paper = doc["objective"] == "paper"
+    keys = (("cost_v_vs_dp_pct", "V-cost"), ("fuel_equiv_vs_dp_pct", "SOC-corrected fuel"))
+    for key, what in (keys if paper else keys[::-1]):
+        rows = []
         for r in doc["rows"]:
-            typer.echo(f"{r['cycle']:14s} {'':7s}" + "".join(
-                f"{r['cost_v_vs_dp_pct'][s]:>+{width}.2f}" for s in strategies))
+            cells = [r["cycle"]]
+            for s in strategies:
+                v = r[key].get(s)
+                star = "" if r["metrics"][s].get("charge_sustaining", True) else " *"
+                cells.append("—" if v is None else fmt_number(v, "+.2f") + star)
+            rows.append(cells)
+        print_table(["cycle", *strategies], rows,
+                    title=f"{what} against the DP, % (objective {doc['objective']})")
+    echo_wrapped("Causal strategies trained or tuned on the other cycles; * = not charge-sustaining.")
     t = doc["targets"]
-    typer.echo(f"causal MPC: worst {t['mpc_max_vs_dp_pct']:+.2f} %, mean {t['mpc_mean_vs_dp_pct']:+.2f} %; "
-               f"without terminal cost mean {t['mpc_no_terminal_mean_vs_dp_pct']:+.2f} % "
-               f"(terminal cost worth {t['terminal_cost_gain_pct']:+.2f} points)")
+
+    def f(v: float | None) -> str:
+        return "—" if v is None else fmt_number(v, "+.2f")
+
+    echo_wrapped(f"causal MPC, SOC-corrected fuel: worst {f(t['mpc_max_vs_dp_pct'])} %, "
+                 f"mean {f(t['mpc_mean_vs_dp_pct'])} %; without terminal cost mean "
+                 f"{f(t['mpc_no_terminal_mean_vs_dp_pct'])} % (terminal cost worth "
+                 f"{f(t['terminal_cost_gain_pct'])} points)")
     if "ecms_mean_vs_dp_pct" in t:
-        typer.echo(f"A-ECMS mean {t['ecms_mean_vs_dp_pct']:+.2f} %: MPC "
-                   f"{'ahead' if t['mpc_ahead_of_ecms_on_average'] else 'behind'} on average")
+        echo_wrapped(f"A-ECMS mean {f(t['ecms_mean_vs_dp_pct'])} %: MPC "
+                     f"{'ahead' if t['mpc_ahead_of_ecms_on_average'] else 'behind'} on average")
 
 
 def register(app: typer.Typer) -> None:
