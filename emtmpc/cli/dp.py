@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from emtmpc.cli._common import OutputFolder, ProgressReporter, check_out_file, dumps, echo_json
+from emtmpc.cli._common import OutputFolder, ProgressReporter, check_out_file, dumps, echo_json, echo_wrapped
 from emtmpc.errors import ConfigError
 
 
@@ -88,13 +88,13 @@ def dp_command(
     if as_json:
         echo_json(doc)
         return
-    typer.echo(f"DP ({mode}) on {ctx.cycle.name}: {ctx.n} stages x {soc_grid} SOC x {problem.w_e.size} decisions")
-    typer.echo(f"  fuel {m['fuel_l']:.2f} L ({m['fuel_g']:.0f} g), SOC-corrected {m['fuel_equiv_g']:.0f} g")
-    typer.echo(f"  final SOC {m['soc_final']:.4f} (window {soc0 - settings.final_window:.2f}-"
+    echo_wrapped(f"DP ({mode}) on {ctx.cycle.name}: {ctx.n} stages x {soc_grid} SOC x {problem.w_e.size} decisions")
+    echo_wrapped(f"  fuel {m['fuel_l']:.2f} L ({m['fuel_g']:.0f} g), SOC-corrected {m['fuel_equiv_g']:.0f} g")
+    echo_wrapped(f"  final SOC {m['soc_final']:.4f} (window {soc0 - settings.final_window:.2f}-"
                f"{soc0 + settings.final_window:.2f}: {'inside' if doc['soc_final_in_window'] else 'OUTSIDE'})")
-    typer.echo(f"  V-cost {m['cost_v']:.3f} (V*(0, SOC_0) = {v0:.3f})")
-    typer.echo(f"  DP {t_dp:.2f} s (solve {sol.solve_time_s:.2f} s, {doc['pairs_per_s']:.3g} pairs/s)")
-    typer.echo(f"  wrote {path} and {out / 'dp.json'}")
+    echo_wrapped(f"  V-cost {m['cost_v']:.3f} (V*(0, SOC_0) = {v0:.3f})")
+    echo_wrapped(f"  DP {t_dp:.2f} s (solve {sol.solve_time_s:.2f} s, {doc['pairs_per_s']:.3g} pairs/s)")
+    echo_wrapped(f"  wrote {path} and {out / 'dp.json'}")
 
 
 def _train_list(train: Optional[str], export_causal: Optional[Path], settings) -> list[str] | None:
