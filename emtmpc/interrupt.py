@@ -24,6 +24,7 @@ from collections.abc import Iterator
 EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
 
 _received: int | None = None
+_depth = 0
 
 
 class Interrupted(KeyboardInterrupt):
@@ -61,15 +62,25 @@ def reraise_if_interrupted(exc: BaseException) -> None:
         raise Interrupted(_received if _received is not None else signal.SIGINT) from exc
 
 
+def check() -> None:
+    """Raise :class:`Interrupted` if a signal was recorded: called at safe points of long loops
+    (every progress update), so that an interrupt swallowed where Python cannot raise (a
+    destructor, a callback: "Exception ignored in ...") still stops the command."""
+    if _received is not None:
+        raise Interrupted(_received)
+
+
 @contextlib.contextmanager
 def handlers() -> Iterator[None]:
     """SIGINT and SIGTERM raise :class:`Interrupted` in the main thread for the duration. The
     first signal raises; a second one is recorded only (the clean-up must not be cut short); a
     third ends the process at once (a clean-up that hangs). The old handlers come back."""
-    global _received
+    global _received, _depth
     if threading.current_thread() is not threading.main_thread():
         yield
         return
+    if _depth == 0:             # a new command (tests run several in one process)
+        _received = None
     count = [0]
 
     def handler(signum: int, frame: object) -> None:
@@ -83,9 +94,11 @@ def handlers() -> Iterator[None]:
             os._exit(EXIT_CODES.get(signal.Signals(_received), 130))
 
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    _depth += 1
     try:
         yield
     finally:
+        _depth -= 1
         for s, h in old.items():
             signal.signal(s, h)
 

@@ -296,3 +296,29 @@ def test_bench_interrupted(tmp_path, cyc):
                            signal.SIGTERM, cwd=tmp_path)
     _aborted(code, err, 143)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_an_interrupt_swallowed_in_a_destructor_still_stops_the_run(short):
+    """Python cannot raise from a destructor ("Exception ignored in ..."): the signal recorded by
+    the handler stops the loop at its next progress update instead of being lost."""
+    from emtmpc.cli._common import ProgressReporter
+    from emtmpc.sim.build import build_context
+    from emtmpc.sim.loop import simulate
+    from emtmpc.sim.spec import RunSpec
+
+    spec = RunSpec(cycle=str(short), strategy="rule")
+    ctx = build_context(spec)
+    stream = open(os.devnull, "w")  # noqa: SIM115
+    try:
+        with ProgressReporter(stream=stream, terminal=False) as bar:
+            update = bar.task("rule [stages]", ctx.n)
+
+            def progress(done: int, n: int) -> None:
+                if done == 3:
+                    interrupt._received = signal.SIGINT      # what the handler records ...
+                update(done, n)                             # ... and the next update raises
+
+            with pytest.raises(interrupt.Interrupted):
+                simulate(spec, ctx=ctx, progress=progress)
+    finally:
+        stream.close()

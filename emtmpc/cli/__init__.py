@@ -114,6 +114,11 @@ def main(argv: list[str] | None = None) -> None:
 
     with interrupt.handlers():
         code = _run(argv)
+    if code == 0 and interrupt.received() is not None:
+        # the interrupt was swallowed where Python cannot raise (a destructor, a callback) and the
+        # command ran on: its files are whole, but the user asked it to stop
+        print("emt: aborted", file=sys.stderr)
+        code = 130
     if code == 130:
         code = interrupt.exit_code()
     sys.exit(code)

@@ -351,18 +351,22 @@ class ProgressReporter:
 
     def task(self, description: str, total: int) -> Callable[[int, int], None]:
         """Start a task of ``total`` units; returns ``update(done, total)``."""
+        from emtmpc.interrupt import check as check_interrupt
+
         total = max(int(total), 1)
         t0 = time.monotonic()          # display only: never feeds a simulated trajectory
         if self._progress is not None:
             bar, task_id = self._progress, self._progress.add_task(description, total=total)
 
             def update_bar(done: int, n: int = total) -> None:
+                check_interrupt()
                 bar.update(task_id, completed=int(done), total=max(int(n), 1))
 
             return update_bar
         state = {"next": self.step_pct, "done": False}
 
         def update_plain(done: int, n: int = total) -> None:
+            check_interrupt()
             n = max(int(n), 1)
             pct = 100.0 * min(int(done), n) / n
             if state["done"] or (pct < state["next"] and done < n):
