@@ -8,12 +8,37 @@ from pathlib import Path
 from typing import Any
 
 
+def _installed_from() -> Path | None:
+    """The local folder pip installed the package from (``pip install .`` from a clone records
+    it in the distribution's ``direct_url.json``, PEP 610), if any."""
+    import json
+    from importlib.metadata import PackageNotFoundError, distribution
+    from urllib.parse import unquote, urlparse
+
+    try:
+        text = distribution("emtmpc").read_text("direct_url.json")
+    except (PackageNotFoundError, OSError):
+        return None
+    try:
+        url = urlparse(json.loads(text or "{}").get("url", ""))
+    except (ValueError, AttributeError):
+        return None
+    if url.scheme != "file":
+        return None
+    path = Path(unquote(url.path))
+    return path if (path / ".git").exists() else None
+
+
 def git_commit() -> str | None:
-    """The commit of the source tree the package runs from (None outside a git checkout, e.g.
-    an installed wheel); ``+dirty`` when the tree has uncommitted changes."""
+    """The commit of the source tree the package runs from, or, for a package pip installed from
+    a local clone (``pip install .``), of that clone (None otherwise, e.g. a wheel from an
+    index); ``+dirty`` when the tree has uncommitted changes."""
     root = Path(__file__).resolve().parent.parent
     if not (root / ".git").exists():
-        return None
+        source = _installed_from()
+        if source is None:
+            return None
+        root = source
     # safe.directory: a clone owned by another user (a container, a shared checkout) is still
     # the source tree this package runs from; git would otherwise refuse to read it
     git = ["git", "-c", f"safe.directory={root}", "-C", str(root)]
