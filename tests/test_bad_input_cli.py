@@ -101,8 +101,11 @@ def test_missing_spec_file(tmp_path):
     (["simulate", "--strategy", "rule", "--write-spec", "/proc/emt-x.toml"], "--write-spec"),
     (["dp", "--export-causal", "/proc/emt-x.npz"], "--export-causal"),
     (["bench", "mpc", "--plot", "/proc/emt-x.png"], "--plot"),
+    (["sweep", "configs/sweeps/small.toml", "--out", "/proc/emt-x.csv"], "--out"),
 ])
 def test_unwritable_output_fails_first_naming_the_option(tmp_path, argv, option):
+    if argv[0] == "sweep":
+        argv = ["sweep", str(ROOT / argv[1]), *argv[2:]]
     if os.access("/proc", os.W_OK) and sys.platform != "linux":
         pytest.skip("needs an unwritable /proc")
     _one_line(argv, tmp_path, option, "/proc/emt-x", "cannot write")

@@ -220,3 +220,17 @@ def test_browser_table_shows_the_figures_of_results_json(page, run):
     assert "marginal value of charge of the fuel-optimal DP" in text and "γ1" not in text
     lam = doc["strategies"]["rule"]["charge_value_g_per_kwh"]
     assert f"λ = {lam:.1f} g/kWh" in text
+
+
+def test_report_opens_with_the_story_and_the_objective(run):
+    """The sentences generated from the results come first, before any table (issue 21)."""
+    from emtmpc.report import story
+
+    text = run["path"].read_text(encoding="utf-8")
+    body = text.split("<body>", 1)[1]
+    assert body.index('id="story"') < body.index('id="comparison"') < body.index('id="provenance"')
+    assert "objective <b>paper</b>" in body
+    import html as _html
+
+    for sentence in story(run["doc"]):
+        assert _html.escape(sentence, quote=True) in body

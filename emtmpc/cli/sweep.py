@@ -86,7 +86,11 @@ def _table_path(out: Optional[Path], name: str, create: bool) -> Path:
         if create:
             default.parent.mkdir(parents=True, exist_ok=True)
         return default
-    return check_table_path(out)
+    path = check_table_path(out)
+    from emtmpc.cli._common import check_out_file
+
+    check_out_file("--out", path)          # writable, before any run
+    return path
 
 
 def _print_rows(sweep, table: Path) -> None:
