@@ -27,8 +27,9 @@ def _tree(path: Path) -> list[str]:
     return sorted(str(p.relative_to(path)) for p in path.rglob("*"))
 
 
-def _one_line(argv: list[str], cwd: Path, *needles: str, absent: tuple[str, ...] = ()) -> str:
-    before = _tree(cwd)
+def _one_line(argv: list[str], cwd: Path, *needles: str, absent: tuple[str, ...] = (),
+              tree: bool = True) -> str:
+    before = _tree(cwd) if tree else []
     proc = _emt(argv, cwd)
     lines = proc.stderr.splitlines()
     assert proc.returncode == 2, proc.stderr
@@ -40,7 +41,8 @@ def _one_line(argv: list[str], cwd: Path, *needles: str, absent: tuple[str, ...]
     for n in absent:
         assert n not in line, (n, line)
     assert proc.stdout == "", proc.stdout
-    assert _tree(cwd) == before, "something was left behind"
+    if tree:
+        assert _tree(cwd) == before, "something was left behind"
     return line
 
 
@@ -168,3 +170,13 @@ def test_causal_file_that_is_no_archive(tmp_path):
     bad.write_text("not numpy\n")
     _one_line(["simulate", "--strategy", "mpc", "--causal", str(bad)], tmp_path, str(bad),
               "not a causal cost-to-go artifact", absent=("allow_pickle", "pickle"))
+
+
+@pytest.mark.parametrize("argv", [["compare", "--strategies", "rule"], ["dp"]])
+def test_default_output_folder_that_cannot_be_written(argv):
+    """In a folder where nothing can be created, the default results/ folder is refused before
+    any work, naming --out."""
+    if not Path("/proc").is_dir():
+        pytest.skip("needs /proc")
+    _one_line(argv, Path("/proc"), "default output folder results/", "cannot write in /proc",
+              "--out", tree=False)          # nothing can be created in /proc: nothing was

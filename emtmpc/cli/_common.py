@@ -65,19 +65,26 @@ def echo_wrapped(line: str, indent: str = "  ") -> None:
     typer.echo(text.replace("\u00a0", " "))
 
 
-def _probe(option: str, shown: Path, folder: Path) -> None:
-    """A ConfigError naming ``option`` unless a file can be created in ``folder``."""
+def _unwritable(folder: Path) -> str | None:
+    """Why no file can be created in ``folder`` (None: one can)."""
     import tempfile
-
-    from emtmpc.errors import ConfigError
 
     try:
         fd, tmp = tempfile.mkstemp(prefix=".emt-probe-", dir=folder)
     except OSError as exc:
-        raise ConfigError(f"{option} {shown}: cannot write in {folder} "
-                          f"({exc.strerror or exc})") from None
+        return str(exc.strerror or exc)
     os.close(fd)
     os.unlink(tmp)
+    return None
+
+
+def _probe(option: str, shown: Path, folder: Path) -> None:
+    """A ConfigError naming ``option`` unless a file can be created in ``folder``."""
+    from emtmpc.errors import ConfigError
+
+    why = _unwritable(folder)
+    if why is not None:
+        raise ConfigError(f"{option} {shown}: cannot write in {folder} ({why})")
 
 
 def check_out_dir(option: str, path: Path | str) -> Path:
@@ -129,6 +136,18 @@ class OutputFolder:
         self.default = default
         if not default:
             check_out_dir(option, self.path)
+        else:        # a default folder is created with its parents: the first that exists
+            existing = next(p for p in [self.path, *self.path.parents] if p.exists())
+            if not existing.is_dir():
+                from emtmpc.errors import ConfigError
+
+                raise ConfigError(f"output folder {self.path}: {existing} is not a folder; give {option}")
+            why = _unwritable(existing)
+            if why is not None:
+                from emtmpc.errors import ConfigError
+
+                raise ConfigError(f"default output folder {self.path}: cannot write in "
+                                  f"{existing.resolve()} ({why}); give {option} FOLDER")
         self._created: list[Path] = []
         self._stage: Path | None = None
         self.existing = {p.name for p in self.path.iterdir()} if self.path.is_dir() else set()
