@@ -118,7 +118,7 @@ def test_bad_spec_is_one_config_error(data, needle):
 def test_unknown_vehicle_key_names_the_nearest():
     from emtmpc.config import load_vehicle
 
-    with pytest.raises(ConfigError, match=r"did you mean 'mass_kg'"):
+    with pytest.raises(ConfigError, match=r"did you mean 'vehicle.mass_kg'"):
         load_vehicle("heavy_tracked", {"vehicle.mas_kg": 50000})
     cfg = load_vehicle("heavy_tracked", {"battery.capacity_ah": 321.0})
     assert cfg.battery.capacity_ah == 321.0
