@@ -403,8 +403,10 @@ def simulate_command(
         typer.echo(dumps(doc))
         return
     m = doc["metrics"]
-    _table({"strategies": {spec.label: m}, "reference": PAPER_REFERENCE},
-           f"{res.cycle}: {m['n_stages']} stages, vehicle {res.vehicle}, estimator {spec.estimator}")
+    _table({"strategies": {spec.label: m}, "reference": PAPER_REFERENCE,
+            "options": {"objective": spec.objective}},
+           f"{res.cycle}: {m['n_stages']} stages, vehicle {res.vehicle}, estimator {spec.estimator}",
+           tell=False)
     cv = m["constraint_violations"]
     sources = ", ".join(f"{k} {v}" for k, v in m["sources"].items())
     for line in (f"SOC {m['soc_initial']:.3f} -> {m['soc_final']:.4f} (range {m['soc_min']:.4f}-"
