@@ -42,7 +42,10 @@ def test_default_output_fits_80_columns(tmp_path, cycles, columns):
     env.pop("COLUMNS", None)
     if columns:
         env["COLUMNS"] = columns
-    for argv in _commands(cycles, tmp_path):
+    commands = _commands(cycles, tmp_path)
+    if columns is None:        # piped: the commands whose width depends on the console's
+        commands = [c for c in commands if c[0] in ("compare", "simulate", "ahp", "cache")]
+    for argv in commands:
         proc = subprocess.run([sys.executable, "-m", "emtmpc.entry", *argv], capture_output=True,
                               text=True, env=env, cwd=tmp_path, timeout=300)
         assert proc.returncode == 0, (argv, proc.stderr)
