@@ -116,3 +116,17 @@ def test_compare_table_is_a_table_at_80_columns(monkeypatch, capsys):
     text = capsys.readouterr().out                 # the sentences and notes below the table
     assert "Objective paper" in text and "λ = 211.4 g/kWh" in text
     assert max(len(line) for line in text.splitlines()) <= 80
+
+
+@pytest.mark.parametrize("width", range(40, 81))
+def test_wrapped_text_never_splits_a_number_from_its_unit(monkeypatch, capsys, width):
+    from emtmpc.cli._common import echo_wrapped
+
+    monkeypatch.setenv("COLUMNS", str(width))
+    line = ("Against the DP in V-cost: mpc +0.02 % (-0.14 % corrected fuel), mpc-oracle +0.01 % "
+            "(+0.13 % corrected fuel); fuel 63.80 L, 53151 g, λ = 211.4 g/kWh, SOC-corrected fuel")
+    echo_wrapped(line)
+    out = capsys.readouterr().out.splitlines()
+    assert all(len(x) <= width for x in out)
+    assert not any(x.strip().split()[0] in ("%", "L", "g", "g/kWh") for x in out)   # unit alone
+    assert " ".join(x.strip() for x in out) == line            # nothing lost, no hyphen break

@@ -59,7 +59,7 @@ def echo_wrapped(line: str, indent: str = "  ") -> None:
     unit, never at a hyphen); continuation lines indented."""
     import re
 
-    glued = re.sub(r"(\d) (%|L|g|kWh|g/kWh|s|ms|us|MiB|x)\b", "\\1\u00a0\\2", line)
+    glued = re.sub(r"(\d) (%|L|g|kWh|g/kWh|s|ms|us|MiB|x)(?!\w)", "\\1\u00a0\\2", line)
     text = textwrap.fill(glued, width=max(40, text_width()), subsequent_indent=indent,
                          break_on_hyphens=False, break_long_words=False)
     typer.echo(text.replace("\u00a0", " "))
