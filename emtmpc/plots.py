@@ -91,6 +91,9 @@ def rule_band_rpm() -> tuple[float, float] | None:
 
         cfg = load_rule_config()
     except Exception as exc:  # noqa: BLE001 -- a figure without the band beats no figure
+        from emtmpc.interrupt import reraise_if_interrupted
+
+        reraise_if_interrupted(exc)     # never an interrupt in disguise
         log.warning("rule config unreadable, no speed band drawn: %s", exc)
         return None
     return float(cfg.band_min_rpm), float(cfg.band_max_rpm)

@@ -808,6 +808,9 @@ def _model_for(doc: Mapping[str, Any]) -> EMTModel | None:
 
         return EMTModel.from_config(load_vehicle(name))
     except Exception as exc:  # noqa: BLE001 -- the report goes on without the BSFC contours
+        from emtmpc.interrupt import reraise_if_interrupted
+
+        reraise_if_interrupted(exc)     # never an interrupt in disguise
         log.warning("vehicle %r not loadable, engine map without BSFC contours: %s", name, exc)
         return None
 
