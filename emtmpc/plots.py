@@ -7,8 +7,8 @@ The quick look for papers and terminals; ``emtmpc.report`` is the interactive on
   named; the SOC the controllers saw dashed when it is an estimate;
 * ``powers.png``: the cycle's demand (driving demand, electric demand P_c, speed) on top, then
   engine, machine A, machine B and battery power per strategy on one shared power axis, signs
-  in the legend (outside the traces); thick lines are a centred moving average (the paper's
-  fig 9 at full resolution is a tangle over 1486 s), the 1 s values faint behind them;
+  in the legend (outside the traces); the lines are the 1 s values, what the plant did (a moving
+  average hid every switch of the strategies: ``plot_powers(smooth_s=15)`` draws one, dashed);
 * ``engine_map.png``: the engine operating points of each strategy over the BSFC map with the
   external characteristic and the rule-based speed band, every point weighted by the time the
   engine spent there (the paper's fig 10; the DP's grid decisions repeat, so unweighted dots
@@ -41,7 +41,7 @@ log = logging.getLogger(__name__)
 
 PLOT_FILES = ("soc.png", "powers.png", "engine_map.png")
 DPI = 110
-SMOOTH_S = 15.0                      # moving-average window of powers.png [s]
+SMOOTH_S = 0.0                       # moving-average window of powers.png [s]; 0: none
 BIN_RPM, BIN_NM = 25.0, 25.0         # dwell-time bins of engine_map.png
 IDLE_TORQUE_NM = 1.0                 # below this the engine counts as idling (no load)
 BSFC_LEVELS = (205, 210, 215, 220, 230, 240, 255, 275, 300, 350, 450)   # g/kWh
@@ -91,6 +91,9 @@ def rule_band_rpm() -> tuple[float, float] | None:
 
         cfg = load_rule_config()
     except Exception as exc:  # noqa: BLE001 -- a figure without the band beats no figure
+        from emtmpc.interrupt import reraise_if_interrupted
+
+        reraise_if_interrupted(exc)     # never an interrupt in disguise
         log.warning("rule config unreadable, no speed band drawn: %s", exc)
         return None
     return float(cfg.band_min_rpm), float(cfg.band_max_rpm)
@@ -195,12 +198,12 @@ def plot_soc(results: Mapping[str, SimResult], path: Path,
 
     # right: zoomed on the trajectories, SOC_0, the DP's final window, the window if in view
     ax.set_ylim(y0, y1)
-    ax.set_xlim(0.0, t_end * 1.04)
+    ax.set_xlim(0.0, t_end * 1.05)
     ax.axhline(soc0, color="0.3", ls=":", lw=0.9, label=f"SOC_0 = {soc0:.2f}")
-    if dp_window is not None:     # a final condition: drawn at the end of the cycle
-        x_win = [t_end * 0.98, t_end * 1.04]
+    if dp_window is not None:     # a final condition: a bar just after the last stage, named
+        x_win = [t_end * 1.01, t_end * 1.045]          # in the legend (it covers no trajectory)
         ax.fill_between(x_win, *dp_window, color="tab:purple", alpha=0.18, lw=0,
-                        label=f"DP final window {dp_window[0]:.2f}-{dp_window[1]:.2f}")
+                        label=f"DP final window {dp_window[0]:.2f}-{dp_window[1]:.2f}\n(bar after the end)")
         for b in dp_window:
             ax.plot(x_win, [b, b], color="tab:purple", lw=1.0)
     for b in (lo, hi):
@@ -221,7 +224,7 @@ def plot_powers(results: Mapping[str, SimResult], path: Path,
     """The cycle's demand on top, then the component powers of each strategy (shared axes)."""
     facts = run_facts(results)
     n = len(results)
-    window = max(1, round(smooth_s / facts["dt"]))
+    window = max(1, round(smooth_s / facts["dt"])) if smooth_s > 0 else 1
     fig = Figure(figsize=(13, 2.1 * (n + 1) + 1.0), layout="constrained")
     gs = fig.add_gridspec(n + 1, 1)
     top = fig.add_subplot(gs[0])
@@ -248,9 +251,10 @@ def plot_powers(results: Mapping[str, SimResult], path: Path,
     for ax, (name, res) in zip(axes, results.items()):
         tr = res.trace
         for key, label, color in POWER_TRACES:
-            y = tr.plant[key] / KW
-            ax.plot(tr.t, y, lw=0.4, color=color, alpha=0.25)
-            ax.plot(tr.t, moving_average(y, window), lw=1.3, color=color, label=label)
+            y = tr.plant[key] / KW       # the 1 s values: what the plant did, every switch in view
+            ax.plot(tr.t, y, lw=0.6, color=color, alpha=0.9, label=label)
+            if window > 1:               # the trend, thin and dark, on top
+                ax.plot(tr.t, moving_average(y, window), lw=0.8, color=color, alpha=0.9, ls=(0, (4, 2)))
         ax.axhline(0.0, color="k", lw=0.5)
         ax.set_ylabel("power [kW]")
         fuel = (res.metrics or {}).get("fuel_l")
@@ -259,7 +263,8 @@ def plot_powers(results: Mapping[str, SimResult], path: Path,
         ax.tick_params(labelbottom=False)
     if axes:
         axes[0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False,
-                       title=f"thick: {smooth_s:g} s moving average\nfaint: 1 s values",
+                       title=(f"{facts['dt']:g} s values" + (f"; dashed: {smooth_s:g} s moving average"
+                                                               if window > 1 else "")),
                        title_fontsize=8)
         axes[-1].tick_params(labelbottom=True)
         axes[-1].set_xlabel("time [s]")
@@ -298,13 +303,14 @@ def plot_engine_map(results: Mapping[str, SimResult], model: EMTModel, path: Pat
         axes.append(ax)
         cs = ax.contour(m["rpm"], m["torque_nm"], m["bsfc"], levels=list(BSFC_LEVELS),
                         colors="0.55", linewidths=0.7, zorder=1)
-        ax.clabel(cs, fmt="%d", fontsize=7, inline=True, inline_spacing=2)
         ax.plot(m["rpm"], m["full_load_nm"], "k-", lw=1.6, zorder=2)
+        p = pts[name]
+        spots = _label_spots(cs, p, s_ref, (x0, x1), (-0.06 * t_top, t_top * 1.08))
+        ax.clabel(cs, fmt="%d", fontsize=7, inline=True, inline_spacing=2, manual=spots)
         if isinstance(band, tuple):
             ax.axvspan(band[0], band[1], color="0.5", alpha=0.08, lw=0, zorder=0)
             for b in band:
                 ax.axvline(b, color="0.35", ls="--", lw=0.8, zorder=1)
-        p = pts[name]
         load, idle = ~p["idle"], p["idle"]
         ax.scatter(p["rpm"][load], p["torque_nm"][load], s=_bubble_area(p["seconds"][load], s_ref),
                    color=f"C{i}", alpha=0.55, edgecolors="k", linewidths=0.3, zorder=3)
@@ -337,6 +343,48 @@ def plot_engine_map(results: Mapping[str, SimResult], model: EMTModel, path: Pat
     fig.suptitle(f"Engine operating points, area = time spent ({BIN_RPM:g} rpm x {BIN_NM:g} N m "
                  "bins) — " + _title_suffix(facts))
     return _save(fig, path)
+
+
+def _label_spots(cs, pts: Mapping[str, np.ndarray], s_ref: float, xlim: tuple[float, float],
+                 ylim: tuple[float, float]) -> list[tuple[float, float]]:
+    """One label position per contour level: the point of its line farthest from every
+    operating-point bubble (distance less the bubble's radius, in axes fractions) and from the
+    plot's edges, so that no label sits on a marker."""
+    px = (pts["rpm"] - xlim[0]) / (xlim[1] - xlim[0])
+    py = (np.where(pts["idle"], 0.0, pts["torque_nm"]) - ylim[0]) / (ylim[1] - ylim[0])
+    # bubble radius in axes fractions: area [pt^2] -> radius [pt], over an axes ~330 pt wide
+    pr = np.sqrt(_bubble_area(pts["seconds"], s_ref) / np.pi) / 330.0
+    # the full-load curve (where every line ends) is avoided too, and so are the labels placed
+    fx, fy = _full_load_fractions(cs, xlim, ylim)
+    px, py, pr = np.concatenate([px, fx]), np.concatenate([py, fy]), np.concatenate([pr, np.full(fx.size, 0.02)])
+    spots: list[tuple[float, float]] = []
+    for segs in cs.allsegs:
+        verts = [v for v in segs if len(v) > 2]
+        if not verts:
+            continue
+        v = np.concatenate(verts)
+        vx = (v[:, 0] - xlim[0]) / (xlim[1] - xlim[0])
+        vy = (v[:, 1] - ylim[0]) / (ylim[1] - ylim[0])
+        inside = (vx > 0.06) & (vx < 0.94) & (vy > 0.06) & (vy < 0.94)
+        if not inside.any():
+            continue
+        d = np.hypot(vx[:, None] - px[None, :], vy[:, None] - py[None, :]) - pr[None, :]
+        clear = d.min(axis=1) if px.size else np.ones(vx.size)
+        clear = np.where(inside, clear, -np.inf)
+        k = int(np.argmax(clear))
+        spots.append((float(v[k, 0]), float(v[k, 1])))
+        px, py, pr = np.append(px, vx[k]), np.append(py, vy[k]), np.append(pr, 0.03)
+    return spots
+
+
+def _full_load_fractions(cs, xlim, ylim) -> tuple[np.ndarray, np.ndarray]:
+    """The full-load curve drawn on the contour's axes (the thick black line), in axes fractions."""
+    ax = cs.axes
+    for line in ax.get_lines():
+        if line.get_linewidth() >= 1.5:
+            x, y = np.asarray(line.get_xdata(), float), np.asarray(line.get_ydata(), float)
+            return (x - xlim[0]) / (xlim[1] - xlim[0]), (y - ylim[0]) / (ylim[1] - ylim[0])
+    return np.empty(0), np.empty(0)
 
 
 def _reference_seconds(s_max: float) -> list[float]:

@@ -8,6 +8,7 @@ import os
 import sys
 import textwrap
 import time
+from pathlib import Path
 from collections.abc import Callable, Iterable, Sequence
 from types import TracebackType
 from typing import Any, Literal, TextIO
@@ -43,37 +44,173 @@ def echo_json(obj: Any) -> None:
     typer.echo(dumps(obj))
 
 
-def prepare_out(out, default):
-    """The output folder: ``default`` (created with its parents) when ``out`` is None, else
-    ``out`` itself, created if missing but never its parents (a typo must not create folders
-    elsewhere). A ConfigError when ``out`` is a file or its parent does not exist."""
-    from pathlib import Path
+def text_width() -> int:
+    """The width of plain text lines: ``COLUMNS``, else the terminal's, else 80 (piped)."""
+    import shutil
 
+    env = os.environ.get("COLUMNS", "")
+    if env.isdigit() and int(env) > 0:
+        return int(env)
+    return shutil.get_terminal_size((PIPED_WIDTH, 24)).columns if sys.stdout.isatty() else PIPED_WIDTH
+
+
+def echo_wrapped(line: str, indent: str = "  ") -> None:
+    """One line of text on stdout, wrapped to :func:`text_width` (never between a number and its
+    unit, never at a hyphen); continuation lines indented."""
+    import re
+
+    glued = re.sub(r"(\d) (%|L|g|kWh|g/kWh|s|ms|us|MiB|x)(?!\w)", "\\1\u00a0\\2", line)
+    text = textwrap.fill(glued, width=max(40, text_width()), subsequent_indent=indent,
+                         break_on_hyphens=False, break_long_words=False)
+    typer.echo(text.replace("\u00a0", " "))
+
+
+def _unwritable(folder: Path) -> str | None:
+    """Why no file can be created in ``folder`` (None: one can)."""
+    import tempfile
+
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".emt-probe-", dir=folder)
+    except OSError as exc:
+        return str(exc.strerror or exc)
+    os.close(fd)
+    os.unlink(tmp)
+    return None
+
+
+def _probe(option: str, shown: Path, folder: Path) -> None:
+    """A ConfigError naming ``option`` unless a file can be created in ``folder``."""
     from emtmpc.errors import ConfigError
 
-    if out is None:
-        path = Path(default)
-        path.mkdir(parents=True, exist_ok=True)
+    why = _unwritable(folder)
+    if why is not None:
+        raise ConfigError(f"{option} {shown}: cannot write in {folder} ({why})")
+
+
+def check_out_dir(option: str, path: Path | str) -> Path:
+    """Before any work: ``path`` is a writable folder, or does not exist and its parent is a
+    writable folder (a typo must not create folders elsewhere). Creates nothing."""
+    from emtmpc.errors import ConfigError
+
+    path = Path(path)
+    if path.exists():
+        if not path.is_dir():
+            raise ConfigError(f"{option} {path}: exists and is not a folder")
+        _probe(option, path, path)
         return path
-    path = Path(out)
-    if path.exists() and not path.is_dir():
-        raise ConfigError(f"--out {path}: exists and is not a folder")
     if not path.parent.is_dir():
-        raise ConfigError(f"--out {path}: parent folder {path.parent} does not exist")
-    path.mkdir(exist_ok=True)
+        raise ConfigError(f"{option} {path}: parent folder {path.parent} does not exist")
+    _probe(option, path, path.parent)
     return path
+
+
+def check_out_file(option: str, path: Path | str) -> Path:
+    """Before any work: file ``path`` can be written (its folder exists and is writable; it is
+    not a folder). Creates nothing."""
+    from emtmpc.errors import ConfigError
+
+    path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"{option} {path}: is a folder; give a file name")
+    if not path.parent.is_dir():
+        raise ConfigError(f"{option} {path}: folder {path.parent} does not exist")
+    _probe(option, path, path.parent)
+    return path
+
+
+class OutputFolder:
+    """An output folder that holds only whole results.
+
+    Files are written into a hidden staging folder inside it (:attr:`stage`); :meth:`commit`
+    renames each into place (``os.replace``: a reader sees the old file or the new one, never
+    half of one). If the command stops first (an error, Ctrl-C), the staging folder is removed,
+    and the output folder too when this run created it and it is left empty: every file that
+    was complete before stays as it was.
+
+    ``default`` folders (the user gave no ``--out``) are created with their parents.
+    """
+
+    def __init__(self, option: str, path: Path | str, *, default: bool = False) -> None:
+        self.option = option
+        self.path = Path(path)
+        self.default = default
+        if not default:
+            check_out_dir(option, self.path)
+        else:        # a default folder is created with its parents: the first that exists
+            existing = next(p for p in [self.path, *self.path.parents] if p.exists())
+            if not existing.is_dir():
+                from emtmpc.errors import ConfigError
+
+                raise ConfigError(f"output folder {self.path}: {existing} is not a folder; give {option}")
+            why = _unwritable(existing)
+            if why is not None:
+                from emtmpc.errors import ConfigError
+
+                raise ConfigError(f"default output folder {self.path}: cannot write in "
+                                  f"{existing.resolve()} ({why}); give {option} FOLDER")
+        self._created: list[Path] = []
+        self._stage: Path | None = None
+        self.existing = {p.name for p in self.path.iterdir()} if self.path.is_dir() else set()
+
+    @property
+    def stage(self) -> Path:
+        """The staging folder (created on first use, with the output folder if needed)."""
+        import tempfile
+
+        if self._stage is None:
+            missing = [p for p in [self.path, *self.path.parents] if not p.exists()]
+            self.path.mkdir(parents=self.default, exist_ok=True)
+            self._created = missing         # deepest first
+            self._stage = Path(tempfile.mkdtemp(prefix=".emt-partial-", dir=self.path))
+        return self._stage
+
+    def commit(self, names: Iterable[str] | None = None) -> list[Path]:
+        """Move the staged files (``names``, default all) into the output folder."""
+        stage = self.stage
+        moved = []
+        for name in (list(names) if names is not None else sorted(os.listdir(stage))):
+            os.replace(stage / name, self.path / name)
+            moved.append(self.path / name)
+        return moved
+
+    def close(self) -> None:
+        """Remove the staging folder and whatever this run created that is left empty."""
+        import shutil
+
+        if self._stage is not None:
+            shutil.rmtree(self._stage, ignore_errors=True)
+            self._stage = None
+        for p in self._created:
+            try:
+                p.rmdir()       # only if empty
+            except OSError:
+                break
+
+    def __enter__(self) -> OutputFolder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 # ------------------------------------------------------------------------------------ tables
 Layout = Literal["wide", "compact", "transposed", "vertical"]
 LAYOUTS: tuple[Layout, ...] = ("wide", "compact", "transposed", "vertical")
 
 
+#: the width of piped output when ``COLUMNS`` does not say otherwise (a log, a pager, a mail)
+PIPED_WIDTH = 80
+
+
 def _output_width(console) -> int | None:
-    """The width a table must fit: the terminal's, or ``COLUMNS`` when set; ``None`` (no limit)
-    when the output is piped and ``COLUMNS`` is unset, so that logs get the wide layout."""
+    """The width a table must fit: ``COLUMNS`` when set, else the terminal's; 80
+    (:data:`PIPED_WIDTH`) when the output is piped."""
+    env = os.environ.get("COLUMNS", "")
+    if env.isdigit() and int(env) > 0:
+        return int(env)
     if console.is_terminal:
         return console.width
-    env = os.environ.get("COLUMNS", "")
-    return int(env) if env.isdigit() and int(env) > 0 else None
+    return PIPED_WIDTH
 
 
 def _build(layout: Layout, title: str | None, headers: Sequence[str], rows: Sequence[Sequence[str]],
@@ -94,7 +231,7 @@ def _build(layout: Layout, title: str | None, headers: Sequence[str], rows: Sequ
     if layout in ("wide", "compact"):
         compact = layout == "compact"
         table = Table(title=title, box=box.SIMPLE_HEAD, pad_edge=not compact,
-                      collapse_padding=compact, padding=(0, 1))
+                      collapse_padding=compact, padding=(0, 1), show_edge=not compact)
         for j, (h, r) in enumerate(zip(headers, right)):
             data = max((cell_len(row[j]) for row in rows), default=0)
             column(table, h, r, wrap_to=data if compact else None)
@@ -210,12 +347,17 @@ class ProgressReporter:
                                       console=Console(file=self.stream), transient=True)
 
     def __enter__(self) -> ProgressReporter:
+        from emtmpc.progress import reporting
+
         if self._progress is not None:
             self._progress.__enter__()
+        self._ambient = reporting(self.task)     # the library's long phases report here too
+        self._ambient.__enter__()
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
+        self._ambient.__exit__(exc_type, exc, tb)
         if self._progress is not None:
             self._progress.__exit__(exc_type, exc, tb)
 
@@ -228,18 +370,22 @@ class ProgressReporter:
 
     def task(self, description: str, total: int) -> Callable[[int, int], None]:
         """Start a task of ``total`` units; returns ``update(done, total)``."""
+        from emtmpc.interrupt import check as check_interrupt
+
         total = max(int(total), 1)
         t0 = time.monotonic()          # display only: never feeds a simulated trajectory
         if self._progress is not None:
             bar, task_id = self._progress, self._progress.add_task(description, total=total)
 
             def update_bar(done: int, n: int = total) -> None:
+                check_interrupt()
                 bar.update(task_id, completed=int(done), total=max(int(n), 1))
 
             return update_bar
         state = {"next": self.step_pct, "done": False}
 
         def update_plain(done: int, n: int = total) -> None:
+            check_interrupt()
             n = max(int(n), 1)
             pct = 100.0 * min(int(done), n) / n
             if state["done"] or (pct < state["next"] and done < n):

@@ -11,13 +11,12 @@ always go to stderr.
 from __future__ import annotations
 
 import sys
-import textwrap
 from pathlib import Path
 from typing import Any, Optional
 
 import typer
 
-from emtmpc.cli._common import ProgressReporter, dumps, prepare_out, print_table
+from emtmpc.cli._common import OutputFolder, ProgressReporter, check_out_file, dumps, echo_wrapped, print_table
 from emtmpc.io import write_atomic
 from emtmpc.provenance import display_path, provenance
 from emtmpc.errors import ConfigError, EmtError
@@ -54,7 +53,11 @@ def _choose_strategies(requested: Optional[str]) -> list[str]:
         known = known_strategies()
         for n in names:
             if n not in known:
-                raise ConfigError(f"unknown strategy {n!r}; known strategies: {', '.join(known)}")
+                import difflib
+
+                close = difflib.get_close_matches(n, known, n=1)
+                hint = f"; did you mean {close[0]!r}?" if close else ""
+                raise ConfigError(f"--strategies: unknown strategy {n!r}{hint} (known: {', '.join(known)})")
             ok, why = is_available(n)
             if not ok:
                 raise ConfigError(why)
@@ -85,31 +88,55 @@ PLANT_KEYS = ("engine_lag", "rc_battery", "sensor_noise")
 
 def build_spec(spec_file: Optional[Path] = None, **options: Any):
     """The RunSpec of the CLI options: the spec file's (if any), then every option the user
-    gave (None: not given) on top, validated once. Plant options go into ``plant``."""
+    gave (None: not given) on top. Errors name what the user wrote: the spec file and its
+    dotted key (its overrides of the MPC, vehicle and DP files checked here, before any work),
+    or the option. Plant options go into ``plant``."""
+    from emtmpc.sim.build import check_spec
     from emtmpc.sim.spec import RunSpec, spec_from_dict
 
-    data = RunSpec.load(spec_file).to_dict() if spec_file is not None else {}
+    data: dict[str, Any] = {}
+    if spec_file is not None:
+        if not Path(spec_file).is_file():
+            raise ConfigError(f"--spec {spec_file}: no such file")
+        file_spec = RunSpec.load(spec_file)
+        check_spec(file_spec, str(spec_file))
+        data = file_spec.to_dict()
     plant = dict(data.get("plant", {}))
+    given: dict[str, Any] = {}
     for key, value in options.items():
         if value is None:
             continue
+        given[key] = value
         if key in PLANT_KEYS:
             plant[key] = value
         else:
             data[key] = value
     data["plant"] = plant
-    return spec_from_dict(data, where=str(spec_file) if spec_file else "options")
+    try:
+        return spec_from_dict(data, where=str(spec_file) if spec_file else "options")
+    except ConfigError as exc:
+        if spec_file is None:               # "options: key 'strategy' = 'x'" -> "--strategy 'x'"
+            import re
+
+            m = re.match(r"options: key '(\w+)' = (.*?): (.*)$", str(exc))
+            if m and m.group(1) in given:
+                raise ConfigError(f"--{m.group(1).replace('_', '-')} {m.group(2)}: {m.group(3)}") from None
+            raise
+        if not given:
+            raise
+        # the file alone was valid: an option (or its clash with the file) is at fault
+        shown = ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in given.items())
+        raise ConfigError(f"{exc} (with the options {shown})") from None
 
 
 def _results_json(ctx, metrics: dict[str, dict[str, Any]], options: dict[str, Any],
                   files: list[str], spec_hashes: dict[str, str] | None = None,
-                  base_hash: str | None = None) -> dict[str, Any]:
-    dp = metrics.get("dp")
-    vs_dp = {n: (100.0 * (m["fuel_g"] - dp["fuel_g"]) / dp["fuel_g"] if dp else None)
-             for n, m in metrics.items()}
-    vs_dp_eq = {n: (100.0 * (m["fuel_equiv_g"] - dp["fuel_equiv_g"]) / dp["fuel_equiv_g"]
-                    if dp else None) for n, m in metrics.items()}
+                  base_hash: str | None = None, complete: bool = True) -> dict[str, Any]:
+    from emtmpc.report import dp_gaps
+
+    gaps = dp_gaps(metrics)
     return {
+        "complete": complete,
         "cycle": ctx.cycle.name,
         "cycle_path": display_path(ctx.cycle.path),
         "vehicle": ctx.vehicle_name,
@@ -118,8 +145,7 @@ def _results_json(ctx, metrics: dict[str, dict[str, Any]], options: dict[str, An
         "dt_s": ctx.dt,
         "options": options,
         "strategies": metrics,
-        "fuel_vs_dp_pct": vs_dp,
-        "fuel_equiv_vs_dp_pct": vs_dp_eq,
+        **gaps,
         "reference": PAPER_REFERENCE,
         "against_paper": _against_paper(metrics, ctx, options.get("objective", "paper")),
         "files": files,
@@ -151,15 +177,13 @@ def _against_paper(metrics: dict[str, dict[str, Any]], ctx, objective: str) -> d
     return out
 
 
-def _table(doc: dict[str, Any], title: str) -> None:
-    from emtmpc.report import comparison_table
+def _table(doc: dict[str, Any], title: str, *, wide: bool = False, tell: bool = True) -> None:
+    from emtmpc.report import comparison_table, fmt_number, story
 
-    headers, rows, _ = comparison_table(doc)
-    for row, name in zip(rows, doc["strategies"]):
-        if not doc["strategies"][name].get("charge_sustaining", True):
-            row[0] = name + " *"
+    headers, rows, _ = comparison_table(doc, wide=wide)
     print_table(headers, rows, title=title)
-    lines = []
+    typer.echo("")
+    lines = list(story(doc)) if tell and "dp" in doc["strategies"] else []
     if any(not m.get("charge_sustaining", True) for m in doc["strategies"].values()):
         lines.append("* ends outside SOC_0 ± 0.01: not charge-sustaining (the SOC correction "
                      "carries the difference)")
@@ -167,20 +191,14 @@ def _table(doc: dict[str, Any], title: str) -> None:
     ap = doc.get("against_paper", {})
     for c in ap.get("comparisons", []):
         lines.append(f"here: {c['dp_label']} {c['dp_l']:.2f} L vs {c['rule']} {c['rule_l']:.2f} L: "
-                     f"{c['saving_equiv_pct']:+.1f} % saving in SOC-corrected fuel")
+                     f"{fmt_number(c['saving_equiv_pct'], '+.1f')} % saving in SOC-corrected fuel")
     if "lossless_floor_l" in ap:
         lines.append(f"lossless floor of this cycle (traction + electric load at the best BSFC): "
                      f"{ap['lossless_floor_l']:.2f} L")
     lines.append(f"paper (§6.2, its own vehicle and cycle): DP {ref['paper_dp_l']} L, rule-based "
                  f"{ref['paper_rule_l']} L ({ref['paper_saving_pct']} % saving)")
     for line in lines:
-        typer.echo(textwrap.fill(line, width=_width(), subsequent_indent="  "))
-
-
-def _width() -> int:
-    import shutil
-
-    return max(40, min(shutil.get_terminal_size((100, 24)).columns, 100))
+        echo_wrapped(line)
 
 
 def _run_options():
@@ -223,8 +241,12 @@ def _check_files(spec) -> None:
     resolve("ahp", spec.ahp)
     resolve("controllers", spec.mpc_config)
     resolve("controllers", spec.rule_config)
-    if spec.causal and not Path(spec.causal).is_file():
-        raise ConfigError(f"--causal {spec.causal}: no such file")
+    if spec.causal:
+        if not Path(spec.causal).is_file():
+            raise ConfigError(f"--causal {spec.causal}: no such file")
+        from emtmpc.control.mpc.terminal import CausalTerminal
+
+        CausalTerminal.load(spec.causal)     # a bad file is refused before any work
 
 
 def compare_command(
@@ -243,12 +265,15 @@ def compare_command(
     soc0: Optional[float] = _O["soc0"], spec_file: Optional[Path] = _O["spec_file"],
     report: bool = typer.Option(False, "--report",
         help="Also write report.html: one self-contained interactive page (works offline)."),
+    wide: bool = typer.Option(False, "--wide",
+        help="Also the fuel in grams and the step-time columns (wider than 80 columns)."),
     as_json: bool = typer.Option(False, "--json", help="Print the results JSON on stdout."),
 ) -> None:
     """Strategies in closed loop on one cycle: table, plots, JSON.
 
-    Runs each strategy through the one closed loop on the same cycle, prints one table (SOC-
-    corrected fuel against the DP) and writes results.json, soc.png, powers.png,
+    Runs each strategy through the one closed loop on the same cycle, prints one table (the
+    objective's own measure against the DP first: V-cost under paper, SOC-corrected fuel
+    under fuel) and writes results.json, soc.png, powers.png,
     engine_map.png (and report.html with --report) into the output folder.
     """
     from emtmpc.plots import write_plots
@@ -265,44 +290,67 @@ def compare_command(
     specs = {n: base.replace(strategy=n) for n in names}
     hashes = {n: sp.spec_hash() for n, sp in specs.items()}
     ctx = build_context(base)
-    out_dir = prepare_out(out, Path("results") / f"compare-{ctx.cycle.name}")
+    # checked before any work; written only whole (a staging folder inside, renamed at the end)
+    folder = OutputFolder("--out", out if out is not None else Path("results") / f"compare-{ctx.cycle.name}",
+                          default=out is None)
     options = dict(base.to_dict())
     options.pop("strategy", None)
     results: dict[str, Any] = {}
     metrics: dict[str, dict[str, Any]] = {}
-    json_path = out_dir / "results.json"
-    with ProgressReporter() as bar:
-        for name, spec in specs.items():
-            _note(f"running {name} on {ctx.cycle.name} ({ctx.n} stages)")
-            try:
-                res = simulate(spec, ctx=ctx, progress=bar.task(f"{name} [stages]", ctx.n))
-            except EmtError as exc:
-                if strategies is not None:
-                    raise
-                _note(f"strategy {name!r} failed and is skipped: {exc}")
-                continue
-            results[name] = res
-            metrics[name] = res.metrics
-            write_atomic(json_path, dumps(_results_json(ctx, metrics, options, ["results.json"],
-                                                        hashes, base.spec_hash())))
-    if not results:
-        raise ConfigError("no strategy could be run")
-    files = [p.name for p in write_plots(results, ctx.model, out_dir)] + ["results.json"]
-    if report:
-        files.append("report.html")
-    doc = _results_json(ctx, metrics, options, files, hashes, base.spec_hash())
-    if report:
-        from emtmpc.report import write_report
+    with folder:
+        try:
+            with ProgressReporter() as bar:
+                for i, (name, spec) in enumerate(specs.items()):
+                    _note(f"strategy {i + 1}/{len(specs)}: {name} on {ctx.cycle.name} ({ctx.n} stages)")
+                    try:
+                        res = simulate(spec, ctx=ctx, progress=bar.task(f"{name} [stages]", ctx.n))
+                    except EmtError as exc:
+                        if strategies is not None:
+                            raise
+                        _note(f"strategy {name!r} failed and is skipped: {exc}")
+                        continue
+                    results[name] = res
+                    metrics[name] = res.metrics
+            if not results:
+                raise ConfigError("no strategy could be run")
+            _note(f"writing the figures{' and the report' if report else ''}")
+            files = [p.name for p in write_plots(results, ctx.model, folder.stage)] + ["results.json"]
+            if report:
+                files.append("report.html")
+            doc = _results_json(ctx, metrics, options, files, hashes, base.spec_hash())
+            if report:
+                from emtmpc.report import write_report
 
-        write_report(out_dir / "report.html", doc, results, model=ctx.model)
-    text = dumps(doc)
-    write_atomic(json_path, text)
-    _note(f"wrote {', '.join(str(out_dir / f) for f in files)}")
+                write_report(folder.stage / "report.html", doc, results, model=ctx.model)
+            text = dumps(doc)
+            write_atomic(folder.stage / "results.json", text)
+            folder.commit()
+        except BaseException:
+            _save_partial(folder, ctx, metrics, options, hashes, base.spec_hash())
+            raise
+    _note(f"wrote {', '.join(str(folder.path / f) for f in files)}")
     if as_json:
         typer.echo(text)
     else:
         _table(doc, f"{ctx.cycle.name}: {ctx.n} stages, vehicle {ctx.vehicle_name}, "
-                    f"estimator {base.estimator}, objective {base.objective}")
+                    f"estimator {base.estimator}, objective {base.objective}", wide=wide)
+
+
+def _save_partial(folder, ctx, metrics, options, hashes, base_hash) -> None:
+    """After an error or an interrupt: the strategies that finished, whole, in a results.json
+    that says ``"complete": false`` (``results.partial.json`` when a results.json from an earlier
+    run is there: a complete file is never replaced by a partial one). Nothing when none did."""
+    if not metrics:
+        return
+    name = "results.partial.json" if "results.json" in folder.existing else "results.json"
+    try:
+        doc = _results_json(ctx, metrics, options, [name], hashes, base_hash, complete=False)
+        write_atomic(folder.stage / name, dumps(doc))
+        folder.commit([name])
+    except (OSError, EmtError, KeyboardInterrupt) as exc:     # never hide the first error
+        _note(f"could not save the partial results: {exc}")
+        return
+    _note(f"stopped: {', '.join(metrics)} finished, in {folder.path / name} (\"complete\": false)")
 
 
 def simulate_command(
@@ -347,7 +395,7 @@ def simulate_command(
             raise ConfigError(f"--link dbc is not available: {exc}") from None
         make_link = make_dbc_link
     if write_spec is not None:
-        write_atomic(write_spec, spec.to_toml())
+        write_atomic(check_out_file("--write-spec", write_spec), spec.to_toml())
     with ProgressReporter() as bar:
         res = simulate(spec, make_link=make_link, progress=bar.task(f"{spec.label} [stages]", 0))
     doc = {"cycle": res.cycle, "vehicle": res.vehicle, "strategy": spec.label, "link": link,
@@ -357,12 +405,16 @@ def simulate_command(
         typer.echo(dumps(doc))
         return
     m = doc["metrics"]
-    _table({"strategies": {spec.label: m}, "reference": PAPER_REFERENCE},
-           f"{res.cycle}: {m['n_stages']} stages, vehicle {res.vehicle}, estimator {spec.estimator}")
+    _table({"strategies": {spec.label: m}, "reference": PAPER_REFERENCE,
+            "options": {"objective": spec.objective}},
+           f"{res.cycle}: {m['n_stages']} stages, vehicle {res.vehicle}, estimator {spec.estimator}",
+           tell=False)
     cv = m["constraint_violations"]
-    print(f"SOC {m['soc_initial']:.3f} -> {m['soc_final']:.4f} (range {m['soc_min']:.4f}-"
-          f"{m['soc_max']:.4f}), projections {cv['projections']}, SOC outside window "
-          f"{cv['soc_outside_window_s']:.0f} s, sources {m['sources']}")
+    sources = ", ".join(f"{k} {v}" for k, v in m["sources"].items())
+    for line in (f"SOC {m['soc_initial']:.3f} -> {m['soc_final']:.4f} (range {m['soc_min']:.4f}-"
+                 f"{m['soc_max']:.4f}), projections {cv['projections']}, SOC outside window "
+                 f"{cv['soc_outside_window_s']:.0f} s", f"command sources (stages): {sources}"):
+        echo_wrapped(line)
 
 
 def register(app: typer.Typer) -> None:
