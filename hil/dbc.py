@@ -40,6 +40,10 @@ RUN = "PLANT_Run"
 COMMAND = "EMS_Command"
 DIAG = "EMS_Diag"
 ALIVE = "EMS_Alive"
+#: the SecOC authenticator (cryptographic PDU) each node sends after each of its frames when
+#: authentication is on (hil.secoc); not E2E-protected itself: the MAC covers it
+AUTH = {EMS: "EMS_Auth", PLANT: "PLANT_Auth"}
+AUTH_LAYOUT = {"LinkId": (0, 11), "Freshness": (11, 21), "Mac": (32, 32)}
 
 
 @dataclass(frozen=True)
@@ -63,6 +67,11 @@ class Database:
         m = self.by_id.get(frame_id)
         return m.senders[0] if m is not None and m.senders else None
 
+    @functools.cached_property
+    def auth_ids(self) -> frozenset[int]:
+        """Frame IDs of the SecOC authenticators."""
+        return frozenset(self.frame_id(n) for n in AUTH.values())
+
     def ids_of(self, node: str) -> frozenset[int]:
         """Frame IDs the node ``node`` sends."""
         return frozenset(m.frame_id for m in self.db.messages if node in m.senders)
@@ -80,14 +89,22 @@ def load_database(path: str | Path = "emt") -> Database:
         raise CANError(f"{file}: not a valid DBC: {exc}") from None
     if not isinstance(db, cantools.database.can.Database):
         raise CANError(f"{file}: not a CAN database")
+    names = {m.name for m in db.messages}
+    for node, name in AUTH.items():
+        if name not in names:
+            raise CANError(f"{file}: no message {name} (the SecOC authenticator of {node})")
     for m in db.messages:
         sig = {s.name: s for s in m.signals}
-        need = {f"{m.name}_CRC": (0, 8), f"{m.name}_Counter": (8, 4), f"{m.name}_Stage": (12, 16)}
+        if m.name in AUTH.values():
+            need = {f"{m.name}_{k}": v for k, v in AUTH_LAYOUT.items()}
+        else:
+            need = {f"{m.name}_CRC": (0, 8), f"{m.name}_Counter": (8, 4), f"{m.name}_Stage": (12, 16)}
         for name, (start, length) in need.items():
             s = sig.get(name)
             if s is None or s.start != start or s.length != length or s.byte_order != "little_endian":
                 raise CANError(f"{file}: message {m.name}: signal {name} must be bits "
-                               f"{start}..{start + length - 1} (little endian) for the E2E convention")
+                               f"{start}..{start + length - 1} (little endian) for the E2E and "
+                               f"SecOC convention")
         if m.length != 8:
             raise CANError(f"{file}: message {m.name}: length {m.length}, expected 8 bytes")
     return Database(db=db, path=file)

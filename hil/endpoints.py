@@ -23,9 +23,14 @@ from emtmpc.messages import Command, ControllerDiag, ControlReply, PlantStatus
 from hil.codec import EMS_STATES, RUN_STATES, Codec, Decoded
 from hil.dbc import ALIVE, CLOCK, COMMAND, DIAG, EMS, PLANT, RUN
 from hil.faults import TxFaults
+from hil.ratelog import RateLimited
 from hil.receive import Receiver
 
 log = logging.getLogger(__name__)
+
+#: unauthenticated mode: mismatched EMS_Alive heard before any matching one after which the
+#: plant takes it that the controller truly runs another spec (2 s of its heartbeats)
+SPEC_MISMATCH_FATAL = 20
 
 
 def _check_hash(what: str, theirs: int, ours: int) -> None:
@@ -47,9 +52,16 @@ class ControllerEndpoint:
     #: not acknowledged (a replay)
     send_now: Callable[[can.Message], None] | None = None
     boot: int = 0
+    #: frames reach this endpoint only after SecOC verification (hil.secoc)
+    authenticated: bool = False
+    #: the run's number of stages, if known: a "finished" must come after the last one
+    n_stages: int | None = None
     rx: Receiver = field(init=False)
     plant_boot: int | None = None
     started: bool = False
+    #: unauthenticated mode: an "aborted" heard; the serve loop ends the run unless more of
+    #: the run follows (then it was not the plant's)
+    abort_pending: bool = False
     finished: str = ""                 # "finished" / "aborted" once the plant says so
     realtime: bool = False
     closed: int = -1                   # last stage answered or given up
@@ -66,9 +78,12 @@ class ControllerEndpoint:
     _last_cmd: Command | None = None
     _last_diag: ControllerDiag | None = None
     _down_until: int | None = None
+    _heard_stage: int = -1             # newest stage of a plant frame taken
+    session: RateLimited = field(init=False)
 
     def __post_init__(self) -> None:
         self.rx = Receiver(self.codec, PLANT)
+        self.session = RateLimited(log, "PLANT life-cycle frame (session)")
 
     def alive_frame(self, state: str = "ready", stage: int | None = None) -> can.Message:
         return self.codec.alive_frame(state, max(self.closed, 0) if stage is None else stage,
@@ -96,6 +111,10 @@ class ControllerEndpoint:
         v = self.rx.check(msg, self.closed)
         f = v.frame
         if v.kind == "ok" and f is not None:
+            if self.abort_pending and f.stage > self._heard_stage:
+                self.abort_pending = False
+                self.session.note("aborted", f"the run went on after it (stage {f.stage})")
+            self._heard_stage = max(self._heard_stage, f.stage)
             if f.stage > self._collecting:
                 self._new_set(f.stage)
             elif f.stage < self._collecting:
@@ -117,21 +136,53 @@ class ControllerEndpoint:
         if dec is None:
             return
         v = dec.values
-        _check_hash("the plant", int(v["PlantSpecHash"]), self.spec_hash)
+        theirs = int(v["PlantSpecHash"])
+        if theirs != self.spec_hash:
+            if self.authenticated:
+                _check_hash("the plant", theirs, self.spec_hash)
+            self.session.note("spec_hash", f"PLANT_Run with spec hash {theirs:07x} (this node "
+                                           f"{self.spec_hash:07x})")
+            return
+        code = int(v["RunState"])
+        if code >= len(RUN_STATES):
+            self.session.note("state", f"PLANT_Run with RunState {code}")
+            return
+        state = RUN_STATES[code]
         boot = int(v["PlantBoot"])
         if self.plant_boot is not None and boot != self.plant_boot:
+            restart = (boot == (self.plant_boot + 1) % 16 and dec.stage > self._heard_stage + 1
+                       and state == "running")
+            if not (self.authenticated or restart):
+                self.session.note("boot", f"PLANT_Run of boot {boot} at stage {dec.stage} (the "
+                                          f"session's plant: boot {self.plant_boot}, heard at "
+                                          f"stage {self._heard_stage})")
+                return
             self.rx.detected["plant_stop"] += 1
             self.rx.reset()
             log.info("plant restarted (boot %d) before stage %d", boot, dec.stage)
         self.plant_boot = boot
-        state = RUN_STATES[int(v["RunState"])]
         if state == "running":
             self.started = True
             self.realtime = bool(v["RealtimeClock"])
             if hasattr(self.node, "realtime"):   # the strategy's time budget: real time only
                 self.node.realtime = self.realtime
-        elif state in ("finished", "aborted"):
+        elif state == "waiting":
+            if self.started:
+                self.session.note("state", f"PLANT_Run waiting at stage {dec.stage} in a "
+                                           f"running session")
+        elif state == "finished":
+            early = dec.stage <= self._heard_stage or (
+                self.n_stages is not None and dec.stage < self.n_stages)
+            if early and not self.authenticated:
+                self.session.note("finished", f"PLANT_Run finished at stage {dec.stage} (heard "
+                                              f"stage {self._heard_stage}, run of "
+                                              f"{self.n_stages} stages)")
+                return
             self.finished = state
+        elif self.authenticated:
+            self.finished = state
+        else:
+            self.abort_pending = True
 
     def _new_set(self, stage: int) -> None:
         if self._collecting > self.closed:
@@ -224,9 +275,15 @@ class PlantEndpoint:
     misses: Counter[str] = field(default_factory=Counter)
     heard: bool = False                 # a valid EMS frame arrived since the last stage
     acked: bool = False                 # the controller is working on this stage's set
+    #: frames reach this endpoint only after SecOC verification (hil.secoc)
+    authenticated: bool = False
+    spec_mismatches: int = 0            # EMS_Alive with another spec hash
+    _heard_stage: int = -2              # the stage during which the controller was last heard
+    session: RateLimited = field(init=False)
 
     def __post_init__(self) -> None:
         self.rx = Receiver(self.codec, EMS)
+        self.session = RateLimited(log, "EMS life-cycle frame (session)")
 
     def run_frame(self, state: str, stage: int) -> can.Message:
         return self.codec.run_frame(state, stage, boot=self.boot, realtime=self.realtime,
@@ -254,7 +311,10 @@ class PlantEndpoint:
         v = self.rx.check(msg, self.closed)
         if v.kind == "foreign" or v.frame is None:
             return
-        self.heard = self.heard or v.kind in ("ok", "late", "out_of_range")
+        if v.kind in ("ok", "late", "out_of_range"):
+            self.heard, self._heard_stage = True, self.stage
+            if self.ems_state == "stopped":
+                self.ems_state = "running"        # it said it stopped, yet it answers
         if v.kind != "ok" or v.frame.stage != self.stage:
             return
         if v.name == COMMAND and self.command is None:
@@ -267,18 +327,43 @@ class PlantEndpoint:
         if dec is None:
             return
         v = dec.values
-        _check_hash("the controller", int(v["EmsSpecHash"]), self.spec_hash)
+        theirs = int(v["EmsSpecHash"])
+        if theirs != self.spec_hash:
+            if self.authenticated or (self.ems_boot is None
+                                      and self.spec_mismatches + 1 >= SPEC_MISMATCH_FATAL):
+                _check_hash("the controller", theirs, self.spec_hash)
+            self.spec_mismatches += 1
+            self.session.note("spec_hash", f"EMS_Alive with spec hash {theirs:07x} (this node "
+                                           f"{self.spec_hash:07x})")
+            return
+        code = int(v["EmsState"])
+        if code >= len(EMS_STATES):
+            self.session.note("state", f"EMS_Alive with EmsState {code}")
+            return
+        state = EMS_STATES[code]
         boot = int(v["EmsBoot"])
-        if self.ems_boot is not None and boot != self.ems_boot:
+        if self.ems_boot is None:
+            self.sends_diag = bool(v["SendsDiag"])
+        elif boot != self.ems_boot:
+            restart = boot == (self.ems_boot + 1) % 16 and self._heard_stage < self.stage - 1
+            if not (self.authenticated or restart):
+                self.session.note("boot", f"EMS_Alive of boot {boot} at stage {self.stage} (the "
+                                          f"session's controller: boot {self.ems_boot}, heard "
+                                          f"at stage {self._heard_stage})")
+                return
             self.rx.detected["controller_stop"] += 1
             self.rx.reset()
+            self.sends_diag = bool(v["SendsDiag"])
             log.info("controller restarted (boot %d) at stage %d", boot, self.stage)
+        elif state == "ready" and self.ems_state in ("running", "stopped") and not self.authenticated:
+            self.session.note("state", f"EMS_Alive ready at stage {self.stage} in a running "
+                                       f"session")
+            return
         self.ems_boot = boot
-        self.ems_state = EMS_STATES[int(v["EmsState"])]
-        if self.ems_state == "running" and dec.stage == self.stage:
+        self.ems_state = state
+        if state == "running" and dec.stage == self.stage:
             self.acked = True
-        self.sends_diag = bool(v["SendsDiag"])
-        self.heard = True
+        self.heard, self._heard_stage = True, self.stage
 
     def skip(self, stage: int, reason: str) -> ControlReply:
         """Stage ``stage`` passes without an exchange (the plant's own node is stopped)."""

@@ -92,8 +92,19 @@ class Realtime:
     realtime: bool = True
 
 
-class Interrupted(Exception):
-    """The process was asked to stop (SIGINT/SIGTERM) or its parent is gone."""
+class Interrupted(BaseException):
+    """The process was asked to stop (SIGINT/SIGTERM), its parent is gone, or a child of
+    ``emt hil run`` was stopped: the documented stop path (exit ``128 + signum``: 130 on
+    SIGINT, 143 on SIGTERM). A BaseException, so that no ``except Exception`` of a transport
+    turns it into a transport failure."""
+
+    def __init__(self, why: str, signum: int = 2) -> None:
+        super().__init__(why)
+        self.signum = signum
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
 
 
 @dataclass
@@ -101,6 +112,8 @@ class Timing:
     """Per stage (seconds): status sent -> valid command in (None: none)."""
 
     rtt_s: list[float | None] = field(default_factory=list)
+    #: real time: the status set's send time minus its slot's start, per stage [s]
+    jitter_s: list[float] = field(default_factory=list)
     started_at: float = 0.0
     ended_at: float = 0.0
 
@@ -120,6 +133,7 @@ class CanLink:
         self._silent = 0                 # consecutive stages without a word from the controller
         self._stopped_until = -1         # own stop (fault): silent up to this stage (excl.)
         self._absent = False
+        self._absent_since = -1
         self._parent = parent_pid
         self._next_watch = 0.0
         self.plant_stops = 0
@@ -184,6 +198,8 @@ class CanLink:
             self._pump_until(slot, stop_when_ended=False)
             deadline = slot + clock.period_s
         frames = self.ep.begin(status)
+        if isinstance(clock, Realtime):
+            self.timing.jitter_s.append(time.perf_counter() - slot)
         for f in frames:
             self.port.send(f)
         sent = time.perf_counter()
@@ -233,6 +249,15 @@ class CanLink:
                 log.warning("stage %d: no word from the controller for %d stage(s): running on "
                             "the plant's own policy without waiting", self.ep.stage, self._silent)
                 self._absent = True
+                self._absent_since = self.ep.stage - self._silent + 1
+
+    def lost_report(self) -> dict[str, int] | None:
+        """The controller went silent and never came back: since which stage, for how many
+        stages (the plant's own policy ran them); None if it answered to the end."""
+        if not self._absent:
+            return None
+        return {"since_stage": self._absent_since,
+                "stages": self.ep.stage - self._absent_since + 1}
 
     def _restart(self, k: int) -> None:
         self.ep.restart()
@@ -249,4 +274,4 @@ class CanLink:
         if now >= self._next_watch:
             self._next_watch = now + 0.5
             if os.getppid() != self._parent:
-                raise Interrupted("parent process gone")
+                raise Interrupted("parent process gone", 15)

@@ -39,7 +39,8 @@ from hil.endpoints import ControllerEndpoint, PlantEndpoint
 from hil.faults import FaultProfile, TxFaults
 from hil.link import CanLink, Interrupted, Lockstep, Realtime
 from hil.receive import FAULT_CLASSES
-from hil.record import BusRecorder, check_log_path
+from hil.record import BusRecorder, check_log_path, log_summary
+from hil.secoc import AUTH_OFF, SecOC, new_key, write_key
 from hil.serve import serve
 from hil.transport import BusConfig, Hub, new_virtual_channel, open_bus
 
@@ -64,7 +65,7 @@ def stop_on_signals() -> Iterator[None]:
             log.info("%s again: already stopping", signal.Signals(signum).name)
             return
         fired.append(signum)
-        raise Interrupted(signal.Signals(signum).name)
+        raise Interrupted(signal.Signals(signum).name, signum)
 
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -122,6 +123,14 @@ class PlantOptions:
     min_clients: int = 1                   # hub clients to wait for before stage 0
     port_file: Path | None = None
     parent_pid: int | None = None
+    key: bytes | None = None               # the SecOC key (None: --auth off)
+
+
+class ControllerLost(CANError):
+    """The plant ended the run on its own policy: the controller went silent and never came
+    back (``emt hil plant`` and ``emt hil run`` exit 4)."""
+
+    exit_code = 4
 
 
 def plant_main(spec, opts: PlantOptions, progress: Progress | None = None,
@@ -139,7 +148,9 @@ def plant_main(spec, opts: PlantOptions, progress: Progress | None = None,
     codec = Codec(sender=PLANT)
     faults = (TxFaults.for_node(opts.faults, plant.n_stages, PLANT, codec)
               if opts.faults is not None else None)
-    ep = PlantEndpoint(codec, spec_hash, realtime=clock.realtime, faults=faults)
+    ep = PlantEndpoint(codec, spec_hash, realtime=clock.realtime, faults=faults,
+                       authenticated=opts.key is not None)
+    secoc = SecOC(opts.key, PLANT) if opts.key is not None else None
     hub = recorder = port = link = None
     done = False
     with stop_on_signals():
@@ -154,7 +165,7 @@ def plant_main(spec, opts: PlantOptions, progress: Progress | None = None,
                 raise CANError("the plant needs a bus (--interface/--channel) or a hub (--serve)")
             if opts.log_path is not None:
                 recorder = BusRecorder(bus_cfg, opts.log_path)
-            port = open_bus(bus_cfg, PLANT)
+            port = open_bus(bus_cfg, PLANT, secoc)
             if hub is not None:
                 if opts.port_file is not None:      # atomic: a reader never sees half of it
                     from emtmpc.io import write_atomic
@@ -191,13 +202,17 @@ def plant_main(spec, opts: PlantOptions, progress: Progress | None = None,
             "timeout_ms": None if clock.realtime else opts.timeout_ms,
             "wall_s": wall, "n_stages": plant.n_stages,
             "speed_x_realtime": plant.n_stages * plant.dt / wall if wall > 0 else None,
-            "deadline_misses": dict(ep.misses), "sent": dict(codec.sent),
+            "deadline_misses": dict(ep.misses), "sent": dict(port.sent),
             "saturated": dict(codec.saturated), "frames_in": ep.rx.frame_counts(),
             "detected": dict(ep.rx.detected),
             "injected": dict(faults.injected) if faults is not None else {},
             "rtt_s": link.timing.rtt_s,
             "log": str(opts.log_path) if opts.log_path else None,
             "log_frames": recorder.frames if recorder is not None else None,
+            "auth": secoc.report() if secoc is not None else AUTH_OFF,
+            "session_rejected": dict(ep.session.counts),
+            "controller_lost": link.lost_report(),
+            "jitter_s": link.timing.jitter_s,
         },
     }
 
@@ -210,6 +225,7 @@ class ControllerOptions:
     idle_timeout_s: float = 600.0
     parent_pid: int | None = None
     warm_up: bool = False                  # real-time runs: pay the one-off costs before stage 0
+    key: bytes | None = None               # the SecOC key (None: --auth off)
 
 
 def warm_up(node, steps: int = 3) -> float:
@@ -246,11 +262,13 @@ def controller_main(spec, opts: ControllerOptions,
     faults = (TxFaults.for_node(opts.faults, ctx.stages.n, EMS, codec)
               if opts.faults is not None else None)
     ep = ControllerEndpoint(node, codec, spec_hash28(spec.spec_hash()), faults=faults)
+    ep.authenticated, ep.n_stages = opts.key is not None, ctx.stages.n
+    secoc = SecOC(opts.key, EMS) if opts.key is not None else None
     warm_s = warm_up(node) if opts.warm_up else 0.0
     port = None
     with stop_on_signals():
         try:
-            port = open_bus(opts.bus, EMS)
+            port = open_bus(opts.bus, EMS, secoc)
             stats = serve(port, ep, idle_timeout_s=opts.idle_timeout_s,
                           parent_pid=opts.parent_pid, stop=stop)
         finally:
@@ -262,9 +280,11 @@ def controller_main(spec, opts: ControllerOptions,
         "answered": ep.answered, "held": ep.held, "unanswered": ep.unanswered,
         "restarts": ep.restarts, "skipped": ep.skipped, "end": ep.finished,
         "realtime": ep.realtime, "warm_up_s": warm_s,
-        "sent": dict(codec.sent), "saturated": dict(codec.saturated),
+        "sent": dict(port.sent) if port is not None else {}, "saturated": dict(codec.saturated),
         "frames_in": ep.rx.frame_counts(), "detected": dict(ep.rx.detected),
         "injected": dict(faults.injected) if faults is not None else {},
+        "auth": secoc.report() if secoc is not None else AUTH_OFF,
+        "session_rejected": dict(ep.session.counts),
         "n_errors": node.n_errors, "errors": list(node.errors), "report": node.report(),
         "timing": {"stage": stats.stage, "step_time_s": stats.step_time_s,
                    "processing_s": stats.processing_s},
@@ -309,7 +329,12 @@ def merge_reports(plant: dict[str, Any], ctrl: dict[str, Any], *, transport: str
         "misses_by_reason": p["deadline_misses"],
         "messages": messages,
         "faults": {k: {"injected": injected[k], "detected": detected[k]} for k in FAULT_CLASSES},
-        "faults_ok": all(injected[k] == detected[k] for k in FAULT_CLASSES),
+        # under the real-time clock a deadline miss makes its command and diagnostics late (2
+        # frames "delayed" per miss that no injector made): allowed beside the injected ones
+        "faults_ok": all(injected[k] == detected[k] or (
+            k == "delayed" and p["clock"] == "realtime"
+            and injected[k] <= detected[k] <= injected[k] + 2 * p["deadline_misses"].get("timeout", 0))
+            for k in FAULT_CLASSES),
         "controller": {k: ctrl[k] for k in ("answered", "held", "unanswered", "restarts",
                                             "skipped", "warm_up_s")},
         "saturated": {**p["saturated"], **{f"EMS:{k}": v for k, v in ctrl["saturated"].items()}},
@@ -319,9 +344,25 @@ def merge_reports(plant: dict[str, Any], ctrl: dict[str, Any], *, transport: str
                       "strategy_step": _stats(t["step_time_s"]),
                       "status_to_command": _stats(p["rtt_s"]),
                       "transport_rtt": _stats(transport_rtt)},
+        "jitter_ms": _stats(p.get("jitter_s", [])),
+        "auth": _auth_summary(p["auth"], ctrl["auth"]),
+        "session_rejected": {"plant": p["session_rejected"], "controller": ctrl["session_rejected"]},
         "log": p["log"], "log_frames": p["log_frames"],
     }
     return doc
+
+
+def _auth_summary(plant: dict[str, Any], ctrl: dict[str, Any]) -> dict[str, Any]:
+    """SecOC of both nodes: the mode, the unauthenticated frames each received (by message),
+    and the cost per frame of signing and verifying (microseconds)."""
+    if plant.get("mode") != "on" or ctrl.get("mode") != "on":
+        return {"mode": "off"}
+    return {"mode": "on", "mac_bits": plant["mac_bits"], "freshness_bits": plant["freshness_bits"],
+            "unauthenticated": {"plant": plant["unauthenticated"], "controller": ctrl["unauthenticated"]},
+            "unauthenticated_total": sum(plant["unauthenticated"].values())
+            + sum(ctrl["unauthenticated"].values()),
+            "cost_us": {"plant_sign": plant["sign_us"], "plant_verify": plant["verify_us"],
+                        "controller_sign": ctrl["sign_us"], "controller_verify": ctrl["verify_us"]}}
 
 
 # ---------------------------------------------------------------------------------- run
@@ -336,6 +377,7 @@ class RunOptions:
     log_path: Path | None = None
     start_timeout_s: float = 600.0
     stop_timeout_s: float = 10.0
+    auth: bool = True                   # SecOC with a key drawn for this run (hil.secoc)
 
 
 def run_hil(spec, opts: RunOptions, child: list[str], progress: Progress | None = None,
@@ -350,14 +392,25 @@ def run_hil(spec, opts: RunOptions, child: list[str], progress: Progress | None 
     if opts.log_path is not None:
         check_log_path(opts.log_path)
     make_clock(opts.clock, opts.period_ms, opts.timeout_ms)
+    key = new_key() if opts.auth else None
+    if key is not None and opts.log_path is not None:
+        # beside the log, so that emt hil replay can verify its authenticators (the key
+        # served this run only)
+        key_path = Path(str(opts.log_path) + ".key")
+        key_path.unlink(missing_ok=True)
+        write_key(key_path, key)
     if opts.transport == "virtual":
-        return _run_in_process(spec, opts, profile, progress)
+        return _run_in_process(spec, opts, profile, progress, key)
     with contextlib.ExitStack() as stack:
         work = keep or Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="emt-hil-")))
         spec_file = work / "spec.json"
         spec_file.write_text(spec.to_json())
         pstats, cstats = work / "plant.json", work / "controller.json"
         common = ["--spec", str(spec_file), "--parent-pid", str(os.getpid())]
+        if key is not None:      # in a file only the user may read; never on a command line
+            common += ["--key-file", str(write_key(work / "run.key", key))]
+        else:
+            common += ["--auth", "off"]
         if opts.faults:
             common += ["--faults", str(opts.faults)]
         plant_cmd = child + ["plant", *common, "--clock", opts.clock,
@@ -369,7 +422,7 @@ def run_hil(spec, opts: RunOptions, child: list[str], progress: Progress | None 
         if opts.clock == "realtime":
             ctrl_cmd.append("--warm-up")
         bus_args = _bus_args(opts)
-        with _Children(opts.stop_timeout_s) as kids:
+        with _Children(opts.stop_timeout_s, opts.log_path, pstats) as kids:
             if opts.transport == "remote":
                 port_file = work / "hub.url"
                 kids.start("plant", plant_cmd + ["--interface", "virtual", "--serve", "127.0.0.1:0",
@@ -398,7 +451,7 @@ def _bus_args(opts: RunOptions) -> list[str]:
 
 
 def _run_in_process(spec, opts: RunOptions, profile: FaultProfile | None,
-                    progress: Progress | None) -> dict[str, Any]:
+                    progress: Progress | None, key: bytes | None) -> dict[str, Any]:
     """Both nodes in this process on one ``virtual`` channel (the controller in a thread)."""
     channel = opts.channel or new_virtual_channel()
     cfg = BusConfig("virtual", channel)
@@ -408,7 +461,7 @@ def _run_in_process(spec, opts: RunOptions, profile: FaultProfile | None,
     def controller() -> None:
         try:
             out["ctrl"] = controller_main(spec, ControllerOptions(
-                bus=cfg, faults=profile, warm_up=opts.clock == "realtime"), stop=stop)
+                bus=cfg, faults=profile, warm_up=opts.clock == "realtime", key=key), stop=stop)
         except BaseException as exc:  # noqa: BLE001 -- reported by the main thread
             out["error"] = exc
 
@@ -417,7 +470,7 @@ def _run_in_process(spec, opts: RunOptions, profile: FaultProfile | None,
     try:
         plant = plant_main(spec, PlantOptions(bus=cfg, clock=opts.clock, period_ms=opts.period_ms,
                                               timeout_ms=opts.timeout_ms, faults=profile,
-                                              log_path=opts.log_path,
+                                              log_path=opts.log_path, key=key,
                                               start_timeout_s=opts.start_timeout_s), progress)
     finally:
         thread.join(opts.stop_timeout_s)
@@ -426,15 +479,24 @@ def _run_in_process(spec, opts: RunOptions, profile: FaultProfile | None,
             thread.join(opts.stop_timeout_s)
     if "error" in out:
         err = out["error"]
-        raise err if isinstance(err, EmtError) else CANError(f"controller node failed: {err!r}")
+        if isinstance(err, (EmtError, Interrupted)):
+            raise err
+        raise CANError(f"controller node failed: {err!r}")
     return merge_reports(plant, out["ctrl"], transport="virtual")
 
 
 class _Children:
-    """Child processes watched together: any death stops the others (SIGTERM, then SIGKILL)."""
+    """Child processes watched together: any death stops the others (SIGTERM, then SIGKILL).
 
-    def __init__(self, stop_timeout_s: float) -> None:
+    A child stopped by SIGINT or SIGTERM (exit 130 / 143) is the stop path: the others are
+    stopped and :class:`~hil.link.Interrupted` is raised with that signal. Every message says
+    what the log holds, read back (:func:`hil.record.log_summary`)."""
+
+    def __init__(self, stop_timeout_s: float, log_path: Path | None = None,
+                 plant_stats: Path | None = None) -> None:
         self.stop_timeout_s = stop_timeout_s
+        self.log_path = log_path
+        self.plant_stats = plant_stats
         self.procs: dict[str, subprocess.Popen] = {}
         self._signals: contextlib.AbstractContextManager = stop_on_signals()
 
@@ -455,15 +517,30 @@ class _Children:
         self.procs[name] = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL,
                                             stdout=subprocess.DEVNULL, start_new_session=True)
 
+    def saved(self) -> str:
+        return log_summary(self.log_path) if self.log_path is not None else "no log asked for"
+
     def _check(self) -> None:
         for name, p in self.procs.items():
             rc = p.poll()
-            if rc is not None and rc != 0:
-                others = [n for n in self.procs if n != name]
-                self.stop_all()
-                what = f"signal {-rc}" if rc < 0 else f"exit code {rc}"
-                raise CANError(f"the {name} process ended with {what} (its message is above); "
-                               f"{' and '.join(others) or 'nothing else'} stopped, log closed")
+            if rc is None or rc == 0:
+                continue
+            others = " and ".join(n for n in self.procs if n != name) or "nothing else"
+            self.stop_all()
+            if rc in (130, 143, -signal.SIGINT, -signal.SIGTERM):
+                signum = signal.SIGINT if rc in (130, -signal.SIGINT) else signal.SIGTERM
+                raise Interrupted(f"the {name} process was stopped by {signum.name}; {others} "
+                                  f"stopped; {self.saved()}", int(signum))
+            if name == "plant" and rc == ControllerLost.exit_code:
+                lost = {}
+                with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+                    lost = json.loads(self.plant_stats.read_text())["plant"]["controller_lost"]  # type: ignore[union-attr]
+                raise ControllerLost(f"the controller went silent at stage {lost.get('since_stage')} "
+                                     f"and never came back: the plant ran the last "
+                                     f"{lost.get('stages')} stage(s) on its own policy; {self.saved()}")
+            what = (f"signal {-rc} (no message of its own)" if rc < 0
+                    else f"exit code {rc} (its message is above)")
+            raise CANError(f"the {name} process ended with {what}; {others} stopped; {self.saved()}")
 
     def wait_file(self, path: Path, timeout_s: float, name: str) -> str:
         deadline = time.monotonic() + timeout_s

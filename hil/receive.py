@@ -21,6 +21,7 @@ over and no gap is counted across it.
 
 from __future__ import annotations
 
+import logging
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -28,6 +29,9 @@ import can
 
 from hil.codec import Codec, Decoded
 from hil.dbc import COUNTER_MODULO, crc_ok, out_of_range
+from hil.ratelog import RateLimited
+
+log = logging.getLogger(__name__)
 
 #: frame fault classes (injected by :mod:`hil.faults`, detected here) and node fault classes
 FRAME_FAULTS = ("lost", "delayed", "duplicated", "corrupted", "replayed", "out_of_range")
@@ -66,6 +70,10 @@ class Receiver:
     lost: Counter[str] = field(default_factory=Counter)
     detected: Counter[str] = field(default_factory=Counter)   # fault class -> count
     _seq: dict[int, _Seq] = field(default_factory=dict)
+    _log: RateLimited = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._log = RateLimited(log, f"{self.sender} frame")
 
     def reset(self) -> None:
         """The sender restarted: forget the sequence state (counts are kept)."""
@@ -85,7 +93,8 @@ class Receiver:
         """Classify ``msg``; ``closed_stage`` is the last stage this receiver has finished."""
         db = self.codec.db
         m = db.by_id.get(msg.arbitration_id)
-        if m is None or self.sender not in m.senders or msg.is_error_frame or msg.is_remote_frame:
+        if (m is None or self.sender not in m.senders or msg.is_error_frame or msg.is_remote_frame
+                or m.frame_id in db.auth_ids):
             return Verdict("foreign", "", None)
         name = m.name
         self.received[name] += 1
@@ -117,6 +126,7 @@ class Receiver:
     def _reject(self, kind: str, name: str, dec: Decoded | None, detail: str) -> Verdict:
         self.rejected[name] += 1
         self.detected[VERDICT_CLASS[kind]] += 1
+        self._log.note(kind, f"{name}: {detail}")
         return Verdict(kind, name, dec, detail)
 
     def frame_counts(self) -> dict[str, dict[str, int]]:

@@ -7,11 +7,21 @@ writes the file's header and last container: a BLF file is complete only after t
 processes call it on every way out (normal end, SIGINT, SIGTERM, the other side crashing);
 that is why the log is written through the API and not by a background ``python -m can.logger``
 (which ignores SIGINT when started from a script, and leaves BLF unflushed on SIGTERM).
+
+**Crash safety.** A process killed with SIGKILL runs no ``finally``. So the recorder also
+flushes on a timer, every ``FLUSH_EVERY_S`` (0.5 s): the ASC writer's file buffer, and for BLF
+the container being filled (python-can's ``BLFWriter`` keeps up to 128 KiB in memory and writes
+the file's header at the start, with counts it corrects on close; ``can.LogReader`` reads the
+containers up to the end of the file and needs no counts). After a SIGKILL the log then opens
+with ``can.LogReader`` and holds every frame up to at most 0.5 s before the kill (plus what the
+operating system had not yet been handed: nothing, as a killed process's written data stays in
+the page cache). :func:`log_summary` reads a log back to say truly what it holds.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 from pathlib import Path
 
 import can
@@ -22,6 +32,21 @@ from hil.transport import BusConfig, BusPort, open_bus
 log = logging.getLogger(__name__)
 
 LOG_SUFFIXES = (".asc", ".blf")
+#: the recorder's flush period [s]: after a SIGKILL the log holds every frame older than this
+FLUSH_EVERY_S = 0.5
+
+
+def log_summary(path: str | Path) -> str:
+    """What the log at ``path`` holds, read back with ``can.LogReader`` (one line)."""
+    p = Path(path)
+    if not p.exists():
+        return f"log {p}: not written"
+    try:
+        with can.LogReader(str(p)) as reader:
+            n = sum(1 for _ in reader)
+    except Exception as exc:  # noqa: BLE001 -- python-can's readers raise many types
+        return f"log {p}: {p.stat().st_size} bytes, unreadable ({type(exc).__name__}: {exc})"
+    return f"log {p}: {n} frames (read back)"
 
 
 def check_log_path(path: str | Path) -> Path:
@@ -47,10 +72,36 @@ class BusRecorder:
         self.frames = 0
         self.write_errors = 0
         self.first_error = ""
-        self._notifier = can.Notifier(self.port.bus, [self._on_message], timeout=0.1)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
         self._closed = False
+        self._flusher = threading.Thread(target=self._flush_loop, name="emt-log-flush", daemon=True)
+        self._flusher.start()
+        self._notifier = can.Notifier(self.port.bus, [self._on_message], timeout=0.1)
+
+    def _flush_loop(self) -> None:
+        while not self._stop.wait(FLUSH_EVERY_S):
+            self.flush()
+
+    def flush(self) -> None:
+        """Hand every frame received so far to the operating system (see the module docstring)."""
+        with self._lock:
+            if self._closed:
+                return
+            w = self.writer
+            try:
+                inner = getattr(w, "_flush", None)     # BLF: the container being filled
+                if callable(inner):
+                    inner()
+                w.file.flush()
+            except Exception as exc:  # noqa: BLE001 -- reported by close()
+                log.debug("log flush: %s", exc)
 
     def _on_message(self, msg: can.Message) -> None:
+        with self._lock:
+            self._write(msg)
+
+    def _write(self, msg: can.Message) -> None:
         self.frames += 1
         # One bus is logged: the writer's own channel (1) labels it. The bus's channel name
         # would be parsed for a number (python-can's channel2int takes the trailing digits):
@@ -67,7 +118,7 @@ class BusRecorder:
         """Stop, drain, flush and close (idempotent)."""
         if self._closed:
             return
-        self._closed = True
+        self._stop.set()
         try:
             self._notifier.stop(timeout=2.0)
             while True:
@@ -76,7 +127,10 @@ class BusRecorder:
                     break
                 self._on_message(msg)
         finally:
-            self.writer.stop()
+            with self._lock:
+                self._closed = True
+                self.writer.stop()
+            self._flusher.join(2.0)
             self.port.close()
         log.info("log %s: %d frames", self.path, self.frames)
         if self.write_errors:

@@ -22,6 +22,10 @@ from hil.transport import BusPort
 
 log = logging.getLogger(__name__)
 
+#: unauthenticated mode: how long an "aborted" must stand (no more of the run after it) before
+#: the controller takes it as the plant's (hil.endpoints, the session)
+ABORT_GRACE_S = 0.5
+
 
 @dataclass
 class ServeStats:
@@ -44,8 +48,16 @@ def serve(port: BusPort, ep: ControllerEndpoint, *, heartbeat_s: float = 0.1,
     last_heard = time.monotonic()
     next_beat = 0.0
     next_watch = 0.0
+    abort_seen = None
     while not ep.finished:
         now = time.monotonic()
+        if ep.abort_pending:
+            abort_seen = abort_seen or now
+            if now - abort_seen >= ABORT_GRACE_S:
+                ep.finished = "aborted"
+                break
+        else:
+            abort_seen = None
         if not ep.started and now >= next_beat:
             port.send(ep.alive_frame("ready"))
             next_beat = now + heartbeat_s
@@ -66,11 +78,11 @@ def serve(port: BusPort, ep: ControllerEndpoint, *, heartbeat_s: float = 0.1,
             raise CANError(f"no frame from the plant for {idle_timeout_s:g} s on "
                            f"{port.config.describe()}")
         if stop is not None and stop.is_set():
-            raise Interrupted("stop requested")
+            raise Interrupted("stop requested", 15)
         if parent_pid is not None and now >= next_watch:
             next_watch = now + 0.5
             if os.getppid() != parent_pid:
-                raise Interrupted("parent process gone")
+                raise Interrupted("parent process gone", 15)
     log.info("controller: run %s after %d answered, %d held, %d unanswered stage(s)",
              ep.finished, ep.answered, ep.held, ep.unanswered)
     return stats

@@ -26,7 +26,9 @@ import ipaddress
 import json
 import logging
 import threading
+import time
 import uuid
+from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -34,6 +36,7 @@ import can
 
 from emtmpc.errors import CANError
 from hil.dbc import Database, load_database
+from hil.secoc import SecOC
 
 log = logging.getLogger(__name__)
 
@@ -83,31 +86,51 @@ def new_virtual_channel() -> str:
 
 class BusPort:
     """A node's port on a bus: send, receive (own frames dropped, transport errors turned into
-    CANError), close. ``node`` is the DBC node this port sends for (None: a listener)."""
+    CANError), close. ``node`` is the DBC node this port sends for (None: a listener). With
+    ``secoc`` every frame sent is followed by its authenticator and only frames that verify
+    are received (:mod:`hil.secoc`)."""
 
     def __init__(self, bus: can.BusABC, config: BusConfig, node: str | None,
-                 db: Database | None = None) -> None:
+                 db: Database | None = None, secoc: SecOC | None = None) -> None:
         self.bus = bus
         self.config = config
         self.node = node
         db = db or load_database()
         self._own = db.ids_of(node) if node else frozenset()
+        self._db = db
+        self.secoc = secoc
+        #: frames put on the bus, by message (after any fault injection; authenticators apart)
+        self.sent: Counter[str] = Counter()
         self._closed = False
 
     def send(self, msg: can.Message) -> None:
+        m = self._db.by_id.get(msg.arbitration_id)
+        self.sent[m.name if m is not None else f"0x{msg.arbitration_id:X}"] += 1
+        frames = [msg] if self.secoc is None else self.secoc.secure(msg)
         try:
-            self.bus.send(msg)
+            for f in frames:
+                self.bus.send(f)
         except Exception as exc:  # noqa: BLE001 -- each transport raises its own types
             raise _bus_error(self.config, "send failed", exc) from None
 
     def recv(self, timeout: float) -> can.Message | None:
-        try:
-            msg = self.bus.recv(max(timeout, 0.0))
-        except Exception as exc:  # noqa: BLE001 -- WebsocketClosed is no CanError (remote quirk)
-            raise _bus_error(self.config, "receive failed", exc) from None
-        if msg is not None and msg.arbitration_id in self._own:
-            return None               # our own frame echoed (udp_multicast)
-        return msg
+        """The next frame for this node within ``timeout`` seconds (with SecOC: the next
+        authentic frame that verifies; the authenticator follows its frame at once)."""
+        end = time.perf_counter() + max(timeout, 0.0)
+        while True:
+            try:
+                msg = self.bus.recv(max(end - time.perf_counter(), 0.0))
+            except Exception as exc:  # noqa: BLE001 -- WebsocketClosed is no CanError (remote quirk)
+                raise _bus_error(self.config, "receive failed", exc) from None
+            if msg is None:
+                return None
+            if msg.arbitration_id in self._own:
+                continue              # our own frame echoed (udp_multicast)
+            if self.secoc is None:
+                return msg
+            out = self.secoc.accept(msg)
+            if out is not None:
+                return out
 
     def close(self) -> None:
         if self._closed:
@@ -125,8 +148,9 @@ class BusPort:
         self.close()
 
 
-def open_bus(config: BusConfig, node: str | None) -> BusPort:
-    """Open the bus of ``config`` for ``node`` (see the module docstring)."""
+def open_bus(config: BusConfig, node: str | None, secoc: SecOC | None = None) -> BusPort:
+    """Open the bus of ``config`` for ``node`` (see the module docstring), authenticated
+    with ``secoc`` if given."""
     kw = config.as_kwargs()
     if config.interface not in TRANSPORTS:
         log.warning("interface %r is none of %s: passed to python-can as it is",
@@ -145,7 +169,7 @@ def open_bus(config: BusConfig, node: str | None) -> BusPort:
         bus = can.Bus(**kw)
     except Exception as exc:  # noqa: BLE001 -- translated below
         raise _bus_error(config, "cannot open", exc) from None
-    return BusPort(bus, config, node)
+    return BusPort(bus, config, node, secoc=secoc)
 
 
 def _check_loopback_url(url: str) -> None:

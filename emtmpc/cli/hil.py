@@ -36,10 +36,31 @@ def _spec(spec_file: Optional[Path], **options: Any):
     return build_spec(spec_file, **options)
 
 
-def _interrupted(exc: BaseException) -> None:
-    """Stopped by SIGINT/SIGTERM (everything closed by then): exit 130 through the CLI's abort."""
-    _note(f"emt: stopped ({exc}); logs and buses closed")
-    raise typer.Abort()
+def _interrupted(exc, log: Optional[Path] = None) -> None:
+    """The stop path (SIGINT/SIGTERM here or to a child; everything closed by then): one line
+    with what the log holds, exit 128 + the signal (130 SIGINT, 143 SIGTERM)."""
+    from hil.record import log_summary
+
+    saved = f"; {log_summary(log)}" if log is not None and "log " not in str(exc) else ""
+    _note(f"emt: stopped ({exc}); buses closed{saved}")
+    raise typer.Exit(exc.exit_code)
+
+
+def _key(auth: str, key_file: Optional[Path]) -> Optional[bytes]:
+    """The SecOC key of a standalone node: from --key-file, or None with --auth off."""
+    from hil.secoc import load_key
+
+    if auth == "off":
+        if key_file is not None:
+            raise ConfigError("--key-file with --auth off: give one or the other")
+        return None
+    if auth != "on":
+        raise ConfigError(f"--auth {auth!r}: choose on or off")
+    if key_file is None:
+        raise ConfigError("--auth on needs --key-file FILE (16 bytes, or 32 hex digits, mode 0600; "
+                          "the same file for both nodes), or --auth off for the unauthenticated "
+                          "protocol")
+    return load_key(key_file)
 
 
 class _Bar:
@@ -94,6 +115,10 @@ _CLOCK = typer.Option("lockstep", "--clock", help="lockstep (deterministic) or r
 _PERIOD = typer.Option(100.0, "--period-ms", min=1.0, max=60000.0, help="Real-time clock: wall time per stage [ms].")
 _TIMEOUT = typer.Option(1000.0, "--timeout-ms", min=10.0, max=600000.0, help="Lockstep: longest wait for a reply [ms].")
 _JSON = typer.Option(False, "--json", help="Print the JSON document on stdout.")
+_AUTH = typer.Option("on", "--auth", help="on: SecOC-authenticated frames (AES-128-CMAC); off: the "
+                     "unauthenticated protocol (configs/can/PROTOCOL.md).")
+_KEYFILE = typer.Option(None, "--key-file", help="The SecOC key: 16 bytes or 32 hex digits, mode "
+                        "0600, the same for both nodes (--auth on).")
 
 
 def _strategy_default(spec_file: Optional[Path], strategy: Optional[str]) -> Optional[str]:
@@ -112,22 +137,30 @@ def run_command(
     clock: str = _CLOCK, period_ms: float = _PERIOD, timeout_ms: float = _TIMEOUT,
     faults: Optional[str] = _FAULTS,
     log: Optional[Path] = typer.Option(None, "--log", help="Log every frame (FILE.asc or FILE.blf)."),
+    auth: str = typer.Option("on", "--auth", help="on: a key drawn for this run, handed to both "
+                             "nodes in a 0600 file; off: the unauthenticated protocol."),
     as_json: bool = _JSON,
 ) -> None:
     """Run a closed loop over CAN: the bus and both nodes as processes."""
     from hil.link import Interrupted
-    from hil.process import RunOptions, run_hil
+    from hil.process import ControllerLost, RunOptions, run_hil
+
+    if auth not in ("on", "off"):
+        raise ConfigError(f"--auth {auth!r}: choose on or off")
 
     spec = _spec(spec_file, strategy=_strategy_default(spec_file, strategy), cycle=cycle,
                  estimator=estimator)
     opts = RunOptions(transport=transport, channel=channel, clock=clock, period_ms=period_ms,
-                      timeout_ms=timeout_ms, faults=faults, log_path=log)
+                      timeout_ms=timeout_ms, faults=faults, log_path=log, auth=auth == "on")
     _note(f"hil run: {spec.label} on {spec.cycle}, {transport}, {clock}"
           + (f" {period_ms:g} ms" if clock == "realtime" else "") + (f", faults {faults}" if faults else ""))
     try:
         doc = run_hil(spec, opts, CHILD, progress=_Bar("plant"))
     except Interrupted as exc:
-        _interrupted(exc)
+        _interrupted(exc, log)
+    except ControllerLost as exc:
+        _note(f"emt: {exc}")
+        raise typer.Exit(ControllerLost.exit_code) from None
     if as_json:
         typer.echo(dumps(doc))
         return
@@ -168,14 +201,17 @@ def plant_command(
         help="Longest wait for the controller's EMS_Alive."),
     stats: Optional[Path] = typer.Option(None, "--stats", help="Write the plant's report (JSON) here."),
     parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
+    auth: str = _AUTH, key_file: Optional[Path] = _KEYFILE,
     as_json: bool = _JSON,
 ) -> None:
-    """The plant node (vehicle side) on a CAN bus."""
+    """The plant node (vehicle side) on a CAN bus. Exit 4 if the controller went silent and
+    never came back (the plant's own policy ran the rest of the cycle)."""
     from emtmpc.sim.spec import RunSpec
     from hil.link import Interrupted
     from hil.process import PlantOptions, plant_main
 
     spec = RunSpec.load(spec_file)
+    key = _key(auth, key_file)
     bus = _bus(interface, channel, bus_kwargs)
     where = None
     if serve is not None:
@@ -191,13 +227,20 @@ def plant_command(
     opts = PlantOptions(bus=bus, serve=where, allow_non_loopback=allow_non_loopback, clock=clock,
                         period_ms=period_ms, timeout_ms=timeout_ms, faults=_profile(faults),
                         log_path=log, start_timeout_s=start_timeout_s, min_clients=wait_clients,
-                        port_file=port_file, parent_pid=parent_pid)
+                        port_file=port_file, parent_pid=parent_pid, key=key)
     try:
         doc = plant_main(spec, opts, progress=_Bar("plant"),
                          on_hub=lambda hub: _note(f"hub: {hub.url}"))
     except Interrupted as exc:
-        _interrupted(exc)
+        _interrupted(exc, log)
     _node_report(doc, stats, as_json, lambda: _plant_line(doc["plant"], doc["metrics"]))
+    lost = doc["plant"]["controller_lost"]
+    if lost is not None:
+        from hil.process import ControllerLost
+
+        _note(f"emt: the controller went silent at stage {lost['since_stage']} and never came "
+              f"back: the plant ran the last {lost['stages']} stage(s) on its own policy")
+        raise typer.Exit(ControllerLost.exit_code)
 
 
 def _plant_line(p: dict[str, Any], m: dict[str, Any]) -> str:
@@ -219,6 +262,7 @@ def controller_command(
              "its one-off costs (compiled code, solver set-up) are not paid in stage 0."),
     stats: Optional[Path] = typer.Option(None, "--stats", help="Write the controller's report (JSON) here."),
     parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
+    auth: str = _AUTH, key_file: Optional[Path] = _KEYFILE,
     as_json: bool = _JSON,
 ) -> None:
     """The controller node (EMS) on a CAN bus."""
@@ -227,11 +271,13 @@ def controller_command(
     from hil.process import ControllerOptions, controller_main
 
     spec = RunSpec.load(spec_file)
+    key = _key(auth, key_file)
     bus = _bus(interface, channel, bus_kwargs)
     try:
         doc = controller_main(spec, ControllerOptions(bus=bus, faults=_profile(faults),
                                                       idle_timeout_s=idle_timeout_s,
-                                                      parent_pid=parent_pid, warm_up=warm))
+                                                      parent_pid=parent_pid, warm_up=warm,
+                                                      key=key))
     except Interrupted as exc:
         _interrupted(exc)
     _node_report(doc, stats, as_json, lambda: (
