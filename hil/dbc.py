@@ -130,6 +130,9 @@ def out_of_range(message: cantools.database.can.Message, values: dict[str, float
         if v is None:
             continue
         lo, hi = s.minimum, s.maximum
-        if (lo is not None and v < lo) or (hi is not None and v > hi):
+        # half a quantum of slack: a value sent saturated at the bound decodes as raw * scale,
+        # which floating point may put a hair beyond it (1638.3 ms as 16383 * 0.1 = 1638.30..02)
+        tol = abs(float(s.scale)) / 2
+        if (lo is not None and v < lo - tol) or (hi is not None and v > hi + tol):
             bad.append(f"{s.name}={v:g} ({lo:g}..{hi:g})")
     return bad

@@ -22,6 +22,7 @@ from hil.dbc import EMS, PLANT
 from hil.endpoints import ControllerEndpoint, PlantEndpoint
 from hil.faults import FaultProfile, TxFaults
 from hil.link import CanLink, Lockstep, Realtime
+from hil.secoc import SecOC
 from hil.serve import ServeStats, serve
 from hil.transport import BusConfig, Hub, new_virtual_channel, open_bus
 
@@ -33,7 +34,8 @@ class LocalCanLink:
 
     def __init__(self, node, transport: str = "virtual", *, clock: Lockstep | Realtime | None = None,
                  spec_hash: int = 0, channel: str | None = None, faults: FaultProfile | None = None,
-                 n_stages: int | None = None, start_timeout_s: float = 30.0) -> None:
+                 n_stages: int | None = None, start_timeout_s: float = 30.0,
+                 key: bytes | None = None) -> None:
         self.name = f"can-{transport}"
         self.clock = clock or Lockstep()
         self.hub: Hub | None = None
@@ -53,16 +55,19 @@ class LocalCanLink:
         pc, cc = Codec(sender=PLANT), Codec(sender=EMS)
         pf = TxFaults.for_node(faults, n_stages, PLANT, pc) if faults else None  # type: ignore[arg-type]
         cf = TxFaults.for_node(faults, n_stages, EMS, cc) if faults else None    # type: ignore[arg-type]
+        self.plant_cfg, self.ctrl_cfg = plant_cfg, ctrl_cfg
         try:
-            self.plant_port = open_bus(plant_cfg, PLANT)
+            self.plant_port = open_bus(plant_cfg, PLANT, SecOC(key, PLANT) if key else None)
             self._ports.append(self.plant_port)
-            self.ctrl_port = open_bus(ctrl_cfg, EMS)
+            self.ctrl_port = open_bus(ctrl_cfg, EMS, SecOC(key, EMS) if key else None)
             self._ports.append(self.ctrl_port)
         except Exception:
             self.close()
             raise
-        self.controller = ControllerEndpoint(node, cc, spec_hash, faults=cf)
-        self.plant = PlantEndpoint(pc, spec_hash, realtime=self.clock.realtime, faults=pf)
+        self.controller = ControllerEndpoint(node, cc, spec_hash, faults=cf,
+                                             authenticated=key is not None, n_stages=n_stages)
+        self.plant = PlantEndpoint(pc, spec_hash, realtime=self.clock.realtime, faults=pf,
+                                   authenticated=key is not None)
         self.link = CanLink(self.plant_port, self.plant, self.clock)
         self.stats: ServeStats | None = None
         self.error: BaseException | None = None
@@ -114,9 +119,15 @@ class LocalCanLink:
         for side in (self.controller.faults, self.plant.faults):
             if side is not None:
                 injected.update(side.injected)
+        unauth: Counter[str] = Counter()
+        for port in (self.plant_port, self.ctrl_port):
+            if port.secoc is not None:
+                port.secoc.finish()
+                unauth.update(port.secoc.unauthenticated)
         return {"plant_misses": dict(self.plant.misses),
                 "detected": dict(self.controller.rx.detected + self.plant.rx.detected),
-                "injected": dict(injected)}
+                "injected": dict(injected), "unauthenticated": dict(unauth),
+                "session_rejected": dict(self.controller.session.counts + self.plant.session.counts)}
 
 
 def can_link_factory(transport: str = "virtual", **kwargs: Any):

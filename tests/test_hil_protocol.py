@@ -42,6 +42,8 @@ def test_dbc_follows_the_e2e_convention():
     db = load_database()
     assert {n.name for n in db.db.nodes} == {EMS, PLANT}
     for m in db.db.messages:
+        if m.frame_id in db.auth_ids:       # the SecOC authenticators: no E2E (the MAC covers them)
+            continue
         sig = {s.name: s for s in m.signals}
         assert (sig[f"{m.name}_CRC"].start, sig[f"{m.name}_CRC"].length) == (0, 8)
         assert (sig[f"{m.name}_Counter"].start, sig[f"{m.name}_Counter"].length) == (8, 4)
