@@ -107,7 +107,32 @@ def load_database(path: str | Path = "emt") -> Database:
                                f"SecOC convention")
         if m.length != 8:
             raise CANError(f"{file}: message {m.name}: length {m.length}, expected 8 bytes")
+        if m.name not in AUTH.values():
+            _check_attributes(file, m)
     return Database(db=db, path=file)
+
+
+#: what every protected message must declare as a message attribute (tools read these):
+#: name -> the value it must have (None: any positive number)
+def required_attributes(m) -> dict[str, object]:
+    sender = m.senders[0] if m.senders else "?"
+    return {"GenMsgCycleTime": None, "GenMsgTimeoutTime": None, "E2EProfile": "P01",
+            "E2EDataId": m.frame_id, "E2ECrcStartBit": 0, "E2ECounterStartBit": 8,
+            "E2ECounterLength": 4, "SecOCAuthenticator": AUTH.get(sender, "?")}
+
+
+def _check_attributes(file: Path, m) -> None:
+    attrs = m.dbc.attributes if m.dbc is not None else {}
+    for name, want in required_attributes(m).items():
+        a = attrs.get(name)
+        if a is None:
+            raise CANError(f"{file}: message {m.name} lacks the attribute {name} (every "
+                           f"protected message declares {', '.join(required_attributes(m))}; "
+                           f"see PROTOCOL.md)")
+        ok = (isinstance(a.value, (int, float)) and a.value > 0) if want is None else a.value == want
+        if not ok:
+            raise CANError(f"{file}: message {m.name}: attribute {name} is {a.value!r}, expected "
+                           f"{'a positive number' if want is None else repr(want)}")
 
 
 def protect(data: bytearray, frame_id: int) -> None:

@@ -105,8 +105,12 @@ class SecOC:
     """One node's SecOC layer: :meth:`secure` a frame to send (the frame and its
     authenticator), :meth:`accept` each frame received (the authentic frame once verified)."""
 
-    def __init__(self, key: bytes, node: str, db: Database | None = None, *,
+    def __init__(self, key: bytes | None, node: str, db: Database | None = None, *,
                  peer: str | None = None) -> None:
+        #: no key (a log read without its key): authenticators are paired with their frames
+        #: and their freshness checked, but no MAC can be verified
+        self.checks_mac = key is not None
+        key = key if key is not None else bytes(KEY_BYTES)
         if len(key) != KEY_BYTES:
             raise CANError(f"SecOC key: {len(key)} bytes, expected {KEY_BYTES}")
         self.db = db or load_database()
@@ -188,7 +192,7 @@ class SecOC:
         found = -1
         if q:
             for i in range(len(q) - 1, -1, -1):      # the newest first: it came right before
-                if self.mac(link, q[i].data, fv) == mac:
+                if not self.checks_mac or self.mac(link, q[i].data, fv) == mac:
                     found = i
                     break
         self.verify_s.append(time.perf_counter() - t0)

@@ -215,3 +215,59 @@ def test_profile_errors_name_the_problem(tmp_path):
         load_profile(p)
     with pytest.raises(ConfigError, match="every-class"):
         load_profile("no-such-profile")
+
+
+# --------------------------------------------------------------------------- DBC attributes
+def test_every_message_declares_what_tools_read():
+    """Read with cantools alone (not hil.dbc): every protected message has its cycle time,
+    timeout, E2E data ID (= its frame ID), CRC and counter placement (= where its signals
+    are) and its authenticator; every signal but the E2E header has a start value inside its
+    range; the not-available / invalid codes lie outside the range."""
+    import cantools
+
+    from emtmpc.resources import resolve
+
+    db = cantools.database.load_file(str(resolve("can", "emt")), strict=True)
+    auths = {"EMS_Auth", "PLANT_Auth"}
+    assert auths <= {m.name for m in db.messages}
+    for m in db.messages:
+        a = {k: v.value for k, v in m.dbc.attributes.items()}
+        if m.name in auths:
+            sig = m.get_signal_by_name(f"{m.name}_Mac")
+            assert a["SecOCMacLength"] == sig.length >= 24, m.name      # the issue's minimum
+            assert a["SecOCFreshnessLength"] == m.get_signal_by_name(f"{m.name}_Freshness").length
+            continue
+        assert m.cycle_time == a["GenMsgCycleTime"] > 0, m.name
+        assert a["GenMsgTimeoutTime"] >= a["GenMsgCycleTime"], m.name
+        assert a["E2EProfile"] == "P01" and a["E2EDataId"] == m.frame_id, m.name
+        crc = m.get_signal_by_name(f"{m.name}_CRC")
+        counter = m.get_signal_by_name(f"{m.name}_Counter")
+        assert (a["E2ECrcStartBit"], crc.length) == (crc.start, 8), m.name
+        assert (a["E2ECounterStartBit"], a["E2ECounterLength"]) == (counter.start, counter.length)
+        assert a["SecOCAuthenticator"] == f"{m.senders[0]}_Auth" in auths, m.name
+        for s in m.signals:
+            if s.name.startswith(m.name + "_"):
+                continue
+            assert s.raw_initial is not None, (m.name, s.name)
+            assert s.minimum <= s.raw_initial * s.scale + s.offset <= s.maximum, (m.name, s.name)
+            for attr in ("GenSigNotAvailableValue", "GenSigInvalidValue"):
+                code = s.dbc.attributes.get(attr)
+                if code is not None:
+                    phys = code.value * s.scale + s.offset
+                    assert not s.minimum <= phys <= s.maximum, (m.name, s.name, attr)
+
+
+def test_a_dbc_lacking_an_attribute_is_refused_naming_the_message(tmp_path):
+    from emtmpc.resources import resolve
+
+    text = resolve("can", "emt").read_text()
+    for line in ('BA_ "GenMsgTimeoutTime" BO_ 256 1000;', 'BA_ "E2EDataId" BO_ 528 528;'):
+        assert line in text
+    bad = tmp_path / "no_timeout.dbc"
+    bad.write_text(text.replace('BA_ "GenMsgTimeoutTime" BO_ 256 1000;\n', ""))
+    with pytest.raises(CANError, match=r"message EMS_Command lacks the attribute GenMsgTimeoutTime"):
+        load_database(bad)
+    wrong = tmp_path / "wrong_id.dbc"
+    wrong.write_text(text.replace('BA_ "E2EDataId" BO_ 528 528;', 'BA_ "E2EDataId" BO_ 528 529;'))
+    with pytest.raises(CANError, match=r"message PLANT_Speed: attribute E2EDataId is 529, expected 528"):
+        load_database(wrong)

@@ -23,11 +23,12 @@ from test_nodes import TIMING
 
 from emtmpc.sim.loop import simulate
 from emtmpc.sim.spec import RunSpec
-from hil.dbc import CLOCK, COMMAND, crc_ok, load_database
+from hil.dbc import CLOCK, COMMAND, EMS, PLANT, crc_ok, load_database
 from hil.faults import load_profile
 from hil.link import make_dbc_link
 from hil.receive import FAULT_CLASSES, FRAME_FAULTS
 from hil.replay import replay
+from hil.secoc import SecOC, load_key
 
 ROOT = Path(__file__).resolve().parent.parent
 EMT = [sys.executable, "-c", "from emtmpc.cli import main; main()"]
@@ -76,9 +77,17 @@ def test_log_frames_decode_and_pass_e2e(lockstep):
     with can.LogReader(str(log)) as reader:
         frames = list(reader)
     assert len(frames) == doc["hil"]["log_frames"]
-    for m in frames:
+    authentic = [m for m in frames if m.arbitration_id not in db.auth_ids]
+    assert len(authentic) * 2 == len(frames)           # each frame followed by its authenticator
+    for m in authentic:
         assert crc_ok(m.data, m.arbitration_id), m
         db.by_id[m.arbitration_id].decode(bytes(m.data))
+    # the run's key, written beside the log (mode 0600), verifies every authenticator
+    key_file = Path(str(log) + ".key")
+    assert key_file.stat().st_mode & 0o777 == 0o600
+    sides = {PLANT: SecOC(load_key(key_file), EMS), EMS: SecOC(load_key(key_file), PLANT)}
+    verified = [f for m in frames for f in [sides[db.sender(m.arbitration_id)].accept(m)] if f is not None]
+    assert [bytes(m.data) for m in verified] == [bytes(m.data) for m in authentic]
     n = doc["metrics"]["n_stages"]
     assert sum(m.arbitration_id == db.frame_id(COMMAND) for m in frames) == n
     assert sum(m.arbitration_id == db.frame_id(CLOCK) for m in frames) == n
@@ -89,6 +98,32 @@ def test_replay_reproduces_the_commands_bit_for_bit(lockstep):
     out = replay(log, RunSpec.model_validate(doc["spec"]))
     assert out["identical"] and out["spec_matches_log"]
     assert out["commands_replayed"] == out["commands_recorded"] == doc["metrics"]["n_stages"]
+
+
+def test_replay_exit_codes_say_mismatch_and_incomplete(lockstep, tmp_path):
+    """0: identical and complete; 1: the commands differ (another strategy); 3: the log stops
+    mid-run (an ASC log cut in half); 2 and one line: a log of no known format."""
+    doc, log = lockstep
+    spec = tmp_path / "spec.json"
+    spec.write_text(json.dumps(doc["spec"]))
+    ok = emt("hil", "replay", str(log), "--spec", str(spec))
+    assert ok.returncode == 0 and "identical" in ok.stdout and "verified" in ok.stdout, ok.stderr
+    other = emt("hil", "replay", str(log), "--spec", str(spec), "--strategy", "ecms")
+    assert other.returncode == 1 and "DIFFERENT" in other.stdout, other.stderr[-1500:]
+    assert "the commands differ first at stage" in other.stderr
+    lines = log.read_text().splitlines()
+    cut = tmp_path / "cut.asc"
+    cut.write_text("\n".join(lines[: len(lines) // 2]) + "\n")
+    part = emt("hil", "replay", str(cut), "--spec", str(spec), "--json")
+    assert part.returncode == 3, part.stderr[-1500:]
+    out = json.loads(part.stdout)
+    assert out["identical"] and not out["complete"] and out["auth"].startswith("paired")
+    assert "the log is incomplete" in part.stderr
+    junk = tmp_path / "run.xyz"
+    junk.write_text("nothing\n")
+    bad = emt("hil", "replay", str(junk), "--spec", str(spec))
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    assert "run.xyz" in bad.stderr
 
 
 def test_every_fault_class_across_processes(tmp_path):
@@ -188,7 +223,8 @@ def _check_log(log: Path, stderr: str = "") -> int:
     with can.LogReader(str(log)) as reader:
         frames = list(reader)
     assert frames, f"{log}: no frame ({log.stat().st_size} bytes); the run's stderr:\n{stderr[-3000:]}"
-    assert all(crc_ok(m.data, m.arbitration_id) for m in frames)
+    auth = load_database().auth_ids
+    assert all(crc_ok(m.data, m.arbitration_id) for m in frames if m.arbitration_id not in auth)
     return len(frames)
 
 
@@ -207,9 +243,31 @@ def test_signal_stops_everything_and_only_loopback_listens(tmp_path, listening_s
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
-    assert proc.returncode == 130, _stderr(proc)[-2000:]
+    assert proc.returncode == 128 + sig, _stderr(proc)[-2000:]
     _wait_gone(plant, ctrl)
     assert _check_log(log, _stderr(proc)) > 0     # flushed and closed: a BLF is readable only then
+    assert "transport" not in _stderr(proc)
+
+
+@pytest.mark.parametrize("who", ["plant", "controller"])
+def test_sigterm_to_a_child_is_the_stop_path(tmp_path, who):
+    """SIGTERM to either node: both stop, the log is closed, the run exits 143 saying so,
+    never a transport failure."""
+    log = tmp_path / "run.blf"
+    proc, plant, ctrl = _start_long_run(tmp_path, log)
+    try:
+        os.kill(plant if who == "plant" else ctrl, signal.SIGTERM)
+        proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    err = _stderr(proc)
+    assert proc.returncode == 143, err[-2000:]
+    assert f"the {who} process was stopped by SIGTERM" in err and "transport" not in err
+    _wait_gone(plant, ctrl)
+    n = _check_log(log, err)
+    assert f"log {log}: {n} frames (read back)" in err     # the message says what was saved
 
 
 def test_controller_crash_stops_the_plant_and_closes_the_log(tmp_path):
@@ -231,7 +289,86 @@ def test_controller_crash_stops_the_plant_and_closes_the_log(tmp_path):
 def test_children_stop_when_the_parent_is_killed(tmp_path):
     log = tmp_path / "run.asc"
     proc, plant, ctrl = _start_long_run(tmp_path, log)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.communicate(timeout=30)
-    _wait_gone(plant, ctrl)               # each node watches its parent
-    assert _check_log(log) > 0
+    heard, stop = _listen(_hub_url(proc))
+    try:
+        time.sleep(1.5)
+        killed_at = time.monotonic()
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.communicate(timeout=30)
+        _wait_gone(plant, ctrl)           # each node watches its parent
+    finally:
+        stop()
+    _assert_log_holds(log, heard, killed_at - 1.0)
+
+
+@pytest.mark.parametrize("suffix", [".blf", ".asc"])
+def test_log_survives_sigkill_of_the_plant(tmp_path, suffix):
+    """SIGKILL runs no clean-up: the recorder's timer flush must have put every frame up to
+    at most 1 s before the kill in the file, readable by can.LogReader; an outside listener on
+    the hub gives the frames that were on the bus."""
+    log = tmp_path / f"run{suffix}"
+    proc, plant, ctrl = _start_long_run(tmp_path, log)
+    heard, stop = _listen(_hub_url(proc))
+    try:
+        time.sleep(1.5)
+        killed_at = time.monotonic()
+        os.kill(plant, signal.SIGKILL)
+        proc.communicate(timeout=60)
+    finally:
+        stop()
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    err = _stderr(proc)
+    assert proc.returncode == 2 and "the plant process ended with signal 9" in err, err[-2000:]
+    _wait_gone(ctrl)
+    n = _assert_log_holds(log, heard, killed_at - 1.0)
+    assert f"log {log}: {n} frames (read back)" in err
+
+
+def _hub_url(proc: subprocess.Popen) -> str:
+    import re
+
+    m = re.search(r"hub: (ws://127\.0\.0\.1:\d+/)", _stderr(proc))
+    assert m, _stderr(proc)[-2000:]
+    return m.group(1)
+
+
+def _listen(url: str):
+    """An outside node on the hub recording (arrival time, ID, data) of every frame; returns
+    the list and a function that stops it."""
+    import threading
+
+    bus = can.Bus(interface="remote", channel=url)
+    heard: list[tuple[float, int, bytes]] = []
+    done = threading.Event()
+
+    def run() -> None:
+        while not done.is_set():
+            try:
+                m = bus.recv(0.05)
+            except Exception:  # noqa: BLE001 -- the hub went away with the plant
+                return
+            if m is not None:
+                heard.append((time.monotonic(), m.arbitration_id, bytes(m.data)))
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+
+    def stop() -> None:
+        done.set()
+        t.join(5)
+        bus.shutdown()
+    return heard, stop
+
+
+def _assert_log_holds(log: Path, heard: list[tuple[float, int, bytes]], until: float) -> int:
+    """Every frame the listener heard before ``until`` is in the log (which opens); the log's
+    frame count."""
+    with can.LogReader(str(log)) as reader:
+        logged = {(m.arbitration_id, bytes(m.data)) for m in reader}
+    before = [(i, d) for t, i, d in heard if t < until]
+    assert len(before) > 50, (len(before), len(heard))      # the test saw a real stretch
+    missing = [f for f in before if f not in logged]
+    assert not missing, f"{len(missing)} of {len(before)} frames heard before the kill - 1 s missing"
+    return len(logged)

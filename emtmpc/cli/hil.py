@@ -293,21 +293,37 @@ def replay_command(
     estimator: Optional[str] = _ESTIMATOR, spec_file: Optional[Path] = _SPEC,
     faults: Optional[str] = typer.Option(None, "--faults",
         help="The run's fault profile (re-enacts the controller's own stops and injections)."),
+    key_file: Optional[Path] = typer.Option(None, "--key-file",
+        help="The run's SecOC key, to verify the log's authenticators (default: LOG.key if there)."),
     as_json: bool = _JSON,
 ) -> None:
-    """Feed the recorded PLANT frames to a controller node and compare its commands."""
+    """Feed the recorded PLANT frames to a controller node and compare its commands.
+
+    Exit 0: identical and the log complete; 1: the commands differ; 3: the log is incomplete
+    (the run did not finish: no PLANT_Run finished in it)."""
     from hil.replay import replay
 
     spec = _spec(spec_file, strategy=_strategy_default(spec_file, strategy), cycle=cycle,
                  estimator=estimator)
-    doc = replay(log, spec, _profile(faults))
+    doc = replay(log, spec, _profile(faults), key_file=key_file)
     if as_json:
         typer.echo(dumps(doc))
-        return
-    verdict = "identical" if doc["identical"] else "DIFFERENT"
-    typer.echo(f"{doc['commands_replayed']} commands replayed against {doc['commands_recorded']} "
-               f"recorded: {verdict} ({doc['commands_equal']} equal)"
-               + ("" if doc["spec_matches_log"] else "; the spec differs from the logged run's"))
+    else:
+        verdict = "identical" if doc["identical"] else "DIFFERENT"
+        typer.echo(f"{doc['commands_replayed']} commands replayed against {doc['commands_recorded']} "
+                   f"recorded: {verdict} ({doc['commands_equal']} equal)"
+                   + ("" if doc["spec_matches_log"] else "; the spec differs from the logged run's")
+                   + ("" if doc["complete"] else f"; the log is INCOMPLETE (the run "
+                      f"{'was aborted' if doc['end'] == 'aborted' else 'did not finish'})")
+                   + f"; authenticators {doc['auth']}")
+    if not doc["identical"]:
+        first = doc["first_difference"]
+        where = f" first at stage {first['stage']}" if first else " (their numbers differ)"
+        _note(f"emt: replay: the commands differ{where}")
+        raise typer.Exit(1)
+    if not doc["complete"]:
+        _note("emt: replay: the log is incomplete: the commands match as far as it goes")
+        raise typer.Exit(3)
 
 
 @hil_app.command("bench")
