@@ -6,7 +6,9 @@
 2. Real time at each period over the first ``stages`` stages: deadline misses, the
    controller's step latency (median, p99, max), its processing time (status set complete ->
    reply sent), the status-to-command time seen by the plant and the transport round trip
-   (that minus the controller's processing).
+   (that minus the controller's processing), and the period jitter: the plant's actual stage
+   start (status set sent) against its schedule (the slot's start), p50 / p99 / max.
+   With authentication on (the default), each run also reports the SecOC cost per frame.
 3. The smallest period tested with zero misses, and a latency histogram (PNG).
 """
 
@@ -44,16 +46,18 @@ def truncated_cycle(spec, stages: int, folder: Path) -> Path:
 
 def run_bench(spec, *, child: list[str], stages: int = 1200,
               periods_ms: tuple[float, ...] = (100.0, 50.0, 20.0), transport: str = "remote",
-              png: Path | None = None, note: Callable[[str], None] = log.info) -> dict[str, Any]:
+              png: Path | None = None, note: Callable[[str], None] = log.info,
+              auth: bool = True) -> dict[str, Any]:
     from emtmpc.sim.loop import simulate
 
-    out: dict[str, Any] = {"strategy": spec.label, "cycle": spec.cycle, "transport": transport}
+    out: dict[str, Any] = {"strategy": spec.label, "cycle": spec.cycle, "transport": transport,
+                           "auth": "on" if auth else "off"}
     note(f"in-process simulate of {spec.label} on {spec.cycle} (reference time)")
     t0 = time.perf_counter()
     ref = simulate(spec)
     inproc_s = time.perf_counter() - t0
     note("lockstep over CAN, whole cycle")
-    lock = run_hil(spec, RunOptions(transport=transport, clock="lockstep"), child)
+    lock = run_hil(spec, RunOptions(transport=transport, clock="lockstep", auth=auth), child)
     h = lock["hil"]
     out["lockstep"] = {
         "n_stages": lock["metrics"]["n_stages"], "cycle_s": lock["metrics"]["duration_s"],
@@ -62,6 +66,7 @@ def run_bench(spec, *, child: list[str], stages: int = 1200,
         "can_over_inprocess": h["wall_s"] / inproc_s if inproc_s > 0 else None,
         "fuel_g": lock["metrics"]["fuel_g"], "inprocess_fuel_g": ref.metrics["fuel_g"],
         "deadline_misses": h["deadline_misses"], "timing_ms": h["timing_ms"],
+        "auth": h["auth"],
     }
     runs = []
     samples: dict[str, np.ndarray] = {}
@@ -73,12 +78,14 @@ def run_bench(spec, *, child: list[str], stages: int = 1200,
             keep = Path(tmp) / f"p{period:g}"
             keep.mkdir()
             doc = run_hil(rt_spec, RunOptions(transport=transport, clock="realtime",
-                                              period_ms=period), child, keep=keep)
+                                              period_ms=period, auth=auth), child, keep=keep)
             h = doc["hil"]
             runs.append({"period_ms": period, "n_stages": doc["metrics"]["n_stages"],
                          "deadline_misses": h["deadline_misses"],
                          "misses_by_reason": h["misses_by_reason"],
-                         "timing_ms": h["timing_ms"], "wall_s": h["wall_s"]})
+                         "timing_ms": h["timing_ms"], "wall_s": h["wall_s"],
+                         # the plant's actual stage start against its schedule (slot start)
+                         "jitter_ms": h["jitter_ms"], "auth": h["auth"]})
             if not samples:
                 samples = _samples(keep)
     out["realtime"] = runs

@@ -3,7 +3,8 @@
 :class:`Receiver` classifies every frame of one sending node, per message, without knowing what
 (if anything) a fault injector did. The verdicts, in the order they are tested:
 
-``corrupted``     the E2E profile 1 CRC fails (data ID = frame ID): the content is not trusted;
+``corrupted``     the frame is not the DBC's length, its E2E profile 1 CRC fails (data ID =
+                  frame ID) or its counter is 15: the content is not trusted;
 ``duplicated``    the alive counter and the stage equal those of the last frame taken
                   (E2E status REPEATED);
 ``replayed``      a stale frame: its stage is older than that of the last frame taken, or its
@@ -103,6 +104,9 @@ class Receiver:
             seq.crc_rejects += 1
             return self._reject("corrupted", name, None, "E2E CRC check failed")
         dec = self.codec.decode(msg)
+        if dec.counter >= COUNTER_MODULO:       # 15: no valid profile 1 counter
+            seq.crc_rejects += 1
+            return self._reject("corrupted", name, None, f"counter {dec.counter}")
         if seq.counter is not None:
             delta = (dec.counter - seq.counter) % COUNTER_MODULO
             if delta == 0 and dec.stage == seq.stage:

@@ -49,7 +49,8 @@ def lockstep(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("hil")
     cycle = short_cycle(tmp, 150)
     log = tmp / "run.asc"
-    r = emt("hil", "run", "--strategy", "rule", "--cycle", str(cycle), "--log", str(log), "--json")
+    r = emt("hil", "run", "--strategy", "rule", "--cycle", str(cycle), "--log", str(log), "--json",
+            "--junit", str(tmp / "junit.xml"))
     assert r.returncode == 0, r.stderr[-2000:]
     return json.loads(r.stdout), log
 
@@ -69,6 +70,25 @@ def test_lockstep_equals_dbc_link(lockstep):
     for name in ("PLANT_Clock", "PLANT_Speed", "EMS_Command", "EMS_Diag"):
         assert h["messages"][name] == {"sent": n, "received": n, "lost": 0, "rejected": 0}
     assert set(h["faults"]) == set(FAULT_CLASSES)
+
+
+def test_junit_has_one_passing_case_per_verdict(lockstep):
+    import xml.etree.ElementTree as ET
+
+    from hil.junit import verdicts
+
+    doc, log = lockstep
+    suite = ET.parse(log.parent / "junit.xml").getroot().find("testsuite")
+    cases = {c.get("name"): c for c in suite.iter("testcase")}
+    assert set(cases) == {"deadline_misses", "lost_frames", "e2e_failures", "authentication_failures",
+                          "session_rejections", "controller_errors", "fuel_vs_inprocess",
+                          *(f"faults.{c}" for c in FAULT_CLASSES)}
+    assert suite.get("failures") == "0" and not any(c.find("skipped") is not None for c in cases.values())
+    # the same document with one class detected once more fails that case, naming the counts
+    bad = json.loads(json.dumps(doc))
+    bad["hil"]["faults"]["replayed"]["detected"] = 1
+    failed = {n: f for n, f, _ in verdicts(bad, doc["metrics"]["fuel_g"]) if f}
+    assert failed == {"faults.replayed": "1 detected, 0 injected"}
 
 
 def test_log_frames_decode_and_pass_e2e(lockstep):
@@ -358,7 +378,10 @@ def _listen(url: str):
     def stop() -> None:
         done.set()
         t.join(5)
-        bus.shutdown()
+        try:
+            bus.shutdown()
+        except (OSError, ValueError):   # the hub is gone (python-can-remote 0.3.0 raises then)
+            bus._is_shutdown = True     # type: ignore[attr-defined] -- no second try from __del__
     return heard, stop
 
 
@@ -366,9 +389,10 @@ def _assert_log_holds(log: Path, heard: list[tuple[float, int, bytes]], until: f
     """Every frame the listener heard before ``until`` is in the log (which opens); the log's
     frame count."""
     with can.LogReader(str(log)) as reader:
-        logged = {(m.arbitration_id, bytes(m.data)) for m in reader}
+        frames = [(m.arbitration_id, bytes(m.data)) for m in reader]
+    logged = set(frames)
     before = [(i, d) for t, i, d in heard if t < until]
     assert len(before) > 50, (len(before), len(heard))      # the test saw a real stretch
     missing = [f for f in before if f not in logged]
     assert not missing, f"{len(missing)} of {len(before)} frames heard before the kill - 1 s missing"
-    return len(logged)
+    return len(frames)

@@ -139,6 +139,8 @@ def run_command(
     log: Optional[Path] = typer.Option(None, "--log", help="Log every frame (FILE.asc or FILE.blf)."),
     auth: str = typer.Option("on", "--auth", help="on: a key drawn for this run, handed to both "
                              "nodes in a 0600 file; off: the unauthenticated protocol."),
+    junit: Optional[Path] = typer.Option(None, "--junit", help="Write the run's verdicts as JUnit "
+                                         "XML here (one test case per verdict)."),
     as_json: bool = _JSON,
 ) -> None:
     """Run a closed loop over CAN: the bus and both nodes as processes."""
@@ -147,6 +149,8 @@ def run_command(
 
     if auth not in ("on", "off"):
         raise ConfigError(f"--auth {auth!r}: choose on or off")
+    if junit is not None and not junit.parent.exists():
+        raise ConfigError(f"--junit {junit}: folder {junit.parent} does not exist")
 
     spec = _spec(spec_file, strategy=_strategy_default(spec_file, strategy), cycle=cycle,
                  estimator=estimator)
@@ -161,6 +165,15 @@ def run_command(
     except ControllerLost as exc:
         _note(f"emt: {exc}")
         raise typer.Exit(ControllerLost.exit_code) from None
+    if junit is not None:
+        from hil.junit import write_junit
+
+        ref = None
+        if clock == "lockstep" and not faults:
+            from emtmpc.sim.loop import simulate
+
+            ref = float(simulate(spec).metrics["fuel_g"])
+        write_junit(junit, doc, ref)
     if as_json:
         typer.echo(dumps(doc))
         return
@@ -333,6 +346,7 @@ def bench_command(
     stages: int = typer.Option(1200, "--stages", min=10, help="Real-time stages per period."),
     periods: str = typer.Option("100,50,20", "--periods", help="Real-time periods to test [ms], comma-separated."),
     transport: str = typer.Option("remote", "--transport", help="remote (default), socketcan or udp_multicast."),
+    auth: str = typer.Option("on", "--auth", help="on (default) or off: the runs' authentication."),
     png: Path = typer.Option(Path("hil-latency.png"), "--png", help="Latency histogram (PNG)."),
     as_json: bool = _JSON,
 ) -> None:
@@ -348,8 +362,10 @@ def bench_command(
         raise ConfigError(f"--periods {periods!r}: periods must be positive")
     spec = _spec(spec_file, strategy=_strategy_default(spec_file, strategy), cycle=cycle)
     try:
+        if auth not in ("on", "off"):
+            raise ConfigError(f"--auth {auth!r}: choose on or off")
         doc = run_bench(spec, child=CHILD, stages=stages, periods_ms=ps, transport=transport,
-                        png=png, note=_note)
+                        png=png, note=_note, auth=auth == "on")
     except Interrupted as exc:
         _interrupted(exc)
     if as_json:
@@ -359,12 +375,18 @@ def bench_command(
     typer.echo(f"lockstep: {lk['n_stages']} stages in {lk['wall_s']:.1f} s = "
                f"{lk['speed_x_realtime']:.1f}x real time ({lk['can_over_inprocess']:.2f}x the "
                f"in-process run's {lk['inprocess_wall_s']:.1f} s)")
+    if lk["auth"]["mode"] == "on":
+        c = lk["auth"]["cost_us"]
+        typer.echo("SecOC per frame [us] p99: " + ", ".join(
+            f"{k.replace('_', ' ')} {v['p99']:.1f}" for k, v in c.items() if v["n"]))
     for r in doc["realtime"]:
         t = r["timing_ms"]
         typer.echo(f"period {r['period_ms']:g} ms: {r['deadline_misses']} misses in "
                    f"{r['n_stages']} stages; step median {t['controller_step']['median']:.2f} / p99 "
                    f"{t['controller_step']['p99']:.2f} / max {t['controller_step']['max']:.2f} ms; "
-                   f"round trip median {t['transport_rtt']['median']:.3f} ms")
+                   f"round trip median {t['transport_rtt']['median']:.3f} ms; period jitter "
+                   f"p50 {r['jitter_ms']['median']:.3f} / p99 {r['jitter_ms']['p99']:.3f} / max "
+                   f"{r['jitter_ms']['max']:.3f} ms")
     typer.echo(f"smallest period with zero misses: {doc['smallest_period_zero_misses_ms']} ms; "
                f"histogram {doc.get('histogram_png')}")
 
