@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, cast
@@ -175,6 +176,8 @@ class TxFaults:
     _history: dict[str, deque] = field(default_factory=dict)
     _by_stage: dict[int, Event] = field(default_factory=dict)
     _stops: dict[int, Event] = field(default_factory=dict)
+    #: told of every injection and stop (one line of text): the bus log's fault markers
+    on_event: Callable[[str], None] | None = None
 
     def __post_init__(self) -> None:
         direction = "plant_to_ems" if self.node == PLANT else "ems_to_plant"
@@ -198,6 +201,8 @@ class TxFaults:
         if e is None:
             return 0
         self.injected[e.kind] += 1
+        if self.on_event is not None:
+            self.on_event(f"fault injected: {e.kind} for {e.stages} stage(s) at stage {stage}")
         return e.stages
 
     def restart(self) -> None:
@@ -251,6 +256,8 @@ class TxFaults:
             raise ValueError(kind)
         self.injected[kind] += 1
         log.info("stage %d: injected %s on %s", e.stage, kind, name)
+        if self.on_event is not None:
+            self.on_event(f"fault injected: {kind} on {name} at stage {e.stage}")
         return out
 
     def _out_of_range(self, f: can.Message, arg: int) -> can.Message:

@@ -165,6 +165,9 @@ def plant_main(spec, opts: PlantOptions, progress: Progress | None = None,
                 raise CANError("the plant needs a bus (--interface/--channel) or a hub (--serve)")
             if opts.log_path is not None:
                 recorder = BusRecorder(bus_cfg, opts.log_path)
+                ep.rx.on_event = recorder.mark          # markers: rejected frames, and
+                if faults is not None:                  # the plant's own injections
+                    faults.on_event = recorder.mark
             port = open_bus(bus_cfg, PLANT, secoc)
             if hub is not None:
                 if opts.port_file is not None:      # atomic: a reader never sees half of it

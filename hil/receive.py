@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
@@ -72,6 +73,8 @@ class Receiver:
     detected: Counter[str] = field(default_factory=Counter)   # fault class -> count
     _seq: dict[int, _Seq] = field(default_factory=dict)
     _log: RateLimited = field(init=False, repr=False)
+    #: told of every rejected frame (one line of text): the bus log's markers
+    on_event: Callable[[str], None] | None = None
 
     def __post_init__(self) -> None:
         self._log = RateLimited(log, f"{self.sender} frame")
@@ -131,6 +134,8 @@ class Receiver:
         self.rejected[name] += 1
         self.detected[VERDICT_CLASS[kind]] += 1
         self._log.note(kind, f"{name}: {detail}")
+        if self.on_event is not None:
+            self.on_event(f"{self.sender} frame rejected: {kind} {name} ({detail})")
         return Verdict(kind, name, dec, detail)
 
     def frame_counts(self) -> dict[str, dict[str, int]]:

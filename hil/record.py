@@ -16,13 +16,21 @@ containers up to the end of the file and needs no counts). After a SIGKILL the l
 with ``can.LogReader`` and holds every frame up to at most 0.5 s before the kill (plus what the
 operating system had not yet been handed: nothing, as a killed process's written data stays in
 the page cache). :func:`log_summary` reads a log back to say truly what it holds.
+
+**MF4** (``--log run.mf4``, python-can's ``MF4Writer`` on asammdf) is ASAM MDF 4 with the raw
+frames (CAN_DataFrame); asammdf writes the file only when the writer stops, so an MF4 log is
+complete after every clean stop (the normal end, SIGINT, SIGTERM, the other side dying) but
+**lost on a SIGKILL** of the plant: where a crash must not lose the log, use BLF or ASC and
+convert afterwards (``emt hil export LOG --mf4 FILE`` writes the decoded signals).
 """
 
 from __future__ import annotations
 
 import logging
 import threading
+import time
 from pathlib import Path
+from typing import Any
 
 import can
 
@@ -31,7 +39,7 @@ from hil.transport import BusConfig, BusPort, open_bus
 
 log = logging.getLogger(__name__)
 
-LOG_SUFFIXES = (".asc", ".blf")
+LOG_SUFFIXES = (".asc", ".blf", ".mf4")
 #: the recorder's flush period [s]: after a SIGKILL the log holds every frame older than this
 FLUSH_EVERY_S = 0.5
 
@@ -52,7 +60,12 @@ def log_summary(path: str | Path) -> str:
 def check_log_path(path: str | Path) -> Path:
     p = Path(path)
     if p.suffix.lower() not in LOG_SUFFIXES:
-        raise CANError(f"--log {p}: the log format follows the extension; use .asc or .blf")
+        raise CANError(f"--log {p}: the log format follows the extension; use .asc, .blf or .mf4")
+    if p.suffix.lower() == ".mf4":
+        try:
+            import asammdf  # noqa: F401 -- python-can's MF4 writer needs it
+        except ImportError:
+            raise CANError(f"--log {p}: MF4 needs asammdf: pip install 'emtmpc[mf4]'") from None
     if not p.parent.exists():
         raise CANError(f"--log {p}: folder {p.parent} does not exist")
     return p
@@ -88,7 +101,7 @@ class BusRecorder:
         with self._lock:
             if self._closed:
                 return
-            w = self.writer
+            w: Any = self.writer
             try:
                 inner = getattr(w, "_flush", None)     # BLF: the container being filled
                 if callable(inner):
@@ -96,6 +109,17 @@ class BusRecorder:
                 w.file.flush()
             except Exception as exc:  # noqa: BLE001 -- reported by close()
                 log.debug("log flush: %s", exc)
+
+    def mark(self, text: str) -> None:
+        """A marker in the log (BLF global marker, ASC comment line): where a fault was
+        injected or a frame rejected. MF4 has no markers: nothing is written."""
+        with self._lock:
+            if self._closed or not hasattr(self.writer, "log_event"):
+                return
+            try:
+                self.writer.log_event(text, time.time())
+            except Exception as exc:  # noqa: BLE001 -- a marker must never cost a frame
+                log.debug("log marker: %s", exc)
 
     def _on_message(self, msg: can.Message) -> None:
         with self._lock:

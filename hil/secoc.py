@@ -43,6 +43,7 @@ import stat
 import time
 from collections import Counter, deque
 from pathlib import Path
+from typing import Any, cast
 
 import can
 from cryptography.hazmat.primitives import cmac
@@ -135,7 +136,7 @@ class SecOC:
         self.verify_s: list[float] = []
 
     # ------------------------------------------------------------------ the MAC
-    def mac(self, frame_id: int, data: bytes, fv: int) -> int:
+    def mac(self, frame_id: int, data: bytes | bytearray, fv: int) -> int:
         c = cmac.CMAC(self._alg)
         c.update(frame_id.to_bytes(2, "big") + bytes(data) + fv.to_bytes(8, "big"))
         return int.from_bytes(c.finalize()[: MAC_BITS // 8], "big")
@@ -176,7 +177,7 @@ class SecOC:
         try:
             if len(auth.data) != self._peer_auth.length:
                 raise ValueError(f"{len(auth.data)} bytes")
-            v = self._peer_auth.decode(bytes(auth.data), decode_choices=False)
+            v = cast("dict[str, Any]", self._peer_auth.decode(bytes(auth.data), decode_choices=False))
         except Exception as exc:  # noqa: BLE001 -- cantools raises several types
             self._count(self._peer_auth.name, f"undecodable authenticator ({exc})")
             return None

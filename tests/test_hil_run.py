@@ -91,6 +91,33 @@ def test_junit_has_one_passing_case_per_verdict(lockstep):
     assert failed == {"faults.replayed": "1 detected, 0 injected"}
 
 
+def test_export_writes_decoded_signals_with_units_as_mf4(lockstep, tmp_path):
+    """Every signal of every message in the log, with the DBC's unit, one sample per frame;
+    the engine speed requests decode to what cantools reads from the log's frames (checked
+    here from the ASC text through python-can and cantools, not through the exporter)."""
+    import asammdf
+
+    doc, log = lockstep
+    out = tmp_path / "signals.mf4"
+    r = emt("hil", "export", str(log), "--mf4", str(out), "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = json.loads(r.stdout)
+    n = doc["metrics"]["n_stages"]
+    assert rep["verified"] and rep["messages"]["EMS_Command"] == n == rep["messages"]["PLANT_Clock"]
+    db = load_database()
+    with can.LogReader(str(log)) as reader:
+        want = [db.message(COMMAND).decode(bytes(m.data))["EngSpeedReq_rpm"] for m in reader
+                if m.arbitration_id == db.frame_id(COMMAND)]
+    with asammdf.MDF(out) as mdf:
+        speed = mdf.get("EngSpeedReq_rpm")
+        assert speed.unit == "rpm" and len(speed.samples) == n
+        assert list(speed.samples) == pytest.approx(want, abs=1e-9)   # the same 0.1 rpm steps
+        assert mdf.get("BattVoltage_V").unit == "V" and mdf.get("DemForce_kN").unit == "kN"
+        names = {ch.name for g in mdf.groups for ch in g.channels}
+    every = {s.name for m in db.db.messages if m.frame_id not in db.auth_ids for s in m.signals}
+    assert every <= names
+
+
 def test_log_frames_decode_and_pass_e2e(lockstep):
     doc, log = lockstep
     db = load_database()

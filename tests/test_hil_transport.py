@@ -77,7 +77,7 @@ def test_virtual_channels_are_private():
         assert e.recv(0.1) is None
 
 
-@pytest.mark.parametrize("suffix", [".asc", ".blf"])
+@pytest.mark.parametrize("suffix", [".asc", ".blf", ".mf4"])
 @pytest.mark.parametrize("name", ["random", "emt-159d93c71640"])
 def test_log_round_trips_through_logreader(tmp_path, suffix, name):
     """Every frame both nodes send is in the log, in order, and every control frame in it
@@ -112,7 +112,7 @@ def test_log_round_trips_through_logreader(tmp_path, suffix, name):
 
 
 def test_log_path_must_be_asc_or_blf(tmp_path):
-    with pytest.raises(CANError, match=".asc or .blf"):
+    with pytest.raises(CANError, match=r".asc, .blf or .mf4"):
         BusRecorder(BusConfig("virtual", new_virtual_channel()), tmp_path / "run.txt")
 
 

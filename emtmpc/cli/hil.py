@@ -136,7 +136,7 @@ def run_command(
         help="socketcan: the interface (vcan0); udp_multicast: the group."),
     clock: str = _CLOCK, period_ms: float = _PERIOD, timeout_ms: float = _TIMEOUT,
     faults: Optional[str] = _FAULTS,
-    log: Optional[Path] = typer.Option(None, "--log", help="Log every frame (FILE.asc or FILE.blf)."),
+    log: Optional[Path] = typer.Option(None, "--log", help="Log every frame (FILE.asc, FILE.blf or FILE.mf4)."),
     auth: str = typer.Option("on", "--auth", help="on: a key drawn for this run, handed to both "
                              "nodes in a 0600 file; off: the unauthenticated protocol."),
     junit: Optional[Path] = typer.Option(None, "--junit", help="Write the run's verdicts as JUnit "
@@ -209,7 +209,7 @@ def plant_command(
         help="With --serve: hub clients to wait for before stage 0 (late clients miss frames)."),
     clock: str = _CLOCK, period_ms: float = _PERIOD, timeout_ms: float = _TIMEOUT,
     faults: Optional[str] = _FAULTS,
-    log: Optional[Path] = typer.Option(None, "--log", help="Log every frame (FILE.asc or FILE.blf)."),
+    log: Optional[Path] = typer.Option(None, "--log", help="Log every frame (FILE.asc, FILE.blf or FILE.mf4)."),
     start_timeout_s: float = typer.Option(600.0, "--start-timeout-s", min=1.0,
         help="Longest wait for the controller's EMS_Alive."),
     stats: Optional[Path] = typer.Option(None, "--stats", help="Write the plant's report (JSON) here."),
@@ -337,6 +337,29 @@ def replay_command(
     if not doc["complete"]:
         _note("emt: replay: the log is incomplete: the commands match as far as it goes")
         raise typer.Exit(3)
+
+
+@hil_app.command("export")
+def export_command(
+    log: Path = typer.Argument(..., help="A bus log (ASC, BLF or MF4)."),
+    mf4: Path = typer.Option(..., "--mf4", help="Write the decoded signals (with units) here, ASAM MDF 4."),
+    key_file: Optional[Path] = typer.Option(None, "--key-file",
+        help="The run's SecOC key: export only frames that verify (default: LOG.key if there)."),
+    as_json: bool = _JSON,
+) -> None:
+    """Decode a bus log with the DBC into signals with units, written as an MF4 measurement file."""
+    from hil.export import export_mf4
+    from hil.secoc import load_key
+
+    if key_file is None and Path(str(log) + ".key").is_file():
+        key_file = Path(str(log) + ".key")
+    doc = export_mf4(log, mf4, load_key(key_file) if key_file is not None else None)
+    if as_json:
+        typer.echo(dumps(doc))
+        return
+    typer.echo(f"{doc['mf4']}: {doc['signals']} signals of {len(doc['messages'])} messages "
+               f"({sum(doc['messages'].values())} frames; {doc['frames_left_out']} left out: "
+               f"authenticators and frames failing their checks)")
 
 
 @hil_app.command("bench")
