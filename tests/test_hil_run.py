@@ -423,3 +423,45 @@ def _assert_log_holds(log: Path, heard: list[tuple[float, int, bytes]], until: f
     missing = [f for f in before if f not in logged]
     assert not missing, f"{len(missing)} of {len(before)} frames heard before the kill - 1 s missing"
     return len(frames)
+
+
+def test_standalone_plant_whose_controller_died_exits_4_with_the_count(tmp_path):
+    """Both nodes standalone, authenticated with a shared key file; the controller is killed
+    mid-run: the plant runs the rest on its own policy and exits 4, naming the stages."""
+    from hil.secoc import new_key, write_key
+
+    spec = tmp_path / "spec.json"
+    spec.write_text(RunSpec(strategy="rule", cycle=str(short_cycle(tmp_path, 300))).to_json())
+    key = str(write_key(tmp_path / "run.key", new_key()))
+    url_file, err_path = tmp_path / "hub.url", tmp_path / "plant-stderr.txt"
+    with open(err_path, "w") as err:
+        plant = subprocess.Popen([*EMT, "hil", "plant", "--spec", str(spec), "--serve", "0",
+                                  "--port-file", str(url_file), "--key-file", key, "--clock",
+                                  "realtime", "--period-ms", "20", "--stats", str(tmp_path / "p.json")],
+                                 env=ENV, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err)
+    ctrl = None
+    try:
+        deadline = time.monotonic() + 120
+        while not url_file.exists() and plant.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        ctrl = subprocess.Popen([*EMT, "hil", "controller", "--spec", str(spec), "-i", "remote",
+                                 "-c", url_file.read_text().strip(), "--key-file", key],
+                                env=ENV, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        while "plant: stage 100/" not in err_path.read_text() and plant.poll() is None \
+                and time.monotonic() < deadline:
+            time.sleep(0.02)
+        ctrl.kill()
+        ctrl.wait()
+        plant.wait(timeout=120)
+    finally:
+        for p in (plant, ctrl):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    text = err_path.read_text()
+    assert plant.returncode == 4, text[-2000:]
+    lost = json.loads((tmp_path / "p.json").read_text())["plant"]["controller_lost"]
+    # the kill came after the plant's report of stage 100; the plant runs 300 stages
+    assert 100 <= lost["since_stage"] < 300 and lost["since_stage"] + lost["stages"] == 300
+    assert (f"the controller went silent at stage {lost['since_stage']} and never came back: the "
+            f"plant ran the last {lost['stages']} stage(s) on its own policy") in text
