@@ -320,17 +320,22 @@ def test_sigterm_to_a_child_is_the_stop_path(tmp_path, who):
 def test_controller_crash_stops_the_plant_and_closes_the_log(tmp_path):
     log = tmp_path / "run.blf"
     proc, plant, ctrl = _start_long_run(tmp_path, log)
+    heard, stop = _listen(_hub_url(proc))
     try:
+        time.sleep(1.5)
+        killed_at = time.monotonic()
         os.kill(ctrl, signal.SIGKILL)
         proc.communicate(timeout=60)
     finally:
+        stop()
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
     assert proc.returncode == 2
-    assert "controller process ended with signal 9" in _stderr(proc)
+    assert "controller process ended with signal 9 (no message of its own)" in _stderr(proc)
     _wait_gone(plant)
-    assert _check_log(log) > 0
+    n = _assert_log_holds(log, heard, killed_at - 1.0)
+    assert f"log {log}: {n} frames (read back)" in _stderr(proc)
 
 
 def test_children_stop_when_the_parent_is_killed(tmp_path):

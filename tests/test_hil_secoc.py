@@ -154,6 +154,25 @@ def test_key_file_rules(tmp_path):
         load_key(open_)
 
 
+def test_cli_refuses_a_key_file_open_to_others_in_one_line(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    key = tmp_path / "open.key"
+    key.write_text(new_key().hex())
+    key.chmod(0o644)
+    spec = tmp_path / "spec.json"
+    spec.write_text(RunSpec(strategy="rule").to_json())
+    r = subprocess.run([sys.executable, "-c", "from emtmpc.cli import main; main()", "hil",
+                        "controller", "--spec", str(spec), "--key-file", str(key)],
+                       capture_output=True, text=True, timeout=120, cwd=root,
+                       env={**os.environ, "PYTHONPATH": str(root)})
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert f"--key-file {key}: mode 0644 lets others read or write it" in r.stderr
+
+
 # --------------------------------------------------------------------------- the session
 def test_session_ignores_frames_inconsistent_with_it():
     """Unauthenticated: an EMS_Alive with another spec hash, another boot while the controller
