@@ -124,6 +124,9 @@ def render(doc: dict) -> str:
         f"({_f(cost['controller_verify']['median'], '.1f')}) |",
     ]
     for r in b["realtime"]:
+        if "failed" in r:
+            rows.append(f"| real time {r['period_ms']:g} ms, {r['n_stages']} stages | failed: {r['failed']} |")
+            continue
         t, j = r["timing_ms"], r["jitter_ms"]
         rows.append(
             f"| real time {r['period_ms']:g} ms, {r['n_stages']} stages | **{r['deadline_misses']} misses**; "

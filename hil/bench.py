@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from emtmpc.errors import CANError
-from hil.process import RunOptions, run_hil
+from hil.process import ControllerLost, RunOptions, run_hil
 
 log = logging.getLogger(__name__)
 
@@ -77,8 +77,14 @@ def run_bench(spec, *, child: list[str], stages: int = 1200,
             note(f"real time, period {period:g} ms, {stages} stages")
             keep = Path(tmp) / f"p{period:g}"
             keep.mkdir()
-            doc = run_hil(rt_spec, RunOptions(transport=transport, clock="realtime",
-                                              period_ms=period, auth=auth), child, keep=keep)
+            try:
+                doc = run_hil(rt_spec, RunOptions(transport=transport, clock="realtime",
+                                                  period_ms=period, auth=auth), child, keep=keep)
+            except ControllerLost as exc:      # a figure of the bench, not its end
+                note(f"period {period:g} ms: {exc}")
+                runs.append({"period_ms": period, "n_stages": stages, "deadline_misses": None,
+                             "failed": str(exc)})
+                continue
             h = doc["hil"]
             runs.append({"period_ms": period, "n_stages": doc["metrics"]["n_stages"],
                          "deadline_misses": h["deadline_misses"],
@@ -89,7 +95,7 @@ def run_bench(spec, *, child: list[str], stages: int = 1200,
             if not samples:
                 samples = _samples(keep)
     out["realtime"] = runs
-    zero = [r["period_ms"] for r in runs if r["deadline_misses"] == 0]
+    zero = [r["period_ms"] for r in runs if r.get("deadline_misses") == 0]
     out["smallest_period_zero_misses_ms"] = min(zero) if zero else None
     if png is not None and samples:
         out["histogram_png"] = str(latency_histogram(samples, png, runs[0]["period_ms"]))

@@ -274,6 +274,9 @@ class PlantEndpoint:
     diag: ControllerDiag | None = None
     misses: Counter[str] = field(default_factory=Counter)
     heard: bool = False                 # a valid EMS frame arrived since the last stage
+    #: a valid EMS frame arrived since the link last looked (late ones between two stages
+    #: included: a late controller is not a silent one); the link clears it
+    heard_any: bool = False
     acked: bool = False                 # the controller is working on this stage's set
     #: frames reach this endpoint only after SecOC verification (hil.secoc)
     authenticated: bool = False
@@ -312,7 +315,7 @@ class PlantEndpoint:
         if v.kind == "foreign" or v.frame is None:
             return
         if v.kind in ("ok", "late", "out_of_range"):
-            self.heard, self._heard_stage = True, self.stage
+            self.heard, self.heard_any, self._heard_stage = True, True, self.stage
             if self.ems_state == "stopped":
                 self.ems_state = "running"        # it said it stopped, yet it answers
         if v.kind != "ok" or v.frame.stage != self.stage:
@@ -363,7 +366,7 @@ class PlantEndpoint:
         self.ems_state = state
         if state == "running" and dec.stage == self.stage:
             self.acked = True
-        self.heard, self._heard_stage = True, self.stage
+        self.heard, self.heard_any, self._heard_stage = True, True, self.stage
 
     def skip(self, stage: int, reason: str) -> ControlReply:
         """Stage ``stage`` passes without an exchange (the plant's own node is stopped)."""

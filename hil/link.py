@@ -238,8 +238,10 @@ class CanLink:
         return got
 
     def _track_presence(self) -> None:
-        """Lockstep: stop waiting for a controller that is gone; wait again once heard."""
-        if self.ep.heard:
+        """Lockstep: stop waiting for a controller that is gone; wait again once heard. (Any
+        word counts, a late reply that came between two stages too: late is not silent.)"""
+        heard, self.ep.heard_any = self.ep.heard_any, False
+        if heard:
             if self._absent:
                 log.info("stage %d: controller heard again", self.ep.stage)
             self._silent, self._absent = 0, False

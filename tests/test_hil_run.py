@@ -190,6 +190,12 @@ def test_every_fault_class_across_processes(tmp_path):
         want = 4 if c in FRAME_FAULTS else 2          # 2 per direction; stops: 2 each
         assert h["faults"][c] == {"injected": want, "detected": want}, c
     assert h["faults_ok"] and h["controller"]["restarts"] == 2
+    # the log marks where the plant injected (its 2 x 6 frame faults and 2 stops) and every EMS
+    # frame the plant rejected
+    text = log.read_text()
+    assert text.count("fault injected:") == 2 * len(FRAME_FAULTS) + 2
+    rejected = sum(v["rejected"] for k, v in h["messages"].items() if k.startswith("EMS_"))
+    assert text.count("EMS frame rejected:") == rejected > 0
     # the replay re-enacts the controller's own stops and injections from the same profile:
     # the commands on the bus, faulty ones included, come out bit for bit
     out = replay(log, RunSpec.model_validate(doc["spec"]), load_profile(profile))

@@ -403,6 +403,9 @@ def bench_command(
         typer.echo("SecOC per frame [us] p99: " + ", ".join(
             f"{k.replace('_', ' ')} {v['p99']:.1f}" for k, v in c.items() if v["n"]))
     for r in doc["realtime"]:
+        if "failed" in r:
+            typer.echo(f"period {r['period_ms']:g} ms: {r['failed']}")
+            continue
         t = r["timing_ms"]
         typer.echo(f"period {r['period_ms']:g} ms: {r['deadline_misses']} misses in "
                    f"{r['n_stages']} stages; step median {t['controller_step']['median']:.2f} / p99 "
