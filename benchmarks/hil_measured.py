@@ -31,7 +31,8 @@ DATA = ROOT / "docs" / "bench_hil.json"
 DOC = ROOT / "docs" / "hil.md"
 BEGIN, END = "<!-- measured:begin -->", "<!-- measured:end -->"
 CHILD = [sys.executable, "-c", "from emtmpc.cli import main; main()", "hil"]
-TIMING = {"wall_s", "step_time_ms", "step_time_s", "timing"}
+#: metrics that are wall-clock figures, not results (as tests/test_nodes.py's TIMING)
+TIMING = {"step_time_ms", "startup_ms", "controller"}
 
 
 def machine() -> dict:
@@ -65,8 +66,11 @@ def run(stages: int, periods: tuple[float, ...]) -> dict:
                                 "speed_x_realtime": off["hil"]["speed_x_realtime"]}
     on = run_hil(spec, RunOptions(clock="lockstep", auth=True), CHILD)
     ref = simulate(spec, make_link=make_dbc_link)
-    untimed = lambda m: json.dumps({k: v for k, v in m.items() if k not in TIMING}, sort_keys=True)  # noqa: E731
-    doc["auth_on_equals_dbc_link"] = untimed(on["metrics"]) == untimed(json.loads(json.dumps(ref.metrics)))
+    a, b = on["metrics"], json.loads(json.dumps(ref.metrics))
+    differ = sorted(k for k in set(a) | set(b) if k not in TIMING and a.get(k) != b.get(k))
+    doc["auth_on_equals_dbc_link"] = not differ
+    doc["auth_on_vs_dbc_link_differing_metrics"] = differ
+    doc["fuel_g"] = {"auth_on_lockstep": a["fuel_g"], "dbc_link": b["fuel_g"]}
     doc["lockstep_auth_on_again"] = {"wall_s": on["hil"]["wall_s"],
                                      "speed_x_realtime": on["hil"]["speed_x_realtime"]}
     import tempfile
@@ -109,13 +113,15 @@ def render(doc: dict) -> str:
         "|---|---|",
         f"| lockstep, {lk['n_stages']} stages | {lk['wall_s']:.1f} s = **{lk['speed_x_realtime']:.0f}× real "
         f"time** (target ≥ 200×); in-process `simulate` of the same spec: {lk['inprocess_wall_s']:.1f} s "
-        f"(CAN / in-process = {lk['can_over_inprocess']:.2f}); again later: "
+        f"(warm caches; CAN / in-process = {lk['can_over_inprocess']:.2f}); again later: "
         f"{doc['lockstep_auth_on_again']['speed_x_realtime']:.0f}× |",
         f"| lockstep, `--auth off` | {doc['lockstep_auth_off']['wall_s']:.1f} s = "
         f"{doc['lockstep_auth_off']['speed_x_realtime']:.0f}× real time (auth on / off wall time: "
         f"{lk['wall_s'] / doc['lockstep_auth_off']['wall_s']:.2f}) |",
         "| authenticated lockstep = `--link dbc` | "
-        f"{'bit-identical' if doc['auth_on_equals_dbc_link'] else 'DIFFERENT'} (every metric) |",
+        + ("bit-identical (every metric but the wall-clock ones)" if doc["auth_on_equals_dbc_link"]
+           else f"DIFFERENT: {', '.join(doc['auth_on_vs_dbc_link_differing_metrics'])}")
+        + f"; fuel {doc['fuel_g']['auth_on_lockstep']:.3f} g against {doc['fuel_g']['dbc_link']:.3f} g |",
         f"| SecOC per frame, p99 (median) | plant signs {_f(cost['plant_sign']['p99'], '.1f')} µs "
         f"({_f(cost['plant_sign']['median'], '.1f')}), verifies {_f(cost['plant_verify']['p99'], '.1f')} µs "
         f"({_f(cost['plant_verify']['median'], '.1f')}); controller signs "

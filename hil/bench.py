@@ -52,7 +52,9 @@ def run_bench(spec, *, child: list[str], stages: int = 1200,
 
     out: dict[str, Any] = {"strategy": spec.label, "cycle": spec.cycle, "transport": transport,
                            "auth": "on" if auth else "off"}
-    note(f"in-process simulate of {spec.label} on {spec.cycle} (reference time)")
+    note(f"in-process simulate of {spec.label} on {spec.cycle} (reference time; a first run "
+         f"untimed, so that one-off costs such as building cached cost-to-go tables are not counted)")
+    simulate(spec)
     t0 = time.perf_counter()
     ref = simulate(spec)
     inproc_s = time.perf_counter() - t0
