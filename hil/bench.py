@@ -70,7 +70,7 @@ def run_bench(spec, *, child: list[str], stages: int = 1200,
         "deadline_misses": h["deadline_misses"], "timing_ms": h["timing_ms"],
         "auth": h["auth"],
     }
-    runs = []
+    runs: list[dict[str, Any]] = []
     samples: dict[str, np.ndarray] = {}
     with tempfile.TemporaryDirectory(prefix="emt-bench-") as tmp:
         cyc = truncated_cycle(spec, stages, Path(tmp))
@@ -97,10 +97,10 @@ def run_bench(spec, *, child: list[str], stages: int = 1200,
             if not samples:
                 samples = _samples(keep)
     out["realtime"] = runs
-    zero = [r["period_ms"] for r in runs if r.get("deadline_misses") == 0]
+    zero = [float(r["period_ms"]) for r in runs if r.get("deadline_misses") == 0]
     out["smallest_period_zero_misses_ms"] = min(zero) if zero else None
     if png is not None and samples:
-        out["histogram_png"] = str(latency_histogram(samples, png, runs[0]["period_ms"]))
+        out["histogram_png"] = str(latency_histogram(samples, png, float(runs[0]["period_ms"])))
     return out
 
 

@@ -34,6 +34,8 @@ log = logging.getLogger(__name__)
 #: lockstep: after this many consecutive stages without any reply the controller is taken for
 #: lost and the plant stops waiting for it until it is heard again
 LOST_AFTER = 5
+#: frames still taken from the queue once a stage's deadline has passed
+DRAIN_AFTER_DEADLINE = 256
 
 
 class DbcLink:
@@ -217,20 +219,28 @@ class CanLink:
 
     def _pump_until(self, deadline: float, *, stop_when_ended: bool) -> float | None:
         """Receive until ``deadline`` (perf_counter) or, if asked, until the reply is complete;
-        the time the valid command came, if it did."""
+        the time the valid command came, if it did. What is queued at the deadline is still
+        taken, but at most ``DRAIN_AFTER_DEADLINE`` frames: a flood of frames (another node's)
+        must not hold the stage."""
         got = None
+        over = 0
         while True:
             if stop_when_ended and self.ep.ended:
                 break
             remaining = deadline - time.perf_counter()
             msg = self.port.recv(max(min(remaining, 0.1), 0.0))
+            self._watch()
             if msg is not None:
                 had = self.ep.command is not None
                 self.ep.on_frame(msg)
                 if not had and self.ep.command is not None:
                     got = time.perf_counter()
-                continue
-            self._watch()
+                if remaining > 0:
+                    continue
+                over += 1
+                if over < DRAIN_AFTER_DEADLINE:
+                    continue
+                break
             if remaining <= 0:
                 break
         if got is None and self.ep.command is not None:

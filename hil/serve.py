@@ -25,6 +25,9 @@ log = logging.getLogger(__name__)
 #: unauthenticated mode: how long an "aborted" must stand (no more of the run after it) before
 #: the controller takes it as the plant's (hil.endpoints, the session)
 ABORT_GRACE_S = 0.5
+#: frames taken from the queue at once (real time: the newest PLANT_Clock among them decides
+#: which older sets are skipped); about 3 stages' frames with authentication
+MAX_BATCH = 64
 
 
 @dataclass
@@ -65,7 +68,9 @@ def serve(port: BusPort, ep: ControllerEndpoint, *, heartbeat_s: float = 0.1,
         if msg is not None:
             last_heard = time.monotonic()
             batch = [msg]
-            while (more := port.recv(0.0)) is not None:   # all that is queued, in order
+            # what is queued, in order, but at most MAX_BATCH frames: a controller slower than
+            # the frames coming in would otherwise never stop draining, never answer
+            while len(batch) < MAX_BATCH and (more := port.recv(0.0)) is not None:
                 batch.append(more)
             if ep.realtime:
                 ep.newest_clock = max([ep.newest_clock] + [_clock_stage(ep, m, clock_id)
