@@ -75,7 +75,7 @@ class SecOC:
     def accept(self, msg: can.Message) -> can.Message | None:
         """A PLANT frame once its authenticator verified it (None meanwhile)."""
         if msg.arbitration_id != self.rx_auth.frame_id:
-            q = self.pending.setdefault(msg.arbitration_id, deque(maxlen=4))
+            q = self.pending.setdefault(msg.arbitration_id, deque(maxlen=64))
             q.append(msg)
             return None
         v = self.rx_auth.decode(bytes(msg.data))

@@ -59,8 +59,11 @@ KEY_BYTES = 16
 MAC_BITS = AUTH_LAYOUT["Mac"][1]
 FRESHNESS_BITS = AUTH_LAYOUT["Freshness"][1]
 _FV_MASK = (1 << FRESHNESS_BITS) - 1
-#: unauthenticated frames a receiver keeps per frame ID, waiting for their authenticator
-PENDING = 4
+#: unauthenticated frames a receiver keeps per frame ID, waiting for their authenticator: the
+#: genuine frame must survive the frames another node slips in between it and its
+#: authenticator (on a CAN bus a few; on a software hub a flooding process could send many);
+#: an authenticator costs at most this many MACs (about 7 us each)
+PENDING = 64
 
 
 def new_key() -> bytes:

@@ -122,6 +122,19 @@ def test_verified_once_replay_forgery_and_other_key_rejected():
     assert rx.unauthenticated["EMS_Command"] == 5 and rx.verified == 4
 
 
+def test_a_flood_between_a_frame_and_its_authenticator_does_not_push_it_out():
+    key = new_key()
+    tx, rx = SecOC(key, EMS), SecOC(key, PLANT)
+    f = Codec(sender=EMS).reply_frames(Command(w_e=100.0, t_e=10.0, k=0), None)[0]
+    d, a = tx.secure(f)
+    forged = [can.Message(arbitration_id=f.arbitration_id, data=os.urandom(8), is_extended_id=False)
+              for _ in range(40)]
+    assert [rx.accept(m) for m in [d, *forged]] == [None] * 41
+    assert rx.accept(a) is d
+    rx.finish()
+    assert rx.unauthenticated["EMS_Command"] == 40
+
+
 def test_freshness_rebuilt_across_the_truncation():
     key = new_key()
     tx, rx = SecOC(key, EMS), SecOC(key, PLANT)
