@@ -140,7 +140,9 @@ def render(doc: dict) -> str:
             f"max {_f(t['controller_step']['max'])} ms; strategy step median {_f(t['strategy_step']['median'])} ms; "
             f"transport round trip median {_f(t['transport_rtt']['median'], '.3f')} ms; period jitter p50 "
             f"{_f(j['median'], '.3f')} / p99 {_f(j['p99'], '.3f')} / max {_f(j['max'], '.3f')} ms |")
-    rows.append(f"| smallest period tested with zero misses | **{b['smallest_period_zero_misses_ms']} ms** |")
+    zero = b["smallest_period_zero_misses_ms"]
+    rows.append("| smallest period tested with zero misses | "
+                + (f"**{zero:g} ms** |" if zero is not None else "none of those tested |"))
     f = doc["faults"]
     classes = ", ".join(f"{k} {v['detected']}/{v['injected']}" for k, v in f["faults"].items())
     rp, cmd = f["replay"], f["command"]
