@@ -84,6 +84,8 @@ def test_log_round_trips_through_logreader(tmp_path, suffix, name):
     decodes with the DBC and passes its E2E check. The second channel name is one a run drew:
     python-can reads its trailing digits as channel 71640, more than BLF's 16-bit field holds
     (the BLF writer then failed on every frame and the log came out empty)."""
+    if suffix == ".mf4":
+        pytest.importorskip("asammdf", reason="MF4 needs asammdf (pip install 'emtmpc[mf4]')")
     channel = new_virtual_channel() if name == "random" else name
     cfg = BusConfig("virtual", channel)
     pc, ec = Codec(sender=PLANT), Codec(sender=EMS)
