@@ -34,12 +34,13 @@ log = logging.getLogger(__name__)
 def read_log(path: str | Path) -> list[can.Message]:
     p = Path(path)
     if not p.is_file():
-        raise CANError(f"replay: {p}: no such file")
+        raise CANError(f"log {p}: no such file")
     try:
         with can.LogReader(str(p)) as reader:
             return list(reader)
     except Exception as exc:  # noqa: BLE001 -- python-can's readers raise many types
-        raise CANError(f"replay: {p}: not a readable CAN log ({exc})") from None
+        raise CANError(f"log {p}: not a readable CAN log ({exc}); python-can reads .asc, .blf, "
+                       f".mf4 (with asammdf), .csv, .db, .log, .trc") from None
 
 
 def logged_spec_hash(frames: list[can.Message]) -> int | None:
