@@ -6,7 +6,9 @@
 2. Real time at each period over the first ``stages`` stages: deadline misses, the
    controller's step latency (median, p99, max), its processing time (status set complete ->
    reply sent), the status-to-command time seen by the plant and the transport round trip
-   (that minus the controller's processing).
+   (that minus the controller's processing), and the period jitter: the plant's actual stage
+   start (status set sent) against its schedule (the slot's start), p50 / p99 / max.
+   With authentication on (the default), each run also reports the SecOC cost per frame.
 3. The smallest period tested with zero misses, and a latency histogram (PNG).
 """
 
@@ -22,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from emtmpc.errors import CANError
-from hil.process import RunOptions, run_hil
+from hil.process import ControllerLost, RunOptions, run_hil
 
 log = logging.getLogger(__name__)
 
@@ -44,16 +46,20 @@ def truncated_cycle(spec, stages: int, folder: Path) -> Path:
 
 def run_bench(spec, *, child: list[str], stages: int = 1200,
               periods_ms: tuple[float, ...] = (100.0, 50.0, 20.0), transport: str = "remote",
-              png: Path | None = None, note: Callable[[str], None] = log.info) -> dict[str, Any]:
+              png: Path | None = None, note: Callable[[str], None] = log.info,
+              auth: bool = True) -> dict[str, Any]:
     from emtmpc.sim.loop import simulate
 
-    out: dict[str, Any] = {"strategy": spec.label, "cycle": spec.cycle, "transport": transport}
-    note(f"in-process simulate of {spec.label} on {spec.cycle} (reference time)")
+    out: dict[str, Any] = {"strategy": spec.label, "cycle": spec.cycle, "transport": transport,
+                           "auth": "on" if auth else "off"}
+    note(f"in-process simulate of {spec.label} on {spec.cycle} (reference time; a first run "
+         f"untimed, so that one-off costs such as building cached cost-to-go tables are not counted)")
+    simulate(spec)
     t0 = time.perf_counter()
     ref = simulate(spec)
     inproc_s = time.perf_counter() - t0
     note("lockstep over CAN, whole cycle")
-    lock = run_hil(spec, RunOptions(transport=transport, clock="lockstep"), child)
+    lock = run_hil(spec, RunOptions(transport=transport, clock="lockstep", auth=auth), child)
     h = lock["hil"]
     out["lockstep"] = {
         "n_stages": lock["metrics"]["n_stages"], "cycle_s": lock["metrics"]["duration_s"],
@@ -62,8 +68,9 @@ def run_bench(spec, *, child: list[str], stages: int = 1200,
         "can_over_inprocess": h["wall_s"] / inproc_s if inproc_s > 0 else None,
         "fuel_g": lock["metrics"]["fuel_g"], "inprocess_fuel_g": ref.metrics["fuel_g"],
         "deadline_misses": h["deadline_misses"], "timing_ms": h["timing_ms"],
+        "auth": h["auth"],
     }
-    runs = []
+    runs: list[dict[str, Any]] = []
     samples: dict[str, np.ndarray] = {}
     with tempfile.TemporaryDirectory(prefix="emt-bench-") as tmp:
         cyc = truncated_cycle(spec, stages, Path(tmp))
@@ -72,20 +79,28 @@ def run_bench(spec, *, child: list[str], stages: int = 1200,
             note(f"real time, period {period:g} ms, {stages} stages")
             keep = Path(tmp) / f"p{period:g}"
             keep.mkdir()
-            doc = run_hil(rt_spec, RunOptions(transport=transport, clock="realtime",
-                                              period_ms=period), child, keep=keep)
+            try:
+                doc = run_hil(rt_spec, RunOptions(transport=transport, clock="realtime",
+                                                  period_ms=period, auth=auth), child, keep=keep)
+            except ControllerLost as exc:      # a figure of the bench, not its end
+                note(f"period {period:g} ms: {exc}")
+                runs.append({"period_ms": period, "n_stages": stages, "deadline_misses": None,
+                             "failed": str(exc)})
+                continue
             h = doc["hil"]
             runs.append({"period_ms": period, "n_stages": doc["metrics"]["n_stages"],
                          "deadline_misses": h["deadline_misses"],
                          "misses_by_reason": h["misses_by_reason"],
-                         "timing_ms": h["timing_ms"], "wall_s": h["wall_s"]})
+                         "timing_ms": h["timing_ms"], "wall_s": h["wall_s"],
+                         # the plant's actual stage start against its schedule (slot start)
+                         "jitter_ms": h["jitter_ms"], "auth": h["auth"]})
             if not samples:
                 samples = _samples(keep)
     out["realtime"] = runs
-    zero = [r["period_ms"] for r in runs if r["deadline_misses"] == 0]
+    zero = [float(r["period_ms"]) for r in runs if r.get("deadline_misses") == 0]
     out["smallest_period_zero_misses_ms"] = min(zero) if zero else None
     if png is not None and samples:
-        out["histogram_png"] = str(latency_histogram(samples, png, runs[0]["period_ms"]))
+        out["histogram_png"] = str(latency_histogram(samples, png, float(runs[0]["period_ms"])))
     return out
 
 

@@ -3,7 +3,8 @@
 :class:`Receiver` classifies every frame of one sending node, per message, without knowing what
 (if anything) a fault injector did. The verdicts, in the order they are tested:
 
-``corrupted``     the E2E profile 1 CRC fails (data ID = frame ID): the content is not trusted;
+``corrupted``     the frame is not the DBC's length, its E2E profile 1 CRC fails (data ID =
+                  frame ID) or its counter is 15: the content is not trusted;
 ``duplicated``    the alive counter and the stage equal those of the last frame taken
                   (E2E status REPEATED);
 ``replayed``      a stale frame: its stage is older than that of the last frame taken, or its
@@ -21,13 +22,18 @@ over and no gap is counted across it.
 
 from __future__ import annotations
 
+import logging
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import can
 
 from hil.codec import Codec, Decoded
 from hil.dbc import COUNTER_MODULO, crc_ok, out_of_range
+from hil.ratelog import RateLimited
+
+log = logging.getLogger(__name__)
 
 #: frame fault classes (injected by :mod:`hil.faults`, detected here) and node fault classes
 FRAME_FAULTS = ("lost", "delayed", "duplicated", "corrupted", "replayed", "out_of_range")
@@ -66,6 +72,12 @@ class Receiver:
     lost: Counter[str] = field(default_factory=Counter)
     detected: Counter[str] = field(default_factory=Counter)   # fault class -> count
     _seq: dict[int, _Seq] = field(default_factory=dict)
+    _log: RateLimited = field(init=False, repr=False)
+    #: told of every rejected frame (one line of text): the bus log's markers
+    on_event: Callable[[str], None] | None = None
+
+    def __post_init__(self) -> None:
+        self._log = RateLimited(log, f"{self.sender} frame")
 
     def reset(self) -> None:
         """The sender restarted: forget the sequence state (counts are kept)."""
@@ -85,7 +97,8 @@ class Receiver:
         """Classify ``msg``; ``closed_stage`` is the last stage this receiver has finished."""
         db = self.codec.db
         m = db.by_id.get(msg.arbitration_id)
-        if m is None or self.sender not in m.senders or msg.is_error_frame or msg.is_remote_frame:
+        if (m is None or self.sender not in m.senders or msg.is_error_frame or msg.is_remote_frame
+                or m.frame_id in db.auth_ids):
             return Verdict("foreign", "", None)
         name = m.name
         self.received[name] += 1
@@ -94,6 +107,9 @@ class Receiver:
             seq.crc_rejects += 1
             return self._reject("corrupted", name, None, "E2E CRC check failed")
         dec = self.codec.decode(msg)
+        if dec.counter >= COUNTER_MODULO:       # 15: no valid profile 1 counter
+            seq.crc_rejects += 1
+            return self._reject("corrupted", name, None, f"counter {dec.counter}")
         if seq.counter is not None:
             delta = (dec.counter - seq.counter) % COUNTER_MODULO
             if delta == 0 and dec.stage == seq.stage:
@@ -117,6 +133,9 @@ class Receiver:
     def _reject(self, kind: str, name: str, dec: Decoded | None, detail: str) -> Verdict:
         self.rejected[name] += 1
         self.detected[VERDICT_CLASS[kind]] += 1
+        self._log.note(kind, f"{name}: {detail}")
+        if self.on_event is not None:
+            self.on_event(f"{self.sender} frame rejected: {kind} {name} ({detail})")
         return Verdict(kind, name, dec, detail)
 
     def frame_counts(self) -> dict[str, dict[str, int]]:

@@ -23,11 +23,12 @@ from test_nodes import TIMING
 
 from emtmpc.sim.loop import simulate
 from emtmpc.sim.spec import RunSpec
-from hil.dbc import CLOCK, COMMAND, crc_ok, load_database
+from hil.dbc import CLOCK, COMMAND, EMS, PLANT, crc_ok, load_database
 from hil.faults import load_profile
 from hil.link import make_dbc_link
 from hil.receive import FAULT_CLASSES, FRAME_FAULTS
 from hil.replay import replay
+from hil.secoc import SecOC, load_key
 
 ROOT = Path(__file__).resolve().parent.parent
 EMT = [sys.executable, "-c", "from emtmpc.cli import main; main()"]
@@ -48,7 +49,8 @@ def lockstep(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("hil")
     cycle = short_cycle(tmp, 150)
     log = tmp / "run.asc"
-    r = emt("hil", "run", "--strategy", "rule", "--cycle", str(cycle), "--log", str(log), "--json")
+    r = emt("hil", "run", "--strategy", "rule", "--cycle", str(cycle), "--log", str(log), "--json",
+            "--junit", str(tmp / "junit.xml"))
     assert r.returncode == 0, r.stderr[-2000:]
     return json.loads(r.stdout), log
 
@@ -70,15 +72,69 @@ def test_lockstep_equals_dbc_link(lockstep):
     assert set(h["faults"]) == set(FAULT_CLASSES)
 
 
+def test_junit_has_one_passing_case_per_verdict(lockstep):
+    import xml.etree.ElementTree as ET
+
+    from hil.junit import verdicts
+
+    doc, log = lockstep
+    suite = ET.parse(log.parent / "junit.xml").getroot().find("testsuite")
+    cases = {c.get("name"): c for c in suite.iter("testcase")}
+    assert set(cases) == {"deadline_misses", "lost_frames", "e2e_failures", "authentication_failures",
+                          "session_rejections", "controller_errors", "fuel_vs_inprocess",
+                          *(f"faults.{c}" for c in FAULT_CLASSES)}
+    assert suite.get("failures") == "0" and not any(c.find("skipped") is not None for c in cases.values())
+    # the same document with one class detected once more fails that case, naming the counts
+    bad = json.loads(json.dumps(doc))
+    bad["hil"]["faults"]["replayed"]["detected"] = 1
+    failed = {n: f for n, f, _ in verdicts(bad, doc["metrics"]["fuel_g"]) if f}
+    assert failed == {"faults.replayed": "1 detected, 0 injected"}
+
+
+def test_export_writes_decoded_signals_with_units_as_mf4(lockstep, tmp_path):
+    """Every signal of every message in the log, with the DBC's unit, one sample per frame;
+    the engine speed requests decode to what cantools reads from the log's frames (checked
+    here from the ASC text through python-can and cantools, not through the exporter)."""
+    import asammdf
+
+    doc, log = lockstep
+    out = tmp_path / "signals.mf4"
+    r = emt("hil", "export", str(log), "--mf4", str(out), "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = json.loads(r.stdout)
+    n = doc["metrics"]["n_stages"]
+    assert rep["verified"] and rep["messages"]["EMS_Command"] == n == rep["messages"]["PLANT_Clock"]
+    db = load_database()
+    with can.LogReader(str(log)) as reader:
+        want = [db.message(COMMAND).decode(bytes(m.data))["EngSpeedReq_rpm"] for m in reader
+                if m.arbitration_id == db.frame_id(COMMAND)]
+    with asammdf.MDF(out) as mdf:
+        speed = mdf.get("EngSpeedReq_rpm")
+        assert speed.unit == "rpm" and len(speed.samples) == n
+        assert list(speed.samples) == pytest.approx(want, abs=1e-9)   # the same 0.1 rpm steps
+        assert mdf.get("BattVoltage_V").unit == "V" and mdf.get("DemForce_kN").unit == "kN"
+        names = {ch.name for g in mdf.groups for ch in g.channels}
+    every = {s.name for m in db.db.messages if m.frame_id not in db.auth_ids for s in m.signals}
+    assert every <= names
+
+
 def test_log_frames_decode_and_pass_e2e(lockstep):
     doc, log = lockstep
     db = load_database()
     with can.LogReader(str(log)) as reader:
         frames = list(reader)
     assert len(frames) == doc["hil"]["log_frames"]
-    for m in frames:
+    authentic = [m for m in frames if m.arbitration_id not in db.auth_ids]
+    assert len(authentic) * 2 == len(frames)           # each frame followed by its authenticator
+    for m in authentic:
         assert crc_ok(m.data, m.arbitration_id), m
         db.by_id[m.arbitration_id].decode(bytes(m.data))
+    # the run's key, written beside the log (mode 0600), verifies every authenticator
+    key_file = Path(str(log) + ".key")
+    assert key_file.stat().st_mode & 0o777 == 0o600
+    sides = {PLANT: SecOC(load_key(key_file), EMS), EMS: SecOC(load_key(key_file), PLANT)}
+    verified = [f for m in frames for f in [sides[db.sender(m.arbitration_id)].accept(m)] if f is not None]
+    assert [bytes(m.data) for m in verified] == [bytes(m.data) for m in authentic]
     n = doc["metrics"]["n_stages"]
     assert sum(m.arbitration_id == db.frame_id(COMMAND) for m in frames) == n
     assert sum(m.arbitration_id == db.frame_id(CLOCK) for m in frames) == n
@@ -89,6 +145,32 @@ def test_replay_reproduces_the_commands_bit_for_bit(lockstep):
     out = replay(log, RunSpec.model_validate(doc["spec"]))
     assert out["identical"] and out["spec_matches_log"]
     assert out["commands_replayed"] == out["commands_recorded"] == doc["metrics"]["n_stages"]
+
+
+def test_replay_exit_codes_say_mismatch_and_incomplete(lockstep, tmp_path):
+    """0: identical and complete; 1: the commands differ (another strategy); 3: the log stops
+    mid-run (an ASC log cut in half); 2 and one line: a log of no known format."""
+    doc, log = lockstep
+    spec = tmp_path / "spec.json"
+    spec.write_text(json.dumps(doc["spec"]))
+    ok = emt("hil", "replay", str(log), "--spec", str(spec))
+    assert ok.returncode == 0 and "identical" in ok.stdout and "verified" in ok.stdout, ok.stderr
+    other = emt("hil", "replay", str(log), "--spec", str(spec), "--strategy", "ecms")
+    assert other.returncode == 1 and "DIFFERENT" in other.stdout, other.stderr[-1500:]
+    assert "the commands differ first at stage" in other.stderr
+    lines = log.read_text().splitlines()
+    cut = tmp_path / "cut.asc"
+    cut.write_text("\n".join(lines[: len(lines) // 2]) + "\n")
+    part = emt("hil", "replay", str(cut), "--spec", str(spec), "--json")
+    assert part.returncode == 3, part.stderr[-1500:]
+    out = json.loads(part.stdout)
+    assert out["identical"] and not out["complete"] and out["auth"].startswith("paired")
+    assert "the log is incomplete" in part.stderr
+    junk = tmp_path / "run.xyz"
+    junk.write_text("nothing\n")
+    bad = emt("hil", "replay", str(junk), "--spec", str(spec))
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    assert "run.xyz" in bad.stderr
 
 
 def test_every_fault_class_across_processes(tmp_path):
@@ -108,6 +190,12 @@ def test_every_fault_class_across_processes(tmp_path):
         want = 4 if c in FRAME_FAULTS else 2          # 2 per direction; stops: 2 each
         assert h["faults"][c] == {"injected": want, "detected": want}, c
     assert h["faults_ok"] and h["controller"]["restarts"] == 2
+    # the log marks where the plant injected (its 2 x 6 frame faults and 2 stops) and every EMS
+    # frame the plant rejected
+    text = log.read_text()
+    assert text.count("fault injected:") == 2 * len(FRAME_FAULTS) + 2
+    rejected = sum(v["rejected"] for k, v in h["messages"].items() if k.startswith("EMS_"))
+    assert text.count("EMS frame rejected:") == rejected > 0
     # the replay re-enacts the controller's own stops and injections from the same profile:
     # the commands on the bus, faulty ones included, come out bit for bit
     out = replay(log, RunSpec.model_validate(doc["spec"]), load_profile(profile))
@@ -188,7 +276,8 @@ def _check_log(log: Path, stderr: str = "") -> int:
     with can.LogReader(str(log)) as reader:
         frames = list(reader)
     assert frames, f"{log}: no frame ({log.stat().st_size} bytes); the run's stderr:\n{stderr[-3000:]}"
-    assert all(crc_ok(m.data, m.arbitration_id) for m in frames)
+    auth = load_database().auth_ids
+    assert all(crc_ok(m.data, m.arbitration_id) for m in frames if m.arbitration_id not in auth)
     return len(frames)
 
 
@@ -207,31 +296,183 @@ def test_signal_stops_everything_and_only_loopback_listens(tmp_path, listening_s
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
-    assert proc.returncode == 130, _stderr(proc)[-2000:]
+    assert proc.returncode == 128 + sig, _stderr(proc)[-2000:]
     _wait_gone(plant, ctrl)
     assert _check_log(log, _stderr(proc)) > 0     # flushed and closed: a BLF is readable only then
+    assert "transport" not in _stderr(proc)
 
 
-def test_controller_crash_stops_the_plant_and_closes_the_log(tmp_path):
+@pytest.mark.parametrize("who", ["plant", "controller"])
+def test_sigterm_to_a_child_is_the_stop_path(tmp_path, who):
+    """SIGTERM to either node: both stop, the log is closed, the run exits 143 saying so,
+    never a transport failure."""
     log = tmp_path / "run.blf"
     proc, plant, ctrl = _start_long_run(tmp_path, log)
     try:
-        os.kill(ctrl, signal.SIGKILL)
+        os.kill(plant if who == "plant" else ctrl, signal.SIGTERM)
         proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
+    err = _stderr(proc)
+    assert proc.returncode == 143, err[-2000:]
+    assert f"the {who} process was stopped by SIGTERM" in err and "transport" not in err
+    _wait_gone(plant, ctrl)
+    n = _check_log(log, err)
+    assert f"log {log}: {n} frames (read back)" in err     # the message says what was saved
+
+
+def test_controller_crash_stops_the_plant_and_closes_the_log(tmp_path):
+    log = tmp_path / "run.blf"
+    proc, plant, ctrl = _start_long_run(tmp_path, log)
+    heard, stop = _listen(_hub_url(proc))
+    try:
+        time.sleep(1.5)
+        killed_at = time.monotonic()
+        os.kill(ctrl, signal.SIGKILL)
+        proc.communicate(timeout=60)
+    finally:
+        stop()
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
     assert proc.returncode == 2
-    assert "controller process ended with signal 9" in _stderr(proc)
+    assert "controller process ended with signal 9 (no message of its own)" in _stderr(proc)
     _wait_gone(plant)
-    assert _check_log(log) > 0
+    n = _assert_log_holds(log, heard, killed_at - 1.0)
+    assert f"log {log}: {n} frames (read back)" in _stderr(proc)
 
 
 def test_children_stop_when_the_parent_is_killed(tmp_path):
     log = tmp_path / "run.asc"
     proc, plant, ctrl = _start_long_run(tmp_path, log)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.communicate(timeout=30)
-    _wait_gone(plant, ctrl)               # each node watches its parent
-    assert _check_log(log) > 0
+    heard, stop = _listen(_hub_url(proc))
+    try:
+        time.sleep(1.5)
+        killed_at = time.monotonic()
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.communicate(timeout=30)
+        _wait_gone(plant, ctrl)           # each node watches its parent
+    finally:
+        stop()
+    _assert_log_holds(log, heard, killed_at - 1.0)
+
+
+@pytest.mark.parametrize("suffix", [".blf", ".asc"])
+def test_log_survives_sigkill_of_the_plant(tmp_path, suffix):
+    """SIGKILL runs no clean-up: the recorder's timer flush must have put every frame up to
+    at most 1 s before the kill in the file, readable by can.LogReader; an outside listener on
+    the hub gives the frames that were on the bus."""
+    log = tmp_path / f"run{suffix}"
+    proc, plant, ctrl = _start_long_run(tmp_path, log)
+    heard, stop = _listen(_hub_url(proc))
+    try:
+        time.sleep(1.5)
+        killed_at = time.monotonic()
+        os.kill(plant, signal.SIGKILL)
+        proc.communicate(timeout=60)
+    finally:
+        stop()
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    err = _stderr(proc)
+    assert proc.returncode == 2 and "the plant process ended with signal 9" in err, err[-2000:]
+    _wait_gone(ctrl)
+    n = _assert_log_holds(log, heard, killed_at - 1.0)
+    assert f"log {log}: {n} frames (read back)" in err
+
+
+def _hub_url(proc: subprocess.Popen) -> str:
+    import re
+
+    m = re.search(r"hub: (ws://127\.0\.0\.1:\d+/)", _stderr(proc))
+    assert m, _stderr(proc)[-2000:]
+    return m.group(1)
+
+
+def _listen(url: str):
+    """An outside node on the hub recording (arrival time, ID, data) of every frame; returns
+    the list and a function that stops it."""
+    import threading
+
+    bus = can.Bus(interface="remote", channel=url)
+    heard: list[tuple[float, int, bytes]] = []
+    done = threading.Event()
+
+    def run() -> None:
+        while not done.is_set():
+            try:
+                m = bus.recv(0.05)
+            except Exception:  # noqa: BLE001 -- the hub went away with the plant
+                return
+            if m is not None:
+                heard.append((time.monotonic(), m.arbitration_id, bytes(m.data)))
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+
+    def stop() -> None:
+        done.set()
+        t.join(5)
+        try:
+            bus.shutdown()
+        except (OSError, ValueError):   # the hub is gone (python-can-remote 0.3.0 raises then)
+            bus._is_shutdown = True     # type: ignore[attr-defined] -- no second try from __del__
+    return heard, stop
+
+
+def _assert_log_holds(log: Path, heard: list[tuple[float, int, bytes]], until: float) -> int:
+    """Every frame the listener heard before ``until`` is in the log (which opens); the log's
+    frame count."""
+    with can.LogReader(str(log)) as reader:
+        frames = [(m.arbitration_id, bytes(m.data)) for m in reader]
+    logged = set(frames)
+    before = [(i, d) for t, i, d in heard if t < until]
+    assert len(before) > 50, (len(before), len(heard))      # the test saw a real stretch
+    missing = [f for f in before if f not in logged]
+    assert not missing, f"{len(missing)} of {len(before)} frames heard before the kill - 1 s missing"
+    return len(frames)
+
+
+def test_standalone_plant_whose_controller_died_exits_4_with_the_count(tmp_path):
+    """Both nodes standalone, authenticated with a shared key file; the controller is killed
+    mid-run: the plant runs the rest on its own policy and exits 4, naming the stages."""
+    from hil.secoc import new_key, write_key
+
+    spec = tmp_path / "spec.json"
+    spec.write_text(RunSpec(strategy="rule", cycle=str(short_cycle(tmp_path, 300))).to_json())
+    key = str(write_key(tmp_path / "run.key", new_key()))
+    url_file, err_path = tmp_path / "hub.url", tmp_path / "plant-stderr.txt"
+    with open(err_path, "w") as err:
+        plant = subprocess.Popen([*EMT, "hil", "plant", "--spec", str(spec), "--serve", "0",
+                                  "--port-file", str(url_file), "--key-file", key, "--clock",
+                                  "realtime", "--period-ms", "20", "--stats", str(tmp_path / "p.json")],
+                                 env=ENV, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err)
+    ctrl = None
+    try:
+        deadline = time.monotonic() + 120
+        while not url_file.exists() and plant.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        ctrl = subprocess.Popen([*EMT, "hil", "controller", "--spec", str(spec), "-i", "remote",
+                                 "-c", url_file.read_text().strip(), "--key-file", key],
+                                env=ENV, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        while "plant: stage 100/" not in err_path.read_text() and plant.poll() is None \
+                and time.monotonic() < deadline:
+            time.sleep(0.02)
+        ctrl.kill()
+        ctrl.wait()
+        plant.wait(timeout=120)
+    finally:
+        for p in (plant, ctrl):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    text = err_path.read_text()
+    assert plant.returncode == 4, text[-2000:]
+    lost = json.loads((tmp_path / "p.json").read_text())["plant"]["controller_lost"]
+    # the kill came after the plant's report of stage 100; the plant runs 300 stages
+    assert 100 <= lost["since_stage"] < 300 and lost["since_stage"] + lost["stages"] == 300
+    assert (f"the controller went silent at stage {lost['since_stage']} and never came back: the "
+            f"plant ran the last {lost['stages']} stage(s) on its own policy") in text

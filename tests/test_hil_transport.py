@@ -77,13 +77,15 @@ def test_virtual_channels_are_private():
         assert e.recv(0.1) is None
 
 
-@pytest.mark.parametrize("suffix", [".asc", ".blf"])
+@pytest.mark.parametrize("suffix", [".asc", ".blf", ".mf4"])
 @pytest.mark.parametrize("name", ["random", "emt-159d93c71640"])
 def test_log_round_trips_through_logreader(tmp_path, suffix, name):
     """Every frame both nodes send is in the log, in order, and every control frame in it
     decodes with the DBC and passes its E2E check. The second channel name is one a run drew:
     python-can reads its trailing digits as channel 71640, more than BLF's 16-bit field holds
     (the BLF writer then failed on every frame and the log came out empty)."""
+    if suffix == ".mf4":
+        pytest.importorskip("asammdf", reason="MF4 needs asammdf (pip install 'emtmpc[mf4]')")
     channel = new_virtual_channel() if name == "random" else name
     cfg = BusConfig("virtual", channel)
     pc, ec = Codec(sender=PLANT), Codec(sender=EMS)
@@ -112,7 +114,7 @@ def test_log_round_trips_through_logreader(tmp_path, suffix, name):
 
 
 def test_log_path_must_be_asc_or_blf(tmp_path):
-    with pytest.raises(CANError, match=".asc or .blf"):
+    with pytest.raises(CANError, match=r".asc, .blf or .mf4"):
         BusRecorder(BusConfig("virtual", new_virtual_channel()), tmp_path / "run.txt")
 
 

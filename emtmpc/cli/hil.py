@@ -36,10 +36,31 @@ def _spec(spec_file: Optional[Path], **options: Any):
     return build_spec(spec_file, **options)
 
 
-def _interrupted(exc: BaseException) -> None:
-    """Stopped by SIGINT/SIGTERM (everything closed by then): exit 130 through the CLI's abort."""
-    _note(f"emt: stopped ({exc}); logs and buses closed")
-    raise typer.Abort()
+def _interrupted(exc, log: Optional[Path] = None) -> None:
+    """The stop path (SIGINT/SIGTERM here or to a child; everything closed by then): one line
+    with what the log holds, exit 128 + the signal (130 SIGINT, 143 SIGTERM)."""
+    from hil.record import log_summary
+
+    saved = f"; {log_summary(log)}" if log is not None and "log " not in str(exc) else ""
+    _note(f"emt: stopped ({exc}); buses closed{saved}")
+    raise typer.Exit(exc.exit_code)
+
+
+def _key(auth: str, key_file: Optional[Path]) -> Optional[bytes]:
+    """The SecOC key of a standalone node: from --key-file, or None with --auth off."""
+    from hil.secoc import load_key
+
+    if auth == "off":
+        if key_file is not None:
+            raise ConfigError("--key-file with --auth off: give one or the other")
+        return None
+    if auth != "on":
+        raise ConfigError(f"--auth {auth!r}: choose on or off")
+    if key_file is None:
+        raise ConfigError("--auth on needs --key-file FILE (16 bytes, or 32 hex digits, mode 0600; "
+                          "the same file for both nodes), or --auth off for the unauthenticated "
+                          "protocol")
+    return load_key(key_file)
 
 
 class _Bar:
@@ -94,6 +115,10 @@ _CLOCK = typer.Option("lockstep", "--clock", help="lockstep (deterministic) or r
 _PERIOD = typer.Option(100.0, "--period-ms", min=1.0, max=60000.0, help="Real-time clock: wall time per stage [ms].")
 _TIMEOUT = typer.Option(1000.0, "--timeout-ms", min=10.0, max=600000.0, help="Lockstep: longest wait for a reply [ms].")
 _JSON = typer.Option(False, "--json", help="Print the JSON document on stdout.")
+_AUTH = typer.Option("on", "--auth", help="on: SecOC-authenticated frames (AES-128-CMAC); off: the "
+                     "unauthenticated protocol (configs/can/PROTOCOL.md).")
+_KEYFILE = typer.Option(None, "--key-file", help="The SecOC key: 16 bytes or 32 hex digits, mode "
+                        "0600, the same for both nodes (--auth on).")
 
 
 def _strategy_default(spec_file: Optional[Path], strategy: Optional[str]) -> Optional[str]:
@@ -111,23 +136,44 @@ def run_command(
         help="socketcan: the interface (vcan0); udp_multicast: the group."),
     clock: str = _CLOCK, period_ms: float = _PERIOD, timeout_ms: float = _TIMEOUT,
     faults: Optional[str] = _FAULTS,
-    log: Optional[Path] = typer.Option(None, "--log", help="Log every frame (FILE.asc or FILE.blf)."),
+    log: Optional[Path] = typer.Option(None, "--log", help="Log every frame (FILE.asc, FILE.blf or FILE.mf4)."),
+    auth: str = typer.Option("on", "--auth", help="on: a key drawn for this run, handed to both "
+                             "nodes in a 0600 file; off: the unauthenticated protocol."),
+    junit: Optional[Path] = typer.Option(None, "--junit", help="Write the run's verdicts as JUnit "
+                                         "XML here (one test case per verdict)."),
     as_json: bool = _JSON,
 ) -> None:
     """Run a closed loop over CAN: the bus and both nodes as processes."""
     from hil.link import Interrupted
-    from hil.process import RunOptions, run_hil
+    from hil.process import ControllerLost, RunOptions, run_hil
+
+    if auth not in ("on", "off"):
+        raise ConfigError(f"--auth {auth!r}: choose on or off")
+    if junit is not None and not junit.parent.exists():
+        raise ConfigError(f"--junit {junit}: folder {junit.parent} does not exist")
 
     spec = _spec(spec_file, strategy=_strategy_default(spec_file, strategy), cycle=cycle,
                  estimator=estimator)
     opts = RunOptions(transport=transport, channel=channel, clock=clock, period_ms=period_ms,
-                      timeout_ms=timeout_ms, faults=faults, log_path=log)
+                      timeout_ms=timeout_ms, faults=faults, log_path=log, auth=auth == "on")
     _note(f"hil run: {spec.label} on {spec.cycle}, {transport}, {clock}"
           + (f" {period_ms:g} ms" if clock == "realtime" else "") + (f", faults {faults}" if faults else ""))
     try:
         doc = run_hil(spec, opts, CHILD, progress=_Bar("plant"))
     except Interrupted as exc:
-        _interrupted(exc)
+        _interrupted(exc, log)
+    except ControllerLost as exc:
+        _note(f"emt: {exc}")
+        raise typer.Exit(ControllerLost.exit_code) from None
+    if junit is not None:
+        from hil.junit import write_junit
+
+        ref = None
+        if clock == "lockstep" and not faults:
+            from emtmpc.sim.loop import simulate
+
+            ref = float(simulate(spec).metrics["fuel_g"])
+        write_junit(junit, doc, ref)
     if as_json:
         typer.echo(dumps(doc))
         return
@@ -163,19 +209,22 @@ def plant_command(
         help="With --serve: hub clients to wait for before stage 0 (late clients miss frames)."),
     clock: str = _CLOCK, period_ms: float = _PERIOD, timeout_ms: float = _TIMEOUT,
     faults: Optional[str] = _FAULTS,
-    log: Optional[Path] = typer.Option(None, "--log", help="Log every frame (FILE.asc or FILE.blf)."),
+    log: Optional[Path] = typer.Option(None, "--log", help="Log every frame (FILE.asc, FILE.blf or FILE.mf4)."),
     start_timeout_s: float = typer.Option(600.0, "--start-timeout-s", min=1.0,
         help="Longest wait for the controller's EMS_Alive."),
     stats: Optional[Path] = typer.Option(None, "--stats", help="Write the plant's report (JSON) here."),
     parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
+    auth: str = _AUTH, key_file: Optional[Path] = _KEYFILE,
     as_json: bool = _JSON,
 ) -> None:
-    """The plant node (vehicle side) on a CAN bus."""
+    """The plant node (vehicle side) on a CAN bus. Exit 4 if the controller went silent and
+    never came back (the plant's own policy ran the rest of the cycle)."""
     from emtmpc.sim.spec import RunSpec
     from hil.link import Interrupted
     from hil.process import PlantOptions, plant_main
 
     spec = RunSpec.load(spec_file)
+    key = _key(auth, key_file)
     bus = _bus(interface, channel, bus_kwargs)
     where = None
     if serve is not None:
@@ -191,13 +240,20 @@ def plant_command(
     opts = PlantOptions(bus=bus, serve=where, allow_non_loopback=allow_non_loopback, clock=clock,
                         period_ms=period_ms, timeout_ms=timeout_ms, faults=_profile(faults),
                         log_path=log, start_timeout_s=start_timeout_s, min_clients=wait_clients,
-                        port_file=port_file, parent_pid=parent_pid)
+                        port_file=port_file, parent_pid=parent_pid, key=key)
     try:
         doc = plant_main(spec, opts, progress=_Bar("plant"),
                          on_hub=lambda hub: _note(f"hub: {hub.url}"))
     except Interrupted as exc:
-        _interrupted(exc)
+        _interrupted(exc, log)
     _node_report(doc, stats, as_json, lambda: _plant_line(doc["plant"], doc["metrics"]))
+    lost = doc["plant"]["controller_lost"]
+    if lost is not None:
+        from hil.process import ControllerLost
+
+        _note(f"emt: the controller went silent at stage {lost['since_stage']} and never came "
+              f"back: the plant ran the last {lost['stages']} stage(s) on its own policy")
+        raise typer.Exit(ControllerLost.exit_code)
 
 
 def _plant_line(p: dict[str, Any], m: dict[str, Any]) -> str:
@@ -219,6 +275,7 @@ def controller_command(
              "its one-off costs (compiled code, solver set-up) are not paid in stage 0."),
     stats: Optional[Path] = typer.Option(None, "--stats", help="Write the controller's report (JSON) here."),
     parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
+    auth: str = _AUTH, key_file: Optional[Path] = _KEYFILE,
     as_json: bool = _JSON,
 ) -> None:
     """The controller node (EMS) on a CAN bus."""
@@ -227,11 +284,13 @@ def controller_command(
     from hil.process import ControllerOptions, controller_main
 
     spec = RunSpec.load(spec_file)
+    key = _key(auth, key_file)
     bus = _bus(interface, channel, bus_kwargs)
     try:
         doc = controller_main(spec, ControllerOptions(bus=bus, faults=_profile(faults),
                                                       idle_timeout_s=idle_timeout_s,
-                                                      parent_pid=parent_pid, warm_up=warm))
+                                                      parent_pid=parent_pid, warm_up=warm,
+                                                      key=key))
     except Interrupted as exc:
         _interrupted(exc)
     _node_report(doc, stats, as_json, lambda: (
@@ -247,21 +306,60 @@ def replay_command(
     estimator: Optional[str] = _ESTIMATOR, spec_file: Optional[Path] = _SPEC,
     faults: Optional[str] = typer.Option(None, "--faults",
         help="The run's fault profile (re-enacts the controller's own stops and injections)."),
+    key_file: Optional[Path] = typer.Option(None, "--key-file",
+        help="The run's SecOC key, to verify the log's authenticators (default: LOG.key if there)."),
     as_json: bool = _JSON,
 ) -> None:
-    """Feed the recorded PLANT frames to a controller node and compare its commands."""
+    """Feed the recorded PLANT frames to a controller node and compare its commands.
+
+    Exit 0: identical and the log complete; 1: the commands differ; 3: the log is incomplete
+    (the run did not finish: no PLANT_Run finished in it)."""
     from hil.replay import replay
 
     spec = _spec(spec_file, strategy=_strategy_default(spec_file, strategy), cycle=cycle,
                  estimator=estimator)
-    doc = replay(log, spec, _profile(faults))
+    doc = replay(log, spec, _profile(faults), key_file=key_file)
+    if as_json:
+        typer.echo(dumps(doc))
+    else:
+        verdict = "identical" if doc["identical"] else "DIFFERENT"
+        typer.echo(f"{doc['commands_replayed']} commands replayed against {doc['commands_recorded']} "
+                   f"recorded: {verdict} ({doc['commands_equal']} equal)"
+                   + ("" if doc["spec_matches_log"] else "; the spec differs from the logged run's")
+                   + ("" if doc["complete"] else f"; the log is INCOMPLETE (the run "
+                      f"{'was aborted' if doc['end'] == 'aborted' else 'did not finish'})")
+                   + f"; authenticators {doc['auth']}")
+    if not doc["identical"]:
+        first = doc["first_difference"]
+        where = f" first at stage {first['stage']}" if first else " (their numbers differ)"
+        _note(f"emt: replay: the commands differ{where}")
+        raise typer.Exit(1)
+    if not doc["complete"]:
+        _note("emt: replay: the log is incomplete: the commands match as far as it goes")
+        raise typer.Exit(3)
+
+
+@hil_app.command("export")
+def export_command(
+    log: Path = typer.Argument(..., help="A bus log (ASC, BLF or MF4)."),
+    mf4: Path = typer.Option(..., "--mf4", help="Write the decoded signals (with units) here, ASAM MDF 4."),
+    key_file: Optional[Path] = typer.Option(None, "--key-file",
+        help="The run's SecOC key: export only frames that verify (default: LOG.key if there)."),
+    as_json: bool = _JSON,
+) -> None:
+    """Decode a bus log with the DBC into signals with units, written as an MF4 measurement file."""
+    from hil.export import export_mf4
+    from hil.secoc import load_key
+
+    if key_file is None and Path(str(log) + ".key").is_file():
+        key_file = Path(str(log) + ".key")
+    doc = export_mf4(log, mf4, load_key(key_file) if key_file is not None else None)
     if as_json:
         typer.echo(dumps(doc))
         return
-    verdict = "identical" if doc["identical"] else "DIFFERENT"
-    typer.echo(f"{doc['commands_replayed']} commands replayed against {doc['commands_recorded']} "
-               f"recorded: {verdict} ({doc['commands_equal']} equal)"
-               + ("" if doc["spec_matches_log"] else "; the spec differs from the logged run's"))
+    typer.echo(f"{doc['mf4']}: {doc['signals']} signals of {len(doc['messages'])} messages "
+               f"({sum(doc['messages'].values())} frames; {doc['frames_left_out']} left out: "
+               f"authenticators and frames failing their checks)")
 
 
 @hil_app.command("bench")
@@ -271,6 +369,7 @@ def bench_command(
     stages: int = typer.Option(1200, "--stages", min=10, help="Real-time stages per period."),
     periods: str = typer.Option("100,50,20", "--periods", help="Real-time periods to test [ms], comma-separated."),
     transport: str = typer.Option("remote", "--transport", help="remote (default), socketcan or udp_multicast."),
+    auth: str = typer.Option("on", "--auth", help="on (default) or off: the runs' authentication."),
     png: Path = typer.Option(Path("hil-latency.png"), "--png", help="Latency histogram (PNG)."),
     as_json: bool = _JSON,
 ) -> None:
@@ -286,8 +385,10 @@ def bench_command(
         raise ConfigError(f"--periods {periods!r}: periods must be positive")
     spec = _spec(spec_file, strategy=_strategy_default(spec_file, strategy), cycle=cycle)
     try:
+        if auth not in ("on", "off"):
+            raise ConfigError(f"--auth {auth!r}: choose on or off")
         doc = run_bench(spec, child=CHILD, stages=stages, periods_ms=ps, transport=transport,
-                        png=png, note=_note)
+                        png=png, note=_note, auth=auth == "on")
     except Interrupted as exc:
         _interrupted(exc)
     if as_json:
@@ -297,12 +398,21 @@ def bench_command(
     typer.echo(f"lockstep: {lk['n_stages']} stages in {lk['wall_s']:.1f} s = "
                f"{lk['speed_x_realtime']:.1f}x real time ({lk['can_over_inprocess']:.2f}x the "
                f"in-process run's {lk['inprocess_wall_s']:.1f} s)")
+    if lk["auth"]["mode"] == "on":
+        c = lk["auth"]["cost_us"]
+        typer.echo("SecOC per frame [us] p99: " + ", ".join(
+            f"{k.replace('_', ' ')} {v['p99']:.1f}" for k, v in c.items() if v["n"]))
     for r in doc["realtime"]:
+        if "failed" in r:
+            typer.echo(f"period {r['period_ms']:g} ms: {r['failed']}")
+            continue
         t = r["timing_ms"]
         typer.echo(f"period {r['period_ms']:g} ms: {r['deadline_misses']} misses in "
                    f"{r['n_stages']} stages; step median {t['controller_step']['median']:.2f} / p99 "
                    f"{t['controller_step']['p99']:.2f} / max {t['controller_step']['max']:.2f} ms; "
-                   f"round trip median {t['transport_rtt']['median']:.3f} ms")
+                   f"round trip median {t['transport_rtt']['median']:.3f} ms; period jitter "
+                   f"p50 {r['jitter_ms']['median']:.3f} / p99 {r['jitter_ms']['p99']:.3f} / max "
+                   f"{r['jitter_ms']['max']:.3f} ms")
     typer.echo(f"smallest period with zero misses: {doc['smallest_period_zero_misses_ms']} ms; "
                f"histogram {doc.get('histogram_png')}")
 
