@@ -21,7 +21,7 @@ from emtmpc.units import M_S_TO_KMH
 
 J_PER_KWH = 3.6e6
 
-cycle_app = typer.Typer(help="Drive cycles: show figures of a cycle, list the shipped cycles.",
+cycle_app = typer.Typer(help="Drive cycles: a cycle's figures, the shipped ones.",
                         no_args_is_help=True)
 
 

@@ -19,7 +19,7 @@ MAX_BIAS_A = 100.0
 
 
 def register(app: typer.Typer) -> None:
-    app.command("estimate", help="Kalman-filter SOC estimation on a cycle: accuracy, consistency.")(estimate)
+    app.command("estimate", help="Kalman-filter SOC estimation: accuracy, consistency.")(estimate)
 
 
 def estimate(

@@ -19,7 +19,7 @@ import typer
 from emtmpc.cli._common import dumps
 from emtmpc.errors import ConfigError
 
-hil_app = typer.Typer(help="CAN hardware-in-the-loop: controller and plant nodes over a CAN bus.",
+hil_app = typer.Typer(help="CAN hardware-in-the-loop: plant and controller on a bus.",
                       no_args_is_help=True)
 
 #: how a parent starts ``emt hil ...`` in a child process (the same interpreter and code)

@@ -68,7 +68,9 @@ def robustness_command(
     report: bool = typer.Option(False, "--report",
                                 help="Also write the matrix as a heatmap: <stem>.html (self-contained), <stem>.png."),
 ) -> None:
-    """Strategies on plants that are not their model: the gap to each case's true-plant DP."""
+    """Strategies on plants not their model: gaps to true-plant DPs.
+
+    Each case's reference is the DP of its true plant."""
     from emtmpc.resources import resolve
     from emtmpc.robustness import build_sweep, load_cases, parse_strategies
 

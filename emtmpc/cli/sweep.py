@@ -134,7 +134,9 @@ def sweep_command(
     dry_run: bool = typer.Option(False, "--dry-run", help="Validate the spec and list its runs; run nothing."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary JSON on stdout."),
 ) -> None:
-    """Run a parameter sweep: one table row per run, resumable, local pool or Dask cluster."""
+    """Parameter sweep: a row per run, resumable, pool or Dask.
+
+    One table row per run, resumable, on a local process pool or a Dask cluster."""
     from emtmpc.sweep.runner import DaskPool, LocalPool, run_sweep
     from emtmpc.sweep.spec import load_sweep
     from emtmpc.sweep.table import RunStore, runs_dir
