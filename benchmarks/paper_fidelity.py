@@ -1,6 +1,6 @@
 """Figures of docs/dp.md "Against the paper": the DP (both objectives) against the paper's
 rule (`rule-paper`), the tuned rule (`rule`) and adaptive ECMS on the four shipped cycles, in
-raw fuel, dSOC and SOC-corrected fuel (emtmpc.accounting), with the lossless floor.
+raw fuel, dSOC and SOC-corrected fuel (emtmpc.calibration.accounting), with the lossless floor.
 
     python benchmarks/paper_fidelity.py [--cycles reference,...] [--json docs/paper_fidelity.json]
 
@@ -44,7 +44,7 @@ def measure(cycle: str) -> dict:
     import numpy as np
 
     from dp_offline import DPSettings, run
-    from emtmpc import accounting
+    from emtmpc.calibration import accounting
     from emtmpc.control.ecms import make_ecms
     from emtmpc.control.replay import DPReplay
     from emtmpc.control.rule import make_rule, make_rule_paper

@@ -158,13 +158,13 @@ def terminal_for(ctx, kind: str, progress: Callable[[str], None] | None = None):
 
         return ZeroTerminal()
     if kind == "oracle":
-        from dp_offline import run
+        from emtmpc.calibration.dp import solve_dp
         from emtmpc.control.mpc import OracleTerminal
 
-        return OracleTerminal(run(ctx))
-    from emtmpc.control.mpc import causal_terminal_for
+        return OracleTerminal(solve_dp(ctx)[0])
+    from emtmpc.calibration.costtogo import causal_terminal_for
 
-    return causal_terminal_for(ctx, exclude_cycle=ctx.cycle.name, progress=progress)
+    return causal_terminal_for(ctx, test_stages=ctx.stages, progress=progress)
 
 
 # ----------------------------------------------------------------------------- cvxpy

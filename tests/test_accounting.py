@@ -1,4 +1,4 @@
-"""The SOC accounting (emtmpc.accounting) against independent references: the DP's own fuel
+"""The SOC accounting (emtmpc.calibration.accounting) against independent references: the DP's own fuel
 difference between two final-SOC targets through the closed loop, closed forms, and the
 engine's fuel model written out."""
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from dp_offline import DPSettings, build_problem, solve
-from emtmpc import accounting
-from emtmpc.accounting import (ChargeValue, best_bsfc_g_per_kwh, charge_sustaining, corrected,
+from emtmpc.calibration import accounting
+from emtmpc.calibration.accounting import (ChargeValue, best_bsfc_g_per_kwh, charge_sustaining, corrected,
                                fuel_equiv_g, json_cache, lossless_floor_g, value_from_solution)
 from emtmpc.errors import ConfigError
 

@@ -272,18 +272,25 @@ def test_dp_v_cost_is_no_worse_than_every_other_strategy(reference_dp):
     """Evidence (d): on the same cycle and model (quasi-static plant, true SOC) no other strategy
     that also ends inside the final-SOC window reaches a lower V-cost than the DP. Strategies:
     rule-based, the DP of mode fuel, the oracle MPC (its terminal cost is this DP's V*)."""
-    from emtmpc.control.mpc import make_oracle_mpc
+    import dataclasses
+
+    from emtmpc.calibration import setup_from_context
+    from emtmpc.calibration.artifact import stages_hash
+    from emtmpc.control.mpc import MPCOracleOptions, make_oracle_mpc
     from emtmpc.control.replay import DPReplay
-    from emtmpc.control.rule import RuleController, load_rule_config
+    from emtmpc.control.rule import load_rule_config
+    from emtmpc.control.setup import OracleInput
     from emtmpc.sim.loop import run_on_context
 
     ctx, sol = reference_dp
-    fallback = RuleController(ctx.model, load_rule_config(), source="fallback-rule")
+    # the oracle MPC's setup: the declared oracle input carries this DP solution
+    setup = dataclasses.replace(setup_from_context(ctx, load_rule_config()),
+                                oracle=OracleInput(ctx.stages, stages_hash(ctx.stages), solution=sol))
     dp = run_on_context(ctx, DPReplay(sol)).metrics
     others = {
         "rule": run_on_context(ctx, "rule").metrics,
         "dp-fuel": run_on_context(ctx, "dp-fuel").metrics,
-        "mpc-oracle": run_on_context(ctx, make_oracle_mpc(ctx, {"solution": sol, "fallback": fallback}),
+        "mpc-oracle": run_on_context(ctx, make_oracle_mpc(setup, MPCOracleOptions()),
                                      preview="perfect").metrics,
     }
     lo, hi = ctx.soc0 - 0.01, ctx.soc0 + 0.01
@@ -293,11 +300,11 @@ def test_dp_v_cost_is_no_worse_than_every_other_strategy(reference_dp):
         # with off-grid decisions may beat the gridded DP by at most that much.
         assert dp["cost_v"] <= m["cost_v"] + 1e-4 * abs(dp["cost_v"]), name
     # and the fuel-mode DP burns the least SOC-corrected fuel of them all, corrected with its own
-    # marginal value of charge (emtmpc.accounting). 0.1 %: the correction is first order and
+    # marginal value of charge (emtmpc.calibration.accounting). 0.1 %: the correction is first order and
     # V*_fuel(0, .) is linear around SOC_0 to 1.3 % in slope over +-0.05 (docs/dp.md), so for
     # |dSOC| <= 0.01 the second-order error is < 0.01 * 0.013 * 12400 g ~ 2 g of ~45 kg
     from dp_offline import run
-    from emtmpc.accounting import fuel_equiv_g, value_from_solution
+    from emtmpc.calibration.accounting import fuel_equiv_g, value_from_solution
     lam = value_from_solution(run(ctx, DPSettings(mode="fuel")))
     eq = {name: fuel_equiv_g(m["fuel_g"], ctx.soc0, m["soc_final"], lam) for name, m in others.items()}
     for name in ("rule", "mpc-oracle"):

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from emtmpc.config import load_vehicle
-from emtmpc.control.ecms import (ECMSConfig, ECMSController, ECMSParams, load_ecms_config,
-                                 make_ecms, rollout, tune_ecms)
+from emtmpc.calibration.ecms import rollout, tune_ecms
+from emtmpc.control.ecms import (ECMSConfig, ECMSController, ECMSOptions, ECMSParams, load_ecms_config,
+                                 make_ecms)
 from emtmpc.errors import ConfigError
 from emtmpc.model import EMTModel
 from emtmpc.model.emt import decision_grid
@@ -100,8 +101,13 @@ def test_tuning_never_sees_the_cycle_under_test_and_is_cached(small_search, tmp_
     import tomli_w
 
     import emtmpc.context as context
-    from emtmpc.control import ecms
+    from emtmpc.calibration import ecms as cal_ecms
+    from emtmpc.sim.build import base_setup
+    from emtmpc.sim.spec import RunSpec
     monkeypatch.setenv("EMTMPC_CACHE_DIR", str(tmp_path / "cache"))
+    from emtmpc.calibration import artifact
+    memo: dict = {}
+    monkeypatch.setattr(artifact, "_MEMO", memo)      # this test's own memory cache
     loaded = []
     real = context.make_context
 
@@ -109,36 +115,55 @@ def test_tuning_never_sees_the_cycle_under_test_and_is_cached(small_search, tmp_
         loaded.append(str(name))
         return real(name, *a, **k)
 
-    monkeypatch.setattr(context, "make_context", spy)
     test_ctx = real("reference")
+    monkeypatch.setattr(context, "make_context", spy)
     calls = []
-    real_search = ecms._search
-    monkeypatch.setattr(ecms, "_search", lambda *a, **k: (calls.append(1), real_search(*a, **k))[1])
+    real_search = cal_ecms._search
+    monkeypatch.setattr(cal_ecms, "_search", lambda *a, **k: (calls.append(1), real_search(*a, **k))[1])
     toml = tmp_path / "small.toml"
     toml.write_bytes(tomli_w.dumps(small_search.model_dump()).encode())
-    ctrl = make_ecms(test_ctx, {"train": ["us06_tracked"], "config": str(toml)})
-    assert loaded == ["us06_tracked"]                 # the cycle under test was never loaded
+    setup = base_setup(RunSpec(strategy="ecms"), test_ctx)
+    opts = ECMSOptions(train=("us06_tracked",), config=str(toml))
+    from emtmpc.calibration import prepare
+    setup = prepare(setup, opts.needs(setup), test_ctx, strategy="ecms")
+    ctrl = make_ecms(setup, opts)
+    assert loaded == ["us06_tracked"]                 # only the training cycle was loaded
     assert small_search.s0_lo <= ctrl.params.s0 <= small_search.s0_hi and ctrl.params.kp == 50.0
+    art = setup.calibration["ecms-tuning"]
+    assert art.data["trained_on"] == "us06_tracked" and len(art.inputs["train"]) == 1
+    memo.clear()                                      # not from memory: from the disk cache
     again = tune_ecms(["us06_tracked"], cfg=small_search)
     assert again == ctrl.params and len(calls) == 1   # the second tuning came from the disk cache
     other = tune_ecms(["us06_tracked"], cfg=small_search.model_copy(update={"kp_values": [25.0]}))
     assert other.kp == 25.0 and len(calls) == 2       # another config: searched again
-    # the default training set is the shipped cycles other than the one under test
-    loaded.clear()
-    monkeypatch.setattr(ecms, "tune_ecms", lambda train, **k: (loaded.extend(train), again)[1])
-    make_ecms(test_ctx)
-    assert "reference" not in loaded and len(loaded) == 3
+    # the default training set: the shipped cycles that do not overlap the cycle under test
+    seen = []
+    monkeypatch.setattr(cal_ecms, "tune_on",
+                        lambda ctxs, cfg=None, **k: (seen.extend(c.cycle.name for c in ctxs), art)[1])
+    prepare(setup, ECMSOptions(config=str(toml)).needs(setup), test_ctx, strategy="ecms")
+    assert "reference" not in seen and len(seen) == 3
 
 
-def test_factory_errors():
-    from types import SimpleNamespace
-    ctx = SimpleNamespace(model=M, vehicle_name="heavy_tracked")
-    with pytest.raises(ConfigError, match="training cycles are not known"):
-        make_ecms(ctx)
-    with pytest.raises(ConfigError, match="unknown option"):
-        make_ecms(ctx, {"params": {"s0": 2.5, "kp": 1, "ki": 0}, "horizon": 3})
-    with pytest.raises(ConfigError, match="at least one training cycle"):
-        tune_ecms([])
+def test_training_on_the_cycle_under_test_is_an_error(tmp_path):
+    """A renamed copy and a prefix of the cycle under test are recognised by content: named
+    explicitly they are a ConfigError; in the default set they are left out."""
+    from emtmpc.calibration import prepare
+    from emtmpc.context import make_context
+    from emtmpc.resources import resolve
+    from emtmpc.sim.build import base_setup
+    from emtmpc.sim.spec import RunSpec
+    from _util import short_cycle
+    copy = tmp_path / "not_us06.csv"
+    copy.write_bytes(resolve("cycles", "us06_tracked").read_bytes())
+    ctx = make_context("us06_tracked")
+    setup = base_setup(RunSpec(strategy="ecms"), ctx)
+    with pytest.raises(ConfigError, match="contains the cycle under test"):
+        prepare(setup, ECMSOptions(train=(str(copy),)).needs(setup), ctx, strategy="ecms")
+    # the test cycle a prefix of a training cycle (the 120 first seconds of reference)
+    short = make_context(short_cycle(tmp_path, 120))
+    with pytest.raises(ConfigError, match="contains the cycle under test"):
+        prepare(base_setup(RunSpec(strategy="ecms"), short),
+                ECMSOptions(train=("reference",)).needs(setup), short, strategy="ecms")
 
 
 def test_closed_loop_is_deterministic_sustains_charge_and_is_near_the_dp():
@@ -148,14 +173,17 @@ def test_closed_loop_is_deterministic_sustains_charge_and_is_near_the_dp():
     grid, see tests/test_accounting.py) and within 2 % of it (measured 0.1-0.2 % on the shipped
     cycles, docs/dp.md)."""
     from dp_offline import DPSettings, run
-    from emtmpc.accounting import fuel_equiv_g, value_from_solution
+    from emtmpc.calibration import setup_from_context
+    from emtmpc.calibration.accounting import fuel_equiv_g, value_from_solution
+    from emtmpc.control.rule import RuleConfig
     from emtmpc.control.replay import DPReplay
     from emtmpc.context import make_context
     from emtmpc.sim.loop import run_on_context
     ctx = make_context("us06_tracked")
-    params = {"s0": 2.5, "kp": 50.0, "ki": 0.0}
-    r1 = run_on_context(ctx, make_ecms(ctx, {"params": params}))
-    r2 = run_on_context(ctx, make_ecms(ctx, {"params": params}))
+    opts = ECMSOptions(params={"s0": 2.5, "kp": 50.0, "ki": 0.0})
+    setup = setup_from_context(ctx, RuleConfig())
+    r1 = run_on_context(ctx, make_ecms(setup, opts))
+    r2 = run_on_context(ctx, make_ecms(setup, opts))
     assert np.array_equal(r1.trace.w_e, r2.trace.w_e) and np.array_equal(r1.trace.soc_next, r2.trace.soc_next)
     m = r1.metrics
     assert m["controller_errors"] == 0 and m["constraint_violations"]["projections"] == 0
@@ -169,6 +197,6 @@ def test_closed_loop_is_deterministic_sustains_charge_and_is_near_the_dp():
     assert eq_dp * (1 - 1e-3) <= eq <= eq_dp * 1.02
     # and the internal rollout the tuning uses agrees with the closed loop (same model, true
     # SOC; the compiled and numpy models differ at round-off, 1e-9 relative in fuel)
-    fuel, soc_f = rollout(make_ecms(ctx, {"params": params}), ctx.stages, ctx.soc0)
+    fuel, soc_f = rollout(make_ecms(setup, opts), ctx.stages, ctx.soc0)
     assert fuel == pytest.approx(m["fuel_g"], rel=1e-9)
     assert soc_f == pytest.approx(m["soc_final"], abs=1e-9)

@@ -15,7 +15,7 @@ from emtmpc.context import make_context
 from emtmpc.control import make_controller
 from emtmpc.control.preview import PerfectPreview, PredictedPreview, slice_stages
 from emtmpc.control.rule import RuleConfig, RuleController
-from emtmpc.control.setup import setup_from_context
+from emtmpc.calibration import setup_from_context
 from emtmpc.cycles import Stages
 from emtmpc.errors import ConfigError
 from emtmpc.messages import Command
@@ -72,9 +72,9 @@ def test_soc_and_fuel_bookkeeping_against_the_model(rule_run, short_ctx):
     assert rule_run.metrics["fuel_g"] == pytest.approx(fuel_g, rel=1e-12)
     # diesel 0.835 kg/L (vehicle config)
     assert rule_run.metrics["fuel_l"] == pytest.approx(fuel_g / 1000.0 / 0.835, rel=1e-12)
-    # SOC correction: the cycle's marginal value of charge (emtmpc.accounting; its value is
+    # SOC correction: the cycle's marginal value of charge (emtmpc.calibration.accounting; its value is
     # tested against the DP in test_accounting.py) times the charge used
-    from emtmpc.accounting import charge_value
+    from emtmpc.calibration.accounting import charge_value
 
     d = rule_run.metrics
     lam = charge_value(short_ctx).g_per_soc
@@ -166,14 +166,16 @@ def test_unknown_and_unavailable_strategies(short_ctx):
     setup = setup_from_context(short_ctx, RuleConfig())
     with pytest.raises(ConfigError, match=r"unknown strategy 'nope'.*rule"):
         make_controller("nope", setup)
-    from emtmpc.control import LAZY_CONTROLLERS
+    from emtmpc.control import StrategyEntry, register_strategy, unregister_strategy
 
-    LAZY_CONTROLLERS["ghost"] = "emtmpc.control.no_such_module:make"
+    register_strategy(StrategyEntry("ghost", "emtmpc.control.no_such_module:make",
+                                    "emtmpc.control.rule:RuleOptions", oracle=False, source="rule",
+                                    label="ghost"))
     try:
         with pytest.raises(ConfigError, match="strategy 'ghost' is not available"):
             make_controller("ghost", setup)
     finally:
-        LAZY_CONTROLLERS.pop("ghost")
+        unregister_strategy("ghost")
 
 
 # ------------------------------------------------------------------------ causality

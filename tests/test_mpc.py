@@ -9,7 +9,8 @@ import pytest
 from dp_offline import DPSettings, build_problem, solve
 from emtmpc.control.base import Observation
 from emtmpc.control.mpc.convexify import HULL_X_TOL, QPData
-from emtmpc.control.mpc import OracleTerminal, fit_causal
+from emtmpc.calibration.costtogo import fit_causal
+from emtmpc.control.mpc import OracleTerminal
 from emtmpc.control.mpc.envelope import clamp_slopes, hull_at, lower_hull
 from emtmpc.control.mpc.envelope_batch import envelopes
 from emtmpc.control.mpc import MPCController, load_mpc_config

@@ -132,7 +132,7 @@ def _against_paper(metrics: dict[str, dict[str, Any]], ctx, objective: str) -> d
     """The paper's comparison (§6.2: DP against a rule-based strategy) on this cycle, in
     SOC-corrected fuel: each DP run of the comparison against each rule, and the lossless floor
     (the cycle's traction and electric energy at the engine's best BSFC: no strategy beats it)."""
-    from emtmpc.accounting import lossless_floor_g
+    from emtmpc.calibration.accounting import lossless_floor_g
     from emtmpc.units import fuel_g_to_l
 
     density = ctx.vehicle_cfg.objective.diesel_density_kg_l

@@ -35,9 +35,9 @@ def _pct(a: float, b: float) -> float:
 
 def crossval(cycles: list[str], objective: str = "paper", progress=None) -> dict[str, Any]:
     from emtmpc.control import is_available
-    from emtmpc.control.mpc import causal_terminal_for
+    from emtmpc.calibration.costtogo import causal_terminal_for
     from emtmpc.resources import shipped_names
-    from emtmpc.sim.build import build_context, build_setup
+    from emtmpc.sim.build import base_setup, build_context
     from emtmpc.sim.loop import simulate
     from emtmpc.sim.spec import RunSpec
 
@@ -47,8 +47,8 @@ def crossval(cycles: list[str], objective: str = "paper", progress=None) -> dict
     for name in cycles:
         base = RunSpec(cycle=name, objective=objective)      # type: ignore[arg-type]
         ctx = build_context(base)
-        # trained on the shipped cycles other than this one (what the mpc strategy does)
-        term = causal_terminal_for(build_setup(base, ctx, oracle=False), exclude_cycle=name)
+        # trained on the shipped cycles that do not overlap this one (what the mpc strategy does)
+        term = causal_terminal_for(base_setup(base, ctx), test_stages=ctx.stages)
         specs = {s: base.replace(strategy=s) for s in names}
         for label, change in ABLATIONS.items():
             specs[label] = base.replace(strategy="mpc", name=label, **change)

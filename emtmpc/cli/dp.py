@@ -113,12 +113,13 @@ def _train_list(train: Optional[str], export_causal: Optional[Path], settings) -
 
 
 def _export_causal(path: Path, ctx, names: list[str] | None, settings) -> dict:
-    """Fit the stationary per-pattern cost-to-go (emtmpc.control.mpc.terminal) and save it."""
-    from emtmpc.control.mpc import causal_terminal_for
+    """Fit the stationary per-pattern cost-to-go (emtmpc.calibration.costtogo) and save it; its
+    metadata records the training cycles' content hashes (a run on one of them refuses it)."""
+    from emtmpc.calibration.costtogo import causal_terminal_for
 
     if settings.mode != "multi":
         raise ConfigError(f"--export-causal needs --mode multi (the MPC's objective), not {settings.mode!r}")
-    term = causal_terminal_for(ctx, exclude_cycle=ctx.cycle.name, train=names, settings=settings)
+    term = causal_terminal_for(ctx, names, test_stages=ctx.stages, settings=settings)
     saved = term.save(path)
     return {"path": str(saved), "trained_on": term.meta["trained_on"], "hash": term.meta["hash"]}
 

@@ -16,11 +16,11 @@ adapted by SOC feedback, a PI controller on the deviation from the run's initial
     s(t) = clip(s0 + kp (SOC_0 - SOC) + ki * integral (SOC_0 - SOC) dt, s_min, s_max)
 
 (the integral is frozen while ``s`` is clipped: anti-windup). ``s0, kp, ki`` are **tuned on
-training cycles only** (:func:`tune_ecms`, never the cycle under test, as the causal cost-to-go
-of the MPC is fitted) to minimise the mean SOC-corrected fuel (:mod:`emtmpc.accounting`) relative
-to each cycle's lossless floor, with a penalty for ending outside SOC_0 ± 0.005 (half the
-charge-sustaining window: margin for the cycle it has not seen); the result is
-cached on disk keyed by everything it depends on. Every number of the strategy is in
+training cycles only** (:mod:`emtmpc.calibration.ecms`, never the cycle under test, as the causal
+cost-to-go of the MPC is fitted) to minimise the mean SOC-corrected fuel relative to each cycle's
+lossless floor, with a penalty for ending outside SOC_0 ± 0.005 (half the charge-sustaining
+window: margin for the cycle it has not seen); the result is a calibration artifact the
+controller receives in its :class:`~emtmpc.control.setup.ControllerSetup`. Every number of the strategy is in
 ``configs/controllers/ecms.toml`` with its reason.
 
 The strategy reads only the observation (SOC estimate) and the current stage of the preview
@@ -39,7 +39,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from emtmpc.config import _Frozen, load_with_overrides
-from emtmpc.errors import ConfigError
+from emtmpc.control.setup import ControllerSetup, ECMSTuningNeed, Need
 from emtmpc.messages import Command
 from emtmpc.model.emt import BATT_CHARGE, BATT_DISCHARGE, SOC_WINDOW, EMTModel, decision_grid
 from emtmpc.model.fast import FastGrid
@@ -47,7 +47,6 @@ from emtmpc.resources import resolve
 
 log = logging.getLogger(__name__)
 
-FORMAT = "emtmpc-ecms-tuning/1"
 _RELAXED = ~(SOC_WINDOW | BATT_CHARGE | BATT_DISCHARGE)
 
 
@@ -152,127 +151,43 @@ class ECMSController:
         return {"ecms": {**asdict(self.params), "s_last": self.s}}
 
 
-def rollout(ctrl: ECMSController, stages, soc0: float) -> tuple[float, float]:
-    """Fuel [g] and final SOC of ``ctrl`` over ``stages`` on the quasi-static model with the
-    true SOC (what the closed loop with the default plant and estimator ``truth`` does when the
-    decisions are feasible), without the loop's bookkeeping: the tuning's inner loop."""
-    ctrl.reset(soc0)
-    soc, fuel = float(soc0), 0.0
-    dt = float(stages.dt)
-    for k in range(stages.n):
-        d, r = ctrl.decide(float(stages.v[k]), float(stages.force[k]), float(stages.p_c[k]), soc, dt)
-        fuel += float(r.fuel_rate[0, d]) * dt
-        soc += float(r.dsoc[0, d])
-    return fuel, soc
+class ECMSParamsOptions(_Frozen):
+    """Fixed parameters (no tuning)."""
+
+    s0: Annotated[float, Field(gt=0, le=20)]
+    kp: Annotated[float, Field(ge=0, le=1e4)]
+    ki: Annotated[float, Field(ge=0, le=100)]
 
 
-def tune_ecms(train: list[str], vehicle: Any = "heavy_tracked", cfg: ECMSConfig | None = None,
-              *, use_cache: bool = True, progress=None) -> ECMSParams:
-    """ECMS parameters tuned on the ``train`` cycles (names or paths; never the cycle under
-    test): the (s0, kp, ki) of the search in ``cfg`` minimising the mean over the training cycles
-    of ``fuel_equiv_g / lossless_floor_g`` + ``sustain_penalty_per_soc * max(|dSOC| -
-    sustain_window, 0)``.
-    Deterministic; cached on disk (:func:`emtmpc.accounting.json_cache`) keyed by the format, the
-    vehicle configuration, each training cycle, the config and the source of the code involved."""
-    from dp_offline import artifact
-    from emtmpc import accounting
-    from emtmpc.context import make_context
+class ECMSOptions(_Frozen):
+    """Options of strategy ``ecms``: ``config`` (name or path of an ECMS TOML), ``train``
+    (training cycle names; default the shipped cycles that do not overlap the cycle under test),
+    ``params`` (s0/kp/ki: skip the tuning), ``name``."""
 
-    cfg = cfg or load_ecms_config()
-    train = list(train)
-    if not train:
-        raise ConfigError("ECMS tuning needs at least one training cycle")
-    ctxs = [make_context(name, vehicle=vehicle) for name in train]
-    key = {"format": FORMAT, "vehicle": artifact.vehicle_hash(ctxs[0].vehicle_cfg),
-           "train": [[c.cycle.name, artifact.cycle_hash(c.cycle)] for c in ctxs],
-           "config": cfg.model_dump(),
-           "source": accounting.source_digest((
-               "emtmpc.control.ecms", "emtmpc.model.fast", "emtmpc.model.emt", "emtmpc.model.components",
-               "emtmpc.model.longitudinal", "emtmpc.cycles", "emtmpc.accounting", "dp_offline.solver",
-               "dp_offline.kernel"))}
+    config: str = "ecms"
+    train: tuple[str, ...] | None = None
+    params: ECMSParamsOptions | None = None
+    name: str = "ecms"
 
-    def compute() -> dict[str, Any]:
-        return asdict(_search(ctxs, cfg, progress))
+    def config_files(self) -> dict[str, tuple[str, str]]:
+        """The files these options read, by role (a sweep's input hashes)."""
+        return {"ecms_config": ("controllers", self.config)}
 
-    data = accounting.json_cache("ecms-tuning", key, compute) if use_cache else compute()
-    params = ECMSParams(**{k: float(data[k]) for k in ("s0", "kp", "ki")})
-    log.info("ECMS tuned on %s: s0 %.3f, kp %.1f, ki %.3f", ", ".join(train), params.s0, params.kp, params.ki)
-    return params
+    def needs(self, setup: ControllerSetup) -> tuple[Need, ...]:
+        if self.params is not None:
+            return ()
+        return (ECMSTuningNeed(config=load_ecms_config(self.config), train=self.train),)
 
 
-def _search(ctxs, cfg: ECMSConfig, progress=None) -> ECMSParams:
-    from emtmpc import accounting
-
-    items = []
-    for c in ctxs:
-        lam = accounting.charge_value(c).g_per_soc
-        items.append((c, lam, accounting.lossless_floor_g(c)))
-    ctrl = ECMSController(ctxs[0].model, cfg, ECMSParams(2.5, 0.0, 0.0))
-    memo: dict[tuple[float, float, float], float] = {}
-
-    def score(s0: float, kp: float, ki: float) -> float:
-        k = (round(s0, 9), kp, ki)
-        if k not in memo:
-            ctrl.params = ECMSParams(s0, kp, ki)
-            total = 0.0
-            for c, lam, floor in items:
-                soc0 = float(c.model.battery.soc0)
-                fuel, soc_f = rollout(ctrl, c.stages, soc0)
-                excess = max(abs(soc_f - soc0) - cfg.sustain_window, 0.0)
-                total += (accounting.fuel_equiv_g(fuel, soc0, soc_f, lam) / floor
-                          + cfg.sustain_penalty_per_soc * excess)
-            memo[k] = total / len(items)
-            if progress is not None:
-                progress(len(memo))
-        return memo[k]
-
-    n_coarse = int(round((cfg.s0_hi - cfg.s0_lo) / cfg.s0_coarse_step)) + 1
-    coarse = np.linspace(cfg.s0_lo, cfg.s0_lo + (n_coarse - 1) * cfg.s0_coarse_step, n_coarse)
-    best = min(((score(float(s0), kp, ki), float(s0), kp, ki)
-                for kp in cfg.kp_values for ki in cfg.ki_values for s0 in coarse))
-    _, s0_best, kp, ki = best
-    n_fine = int(round(cfg.s0_coarse_step / cfg.s0_fine_step))
-    fine = s0_best + cfg.s0_fine_step * np.arange(-n_fine, n_fine + 1)
-    fine = fine[(fine >= cfg.s_min) & (fine <= cfg.s_max)]
-    best = min([best] + [(score(float(s0), kp, ki), float(s0), kp, ki) for s0 in fine])
-    _, s0, kp, ki = best
-    log.info("ECMS search: %d evaluations, best score %.5f", len(memo), best[0])
-    return ECMSParams(round(float(s0), 9), float(kp), float(ki))     # 2.42, not 2.4200000000000004
-
-
-def _train_default(ctx) -> list[str]:
-    from emtmpc.resources import shipped_names
-
-    cycle = getattr(ctx, "cycle", None)
-    test = getattr(cycle, "name", None) or getattr(ctx, "cycle_name", None)
-    if test is None:
-        raise ConfigError("strategy 'ecms': the training cycles are not known; pass option "
-                          "train=[cycle names] (never the cycle under test)")
-    return [n for n in shipped_names("cycles") if n != test]
-
-
-def make_ecms(ctx, options: dict | None = None) -> ECMSController:
-    """Registry factory. Options: ``config`` (name or path of an ECMS TOML, default ``ecms``),
-    ``train`` (training cycle names; default the shipped cycles other than the one under test),
-    ``params`` (dict s0/kp/ki: skip the tuning), ``name``."""
-    options = dict(options or {})
-    cfg = load_ecms_config(options.pop("config", "ecms"))
-    params = options.pop("params", None)
-    train = options.pop("train", None)
-    name = options.pop("name", "ecms")
-    progress = options.pop("progress", None)
-    if options:
-        raise ConfigError(f"strategy 'ecms': unknown option(s) {', '.join(sorted(options))}; "
-                          f"known: config, train, params, name, progress")
-    if params is None:
-        train = list(train) if train is not None else _train_default(ctx)
-        test = getattr(getattr(ctx, "cycle", None), "name", None) or getattr(ctx, "cycle_name", None)
-        if test is not None and test in train:
-            log.warning("ECMS tuned on %s, the cycle under test: the result is not causal", test)
-        # the setup's own vehicle configuration (a sweep may have changed its parameters)
-        params = tune_ecms(train, vehicle=ctx.vehicle_cfg, cfg=cfg, progress=progress)
-    elif not isinstance(params, ECMSParams):
-        params = ECMSParams(**{k: float(params[k]) for k in ("s0", "kp", "ki")})
-    ctrl = ECMSController(ctx.model, cfg, params)
-    ctrl.name = name
+def make_ecms(setup: ControllerSetup, options: ECMSOptions) -> ECMSController:
+    """Registry factory: the ECMS with ``options.params``, else the tuned parameters of the
+    setup's ``ecms-tuning`` artifact."""
+    cfg = load_ecms_config(options.config)
+    if options.params is not None:
+        params = ECMSParams(options.params.s0, options.params.kp, options.params.ki)
+    else:
+        art = setup.artifact("ecms-tuning", options.name)
+        params = ECMSParams(**{k: float(art.data[k]) for k in ("s0", "kp", "ki")})
+    ctrl = ECMSController(setup.model, cfg, params)
+    ctrl.name = options.name
     return ctrl

@@ -10,7 +10,11 @@ from __future__ import annotations
 
 import logging
 
+from typing import Any, Literal
+
+from emtmpc.config import _Frozen
 from emtmpc.control.base import Observation, Preview
+from emtmpc.control.setup import ControllerSetup, Need, OracleDPNeed
 from emtmpc.messages import Command
 
 log = logging.getLogger(__name__)
@@ -19,7 +23,7 @@ log = logging.getLogger(__name__)
 class DPReplay:
     name = "dp"
 
-    def __init__(self, solution) -> None:
+    def __init__(self, solution: Any) -> None:
         self.solution = solution
 
     def reset(self, soc0: float) -> None:
@@ -31,27 +35,33 @@ class DPReplay:
         return Command(w_e=w_e, t_e=t_e, source="dp")
 
 
-def make_dp_replay(setup, options: dict | None = None) -> DPReplay:
-    """Solve the DP on the cycle under test (the setup's declared oracle input; or reuse
-    ``options['solution']``) and replay it. The DP minimises the run's objective: V of eq (16)
-    under ``paper``, fuel alone under ``fuel`` (``options['mode']`` overrides)."""
-    from dp_offline import DPSettings, run
+class DPOptions(_Frozen):
+    """Options of strategies ``dp`` and ``dp-fuel``: DP settings overrides ``dp`` (RunSpec's
+    ``dp`` dict; validated by the calibration that solves it), the DP ``mode`` (default: ``fuel``
+    under the fuel objective, else ``multi``: V of eq 16), ``name``."""
 
-    options = dict(options or {})
-    solution = options.get("solution")
-    if solution is None:
-        ctx = setup.require_oracle("dp")
-        settings = options.get("settings")
-        if settings is None:
-            objective = options.get("objective", getattr(setup, "objective", "paper"))
-            mode = options.get("mode", "fuel" if objective == "fuel" else "multi")
-            settings = DPSettings(**{**options.get("dp", {}), "mode": mode})
-        solution = run(ctx, settings, progress=options.get("progress"))
-    replay = DPReplay(solution)
-    replay.name = options.get("name", "dp" if solution.problem.settings.mode == "multi" else "dp-fuel")
+    dp: dict[str, float | int | str] = {}
+    mode: Literal["multi", "fuel"] | None = None
+    name: str = ""
+
+    def dp_mode(self, setup: ControllerSetup) -> Literal["multi", "fuel"]:
+        if self.mode is not None:
+            return self.mode
+        return "fuel" if setup.objective == "fuel" else "multi"
+
+    def needs(self, setup: ControllerSetup) -> tuple[Need, ...]:
+        overrides = tuple(sorted((k, v) for k, v in self.dp.items() if k != "mode"))
+        return (OracleDPNeed(mode=self.dp_mode(setup), overrides=overrides),)
+
+
+class DPFuelOptions(DPOptions):
+    mode: Literal["multi", "fuel"] | None = "fuel"
+
+
+def make_dp_replay(setup: ControllerSetup, options: DPOptions) -> DPReplay:
+    """Replay the DP solution of the cycle under test (the setup's declared oracle input)."""
+    mode = options.dp_mode(setup)
+    name = options.name or ("dp" if mode == "multi" else "dp-fuel")
+    replay = DPReplay(setup.require_oracle(name).require_solution(name))
+    replay.name = name
     return replay
-
-
-def make_dp_fuel_replay(setup, options: dict | None = None) -> DPReplay:
-    """The DP of mode ``fuel`` (the fuel-optimal benchmark) replayed."""
-    return make_dp_replay(setup, {**(options or {}), "mode": "fuel"})

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -235,22 +235,33 @@ class RuleController:
         return max(0.0, (float(t_out) - t_b_max) / ring_per_te * self.cfg.traction_margin)
 
 
-def make_rule(ctx, options: dict | None = None, *, default: str = "rule",
-              name: str = "rule") -> RuleController:
-    """Registry factory: options ``config`` (name or path of a rule TOML, default ``rule``)."""
-    options = dict(options or {})
-    cfg = load_rule_config(options.pop("config", default))
-    if options:
-        from emtmpc.errors import ConfigError
+class RuleOptions(_Frozen):
+    """Options of strategy ``rule``: ``config`` (name or path of a rule TOML; RunSpec's
+    ``rule_config``), ``name``."""
 
-        raise ConfigError(f"strategy {name!r}: unknown option(s) {', '.join(sorted(options))}; "
-                          f"known: config")
-    ctrl = RuleController(ctx.model, cfg)
-    ctrl.name = name
+    config: str = "rule"
+    name: str = "rule"
+
+    def needs(self, setup: Any) -> tuple:
+        return ()
+
+
+class RulePaperOptions(RuleOptions):
+    """Options of strategy ``rule-paper``: as :class:`RuleOptions`, default ``rule_paper``."""
+
+    config: str = "rule_paper"
+    name: str = "rule-paper"
+
+
+def make_rule(setup: Any, options: RuleOptions | None = None) -> RuleController:
+    """Registry factory of ``rule`` and ``rule-paper`` (the paper's rule, §6.2;
+    configs/controllers/rule_paper.toml; its commands carry source ``rule``)."""
+    options = options or RuleOptions()
+    ctrl = RuleController(setup.model, load_rule_config(options.config))
+    ctrl.name = options.name
     return ctrl
 
 
-def make_rule_paper(ctx, options: dict | None = None) -> RuleController:
-    """The paper's rule (§6.2; configs/controllers/rule_paper.toml): option ``config`` as
-    :func:`make_rule`, default ``rule_paper``. Its commands carry source ``rule``."""
-    return make_rule(ctx, options, default="rule_paper", name="rule-paper")
+def make_rule_paper(setup: Any, options: RuleOptions | None = None) -> RuleController:
+    """The paper's rule (:class:`RulePaperOptions`)."""
+    return make_rule(setup, options or RulePaperOptions())

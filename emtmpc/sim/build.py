@@ -1,8 +1,9 @@
 """From a :class:`~emtmpc.sim.spec.RunSpec` to the two nodes of a run.
 
 :func:`build_context` loads what the plant side runs on (cycle, vehicle, weights);
-:func:`build_setup` the controller side's calibration (no cycle arrays; the oracle input only for
-the strategies and previews that declare it); :func:`build_plant_node` and
+:func:`build_setup` the controller side's setup: the calibration its strategy's registry entry
+declares (:func:`emtmpc.calibration.prepare`; no cycle arrays; the oracle input only for the
+strategies and previews that declare it); :func:`build_plant_node` and
 :func:`build_controller_node` the nodes. The CAN processes call the same functions on the same
 spec, each on its own side.
 """
@@ -12,11 +13,13 @@ from __future__ import annotations
 import logging
 from typing import Any
 
+from emtmpc.calibration import prepare, setup_from_context
 from emtmpc.context import StrategyContext, make_context
-from emtmpc.control import ORACLE_STRATEGIES, make_controller
+from emtmpc.control import make_controller
+from emtmpc.control import strategy as strategy_entry
 from emtmpc.control.base import Controller
 from emtmpc.control.rule import RuleController, load_rule_config
-from emtmpc.control.setup import ControllerSetup, setup_from_context
+from emtmpc.control.setup import ControllerSetup, OracleDPNeed
 from emtmpc.errors import ConfigError
 from emtmpc.sim.controller_node import ControllerNode
 from emtmpc.sim.plant import PlantOptions
@@ -33,18 +36,36 @@ def build_context(spec: RunSpec) -> StrategyContext:
                         ahp_weights={str(k): v for k, v in spec.ahp_weights.items()} if spec.ahp_weights else None)
 
 
-def needs_oracle(spec: RunSpec) -> bool:
-    """Whether the run's controller reads the cycle under test (declared, never implicit)."""
-    return (spec.strategy in ORACLE_STRATEGIES or spec.preview_kind == "perfect"
-            or (spec.strategy.startswith("mpc") and spec.mpc.get("terminal") == "oracle"))
+def needs_oracle(spec: RunSpec, setup: ControllerSetup | None = None) -> bool:
+    """Whether the run's controller reads the cycle under test (declared, never implicit): an
+    oracle strategy, the perfect preview, or options whose calibration needs the DP of the cycle
+    under test (the causal MPC with ``terminal = "oracle"``)."""
+    entry = strategy_entry(spec.strategy)
+    if entry.oracle or spec.preview_kind == "perfect":
+        return True
+    if setup is None:
+        return False
+    opts = entry.options_from_spec(spec)
+    return any(isinstance(n, OracleDPNeed) for n in entry.needs(setup, opts))
 
 
-def build_setup(spec: RunSpec, ctx: StrategyContext, *, oracle: bool | None = None) -> ControllerSetup:
-    """The controller's calibration; the oracle input when the spec needs it (``oracle=False``
-    refuses it: the strategy then fails with a ConfigError naming what it needs)."""
-    want = needs_oracle(spec) if oracle is None else oracle
-    return setup_from_context(ctx, load_rule_config(spec.rule_config), objective=spec.objective,
-                              oracle=want)
+def base_setup(spec: RunSpec, ctx: StrategyContext) -> ControllerSetup:
+    """The controller's setup without calibration (model, patterns, weights, rule thresholds)."""
+    return setup_from_context(ctx, load_rule_config(spec.rule_config), objective=spec.objective)
+
+
+def build_setup(spec: RunSpec, ctx: StrategyContext, *, oracle: bool | None = None,
+                progress: Any = None) -> ControllerSetup:
+    """The controller's setup with the calibration its strategy declared (computed or loaded by
+    :func:`emtmpc.calibration.prepare`, the cycle under test excluded from every training set by
+    content) and the oracle input when the spec needs it (``oracle=False`` refuses it: the
+    strategy then fails with a ConfigError naming what it needs)."""
+    setup = base_setup(spec, ctx)
+    entry = strategy_entry(spec.strategy)
+    opts = entry.options_from_spec(spec)
+    want = needs_oracle(spec, setup) if oracle is None else oracle
+    return prepare(setup, entry.needs(setup, opts), ctx, oracle=want, strategy=spec.strategy,
+                   progress=progress)
 
 
 def plant_options(spec: RunSpec) -> PlantOptions:
@@ -68,25 +89,6 @@ def build_plant_node(spec: RunSpec, ctx: StrategyContext | None = None) -> Plant
                      safe_speed_rpm=spec.plant.safe_speed_rpm)
 
 
-def strategy_options(spec: RunSpec, fallback: RuleController) -> dict[str, Any]:
-    """The options the spec gives the strategy's factory."""
-    name = spec.strategy
-    if name.startswith("mpc"):
-        from emtmpc.control.mpc import load_mpc_config
-
-        overrides = {**spec.mpc, "horizon": spec.effective_horizon}
-        opts: dict[str, Any] = {"config": load_mpc_config(spec.mpc_config, **overrides),
-                                "fallback": fallback}
-        if spec.causal:
-            opts["causal_file"] = spec.causal
-        return opts
-    if name in ("rule",):
-        return {"config": spec.rule_config}
-    if name in ("dp", "dp-fuel"):
-        return {"dp": dict(spec.dp), "objective": spec.objective}
-    return {}
-
-
 def build_controller_node(spec: RunSpec, ctx: StrategyContext | None = None, *,
                           oracle: bool | None = None, realtime: bool = False,
                           strategy: Controller | None = None) -> ControllerNode:
@@ -94,9 +96,17 @@ def build_controller_node(spec: RunSpec, ctx: StrategyContext | None = None, *,
     ``strategy`` replaces the spec's strategy by an object the caller built."""
     ctx = ctx or build_context(spec)
     setup = build_setup(spec, ctx, oracle=oracle)
+    return controller_node_from_setup(spec, setup, realtime=realtime, strategy=strategy)
+
+
+def controller_node_from_setup(spec: RunSpec, setup: ControllerSetup, *, realtime: bool = False,
+                               strategy: Controller | None = None) -> ControllerNode:
+    """The controller node of ``spec`` from a prepared setup (no cycle: what a controller
+    process builds from the setup its parent hands over)."""
     fallback = RuleController(setup.model, setup.rule_cfg, source="fallback-rule")
     if strategy is None:
-        strategy = make_controller(spec.strategy, setup, **strategy_options(spec, fallback))
+        entry = strategy_entry(spec.strategy)
+        strategy = make_controller(spec.strategy, setup, entry.options_from_spec(spec))
     if spec.name:
         strategy.name = spec.name
     estimator = None

@@ -91,8 +91,8 @@ class ControllerNode:
         self.soc0_guess = float(setup.soc0 if soc0_guess is None else soc0_guess)
         self.fallback = fallback or RuleController(setup.model, setup.rule_cfg, source="fallback-rule")
         if preview == "perfect":
-            ctx = setup.require_oracle(f"{self.name} with the perfect preview")
-            self.provider: Any = PerfectPreview(ctx.stages, horizon)
+            oracle = setup.require_oracle(f"{self.name} with the perfect preview")
+            self.provider: Any = PerfectPreview(oracle.stages, horizon)
         else:
             self.provider = PredictedPreview(horizon, setup.model.longitudinal,
                                              load_preview_config(), setup.pattern_cfg)

@@ -144,7 +144,7 @@ def run_on_context(ctx: StrategyContext, strategy: str | Controller, **spec_fiel
 def _charge_value(ctx: StrategyContext):
     """The cycle's marginal value of charge (disk-cached fuel-mode DP); None, with a warning,
     where the DP cannot give one (e.g. a cycle the vehicle cannot drive)."""
-    from emtmpc.accounting import charge_value
+    from emtmpc.calibration.accounting import charge_value
     from emtmpc.errors import EmtError
 
     try:

@@ -2,7 +2,7 @@
 
 Conventions: fuel in g and L (diesel density from the vehicle config, 0.835 kg/L);
 ``fuel_equiv_g = fuel_g + lambda (SOC_0 - SOC_final)`` with ``lambda`` the cycle's marginal value
-of charge from the fuel-optimal DP (:mod:`emtmpc.accounting`: a net discharge costs fuel, a net
+of charge from the fuel-optimal DP (:mod:`emtmpc.calibration.accounting`: a net discharge costs fuel, a net
 charge is credited at what charge is worth on that cycle, so ending charged earns nothing);
 ``cost_v = sum_k V_k dt`` with the weights of the OFFLINE pattern of each
 stage, the same yardstick for every strategy (the DP's value is its lower bound on the same
@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from emtmpc.accounting import charge_sustaining, fuel_equiv_g
+from emtmpc.calibration.accounting import charge_sustaining, fuel_equiv_g
 from emtmpc.config import Objective
 from emtmpc.patterns import PATTERN_NAMES
 from emtmpc.sim.result import SimResult
@@ -32,7 +32,7 @@ J_PER_KWH = 3.6e6
 def compute_metrics(result: SimResult, obj: Objective, charge_value: Any = None) -> dict[str, Any]:
     """The metrics dict of one run (plain Python types, JSON-ready). ``obj``: the vehicle's
     objective figures (diesel density); ``charge_value``: the cycle's marginal value of charge
-    (:func:`emtmpc.accounting.charge_value`), the one SOC correction of every strategy (None:
+    (:func:`emtmpc.calibration.accounting.charge_value`), the one SOC correction of every strategy (None:
     no corrected fuel)."""
     tr, dt = result.trace, result.dt
     fuel_g = float(np.sum(tr.fuel_rate) * dt)

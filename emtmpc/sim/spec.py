@@ -106,9 +106,9 @@ class RunSpec(_Frozen):
     def preview_kind(self) -> str:
         if self.preview != "auto":
             return self.preview
-        from emtmpc.control import ORACLE_STRATEGIES
+        from emtmpc.control import strategy
 
-        return "perfect" if self.strategy in ORACLE_STRATEGIES else "predicted"
+        return "perfect" if strategy(self.strategy).oracle else "predicted"
 
     @property
     def rc_battery(self) -> bool:

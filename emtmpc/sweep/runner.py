@@ -4,7 +4,7 @@ The driver sends each worker nothing but the run's spec (and the code version an
 it expects); the worker checks both, runs :func:`emtmpc.sim.loop.simulate` and returns a record.
 Everything a run needs is rebuilt or loaded in the worker's process: the DP memo is per process,
 the causal cost-to-go comes from its on-disk cache in the user's cache folder
-(:func:`emtmpc.control.mpc.terminal.causal_terminal_for`), trained once per key on a miss.
+(:mod:`emtmpc.calibration`: calibration artifacts, DP solutions), computed once per key on a miss.
 
 The driver writes each record as it arrives (:class:`~emtmpc.sweep.table.RunStore`) and rebuilds
 the table every ``table_every_s`` and at the end, also after an interruption. A failed run is a

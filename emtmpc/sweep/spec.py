@@ -156,23 +156,30 @@ def _hash_of(kind: str, name: str) -> str:
 def input_hashes(spec: RunSpec) -> dict[str, str]:
     """SHA-256 of every file the run reads, by role (a ConfigError when one does not resolve).
 
-    The causal MPC without an exported cost-to-go trains on the other shipped cycles: their
-    hashes are inputs too."""
+    A strategy whose registry entry may need a training calibration (the causal MPC without an
+    exported cost-to-go, the A-ECMS) trains on the shipped cycles: their hashes are inputs too."""
+    from emtmpc.control import strategy
     from emtmpc.resources import shipped_names
 
+    entry = strategy(spec.strategy)
     out = {"cycle": _hash_of("cycles", spec.cycle), "vehicle": _hash_of("vehicle", spec.vehicle),
            "ahp": _hash_of("ahp", spec.ahp), "patterns": _hash_of("patterns", spec.patterns),
            "rule_config": _hash_of("controllers", spec.rule_config)}
-    if spec.strategy.startswith("mpc"):
-        out["mpc_config"] = _hash_of("controllers", spec.mpc_config)
+    config_files = getattr(entry.options_from_spec(spec), "config_files", None)
+    for role, (kind, name) in (config_files() if callable(config_files) else {}).items():
+        out[role] = _hash_of(kind, name)
+    trains = "ecms-tuning" in entry.calibration
+    if "causal-costtogo" in entry.calibration:
         if spec.causal:
             p = Path(spec.causal)
             if not p.is_file():
                 raise ConfigError(f"causal {spec.causal}: no such file")
             out["causal"] = _hash_file(str(p.resolve()), p.stat().st_mtime_ns, p.stat().st_size)
         else:
-            for name in shipped_names("cycles"):
-                out[f"train:{name}"] = _hash_of("cycles", name)
+            trains = True
+    if trains:
+        for name in shipped_names("cycles"):
+            out[f"train:{name}"] = _hash_of("cycles", name)
     if spec.estimator != "truth":
         out["estimator_config"] = _hash_of("estimator", spec.estimator_config)
     return out
@@ -427,7 +434,8 @@ def _deep_check(spec: RunSpec) -> None:
     """What the run will load, loaded once per distinct value (memoised); the MPC and DP
     modules (slow to import) only when the spec uses them."""
     _check_strategy(spec.strategy)
-    if spec.strategy.startswith("mpc") or spec.mpc:
+    _check_options(spec.strategy, _freeze(_strategy_fields(spec)))
+    if spec.mpc:
         _check_mpc(spec.mpc_config, _freeze(spec.mpc))
     if spec.dp:
         _check_dp(_freeze(spec.dp))
@@ -449,6 +457,20 @@ def _check_strategy(name: str) -> None:
     ok, why = is_available(name)
     if not ok:
         raise ConfigError(why)
+
+
+def _strategy_fields(spec: RunSpec) -> dict[str, Any]:
+    from emtmpc.control import strategy
+
+    return strategy(spec.strategy).spec_options(spec)
+
+
+@functools.lru_cache(maxsize=1024)
+def _check_options(name: str, raw: str) -> None:
+    """The spec's strategy-specific fields, validated through the entry's options model."""
+    from emtmpc.control import strategy
+
+    strategy(name).make_options(json.loads(raw), where=f"strategy {name!r} (from the run spec)")
 
 
 @functools.lru_cache(maxsize=1024)

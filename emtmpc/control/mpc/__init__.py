@@ -9,7 +9,7 @@
   over it and OSQP;
 * :mod:`~emtmpc.control.mpc.command` — from the plan's first increment to a real decision;
 * :mod:`~emtmpc.control.mpc.terminal` — the SOC terminal costs (oracle V*, causal per-pattern
-  cost-to-go, none).
+  cost-to-go, none; the causal one is fitted offline by :mod:`emtmpc.calibration.costtogo`).
 
 What other packages use is exported here; the modules are the package's own business.
 """
@@ -17,14 +17,16 @@ What other packages use is exported here; the modules are the package's own busi
 from emtmpc.control.mpc.controller import (
     MPCConfig,
     MPCController,
+    MPCOptions,
+    MPCOracleOptions,
     MPCStats,
     OSQPSettings,
     load_mpc_config,
     make_causal_mpc,
     make_oracle_mpc,
 )
-from emtmpc.control.mpc.terminal import CausalTerminal, OracleTerminal, ZeroTerminal, causal_terminal_for, fit_causal
+from emtmpc.control.mpc.terminal import CausalTerminal, OracleTerminal, ZeroTerminal
 
-__all__ = ["CausalTerminal", "MPCConfig", "MPCController", "MPCStats", "OSQPSettings", "OracleTerminal",
-           "ZeroTerminal", "causal_terminal_for", "fit_causal", "load_mpc_config", "make_causal_mpc",
+__all__ = ["CausalTerminal", "MPCConfig", "MPCController", "MPCOptions", "MPCOracleOptions", "MPCStats",
+           "OSQPSettings", "OracleTerminal", "ZeroTerminal", "load_mpc_config", "make_causal_mpc",
            "make_oracle_mpc"]

@@ -29,15 +29,15 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from emtmpc.config import _Frozen, load_with_overrides
 from emtmpc.control.base import Command, Observation, Preview
+from emtmpc.control.setup import ControllerSetup, CostToGoNeed, Need, OracleDPNeed
 from emtmpc.control.mpc.command import CommandSelector
 from emtmpc.control.mpc.convexify import Convexifier, Objective
 from emtmpc.control.mpc.qp import QPLayout
 from emtmpc.control.mpc.qpsolve import QPStage
-from emtmpc.errors import ConfigError
 from emtmpc.resources import resolve
 
 log = logging.getLogger(__name__)
@@ -236,68 +236,82 @@ class MPCController:
 
 
 # ---------------------------------------------------------------------- factories
-def _config(options: dict) -> MPCConfig:
-    return options.get("config") or load_mpc_config(**options.get("overrides", {}))
+class MPCOptions(_Frozen):
+    """Options of strategies ``mpc`` and ``mpc-oracle``: the MPC config file (name or path) and
+    its ``overrides`` (RunSpec's ``mpc`` dict, with the run's horizon), validated together; an
+    exported causal cost-to-go ``causal_file`` (RunSpec's ``causal``); ``name``."""
+
+    config: str = "mpc"
+    overrides: dict[str, float | int | bool | str] = {}
+    causal_file: str = ""
+    name: str = ""
+
+    @model_validator(mode="after")
+    def _valid_config(self) -> "MPCOptions":
+        self.mpc_config()                 # a ConfigError naming the key, value and limit
+        return self
+
+    def config_files(self) -> dict[str, tuple[str, str]]:
+        """The files these options read, by role (a sweep's input hashes)."""
+        return {"mpc_config": ("controllers", self.config)}
+
+    def mpc_config(self) -> MPCConfig:
+        return load_mpc_config(self.config, **self.overrides)
+
+    def needs(self, setup: ControllerSetup) -> tuple[Need, ...]:
+        """The causal MPC's terminal cost: the fitted cost-to-go (``causal``; from
+        ``causal_file`` if given), none, or the DP of the cycle under test (``oracle``)."""
+        cfg = self.mpc_config()
+        if cfg.terminal == "causal":
+            return (CostToGoNeed(fit_exclude_end_s=cfg.fit_exclude_end_s,
+                                 file=self.causal_file or (str(cfg.causal_file) if cfg.causal_file else "")),)
+        if cfg.terminal == "oracle":
+            return (OracleDPNeed(mode=_dp_mode(setup)),)
+        return ()
 
 
-def _dp_settings(setup):
+class MPCOracleOptions(MPCOptions):
+    def needs(self, setup: ControllerSetup) -> tuple[Need, ...]:
+        return (OracleDPNeed(mode=_dp_mode(setup)),)
+
+
+def _dp_mode(setup: ControllerSetup) -> Literal["multi", "fuel"]:
     """The DP whose V* is the oracle terminal cost: the run's objective (fuel: the fuel-only DP)."""
-    from dp_offline import DPSettings
-
-    return DPSettings(mode="fuel" if getattr(setup, "objective", "paper") == "fuel" else "multi")
+    return "fuel" if setup.objective == "fuel" else "multi"
 
 
-def make_causal_mpc(setup, options: dict | None = None) -> MPCController:
-    """The causal MPC: the terminal cost of ``cfg.terminal`` (``causal``: the stationary
-    cost-to-go trained on the shipped cycles other than the one under test, or loaded from
-    ``options["causal_file"]`` / ``cfg.causal_file``; ``none``; ``oracle``: V* of the same cycle,
-    which needs the setup's oracle input)."""
-    from emtmpc.control.mpc.terminal import CausalTerminal, OracleTerminal, ZeroTerminal, causal_terminal_for
+def make_causal_mpc(setup: ControllerSetup, options: MPCOptions) -> MPCController:
+    """The causal MPC: the terminal cost of ``cfg.terminal`` (``causal``: the setup's
+    ``causal-costtogo`` artifact, trained on cycles other than the one under test or exported;
+    ``none``; ``oracle``: V* of the same cycle, the setup's oracle input)."""
+    from emtmpc.control.mpc.terminal import CausalTerminal, OracleTerminal, ZeroTerminal
 
-    options = dict(options or {})
-    cfg = _config(options)
-    terminal = options.get("terminal")
-    causal_file = options.get("causal_file") or cfg.causal_file
-    if terminal is None:
-        if cfg.terminal == "causal" and causal_file:
-            terminal = CausalTerminal.load(causal_file)
-            if setup.cycle_name in terminal.meta.get("trained_on", []):
-                log.warning("causal cost-to-go %s was trained on %s, the cycle under test: the "
-                            "result is not causal", causal_file, setup.cycle_name)
-        elif cfg.terminal == "causal":
-            terminal = causal_terminal_for(setup, exclude_cycle=setup.cycle_name,
-                                           fit_exclude_end_s=cfg.fit_exclude_end_s)
-        elif cfg.terminal == "none":
-            terminal = ZeroTerminal()
-        else:
-            from dp_offline import run
-
-            terminal = OracleTerminal(run(setup.require_oracle("mpc with terminal = oracle"),
-                                          _dp_settings(setup)))
-    return MPCController(setup, cfg, terminal, name=options.get("name", "mpc"),
-                         fallback=_fallback(setup, options), objective=getattr(setup, "objective", "paper"))
+    cfg = options.mpc_config()
+    name = options.name or "mpc"
+    terminal: Any
+    if cfg.terminal == "causal":
+        terminal = CausalTerminal.from_artifact(setup.artifact("causal-costtogo", name))
+    elif cfg.terminal == "none":
+        terminal = ZeroTerminal()
+    else:
+        terminal = OracleTerminal(setup.require_oracle(f"{name} with terminal = oracle").require_solution(name))
+    return MPCController(setup, cfg, terminal, name=name, fallback=_fallback(setup),
+                         objective=setup.objective)
 
 
-def _fallback(setup, options: dict):
-    """The fallback the controller node passed; built from the setup's rule config otherwise
-    (direct use of the factory, e.g. in tests), never from a file loaded here."""
-    if options.get("fallback") is not None:
-        return options["fallback"]
-    if getattr(setup, "rule_cfg", None) is None:
-        raise ConfigError("the MPC needs a fallback policy: pass options['fallback'] (a "
-                          "RuleController) or a ControllerSetup, whose rule_cfg builds one")
+def _fallback(setup: ControllerSetup) -> Any:
+    """The rule-based fallback of the setup's rule config (stateless: the node's own fallback and
+    this one decide alike)."""
     from emtmpc.control.rule import RuleController
 
     return RuleController(setup.model, setup.rule_cfg, source="fallback-rule")
 
 
-def make_oracle_mpc(setup, options: dict | None = None) -> MPCController:
+def make_oracle_mpc(setup: ControllerSetup, options: MPCOptions) -> MPCController:
     """The oracle MPC: V* of the same cycle as terminal cost (the setup's oracle input)."""
-    from dp_offline import run
     from emtmpc.control.mpc.terminal import OracleTerminal
 
-    options = dict(options or {})
-    cfg = _config(options)
-    sol = options.get("solution") or run(setup.require_oracle("mpc-oracle"), _dp_settings(setup))
-    return MPCController(setup, cfg, OracleTerminal(sol), name=options.get("name", "mpc-oracle"),
-                         fallback=_fallback(setup, options), objective=getattr(setup, "objective", "paper"))
+    name = options.name or "mpc-oracle"
+    sol = setup.require_oracle(name).require_solution(name)
+    return MPCController(setup, options.mpc_config(), OracleTerminal(sol), name=name,
+                         fallback=_fallback(setup), objective=setup.objective)

@@ -27,7 +27,7 @@ Why this value and not gamma1 or a per-point marginal cost:
   is accurate for the SOC changes seen (|dSOC| <= 0.05).
 
 Cost: one fuel-mode DP per cycle (the comparison solves it anyway for ``dp`` under the fuel
-objective; :func:`dp_offline.run` memoises it per process); the value is cached on disk
+objective; :func:`emtmpc.calibration.dp.solve_dp` caches it); the value is cached on disk
 (``platformdirs`` user cache dir, or ``$EMTMPC_CACHE_DIR``) keyed by the vehicle configuration,
 the cycle, the DP settings and the source of the model and the DP, so a comparison that has
 seen the cycle before costs nothing.
@@ -119,7 +119,8 @@ def _g_per_kwh(battery, g_per_soc: float, soc0: float) -> float:
 def charge_value(ctx, settings=None, *, use_cache: bool = True, progress=None) -> ChargeValue:
     """The marginal value of charge of ``ctx``'s cycle (vehicle, cycle: a full context), from
     the fuel-mode DP with ``settings`` (default ``DPSettings(mode="fuel")``); disk-cached."""
-    from dp_offline import DPSettings, artifact, run
+    from dp_offline import DPSettings, artifact
+    from emtmpc.calibration.dp import solve_dp
 
     settings = settings or DPSettings(mode="fuel")
     if settings.mode != "fuel":
@@ -132,7 +133,7 @@ def charge_value(ctx, settings=None, *, use_cache: bool = True, progress=None) -
                                                               "dp_offline.solver", "dp_offline.kernel"))}
 
     def compute() -> dict[str, Any]:
-        sol = run(ctx, settings, progress=progress)
+        sol, _ = solve_dp(ctx, settings, progress=progress)
         return {"g_per_soc": value_from_solution(sol)}
 
     data = json_cache("charge-value", key, compute) if use_cache else compute()
