@@ -45,7 +45,8 @@ def measure(cycle: str) -> dict:
 
     from dp_offline import DPSettings, run
     from emtmpc.calibration import accounting
-    from emtmpc.control.ecms import make_ecms
+    from emtmpc.calibration import prepare, setup_from_context
+    from emtmpc.control.ecms import ECMSOptions, make_ecms
     from emtmpc.control.replay import DPReplay
     from emtmpc.control.rule import make_rule, make_rule_paper
     from emtmpc.context import make_context
@@ -57,10 +58,15 @@ def measure(cycle: str) -> dict:
     floor = accounting.lossless_floor_g(ctx)
     dens = ctx.vehicle_cfg.objective.diesel_density_kg_l
     train = [c for c in CYCLES if c != cycle]
+    from emtmpc.control.rule import load_rule_config
+
+    setup = setup_from_context(ctx, load_rule_config())
+    ecms_opts = ECMSOptions(train=tuple(train))
     strategies = {
         "dp-fuel": lambda: DPReplay(run(ctx, DPSettings(mode="fuel"))),
         "dp-paper": lambda: DPReplay(run(ctx, DPSettings(mode="multi"))),
-        "ecms": lambda: _loop_compatible(make_ecms(ctx, {"train": train})),
+        "ecms": lambda: _loop_compatible(make_ecms(prepare(setup, ecms_opts.needs(setup), ctx, strategy="ecms"),
+                                                   ecms_opts)),
         "rule": lambda: make_rule(ctx),
         "rule-paper": lambda: make_rule_paper(ctx),
     }

@@ -29,7 +29,7 @@ ENV_ROOT = "EMTMPC_CACHE_DIR"
 APP_NAME = "emtmpc"
 NUMBA = "numba"
 #: kinds :func:`clear` removes even without a tag (numba creates its folder itself)
-KNOWN_KINDS = (NUMBA, "dp", "costtogo")
+KNOWN_KINDS = (NUMBA, "dp", "costtogo", "calibration")
 TAG_NAME = "CACHEDIR.TAG"
 TAG_TEXT = ("Signature: 8a477f597d28d172789f06886806bc55\n"
             "# This file is a cache directory tag created by emtmpc.\n"

@@ -210,6 +210,10 @@ class ControllerOptions:
     idle_timeout_s: float = 600.0
     parent_pid: int | None = None
     warm_up: bool = False                  # real-time runs: pay the one-off costs before stage 0
+    #: the prepared controller setup (emtmpc.sim.build.write_controller_setup): the run's length and
+    #: the calibration's artifact keys, so this process never opens the cycle file; None: the
+    #: setup is prepared here from the spec's cycle
+    setup_file: Path | None = None
 
 
 def warm_up(node, steps: int = 3) -> float:
@@ -237,13 +241,20 @@ def warm_up(node, steps: int = 3) -> float:
 def controller_main(spec, opts: ControllerOptions,
                     stop: threading.Event | None = None) -> dict[str, Any]:
     """Run the controller node of ``spec`` on a bus until the plant ends the run; its report."""
-    from emtmpc.sim.build import build_context, build_controller_node
+    from emtmpc.sim.build import build_context, build_setup, controller_node_from_setup, read_controller_setup
 
-    ctx = build_context(spec)
-    node = build_controller_node(spec, ctx)
+    if opts.setup_file is not None:
+        setup, handed = read_controller_setup(spec, opts.setup_file)
+        n_stages = int(handed["n_stages"])
+    else:
+        log.info("no prepared setup: the controller process calibrates from the spec's cycle")
+        ctx = build_context(spec)
+        setup, n_stages = build_setup(spec, ctx), ctx.stages.n
+        del ctx
+    node = controller_node_from_setup(spec, setup)
     codec = Codec(sender=EMS)
     # the fault injector (not the node) needs the run's length to place its injections
-    faults = (TxFaults.for_node(opts.faults, ctx.stages.n, EMS, codec)
+    faults = (TxFaults.for_node(opts.faults, n_stages, EMS, codec)
               if opts.faults is not None else None)
     ep = ControllerEndpoint(node, codec, spec_hash28(spec.spec_hash()), faults=faults)
     warm_s = warm_up(node) if opts.warm_up else 0.0
@@ -356,6 +367,10 @@ def run_hil(spec, opts: RunOptions, child: list[str], progress: Progress | None 
         work = keep or Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="emt-hil-")))
         spec_file = work / "spec.json"
         spec_file.write_text(spec.to_json())
+        from emtmpc.sim.build import write_controller_setup
+
+        setup_file = work / "setup.json"       # the controller process never opens the cycle
+        write_controller_setup(spec, setup_file)
         pstats, cstats = work / "plant.json", work / "controller.json"
         common = ["--spec", str(spec_file), "--parent-pid", str(os.getpid())]
         if opts.faults:
@@ -365,7 +380,7 @@ def run_hil(spec, opts: RunOptions, child: list[str], progress: Progress | None 
                              "--start-timeout-s", str(opts.start_timeout_s), "--stats", str(pstats)]
         if opts.log_path is not None:
             plant_cmd += ["--log", str(opts.log_path)]
-        ctrl_cmd = child + ["controller", *common, "--stats", str(cstats)]
+        ctrl_cmd = child + ["controller", *common, "--stats", str(cstats), "--setup", str(setup_file)]
         if opts.clock == "realtime":
             ctrl_cmd.append("--warm-up")
         bus_args = _bus_args(opts)
@@ -400,15 +415,20 @@ def _bus_args(opts: RunOptions) -> list[str]:
 def _run_in_process(spec, opts: RunOptions, profile: FaultProfile | None,
                     progress: Progress | None) -> dict[str, Any]:
     """Both nodes in this process on one ``virtual`` channel (the controller in a thread)."""
+    from emtmpc.sim.build import write_controller_setup
+
     channel = opts.channel or new_virtual_channel()
     cfg = BusConfig("virtual", channel)
+    work = tempfile.TemporaryDirectory(prefix="emt-hil-")
+    setup_file = Path(work.name) / "setup.json"
+    write_controller_setup(spec, setup_file)
     stop = threading.Event()
     out: dict[str, Any] = {}
 
     def controller() -> None:
         try:
             out["ctrl"] = controller_main(spec, ControllerOptions(
-                bus=cfg, faults=profile, warm_up=opts.clock == "realtime"), stop=stop)
+                bus=cfg, faults=profile, warm_up=opts.clock == "realtime", setup_file=setup_file), stop=stop)
         except BaseException as exc:  # noqa: BLE001 -- reported by the main thread
             out["error"] = exc
 
@@ -424,6 +444,7 @@ def _run_in_process(spec, opts: RunOptions, profile: FaultProfile | None,
         if thread.is_alive():
             stop.set()
             thread.join(opts.stop_timeout_s)
+    work.cleanup()
     if "error" in out:
         err = out["error"]
         raise err if isinstance(err, EmtError) else CANError(f"controller node failed: {err!r}")

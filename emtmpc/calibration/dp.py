@@ -47,7 +47,7 @@ def solve_dp(ctx: Any, settings: Any = None, *, progress: Any = None,
     """The DP solution of ``ctx`` (a StrategyContext) under ``settings`` (default
     ``DPSettings()``), and its artifact; solved once per content key, then reused from memory or
     the user cache folder."""
-    from dp_offline import DPSettings, DPSolution, build_problem, run
+    from dp_offline import DPSettings, run
 
     settings = settings or DPSettings()
     inputs = dp_inputs(ctx, settings)
@@ -68,15 +68,28 @@ def solve_dp(ctx: Any, settings: Any = None, *, progress: Any = None,
     if "sol" in holder:
         sol = holder["sol"]
     else:
-        problem = build_problem(ctx.model, ctx.stages, ctx.weights, ctx.vehicle_cfg.objective, settings)
-        d = art.data
-        sol = DPSolution(problem=problem, value=np.array(d["value"]),
-                         policy=np.asarray(d["policy"]).astype(np.int32),
-                         solve_time_s=float(d["solve_time_s"]), pairs_evaluated=int(d["pairs_evaluated"]),
-                         evaluations=int(d["evaluations"]), meta={"cached": art.key})
+        sol = solution_from_artifact(art, ctx.model, ctx.stages, ctx.weights, ctx.vehicle_cfg.objective)
         log.info("DP (%s) of %s from the cache", settings.mode, getattr(ctx.cycle, "name", "?"))
     if use_cache:
         if len(_SOLUTIONS) > 8:
             _SOLUTIONS.clear()
         _SOLUTIONS[key] = (sol, art)
     return sol, art
+
+
+def solution_from_artifact(art: CalibrationArtifact, model: Any, stages: Any, weights: Any,
+                           objective_cfg: Any) -> Any:
+    """The DP solution of a ``dp-solution`` artifact: the problem rebuilt from the model, the
+    stages and the per-stage weights it was solved on (deterministic), joined with its V*."""
+    from dp_offline import DPSettings, DPSolution, build_problem
+
+    settings = DPSettings(**dict(art.inputs["settings"]))
+    problem = build_problem(model, stages, weights, objective_cfg, settings)
+    d = art.data
+    if int(d["n_stages"]) != problem.n:
+        from emtmpc.errors import ArtifactError
+
+        raise ArtifactError(f"DP solution {art.key}: {d['n_stages']} stages, the cycle has {problem.n}")
+    return DPSolution(problem=problem, value=np.array(d["value"]), policy=np.asarray(d["policy"]).astype(np.int32),
+                      solve_time_s=float(d["solve_time_s"]), pairs_evaluated=int(d["pairs_evaluated"]),
+                      evaluations=int(d["evaluations"]), meta={"cached": art.key})

@@ -139,7 +139,9 @@ def _against_paper(metrics: dict[str, dict[str, Any]], ctx, objective: str) -> d
     floor = lossless_floor_g(ctx)
     out: dict[str, Any] = {"lossless_floor_g": floor, "lossless_floor_l": float(fuel_g_to_l(floor, density)),
                            "comparisons": []}
-    dp_label = {"dp": f"DP ({'fuel only' if objective == 'fuel' else 'V, the paper'})", "dp-fuel": "DP (fuel only)"}
+    from emtmpc.control import label
+
+    dp_label = {d: label(d, objective) for d in ("dp", "dp-fuel")}
     for d in ("dp", "dp-fuel"):
         for r in ("rule-paper", "rule"):
             md, mr = metrics.get(d), metrics.get(r)

@@ -219,6 +219,9 @@ def controller_command(
              "its one-off costs (compiled code, solver set-up) are not paid in stage 0."),
     stats: Optional[Path] = typer.Option(None, "--stats", help="Write the controller's report (JSON) here."),
     parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
+    setup_file: Optional[Path] = typer.Option(None, "--setup",
+        help="The prepared controller setup (emt hil setup): the run's length and calibration, "
+             "so this process never opens the cycle file. Default: prepared here from the cycle."),
     as_json: bool = _JSON,
 ) -> None:
     """The controller node (EMS) on a CAN bus."""
@@ -231,13 +234,33 @@ def controller_command(
     try:
         doc = controller_main(spec, ControllerOptions(bus=bus, faults=_profile(faults),
                                                       idle_timeout_s=idle_timeout_s,
-                                                      parent_pid=parent_pid, warm_up=warm))
+                                                      parent_pid=parent_pid, warm_up=warm,
+                                                      setup_file=setup_file))
     except Interrupted as exc:
         _interrupted(exc)
     _node_report(doc, stats, as_json, lambda: (
         f"controller: run {doc['end']}; {doc['answered']} stages answered, "
         f"{doc['held']} held, {doc['restarts']} restart(s), faults detected "
         f"{doc['detected'] or 'none'}"))
+
+
+@hil_app.command("setup")
+def setup_command(
+    spec_file: Path = typer.Option(..., "--spec", help="The run spec (TOML or JSON)."),
+    out: Path = typer.Option(..., "--out", help="Write the controller setup (JSON) here."),
+    as_json: bool = _JSON,
+) -> None:
+    """Prepare the controller's setup (calibration, run length) where the cycle is, for
+    ``emt hil controller --setup FILE`` (which then never opens the cycle file)."""
+    from emtmpc.sim.build import write_controller_setup
+    from emtmpc.sim.spec import RunSpec
+
+    doc = write_controller_setup(RunSpec.load(spec_file), out)
+    if as_json:
+        typer.echo(dumps(doc))
+        return
+    typer.echo(f"controller setup: {out} ({doc['n_stages']} stages; calibration "
+               f"{', '.join(doc['calibration']) or 'none'}{'; oracle input' if doc['oracle'] else ''})")
 
 
 @hil_app.command("replay")

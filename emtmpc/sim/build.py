@@ -68,6 +68,66 @@ def build_setup(spec: RunSpec, ctx: StrategyContext, *, oracle: bool | None = No
                    progress=progress)
 
 
+# ---------------------------------------------------------------------- handing a setup over
+def setup_from_spec(spec: RunSpec, *, dt: float, cycle_name: str = "") -> ControllerSetup:
+    """The controller's setup from the spec's configuration files alone (vehicle with its
+    overrides, pattern config, AHP weights, rule thresholds) and the given stage length: what a
+    controller process builds without the cycle file (the calibration comes from a manifest)."""
+    from pathlib import Path
+
+    from emtmpc.ahp import load_ahp, pattern_weights
+    from emtmpc.config import load_patterns, load_vehicle
+    from emtmpc.context import explicit_weights
+    from emtmpc.model.emt import EMTModel
+
+    vcfg = load_vehicle(spec.vehicle, spec.vehicle_overrides or None)
+    aw = (pattern_weights(load_ahp(spec.ahp)) if spec.ahp_weights is None
+          else explicit_weights({str(k): v for k, v in spec.ahp_weights.items()}))
+    for w in aw.values():
+        w.setflags(write=False)
+    return ControllerSetup(vehicle_cfg=vcfg, model=EMTModel.from_config(vcfg), pattern_cfg=load_patterns(spec.patterns),
+                           ahp_weights=aw, rule_cfg=load_rule_config(spec.rule_config), dt=float(dt),
+                           vehicle_name=Path(str(spec.vehicle)).stem, ahp_name=Path(str(spec.ahp)).stem,
+                           objective=spec.objective, cycle_name=cycle_name)
+
+
+def write_controller_setup(spec: RunSpec, path: Any, ctx: StrategyContext | None = None,
+                           progress: Any = None) -> dict[str, Any]:
+    """Prepare the controller's setup of ``spec`` here (where the cycle is) and write its
+    manifest to ``path`` (JSON; the artifacts go to the store of the user cache folder): what
+    the parent of a CAN HIL run hands to the controller process. Returns the manifest."""
+    import json
+
+    from emtmpc.calibration.handover import manifest
+    from emtmpc.io import write_atomic
+
+    ctx = ctx or build_context(spec)
+    doc = manifest(build_setup(spec, ctx, progress=progress), ctx.stages.n)
+    doc["spec_hash"] = spec.spec_hash()
+    write_atomic(path, json.dumps(doc, indent=1, sort_keys=True))
+    return doc
+
+
+def read_controller_setup(spec: RunSpec, path: Any) -> tuple[ControllerSetup, dict[str, Any]]:
+    """The setup a manifest of :func:`write_controller_setup` describes, rebuilt without the
+    cycle file; a ConfigError when it was written for another spec."""
+    import json
+
+    from emtmpc.calibration.handover import restore
+
+    try:
+        doc = json.loads(open(path, encoding="utf-8").read())
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the controller setup: {exc.strerror}") from None
+    except ValueError as exc:
+        raise ConfigError(f"{path}: not a controller setup (JSON: {exc})") from None
+    if doc.get("spec_hash") != spec.spec_hash():
+        raise ConfigError(f"{path}: written for spec {str(doc.get('spec_hash'))[:12]}..., the run's "
+                          f"spec is {spec.spec_hash()[:12]}...")
+    base = setup_from_spec(spec, dt=float(doc.get("dt", 1.0)))
+    return restore(base, doc, where=str(path)), doc
+
+
 def plant_options(spec: RunSpec) -> PlantOptions:
     return PlantOptions(engine_lag=spec.plant.engine_lag, rc_battery=spec.rc_battery,
                         torque_grid_points=spec.plant.torque_grid_points)
