@@ -21,10 +21,11 @@ from scipy.stats import binom, chi2
 from emtmpc.config import load_vehicle
 from emtmpc.errors import ConfigError, EmtError
 from emtmpc.estimation import (BatterySensors, EstimationError, EstimatorConfig, FilterConfig,
-                               RCBattery, SensorConfig, SocEKF, SocUKF, TruthEstimator,
+                               SensorConfig, SocEKF, SocUKF, TruthEstimator,
                                load_estimator_config, make_estimator)
 from emtmpc.estimation.ekf import _Model
-from emtmpc.estimation.run import charge_pattern, power_profile_from_cycle, run_estimation
+from emtmpc.model.battery_rc import RCBattery
+from emtmpc.sim.estimation_run import charge_pattern, power_profile_from_cycle, run_estimation
 from emtmpc.model.components import Battery
 
 

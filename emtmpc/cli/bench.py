@@ -135,7 +135,7 @@ def bench_ekf(
     as_json: bool = typer.Option(False, "--json", help="Print JSON on stdout."),
 ) -> None:
     """One EKF update (predict + update): median and p99 in microseconds."""
-    from emtmpc.estimation.bench import bench_ekf as run
+    from emtmpc.bench_ekf import bench_ekf as run
 
     doc = run(steps, generic=True, ukf=ukf)
     if as_json:

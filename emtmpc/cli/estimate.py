@@ -1,7 +1,7 @@
 """`emt estimate`: open-loop SOC-estimation run on a cycle's battery-power profile.
 
 The profile is the cycle's electric demand plus a seeded +-150 kW charge/discharge pattern
-(:func:`emtmpc.estimation.run.power_profile_from_cycle`) until the closed loop provides the
+(:func:`emtmpc.sim.estimation_run.power_profile_from_cycle`) until the closed loop provides the
 battery power a controller actually commands.
 """
 
@@ -36,7 +36,7 @@ def estimate(
 ) -> None:
     from emtmpc.config import load_vehicle
     from emtmpc.estimation.ekf import KINDS, load_estimator_config
-    from emtmpc.estimation.run import power_profile_from_cycle, run_estimation
+    from emtmpc.sim.estimation_run import power_profile_from_cycle, run_estimation
     from emtmpc.model.components import Battery
 
     if filter_kind not in KINDS:

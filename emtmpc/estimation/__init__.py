@@ -1,8 +1,9 @@
-"""SOC estimation: the battery sensors and the Kalman filters (the plant's 1-RC battery, their
-model, lives in :mod:`emtmpc.model.battery_rc` and is re-exported here).
+"""SOC estimation on the ECU: the Kalman filters and the battery sensors' model.
 
-Names are re-exported lazily (PEP 562), so ``from emtmpc.model.battery_rc import
-RCBattery`` (the plant) does not import filterpy and scipy.stats (~seconds on a cold start).
+The plant's 1-RC battery is :mod:`emtmpc.model.battery_rc` (the filters never import it); the
+offline open-loop runner is :mod:`emtmpc.sim.estimation_run` and the timing benchmark
+:mod:`emtmpc.bench_ekf` (both outside the ECU layer). Names are re-exported lazily (PEP 562), so
+importing the package does not import filterpy and scipy.stats (~seconds on a cold start).
 """
 
 from __future__ import annotations
@@ -11,11 +12,10 @@ import importlib
 from typing import Any
 
 _WHERE = {
-    "EstimationError": "emtmpc.errors", "RCBattery": "emtmpc.model.battery_rc",
+    "EstimationError": "emtmpc.errors",
     "BatterySensors": "sensors", "SensorConfig": "sensors",
     "EstimatorConfig": "ekf", "FilterConfig": "ekf", "SocEKF": "ekf", "SocUKF": "ekf",
     "TruthEstimator": "ekf", "load_estimator_config": "ekf", "make_estimator": "ekf",
-    "run_estimation": "run", "power_profile_from_cycle": "run",
 }
 
 __all__ = sorted(_WHERE)

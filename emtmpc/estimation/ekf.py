@@ -33,7 +33,7 @@ with the nonlinear ZOH model above, ``F`` and ``Q`` are written in place before 
 look-ups (no generic differentiation). ``update`` is filterpy's, specialised to the scalar
 measurement (the 1x1 ``S`` is inverted by a division, not ``scipy.linalg.inv``; Joseph form
 kept, because P spans 1e-8 (SOC) to 10 (bias A^2)); a test checks it against filterpy's generic
-``update``. This is what keeps one step near 50 us (`emt bench ekf`, emtmpc/estimation/bench.py).
+``update``. This is what keeps one step near 50 us (`emt bench ekf`, emtmpc/bench_ekf.py).
 :class:`SocUKF` (filterpy's ``UnscentedKalmanFilter``
 with ``MerweScaledSigmaPoints``) and :class:`TruthEstimator` (pass-through of the plant's SOC)
 have the same interface; :func:`make_estimator` builds any of them.

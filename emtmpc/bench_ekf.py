@@ -1,7 +1,7 @@
 """Time one EKF update (predict + update) of the SOC filter; print median and p99 in us as JSON.
 
     emt bench ekf [--steps 20000] [--no-generic] [--ukf] [--json]
-    python -m emtmpc.estimation.bench [--steps 20000] [--no-generic] [--ukf]
+    python -m emtmpc.bench_ekf [--steps 20000] [--no-generic] [--ukf]
 
 Inputs are realistic: the RC battery under a +-150 kW pattern, measured by the default sensors
 (1 % dropped samples, i.e. ~1 % of the steps are predict-only). Each step is timed alone with
@@ -28,8 +28,9 @@ from filterpy.kalman import ExtendedKalmanFilter
 
 from emtmpc.config import load_vehicle
 from emtmpc.errors import ConfigError
-from emtmpc.estimation import BatterySensors, RCBattery, SocEKF, load_estimator_config, make_estimator
-from emtmpc.estimation.run import charge_pattern
+from emtmpc.estimation import BatterySensors, SocEKF, load_estimator_config, make_estimator
+from emtmpc.model.battery_rc import RCBattery
+from emtmpc.sim.estimation_run import charge_pattern
 from emtmpc.model.components import Battery
 from emtmpc.timing import time_calls
 
