@@ -99,12 +99,12 @@ def _path(kind: str, key: str) -> Path:
 
 def save(art: CalibrationArtifact) -> Path:
     """Write ``art`` atomically into the store; its path."""
-    arrays = {f"d_{k}": v for k, v in art.data.items() if isinstance(v, np.ndarray)}
+    arrays: dict[str, Any] = {f"d_{k}": v for k, v in art.data.items() if isinstance(v, np.ndarray)}
     scalars = {k: v for k, v in art.data.items() if not isinstance(v, np.ndarray)}
     path = _path(art.kind, art.key)
     with atomic_open(path, "wb") as fh:
-        np.savez_compressed(fh, header=np.array(json.dumps({**art.header(), "scalars": scalars})),
-                            **arrays)
+        arrays["header"] = np.array(json.dumps({**art.header(), "scalars": scalars}))
+        np.savez_compressed(fh, **arrays)
     return path
 
 

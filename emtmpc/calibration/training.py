@@ -28,7 +28,7 @@ def training_contexts(setup: Any, test_stages: Any, train: Sequence[str] | None,
     from emtmpc.resources import shipped_names
 
     explicit = train is not None
-    names = list(train) if explicit else shipped_names("cycles")
+    names = list(train) if train is not None else shipped_names("cycles")
     out = []
     for name in names:
         c = make_context(name, vehicle=setup.vehicle_cfg, ahp=setup.ahp_name, patterns=setup.pattern_cfg,
