@@ -444,7 +444,7 @@ def _run_in_process(spec, opts: RunOptions, profile: FaultProfile | None,
         if thread.is_alive():
             stop.set()
             thread.join(opts.stop_timeout_s)
-    work.cleanup()
+        work.cleanup()
     if "error" in out:
         err = out["error"]
         raise err if isinstance(err, EmtError) else CANError(f"controller node failed: {err!r}")
