@@ -116,13 +116,13 @@ def charge_value_g_per_kwh(doc: Mapping[str, Any]) -> float | None:
 
 
 def _equiv_definition(doc: Mapping[str, Any]) -> str:
-    from emtmpc.accounting import fuel_equiv_definition
+    from emtmpc.calibration.accounting import fuel_equiv_definition
 
     return fuel_equiv_definition(charge_value_g_per_kwh(doc))
 
 
 def _sustain_definition(doc: Mapping[str, Any]) -> str:
-    from emtmpc.accounting import SUSTAIN_WINDOW
+    from emtmpc.calibration.accounting import SUSTAIN_WINDOW
 
     return (f"SOC_end − SOC_0; a run is charge-sustaining when it ends within SOC_0 ± "
             f"{SUSTAIN_WINDOW:g} (the DP's final window); * marks one that is not")
@@ -210,7 +210,7 @@ def story(doc: Mapping[str, Any]) -> list[str]:
     objective and the benchmark's DP; who is how far from the DP in the objective's own measure
     (V-cost under ``paper``, SOC-corrected fuel under ``fuel``), the other beside it; which runs
     do not sustain charge; λ and where it came from."""
-    from emtmpc.accounting import SUSTAIN_WINDOW
+    from emtmpc.calibration.accounting import SUSTAIN_WINDOW
 
     objective = objective_of(doc)
     paper = objective != "fuel"

@@ -17,7 +17,7 @@ estimator and its initial SOC guess::
 
 :func:`build_sweep` turns (cases x strategies) on one cycle into a sweep of the sweep machinery
 (:mod:`emtmpc.sweep`: local process pool or Dask, one record per finished run, resumable); each
-run reports its own true-plant DP (``metrics.true_dp``, :func:`emtmpc.accounting.dp_reference`).
+run reports its own true-plant DP (``metrics.true_dp``, :func:`emtmpc.calibration.accounting.dp_reference`).
 :func:`collect` makes one record per (case, strategy) with the gap to that case's true-plant DP;
 :func:`check_targets` evaluates the issue's targets on them; :func:`heatmap_png` and
 :func:`heatmap_figure` draw the matrix. See docs/robustness.md.

@@ -86,7 +86,7 @@ def test_soc0_reaches_every_part_of_a_run(tmp_path):
     assert abs(m["soc_final"] - 0.4) <= 0.01 + 1e-9 and m["charge_sustaining"]
     # the charge correction uses the run's SOC_0: fuel_equiv = fuel + lambda (0.4 - soc_final)
     # and the marginal value of charge is the DP's at the run's SOC_0 (accounting.charge_value)
-    from emtmpc.accounting import charge_value
+    from emtmpc.calibration.accounting import charge_value
 
     cv = charge_value(ctx)
     assert cv.soc0 == 0.4

@@ -158,14 +158,16 @@ def _against_paper(metrics: dict[str, dict[str, Any]], ctx, objective: str) -> d
     """The paper's comparison (§6.2: DP against a rule-based strategy) on this cycle, in
     SOC-corrected fuel: each DP run of the comparison against each rule, and the lossless floor
     (the cycle's traction and electric energy at the engine's best BSFC: no strategy beats it)."""
-    from emtmpc.accounting import lossless_floor_g
+    from emtmpc.calibration.accounting import lossless_floor_g
     from emtmpc.units import fuel_g_to_l
 
     density = ctx.vehicle_cfg.objective.diesel_density_kg_l
     floor = lossless_floor_g(ctx)
     out: dict[str, Any] = {"lossless_floor_g": floor, "lossless_floor_l": float(fuel_g_to_l(floor, density)),
                            "comparisons": []}
-    dp_label = {"dp": f"DP ({'fuel only' if objective == 'fuel' else 'V, the paper'})", "dp-fuel": "DP (fuel only)"}
+    from emtmpc.control import label
+
+    dp_label = {d: label(d, objective) for d in ("dp", "dp-fuel")}
     for d in ("dp", "dp-fuel"):
         for r in ("rule-paper", "rule"):
             md, mr = metrics.get(d), metrics.get(r)

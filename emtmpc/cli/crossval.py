@@ -86,9 +86,12 @@ def _one_cycle(name: str, objective: str, soc0: float | None, shipped: list[str]
                ablations: dict[str, dict[str, Any]], tmp: Path, progress) -> dict[str, Any]:
     """One test cycle: the causal MPC's cost-to-go and A-ECMS trained on ``training_set``, both
     handed to the runs (a cost-to-go file, an ECMS object), so no default exclusion by name acts."""
+    from emtmpc.calibration import prepare
+    from emtmpc.calibration.costtogo import causal_terminal_for
     from emtmpc.control import make_controller
-    from emtmpc.control.mpc import causal_terminal_for
-    from emtmpc.sim.build import build_context, build_setup
+    from emtmpc.control.ecms import load_ecms_config
+    from emtmpc.control.setup import ECMSTuningNeed
+    from emtmpc.sim.build import base_setup, build_context
     from emtmpc.sim.loop import simulate
     from emtmpc.sim.spec import RunSpec
 
@@ -97,10 +100,10 @@ def _one_cycle(name: str, objective: str, soc0: float | None, shipped: list[str]
     # trained on the shipped cycles whose content differs from this one's (by hash, not name)
     train = training_set(name, shipped)
     train_names = [n for n, _ in train]
-    setup = build_setup(base, ctx, oracle=False)
+    setup = base_setup(base, ctx)
     specs = {s: base.replace(strategy=s) for s in names}
     if "mpc" in specs:
-        term = causal_terminal_for(setup, train=train_names)
+        term = causal_terminal_for(setup, train=train_names, test_stages=ctx.stages)
         term_file = term.save(tmp / f"causal-{len(list(tmp.iterdir()))}.npz")
         specs["mpc"] = specs["mpc"].replace(causal=str(term_file))
     for label, change in ablations.items():
@@ -109,7 +112,11 @@ def _one_cycle(name: str, objective: str, soc0: float | None, shipped: list[str]
     for label, spec in specs.items():
         if progress:
             progress(f"running {label} on {name} (objective {objective})")
-        strategy = make_controller("ecms", setup, train=train_names) if label == "ecms" else None
+        strategy = None
+        if label == "ecms":
+            need = ECMSTuningNeed(config=load_ecms_config("ecms"), train=tuple(train_names))
+            strategy = make_controller("ecms", prepare(setup, [need], ctx, strategy="ecms"),
+                                       {"train": train_names})
         res[label] = simulate(spec, ctx=ctx, strategy=strategy).metrics
     dp = res["dp"]
     test_hash = content_hash(name)

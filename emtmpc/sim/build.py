@@ -1,8 +1,9 @@
 """From a :class:`~emtmpc.sim.spec.RunSpec` to the two nodes of a run.
 
 :func:`build_context` loads what the plant side runs on (cycle, vehicle, weights);
-:func:`build_setup` the controller side's calibration (no cycle arrays; the oracle input only for
-the strategies and previews that declare it); :func:`build_plant_node` and
+:func:`build_setup` the controller side's setup: the calibration its strategy's registry entry
+declares (:func:`emtmpc.calibration.prepare`; no cycle arrays; the oracle input only for the
+strategies and previews that declare it); :func:`build_plant_node` and
 :func:`build_controller_node` the nodes. The CAN processes call the same functions on the same
 spec, each on its own side.
 """
@@ -12,11 +13,13 @@ from __future__ import annotations
 import logging
 from typing import Any
 
+from emtmpc.calibration import prepare, setup_from_context
 from emtmpc.context import StrategyContext, make_context
-from emtmpc.control import ORACLE_STRATEGIES, make_controller
+from emtmpc.control import make_controller
+from emtmpc.control import strategy as strategy_entry
 from emtmpc.control.base import Controller
 from emtmpc.control.rule import RuleController, load_rule_config
-from emtmpc.control.setup import ControllerSetup, setup_from_context
+from emtmpc.control.setup import ControllerSetup, OracleDPNeed
 from emtmpc.errors import ConfigError
 from emtmpc.sim.controller_node import ControllerNode
 from emtmpc.sim.plant import PlantOptions, true_context
@@ -73,18 +76,96 @@ def check_spec(spec: RunSpec, where: str) -> None:
             raise ConfigError(line or f"{where}: dp: {exc.errors()[0]['msg']}") from None
 
 
-def needs_oracle(spec: RunSpec) -> bool:
-    """Whether the run's controller reads the cycle under test (declared, never implicit)."""
-    return (spec.strategy in ORACLE_STRATEGIES or spec.preview_kind == "perfect"
-            or (spec.strategy.startswith("mpc") and spec.mpc.get("terminal") == "oracle"))
+def needs_oracle(spec: RunSpec, setup: ControllerSetup | None = None) -> bool:
+    """Whether the run's controller reads the cycle under test (declared, never implicit): an
+    oracle strategy, the perfect preview, or options whose calibration needs the DP of the cycle
+    under test (the causal MPC with ``terminal = "oracle"``)."""
+    entry = strategy_entry(spec.strategy)
+    if entry.oracle or spec.preview_kind == "perfect":
+        return True
+    if setup is None:
+        return False
+    opts = entry.options_from_spec(spec)
+    return any(isinstance(n, OracleDPNeed) for n in entry.needs(setup, opts))
 
 
-def build_setup(spec: RunSpec, ctx: StrategyContext, *, oracle: bool | None = None) -> ControllerSetup:
-    """The controller's calibration; the oracle input when the spec needs it (``oracle=False``
-    refuses it: the strategy then fails with a ConfigError naming what it needs)."""
-    want = needs_oracle(spec) if oracle is None else oracle
-    return setup_from_context(ctx, load_rule_config(spec.rule_config), objective=spec.objective,
-                              oracle=want)
+def base_setup(spec: RunSpec, ctx: StrategyContext) -> ControllerSetup:
+    """The controller's setup without calibration (model, patterns, weights, rule thresholds)."""
+    return setup_from_context(ctx, load_rule_config(spec.rule_config), objective=spec.objective)
+
+
+def build_setup(spec: RunSpec, ctx: StrategyContext, *, oracle: bool | None = None,
+                progress: Any = None) -> ControllerSetup:
+    """The controller's setup with the calibration its strategy declared (computed or loaded by
+    :func:`emtmpc.calibration.prepare`, the cycle under test excluded from every training set by
+    content) and the oracle input when the spec needs it (``oracle=False`` refuses it: the
+    strategy then fails with a ConfigError naming what it needs)."""
+    setup = base_setup(spec, ctx)
+    entry = strategy_entry(spec.strategy)
+    opts = entry.options_from_spec(spec)
+    want = needs_oracle(spec, setup) if oracle is None else oracle
+    return prepare(setup, entry.needs(setup, opts), ctx, oracle=want, strategy=spec.strategy,
+                   progress=progress)
+
+
+# ---------------------------------------------------------------------- handing a setup over
+def setup_from_spec(spec: RunSpec, *, dt: float, cycle_name: str = "") -> ControllerSetup:
+    """The controller's setup from the spec's configuration files alone (vehicle with its
+    overrides, pattern config, AHP weights, rule thresholds) and the given stage length: what a
+    controller process builds without the cycle file (the calibration comes from a manifest)."""
+    from pathlib import Path
+
+    from emtmpc.ahp import load_ahp, pattern_weights
+    from emtmpc.config import load_patterns, load_vehicle
+    from emtmpc.context import explicit_weights
+    from emtmpc.model.emt import EMTModel
+
+    vcfg = load_vehicle(spec.vehicle, spec.vehicle_overrides or None)
+    aw = (pattern_weights(load_ahp(spec.ahp)) if spec.ahp_weights is None
+          else explicit_weights({str(k): v for k, v in spec.ahp_weights.items()}))
+    for w in aw.values():
+        w.setflags(write=False)
+    return ControllerSetup(vehicle_cfg=vcfg, model=EMTModel.from_config(vcfg), pattern_cfg=load_patterns(spec.patterns),
+                           ahp_weights=aw, rule_cfg=load_rule_config(spec.rule_config), dt=float(dt),
+                           vehicle_name=Path(str(spec.vehicle)).stem, ahp_name=Path(str(spec.ahp)).stem,
+                           objective=spec.objective, cycle_name=cycle_name)
+
+
+def write_controller_setup(spec: RunSpec, path: Any, ctx: StrategyContext | None = None,
+                           progress: Any = None) -> dict[str, Any]:
+    """Prepare the controller's setup of ``spec`` here (where the cycle is) and write its
+    manifest to ``path`` (JSON; the artifacts go to the store of the user cache folder): what
+    the parent of a CAN HIL run hands to the controller process. Returns the manifest."""
+    import json
+
+    from emtmpc.calibration.handover import manifest
+    from emtmpc.io import write_atomic
+
+    ctx = ctx or build_context(spec)
+    doc = manifest(build_setup(spec, ctx, progress=progress), ctx.stages.n)
+    doc["spec_hash"] = spec.spec_hash()
+    write_atomic(path, json.dumps(doc, indent=1, sort_keys=True))
+    return doc
+
+
+def read_controller_setup(spec: RunSpec, path: Any) -> tuple[ControllerSetup, dict[str, Any]]:
+    """The setup a manifest of :func:`write_controller_setup` describes, rebuilt without the
+    cycle file; a ConfigError when it was written for another spec."""
+    import json
+
+    from emtmpc.calibration.handover import restore
+
+    try:
+        doc = json.loads(open(path, encoding="utf-8").read())
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the controller setup: {exc.strerror}") from None
+    except ValueError as exc:
+        raise ConfigError(f"{path}: not a controller setup (JSON: {exc})") from None
+    if doc.get("spec_hash") != spec.spec_hash():
+        raise ConfigError(f"{path}: written for spec {str(doc.get('spec_hash'))[:12]}..., the run's "
+                          f"spec is {spec.spec_hash()[:12]}...")
+    base = setup_from_spec(spec, dt=float(doc.get("dt", 1.0)))
+    return restore(base, doc, where=str(path)), doc
 
 
 def plant_options(spec: RunSpec) -> PlantOptions:
@@ -126,26 +207,6 @@ def run_horizon(spec: RunSpec, n_stages: int) -> int:
     return h
 
 
-def strategy_options(spec: RunSpec, fallback: RuleController, horizon: int | None = None) -> dict[str, Any]:
-    """The options the spec gives the strategy's factory (``horizon``: the run's, see
-    :func:`run_horizon`; default the spec's)."""
-    name = spec.strategy
-    if name.startswith("mpc"):
-        from emtmpc.control.mpc import load_mpc_config
-
-        overrides = {**spec.mpc, "horizon": spec.effective_horizon if horizon is None else horizon}
-        opts: dict[str, Any] = {"config": load_mpc_config(spec.mpc_config, **overrides),
-                                "fallback": fallback}
-        if spec.causal:
-            opts["causal_file"] = spec.causal
-        return opts
-    if name in ("rule",):
-        return {"config": spec.rule_config}
-    if name in ("dp", "dp-fuel"):
-        return {"dp": dict(spec.dp), "objective": spec.objective}
-    return {}
-
-
 def build_controller_node(spec: RunSpec, ctx: StrategyContext | None = None, *,
                           oracle: bool | None = None, realtime: bool = False,
                           strategy: Controller | None = None) -> ControllerNode:
@@ -153,10 +214,24 @@ def build_controller_node(spec: RunSpec, ctx: StrategyContext | None = None, *,
     ``strategy`` replaces the spec's strategy by an object the caller built."""
     ctx = ctx or build_context(spec)
     setup = build_setup(spec, ctx, oracle=oracle)
+    return controller_node_from_setup(spec, setup, realtime=realtime, strategy=strategy, n_stages=ctx.n)
+
+
+def controller_node_from_setup(spec: RunSpec, setup: ControllerSetup, *, realtime: bool = False,
+                               strategy: Controller | None = None,
+                               n_stages: int | None = None) -> ControllerNode:
+    """The controller node of ``spec`` from a prepared setup (no cycle: what a controller
+    process builds from the setup its parent hands over). ``n_stages``, the run's length where
+    known, clips the horizon (:func:`run_horizon`)."""
+    if n_stages is not None:
+        h = run_horizon(spec, n_stages)
+        if h != spec.effective_horizon:
+            spec = spec.replace(horizon=h)
+    horizon = spec.effective_horizon
     fallback = RuleController(setup.model, setup.rule_cfg, source="fallback-rule")
-    horizon = run_horizon(spec, ctx.n)
     if strategy is None:
-        strategy = make_controller(spec.strategy, setup, **strategy_options(spec, fallback, horizon))
+        entry = strategy_entry(spec.strategy)
+        strategy = make_controller(spec.strategy, setup, entry.options_from_spec(spec))
     if spec.name:
         strategy.name = spec.name
     estimator = None

@@ -149,7 +149,7 @@ def _true_dp(metrics: dict[str, Any], plant_ctx: StrategyContext) -> None:
     """``metrics["true_dp"]``: the fuel DP of the plant the run drove (docs/robustness.md), and
     the run's gap to it in percent (``gap_to_true_dp_pct``); a DP that cannot be solved is a
     warning and no entry."""
-    from emtmpc.accounting import dp_reference, gap_pct
+    from emtmpc.calibration.accounting import dp_reference, gap_pct
     from emtmpc.errors import EmtError
 
     try:
@@ -164,7 +164,7 @@ def _true_dp(metrics: dict[str, Any], plant_ctx: StrategyContext) -> None:
 def _charge_value(ctx: StrategyContext):
     """The cycle's marginal value of charge (disk-cached fuel-mode DP); None, with a warning,
     where the DP cannot give one (e.g. a cycle the vehicle cannot drive)."""
-    from emtmpc.accounting import charge_value
+    from emtmpc.calibration.accounting import charge_value
     from emtmpc.errors import EmtError
 
     try:

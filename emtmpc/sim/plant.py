@@ -42,7 +42,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, fields, replace
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
 from pydantic import Field, ValidationError
@@ -53,7 +53,9 @@ from emtmpc.cycles import make_stages
 from emtmpc.errors import ConfigError
 from emtmpc.messages import Command
 from emtmpc.model.emt import EMTModel, OperatingPoint, reasons
-from emtmpc.sim.spec import PlantTruth
+
+if TYPE_CHECKING:              # the spec's type only: the plant side must not reach the spec's
+    from emtmpc.sim.spec import PlantTruth     # strategy registry at run time
 
 log = logging.getLogger(__name__)
 
@@ -322,5 +324,5 @@ def true_context(ctx: StrategyContext, truth: PlantTruth | None) -> StrategyCont
     weights = stage_weights(stages.pattern, ctx.ahp_weights)
     weights.setflags(write=False)
     log.info("true plant: %s", {k: v for k, v in truth.model_dump().items()
-                                if v != PlantTruth.model_fields[k].default})
+                                if v != type(truth).model_fields[k].default})
     return replace(ctx, vehicle_cfg=vcfg, model=model, cycle=cycle, stages=stages, weights=weights)
