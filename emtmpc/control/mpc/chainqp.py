@@ -396,7 +396,8 @@ def _fills(q, reg, width, FT, FY, n, x, s_out):
 
 @njit(cache=True, error_model="numpy")
 def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd,
-                store, store_n, store_d, u_prev, half, use_prev, info):
+                store, store_n, store_d, u_prev, half, use_prev, info, c_lo, c_hi, band, w0T,
+                w0Y, w0d):
     """Solve the chain QP given by the vectors of :func:`emtmpc.control.mpc.qp.vectors` exactly;
     the primal solution into ``x``. ``lay`` = (b0, delta, delta_t, reg, reg_u, slack_lin,
     slack_quad). Scratch (see :class:`ChainQP`): ``work`` (6, C), ``E`` (2 max(M, MT),) int,
@@ -406,7 +407,18 @@ def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd
     around the previous plan ``u_prev`` (H,) shifted one step; its solution is used only if no
     window bound is active at it (then it is the unrestricted optimum, see :class:`ChainQP`),
     else the chain is solved again on the whole reach; ``info[0]`` is set to the number of
-    passes (1 or 2). Returns a status code (OK, EMPTY_DOMAIN, CAPACITY, NOT_FINITE)."""
+    passes (1 or 2).
+
+    For the exact command (:meth:`ChainQP.choose`): ``[c_lo, c_hi]`` is the range of the
+    stage-0 increments of the real decisions (+inf, -inf: none), by which the reach of every
+    step is widened (the QP's own bounds are unchanged), so that the step-0 cost-to-go
+    ``W_0 = g_0 + Q_1`` is exact at every decision; ``band`` > 0 is the largest distance of a
+    decision's z_0 from the plan's: step 0 is then not windowed, and the windowed solution is
+    accepted only if every window holds the plan's SOC +- ``band`` strictly inside (the optimal
+    continuation from another z_0 moves by at most |dz_0|: the chain's policy is monotone and
+    1-Lipschitz, so W_0 is then exact at every decision too). ``W_0``'s derivative graph is
+    written to ``w0T, w0Y`` with ``w0d`` = (n, its four end-ray entries).
+    Returns a status code (OK, EMPTY_DOMAIN, CAPACITY, NOT_FINITE)."""
     b0, delta, delta_t, reg, reg_u, sl, sq = lay[0], lay[1], lay[2], lay[3], lay[4], lay[5], lay[6]
     i_s = H
     iz = H + H * M
@@ -456,13 +468,13 @@ def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd
     zc = z_now
     windowed = False
     for j in range(H):
-        acc_lo += lo[rb + j]
-        acc_hi += hi[rb + j]
+        acc_lo += min(lo[rb], c_lo) if j == 0 else lo[rb + j]
+        acc_hi += max(hi[rb], c_hi) if j == 0 else hi[rb + j]
         reach_lo[j] = acc_lo
         reach_hi[j] = acc_hi
         zc += u_prev[min(j + 1, H - 1)]
-        win_lo[j] = zc - half[j] if use_prev else -_INF
-        win_hi[j] = zc + half[j] if use_prev else _INF
+        win_lo[j] = zc - half[j] if use_prev and not (j == 0 and band > 0.0) else -_INF
+        win_hi[j] = zc + half[j] if use_prev and not (j == 0 and band > 0.0) else _INF
         if win_lo[j] > acc_lo or win_hi[j] < acc_hi:
             windowed = True
     st = OK
@@ -473,7 +485,8 @@ def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd
             r_lo[j] = max(reach_lo[j], win_lo[j]) if use else reach_lo[j]
             r_hi[j] = min(reach_hi[j], win_hi[j]) if use else reach_hi[j]
         st = _backward_forward(H, M, MT, delta, delta_t, reg, sl, sq, c2, q, lo, hi, x, work, E,
-                               FT, FY, fT, fY, fn, fd, store, store_n, store_d, r_lo, r_hi)
+                               FT, FY, fT, fY, fn, fd, store, store_n, store_d, r_lo, r_hi,
+                               w0T, w0Y, w0d)
         if not use:
             break
         if st == OK:
@@ -482,8 +495,8 @@ def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd
             for j in range(H):
                 z = x[iz + j]
                 tol = 1e-9 * (1.0 + abs(z))
-                if (r_lo[j] > reach_lo[j] and z <= r_lo[j] + tol) or \
-                        (r_hi[j] < reach_hi[j] and z >= r_hi[j] - tol):
+                if (r_lo[j] > reach_lo[j] and z - band <= r_lo[j] + tol) or \
+                        (r_hi[j] < reach_hi[j] and z + band >= r_hi[j] - tol):
                     active = True
                     break
             if not active:
@@ -498,9 +511,10 @@ def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd
 
 @njit(cache=True, error_model="numpy")
 def _backward_forward(H, M, MT, delta, delta_t, reg, sl, sq, c2, q, lo, hi, x, work, E,
-                      FT, FY, fT, fY, fn, fd, store, store_n, store_d, r_lo, r_hi):
+                      FT, FY, fT, fY, fn, fd, store, store_n, store_d, r_lo, r_hi, w0T, w0Y, w0d):
     """The DP proper on the SOC intervals [r_lo_j, r_hi_j]: backward over the cost-to-go
-    graphs, forward over the plan, the full primal vector into ``x``. Returns a status."""
+    graphs, forward over the plan, the full primal vector into ``x``; W_0's derivative graph
+    into ``w0T, w0Y, w0d``. Returns a status."""
     i_s = H
     iz = H + H * M
     ilo = iz + H
@@ -563,6 +577,15 @@ def _backward_forward(H, M, MT, delta, delta_t, reg, sl, sq, c2, q, lo, hi, x, w
             WT = Tc
             WY = Yc
             dW = dc
+        if j == 0:                    # W_0 = g_0 + Q_1 (H = 1: g_0 + T), for the exact command
+            if n1 > w0T.shape[0]:
+                return CAPACITY
+            for i in range(n1):
+                w0T[i] = WT[i]
+                w0Y[i] = WY[i]
+            w0d[0] = n1
+            for i in range(4):
+                w0d[1 + i] = dW[i]
         # (dW_j)^-1 is (WY -> WT); (dQ_j)^-1 = (dW_j)^-1 + reflected (df_j)^-1
         dW_inv[0] = dW[1]
         dW_inv[1] = dW[0]
@@ -603,6 +626,63 @@ def _backward_forward(H, M, MT, delta, delta_t, reg, sl, sq, c2, q, lo, hi, x, w
     nT = _fill_graph(q[it:it + MT], reg, zt0, delta_t, Tb, Yb, E, db)
     _fills(q[it:it + MT], reg, delta_t, Tb, Yb, nT, z, x[it:it + MT])
     return OK
+
+
+@njit(cache=True, error_model="numpy")
+def choose_exact(px, py, n, z_now, scale, w0T, w0Y, w0d, C):
+    """The exact command: the index t < n minimising ``scale * py[t] + W_0(z_now + px[t])``
+    (the first one on an exact tie), W_0 integrated from its derivative graph (``w0T`` SOC,
+    ``w0Y`` marginal cost, ``w0d`` as :func:`chain_solve` writes it; W_0 is continuous and
+    piecewise quadratic, so the trapezoid rule on each linear piece of its derivative is
+    exact). ``C`` (>= n_w) is scratch. A decision outside W_0's domain (beyond round-off) is
+    never chosen; returns -1 if every one is."""
+    nw = int(w0d[0])
+    C[0] = 0.0
+    for i in range(1, nw):
+        C[i] = C[i - 1] + (w0T[i] - w0T[i - 1]) * 0.5 * (w0Y[i] + w0Y[i - 1])
+    lo_ray = w0d[1] != 0.0
+    hi_ray = w0d[3] != 0.0
+    best = -1
+    best_v = _INF
+    for t in range(n):
+        z = z_now + px[t]
+        tol = 1e-9 * (1.0 + abs(z))
+        if z < w0T[0]:
+            if not lo_ray and z < w0T[0] - tol:
+                continue
+            if lo_ray:
+                p = w0Y[0] - (w0T[0] - z) * (w0d[2] / w0d[1])
+                w = -(w0T[0] - z) * 0.5 * (w0Y[0] + p)
+            else:
+                w = 0.0
+        elif z > w0T[nw - 1]:
+            if not hi_ray and z > w0T[nw - 1] + tol:
+                continue
+            if hi_ray:
+                p = w0Y[nw - 1] + (z - w0T[nw - 1]) * (w0d[4] / w0d[3])
+                w = C[nw - 1] + (z - w0T[nw - 1]) * 0.5 * (w0Y[nw - 1] + p)
+            else:
+                w = C[nw - 1]
+        else:
+            a = 0
+            b = nw - 1
+            while b - a > 1:                # w0T[a] <= z <= w0T[b]
+                m = (a + b) >> 1
+                if w0T[m] <= z:
+                    a = m
+                else:
+                    b = m
+            wd = w0T[b] - w0T[a]
+            if wd <= 0.0:
+                w = C[a]
+            else:
+                p = w0Y[a] + (w0Y[b] - w0Y[a]) * ((z - w0T[a]) / wd)
+                w = C[a] + (z - w0T[a]) * 0.5 * (w0Y[a] + p)
+        v = scale * py[t] + w
+        if v < best_v:
+            best_v = v
+            best = t
+    return best
 
 
 class ChainResult:
@@ -664,6 +744,12 @@ class ChainQP:
         self.u_prev = np.zeros(H)
         self.has_prev = False
         self._info = np.zeros(1, dtype=np.int64)
+        self.w0T = np.empty(cap)
+        self.w0Y = np.empty(cap)
+        self.w0d = np.zeros(5)
+        self._C = np.empty(cap)
+        #: the stage-0 decisions' increment range of the next solve (see :meth:`solve`)
+        self.cmd_range: tuple[float, float] | None = None
 
     @property
     def passes(self) -> int:
@@ -674,13 +760,32 @@ class ChainQP:
         """No warm start for the next solve."""
         self.has_prev = False
 
-    def solve(self, c2, q, lo, hi) -> ChainResult:
+    def solve(self, c2, q, lo, hi, cmd_range: tuple[float, float] | None = None) -> ChainResult:
+        """Solve the QP. ``cmd_range`` = (lowest, highest) stage-0 increment of the real
+        decisions [per mille] (default: the attribute ``cmd_range``, which the controller sets
+        each step): then W_0 is made exact over it for :meth:`choose`."""
         L = self.L
+        if cmd_range is None:
+            cmd_range = self.cmd_range
+        if cmd_range is None:
+            c_lo, c_hi, band = _INF, -_INF, 0.0
+        else:
+            c_lo, c_hi = float(cmd_range[0]), float(cmd_range[1])
+            rb = 4 * L.H + 1
+            band = max(hi[rb], c_hi) - min(lo[rb], c_lo)
         st = chain_solve(L.H, L.M, L.MT, self.lay, c2, q, lo, hi, self.x, self.work, self.E,
                          self.FT, self.FY, self.fT, self.fY, self.fn, self.fd, self.store,
                          self.store_n, self.store_d, self.u_prev, self.half,
-                         self.has_prev and self.window is not None, self._info)
+                         self.has_prev and self.window is not None, self._info, c_lo, c_hi,
+                         band, self.w0T, self.w0Y, self.w0d)
         if st == OK:
             self.u_prev[:] = self.x[:L.H]
         self.has_prev = st == OK
         return ChainResult(self.x, int(st))
+
+    def choose(self, px: np.ndarray, py: np.ndarray, n: int, z_now: float, scale: float) -> int:
+        """After a solved QP: the index t < n of the real stage-0 decision (increments ``px``
+        [per mille], unscaled stage costs ``py``) minimising ``scale * py + W_0(z_now + px)``,
+        W_0 the exact step-0 cost-to-go of the last solve (:func:`choose_exact`); -1 if none
+        lies in its domain."""
+        return int(choose_exact(px, py, n, z_now, scale, self.w0T, self.w0Y, self.w0d, self._C))

@@ -1,10 +1,14 @@
-"""Command selection: the QP's planned SOC increment u_0 back to a real decision.
+"""Command selection: from the QP back to a real decision.
 
-The QP plans in SOC increments on the convexified stage cost; its u_0 generally lies between two
-hull vertices. The command is the vertex of the stage-0 hull on the finer command grid nearest
-to u_0 — a decision the model has evaluated as feasible at this demand and SOC, never an
-interpolated one. The hull is taken in the same compiled pass as the QP
-(:meth:`emtmpc.control.mpc.convexify.Convexifier.stage0`), so selecting is a scan of its vertices.
+``command = "exact"`` (the default; :meth:`emtmpc.control.mpc.chainqp.ChainQP.choose`): the
+decision of the command grid minimising its true stage cost plus the chain solver's exact
+step-0 cost-to-go W_0 at the SOC it leads to: the stage-0 problem is solved on the real decision
+grid, not relaxed. ``"nearest"`` (also every fallback-shift): the QP plans in SOC increments on
+the convexified stage cost and its u_0 generally lies between two hull vertices; the command is
+the vertex of the stage-0 hull on the command grid nearest to u_0. Either way it is a decision
+the model has evaluated as feasible at this demand and SOC, never an interpolated one. The
+stage-0 points and their hull are taken in the same compiled pass as the QP
+(:meth:`emtmpc.control.mpc.convexify.Convexifier.stage0`, ``stage0_points``).
 """
 
 from __future__ import annotations
@@ -28,5 +32,8 @@ class CommandSelector:
         return int(nearest_of(hull.dsoc_permille, hull.decision, hull.decision.size, float(u0)))
 
     def select(self, hull: Stage0Hull, u0: float, source: str) -> Command:
-        d = self.decision(hull, u0)
+        return self.command(self.decision(hull, u0), source)
+
+    def command(self, d: int, source: str) -> Command:
+        """The command of decision ``d`` of the command grid."""
         return Command(w_e=float(self.w_cmd[d]), t_e=float(self.t_cmd[d]), source=source)

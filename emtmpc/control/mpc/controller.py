@@ -13,8 +13,10 @@ SOC terminal cost (docs/mpc.md).
 2. **The QP with its status policy** (:class:`~emtmpc.control.mpc.qpsolve.QPStage`): the exact
    chain solver (default) or OSQP (iteration-bounded, warm-started); which results are used,
    and the time budget only under a real-time clock.
-3. **Command selection** (:class:`~emtmpc.control.mpc.command.CommandSelector`): the stage-0 hull
-   vertex (a real decision) nearest to the planned SOC increment.
+3. **Command selection** (:class:`~emtmpc.control.mpc.command.CommandSelector`): ``command =
+   "exact"`` (the default) the real stage-0 decision on the command grid minimising its true
+   stage cost plus the chain solver's exact step-0 cost-to-go W_0 at the SOC it leads to;
+   ``"nearest"`` the stage-0 hull vertex nearest to the planned SOC increment.
 
 On failure: the previous plan shifted by one step, else the rule-based command. Counted,
 logged; the controller never raises inside the loop.
@@ -34,7 +36,7 @@ from pydantic import Field
 from emtmpc.config import _Frozen, load_with_overrides
 from emtmpc.control.base import Command, Observation, Preview
 from emtmpc.control.mpc.command import CommandSelector
-from emtmpc.control.mpc.convexify import Convexifier, Objective
+from emtmpc.control.mpc.convexify import Convexifier, Objective, Stage0Points
 from emtmpc.control.mpc.qp import QPLayout
 from emtmpc.control.mpc.qpsolve import QPStage
 from emtmpc.errors import ConfigError
@@ -86,6 +88,7 @@ class MPCConfig(_Frozen):
     reg: Annotated[float, Field(gt=0, le=1e3)] = 0.01
     reg_u: Annotated[float, Field(gt=0, le=1e3)] = 1.0
     solver: Literal["chain", "osqp"] = "chain"
+    command: Literal["exact", "nearest"] = "exact"
     accept_max_iter: bool = True
     accept_prim_res: Annotated[float, Field(ge=0, le=1e3)] = 1e-2
     accept_dual_res: Annotated[float, Field(ge=0, le=1e9)] = 1.0
@@ -140,6 +143,13 @@ class MPCController:
                                        ctx.ahp_weights, cfg, self.layout, terminal, ctx.soc0, objective)
         self.qp = QPStage(self.layout, cfg, cfg.solver, realtime=realtime)
         self.selector = CommandSelector(self.convexifier.w_cmd, self.convexifier.t_cmd)
+        #: the chain solver whose W_0 the exact command uses (None: nearest vertex; OSQP has no
+        #: W_0, so with solver = "osqp" the command is always the nearest vertex)
+        self._chain = (self.qp.backend.solver if cfg.command == "exact" and cfg.solver == "chain"
+                       else None)
+        if cfg.command == "exact" and self._chain is None:
+            log.info("command = exact needs the chain solver's cost-to-go; solver %s: nearest "
+                     "hull vertex", cfg.solver)
         self.stats = MPCStats()
         self._plan: np.ndarray | None = None
 
@@ -157,6 +167,8 @@ class MPCController:
         self._plan = None
         self.stats = MPCStats()
         self.fallback.reset(soc0)
+        if hasattr(self.terminal, "reset"):        # a terminal with state (price.PricedTerminal)
+            self.terminal.reset(soc0)
 
     def step(self, obs: Observation, preview: Preview) -> Command:
         try:
@@ -208,9 +220,23 @@ class MPCController:
         h = lower_hull(x[0, idx], cost[0, idx], HULL_X_TOL)
         return Stage0Hull(idx[h], x[0, idx[h]])
 
+    def _stage0_points(self, preview: Preview, soc: float) -> Stage0Points:
+        if self.cfg.fast_model:
+            return self.convexifier.stage0_points()
+        x, cost, feas, _ = self.convexifier.reference_stage_costs(preview, soc, "cmd", 1, True)
+        idx = np.flatnonzero(feas[0]) if feas[0].any() else np.arange(x.shape[1])
+        return Stage0Points(np.ascontiguousarray(x[0, idx]), np.ascontiguousarray(cost[0, idx]), idx)
+
     def _step(self, obs: Observation, preview: Preview) -> Command:
         t0 = time.perf_counter()
+        if hasattr(self.terminal, "advance"):      # the price's online adaptation, once a step
+            self.terminal.advance(float(obs.soc), float(preview.dt))
         data = self.build_qp(obs.k, float(obs.soc), preview)
+        pts = None
+        if self._chain is not None:
+            pts = self._stage0_points(preview, float(obs.soc))
+            self._chain.cmd_range = ((float(pts.dsoc_permille.min()), float(pts.dsoc_permille.max()))
+                                     if pts.decision.size else None)
         t1 = time.perf_counter()
         out = self.qp.solve(data)
         st = self.stats
@@ -223,6 +249,11 @@ class MPCController:
         L = self.layout
         if out.failure is None and out.x is not None:
             self._plan = np.array(out.x[L.iu:L.iu + L.H])
+            if pts is not None and pts.decision.size:
+                t = self._chain.choose(pts.dsoc_permille, pts.cost, pts.decision.size,
+                                       float(data.l[L.H]), self.cfg.cost_scale)
+                if t >= 0:
+                    return self.selector.command(int(pts.decision[t]), "qp")
             return self.selector.select(hull, float(self._plan[0]), "qp")
         self._count(st.failures, out.failure or "unknown")
         log.info("MPC step %d: solve failed (%s)", obs.k, out.failure)

@@ -68,12 +68,13 @@ def linearise_step(params, bits, cols, col_mask, cols_cmd, col_mask_cmd,
                    pv, pf, ppc, ppat, wtable, wblend, use_blend, soc, dt, cst, ignore_bits,
                    breaks, zrel, tvals,
                    rows, w, grid, mask, slopes, u_lo, u_hi, nv, c2, q, lo, hi,
-                   grid1, mask1, fs, isc, hull_d, hull_x):
+                   grid1, mask1, fs, isc, hull_d, hull_x, npts):
     """One step's linearisation into the preallocated arrays (see :class:`Convexifier`):
     preview rows (held at the last row beyond the preview), weights, model grid, stage costs
     and their hulls, terminal slopes, ``c2, q, l, u``; and the stage-0 hull on the command
-    grid. ``fs`` (5, Dmax) float and ``isc`` (4, Dmax + 1) int are scratch. Returns the number
-    of stage-0 hull vertices."""
+    grid. ``fs`` (5, Dmax) float and ``isc`` (4, Dmax + 1) int are scratch; after the call
+    ``fs[0], fs[1], isc[0]`` hold the stage-0 decisions' increments, costs and indices, their
+    number in ``npts[0]``. Returns the number of stage-0 hull vertices."""
     H = rows.shape[1]
     M = slopes.shape[1]
     MT = zrel.size - 1
@@ -130,7 +131,7 @@ def linearise_step(params, bits, cols, col_mask, cols_cmd, col_mask_cmd,
                             grid1[OUT_P_AMAX], grid1[OUT_P_BMAX], p1, grid1[OUT_SHORTFALL], mask1,
                             rows[0, :1], rows[1, :1], rows[2, :1], w[:1], dt, gamma1, j1max,
                             sf_pen, ignore_bits, HULL_X_TOL, px, py, pidx, order, counts, hull,
-                            hull_d, hull_x)
+                            hull_d, hull_x, npts)
 
 
 @dataclass(frozen=True)
@@ -155,6 +156,17 @@ class Stage0Hull:
 
     decision: np.ndarray
     dsoc_permille: np.ndarray
+
+
+@dataclass(frozen=True)
+class Stage0Points:
+    """Every real stage-0 decision a command may be (the points the stage-0 hull is taken of:
+    feasible, with full traction if any is): SOC increment [per mille], unscaled stage cost and
+    decision index into the command grid, in decision order."""
+
+    dsoc_permille: np.ndarray
+    cost: np.ndarray
+    decision: np.ndarray
 
 
 class Convexifier:
@@ -227,6 +239,7 @@ class Convexifier:
         self._isc = np.empty((4, Dmax + 1), dtype=np.int64)
         self._hull_d = np.empty(Dc, dtype=np.int64)
         self._hull_x = np.empty(Dc)
+        self._npts = np.zeros(1, dtype=np.int64)
         self.n_hull = 0
         # q, l, u with their fixed entries (slack prices, fill and slack bounds, soft SOC
         # bounds) written once by the reference builder; the pass overwrites the rest
@@ -252,13 +265,18 @@ class Convexifier:
             self._blend, float(soc), float(preview.dt), self._cst, SOC_WINDOW, self.breaks, self.zrel,
             tvals, self._rows, self._w, self._grid, self._mask, self._slopes, self._u_lo,
             self._u_hi, self._nv, self._c2, self._q, self._lo, self._hi, self._grid1, self._mask1,
-            self._fs, self._isc, self._hull_d, self._hull_x)
+            self._fs, self._isc, self._hull_d, self._hull_x, self._npts)
         return self.data
 
     def stage0(self) -> Stage0Hull:
         """The stage-0 hull of the last :meth:`build` (views)."""
         n = self.n_hull
         return Stage0Hull(self._hull_d[:n], self._hull_x[:n])
+
+    def stage0_points(self) -> Stage0Points:
+        """The stage-0 decisions of the last :meth:`build` (views)."""
+        n = int(self._npts[0])
+        return Stage0Points(self._fs[0, :n], self._fs[1, :n], self._isc[0, :n])
 
     @property
     def slopes(self) -> np.ndarray:

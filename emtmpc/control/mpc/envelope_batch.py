@@ -297,12 +297,15 @@ def envelope_rows_into(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, 
 @njit(cache=True, error_model="numpy")
 def stage0_hull_into(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc, w,
                      dt, gamma1, j1max, sf_pen_per_w, ignore_bits, x_tol, px, py, pidx, order,
-                     counts, hull, hull_d, hull_x):
+                     counts, hull, hull_d, hull_x, npts):
     """Row 0's hull vertices as decision indices (``hull_d``) and SOC increments (``hull_x``),
     by increasing increment: the lower hull (envelope.lower_hull) of the points
-    stage_cost_into selects and prices. Returns their number."""
+    stage_cost_into selects and prices. Returns their number; the points themselves stay in
+    ``px, py, pidx`` (in decision order), their number in ``npts[0]`` (the exact command's
+    candidates)."""
     n = row_points_into(0, dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
                         w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, px, py, pidx)
+    npts[0] = n
     m = lower_hull_into(px, py, n, x_tol, order, counts, hull)
     for t in range(m):
         hull_d[t] = pidx[hull[t]]
