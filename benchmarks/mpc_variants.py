@@ -1,8 +1,9 @@
-"""MPC variants against the DP under the fuel objective: the table of docs/mpc.md
-("Where the 0.15 points go").
+"""MPC variants against the DP: the tables of docs/mpc.md ("Where the oracle's 0.2-0.5 % went",
+"The causal MPC").
 
     python benchmarks/mpc_variants.py                   # every variant, every shipped cycle
-    python benchmarks/mpc_variants.py --cycles reference --variants oracle-small-reg,ecms
+    python benchmarks/mpc_variants.py --cycles reference --variants oracle-old,oracle,ecms
+    python benchmarks/mpc_variants.py --objective paper --metric cost_v_vs_dp_pct --variants oracle
 
 Each causal MPC is trained on the shipped cycles other than the one under test (what
 ``emt crossval`` does); the figure is the SOC-corrected fuel above the fuel DP's, in %, with
@@ -21,30 +22,41 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:          # run from a checkout: the checkout's package first
     sys.path.insert(0, str(ROOT))
 
+#: the formulation before issue 19: the QP weights sized for OSQP, the nearest hull vertex as the
+#: command, the stationary causal cost-to-go
+OLD = {"mpc.reg": 0.01, "mpc.reg_u": 1.0, "mpc.command": "nearest", "mpc.terminal": "causal"}
 SMALL = {"mpc.reg": 1e-4, "mpc.reg_u": 1e-4}
+ORACLE = {"strategy": "mpc-oracle"}
 VARIANTS: dict[str, dict] = {
-    "causal": {},
-    "oracle": {"strategy": "mpc-oracle"},
-    "oracle-small-reg": {"strategy": "mpc-oracle", **SMALL},
-    "causal-small-reg": SMALL,
-    "causal-reg_u-0.3": {"mpc.reg": 1e-4, "mpc.reg_u": 0.3},
-    "causal-reg-1e-4": {"mpc.reg": 1e-4},
-    "no-terminal-small-reg": {"mpc.terminal": "none", **SMALL},
-    "oracle-H1": {"strategy": "mpc-oracle", "horizon": 1},
-    "causal-cmd-37x41": {"mpc.n_speed_cmd": 37, "mpc.n_torque_cmd": 41},
+    # the oracle MPC (V* terminal, perfect preview), term by term (docs/mpc.md, "Where the
+    # oracle's 0.2-0.5 % went")
+    "oracle-old": {**ORACLE, **OLD},
+    "oracle-small-reg-nearest": {**ORACLE, **OLD, **SMALL},
+    "oracle-old-reg-exact": {**ORACLE, **OLD, "mpc.command": "exact"},
+    "oracle": dict(ORACLE),                                      # shipped: small reg, exact command
+    "oracle-reg-1e-6": {**ORACLE, "mpc.reg": 1e-6, "mpc.reg_u": 1e-6},
+    "oracle-hull-19x21": {**ORACLE, "mpc.n_speed": 19, "mpc.n_torque": 21},
+    "oracle-segments-16": {**ORACLE, "mpc.n_segments": 16},
+    "oracle-terminal-24": {**ORACLE, "mpc.n_terminal_segments": 24},
+    "oracle-H1": {**ORACLE, "horizon": 1},
+    # the causal MPC (predicted preview, trained leave-one-out)
+    "causal-old": dict(OLD),
+    "causal-stationary": {"mpc.terminal": "causal"},              # small reg, exact, no price
+    "causal": {},                                                 # shipped: the priced terminal
+    "no-terminal": {"mpc.terminal": "none"},
     "ecms": {"strategy": "ecms"},
 }
 CYCLES = ("reference", "hwfet_tracked", "udds_tracked", "us06_tracked")
 
 
-def run(cycles, variants, progress=print) -> dict:
+def run(cycles, variants, progress=print, objective: str = "fuel") -> dict:
     from emtmpc.sim.build import build_context
     from emtmpc.sim.loop import simulate
     from emtmpc.sim.spec import RunSpec
 
     out: dict = {}
     for cycle in cycles:
-        base = RunSpec(cycle=cycle, objective="fuel")       # type: ignore[arg-type]
+        base = RunSpec(cycle=cycle, objective=objective)     # type: ignore[arg-type]
         ctx = build_context(base)
         dp = simulate(base.replace(strategy="dp"), ctx=ctx).metrics
         for label in variants:
@@ -52,10 +64,12 @@ def run(cycles, variants, progress=print) -> dict:
             spec = base.replace(strategy=change.pop("strategy", "mpc"), name=label, **change)
             m = simulate(spec, ctx=ctx).metrics
             row = {"vs_dp_pct": 100.0 * (m["fuel_equiv_g"] - dp["fuel_equiv_g"]) / dp["fuel_equiv_g"],
+                   "cost_v_vs_dp_pct": 100.0 * (m["cost_v"] - dp["cost_v"]) / abs(dp["cost_v"]),
                    "delta_soc": m["delta_soc"], "charge_sustaining": m["charge_sustaining"],
                    "fallbacks": m["fallbacks"]}
             out.setdefault(label, {})[cycle] = row
-            progress(f"{cycle:15s} {label:24s} {row['vs_dp_pct']:7.3f} %  ΔSOC {row['delta_soc']:+.4f}")
+            progress(f"{cycle:15s} {label:24s} {row['vs_dp_pct']:7.3f} %  V {row['cost_v_vs_dp_pct']:+.4f} %  "
+                     f"ΔSOC {row['delta_soc']:+.4f}")
     return out
 
 
@@ -63,6 +77,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", default=",".join(CYCLES))
     ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--objective", default="fuel", choices=("fuel", "paper"))
+    ap.add_argument("--metric", default="vs_dp_pct", choices=("vs_dp_pct", "cost_v_vs_dp_pct"),
+                    help="the table's figure: SOC-corrected fuel or V-cost against the DP")
     ap.add_argument("--json", action="store_true", help="print the JSON instead of the table")
     a = ap.parse_args()
     cycles, variants = a.cycles.split(","), a.variants.split(",")
@@ -70,14 +87,15 @@ def main() -> int:
     if unknown:
         print(f"unknown variant(s) {unknown}; known: {', '.join(VARIANTS)}", file=sys.stderr)
         return 2
-    res = run(cycles, variants, progress=lambda msg: print(msg, file=sys.stderr, flush=True))
+    res = run(cycles, variants, progress=lambda msg: print(msg, file=sys.stderr, flush=True),
+              objective=a.objective)
     if a.json:
         print(json.dumps(res, indent=1))
         return 0
     print("| variant | " + " | ".join(cycles) + " | mean |")
     print("|---|" + "---:|" * (len(cycles) + 1))
     for label, rows in res.items():
-        vals = [rows[c]["vs_dp_pct"] for c in cycles]
+        vals = [rows[c][a.metric] for c in cycles]
         cells = [f"{v:.3f}" + ("" if rows[c]["charge_sustaining"] else f" (ΔSOC {rows[c]['delta_soc']:+.3f})")
                  for v, c in zip(vals, cycles)]
         print(f"| {label} | " + " | ".join(cells) + f" | {sum(vals) / len(vals):.3f} |")

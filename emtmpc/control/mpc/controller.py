@@ -81,10 +81,14 @@ class MPCConfig(_Frozen):
     slack_penalty: Annotated[float, Field(gt=0, le=1e9)] = 100.0
     #: acts only under a real-time clock (the CAN HIL); 60 s is far beyond any stage period
     time_budget_ms: Annotated[float, Field(gt=0, le=60_000)] = 50.0
-    terminal: Literal["causal", "oracle", "none"] = "causal"
+    terminal: Literal["priced", "causal", "oracle", "none"] = "priced"
     causal_file: str = ""
     blend_weights: bool = False
     fit_exclude_end_s: Annotated[float, Field(ge=0, le=100_000)] = 300.0
+    #: the priced terminal's PI law: candidate gains and offsets of its tuning search
+    price_kp_values: list[Annotated[float, Field(ge=0, le=1e4)]] = [0.0, 10.0, 25.0, 50.0]
+    price_ki_values: list[Annotated[float, Field(ge=0, le=100)]] = [0.0, 0.005, 0.02]
+    price_s0_values: list[Annotated[float, Field(ge=-5, le=5)]] = [0.0]
     reg: Annotated[float, Field(gt=0, le=1e3)] = 0.01
     reg_u: Annotated[float, Field(gt=0, le=1e3)] = 1.0
     solver: Literal["chain", "osqp"] = "chain"
@@ -230,7 +234,8 @@ class MPCController:
     def _step(self, obs: Observation, preview: Preview) -> Command:
         t0 = time.perf_counter()
         if hasattr(self.terminal, "advance"):      # the price's online adaptation, once a step
-            self.terminal.advance(float(obs.soc), float(preview.dt))
+            self.terminal.advance(float(obs.soc), float(preview.dt),
+                                  int(preview.pattern[min(self.layout.H, preview.horizon) - 1]))
         data = self.build_qp(obs.k, float(obs.soc), preview)
         pts = None
         if self._chain is not None:
@@ -279,8 +284,10 @@ def _dp_settings(setup):
 
 
 def make_causal_mpc(setup, options: dict | None = None) -> MPCController:
-    """The causal MPC: the terminal cost of ``cfg.terminal`` (``causal``: the stationary
-    cost-to-go trained on the shipped cycles other than the one under test, or loaded from
+    """The causal MPC: the terminal cost of ``cfg.terminal`` (``priced``, under the fuel
+    objective: the stationary cost-to-go's shape with A-ECMS's adaptive price of charge, both
+    trained on the shipped cycles other than the one under test, :mod:`.price`; under the paper
+    objective, and ``causal``: the stationary cost-to-go alone, or loaded from
     ``options["causal_file"]`` / ``cfg.causal_file``; ``none``; ``oracle``: V* of the same cycle,
     which needs the setup's oracle input)."""
     from emtmpc.control.mpc.terminal import CausalTerminal, OracleTerminal, ZeroTerminal, causal_terminal_for
@@ -290,12 +297,24 @@ def make_causal_mpc(setup, options: dict | None = None) -> MPCController:
     terminal = options.get("terminal")
     causal_file = options.get("causal_file") or cfg.causal_file
     if terminal is None:
-        if cfg.terminal == "causal" and causal_file:
+        if cfg.terminal in ("causal", "priced") and causal_file:
             terminal = CausalTerminal.load(causal_file)
             if setup.cycle_name in terminal.meta.get("trained_on", []):
                 log.warning("causal cost-to-go %s was trained on %s, the cycle under test: the "
                             "result is not causal", causal_file, setup.cycle_name)
-        elif cfg.terminal == "causal":
+            if cfg.terminal == "priced" and getattr(setup, "objective", "paper") == "fuel":
+                from emtmpc.control.mpc.price import priced_terminal_for
+
+                terminal = priced_terminal_for(setup, cfg, train=list(terminal.meta.get("trained_on", [])),
+                                               shape=terminal, progress=options.get("progress"))
+        elif cfg.terminal == "priced" and getattr(setup, "objective", "paper") == "fuel":
+            from emtmpc.control.mpc.price import priced_terminal_for
+
+            terminal = priced_terminal_for(setup, cfg, exclude_cycle=setup.cycle_name,
+                                           progress=options.get("progress"))
+        elif cfg.terminal in ("causal", "priced"):
+            # under the paper objective the stage cost's gamma1 and gamma2 terms price and hold
+            # charge: the priced terminal's A-ECMS price would count it twice (docs/mpc.md)
             terminal = causal_terminal_for(setup, exclude_cycle=setup.cycle_name,
                                            fit_exclude_end_s=cfg.fit_exclude_end_s)
         elif cfg.terminal == "none":

@@ -1,0 +1,249 @@
+"""The causal terminal cost with an adaptive price of charge (docs/mpc.md, "The priced terminal").
+
+The stationary cost-to-go Phi_p(SOC) fitted from the training DPs (:class:`CausalTerminal`)
+has the right *shape* — how the value of charge changes over the SOC a horizon reaches, per
+driving pattern — but its *level*, the price of charge at the present SOC, is the training
+cycles' median: on a cycle that needs more or less charge than they did it does not hold
+SOC_0 (docs/mpc.md measures hwfet ending 0.08 low). :class:`PricedTerminal` keeps the shape and
+replaces the level by A-ECMS's adaptive equivalence factor:
+
+    T(SOC) = Phi_p(x) - Phi_p'(x_now) (SOC - SOC_now) - s(t) C V_oc(SOC_now) / (Q_lhv J1max) (SOC - SOC_now)
+
+with ``x = SOC + (SOC_0,train - SOC_0)`` (the shape is taken relative to the run's own
+initial SOC: the training DPs all start and end at the vehicle's nominal SOC_0) and
+
+    s(t) = clip(s0 + kp (SOC_0 - SOC) + ki integral (SOC_0 - SOC) dt, s_min, s_max),
+
+A-ECMS's PI law, advanced once per control step by the very code of
+:meth:`emtmpc.control.ecms.ECMSController.equivalence_factor` (anti-windup included). The
+marginal value of charge at the present SOC is then exactly A-ECMS's: with ``shape=None`` and a
+horizon of one step, on A-ECMS's decision grid, the MPC's exact command
+(:meth:`emtmpc.control.mpc.chainqp.ChainQP.choose`) minimises fuel + s P_ech / Q_lhv, i.e. it
+*is* A-ECMS (``tests/test_price.py`` checks it stage for stage). A longer horizon adds the
+preview's stage costs and the shape's curvature.
+
+``s0, kp, ki`` come from :func:`emtmpc.control.ecms.tune_ecms` on the training cycles (never
+the cycle under test): the same tuner, search and cache as A-ECMS's. :func:`priced_terminal_for`
+builds the whole terminal for a setup.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from emtmpc.control.ecms import ECMSConfig, ECMSParams, load_ecms_config
+
+log = logging.getLogger(__name__)
+
+
+class PricedTerminal:
+    """The DP-derived shape with an adaptive price of charge (module docstring).
+
+    ``shape``: a terminal with ``values`` and ``slope`` (:class:`CausalTerminal`), or None
+    (linear: the pure price, A-ECMS's special case). ``params``: the PI law's ``s0`` (added to
+    the shape's level; with no shape, the nominal factor itself), ``kp``, ``ki``;
+    ``ecms_cfg`` gives the clip ``[s_min, s_max]``. ``soc0_shape``: the initial SOC the
+    shape's training DPs were solved from. ``j1max``: the MPC's V-units per g/s of fuel. The
+    price state is reset by :meth:`reset` (the run's SOC_0) and advanced by :meth:`advance`,
+    once per step, before :meth:`values` is asked."""
+
+    name = "priced"
+
+    def __init__(self, shape, params: ECMSParams, model, j1max: float, *,
+                 soc0_shape: float | None = None, ecms_cfg: ECMSConfig | None = None) -> None:
+        self.shape = shape
+        self.params = params
+        cfg = ecms_cfg or load_ecms_config()
+        self.s_min, self.s_max = float(cfg.s_min), float(cfg.s_max)
+        self.battery = model.battery
+        self.lhv = float(model.engine.lhv_j_per_g)
+        self.j1max = float(j1max)
+        self.soc0_shape = float(model.battery.soc0 if soc0_shape is None else soc0_shape)
+        self.meta = dict(getattr(shape, "meta", {}) or {})
+        self.reset(float(model.battery.soc0))
+
+    def reset(self, soc0: float) -> None:
+        self.soc_ref = float(soc0)
+        self.soc_now = float(soc0)
+        self._integral = 0.0
+        self.s = self.params.s0
+        self._slope = self.price_slope(self.s, self.soc_now)
+
+    def _per_s(self, soc: float) -> float:
+        """dT/dSOC [V-units per unit SOC] per unit of the factor s at ``soc``: charge worth
+        s C V_oc / Q_lhv grams of fuel per unit SOC (A-ECMS's P_ech / Q_lhv per step)."""
+        bat = self.battery
+        return -bat.capacity_as * float(bat.v_oc(soc)) / (self.lhv * self.j1max)
+
+    def price_slope(self, s: float, soc: float) -> float:
+        return s * self._per_s(soc)
+
+    def level(self, pattern_end: int, soc: float) -> float:
+        """The shape's price of charge at ``soc`` as an equivalence factor (0 without shape)."""
+        if self.shape is None:
+            return 0.0
+        x = soc + self.soc0_shape - self.soc_ref
+        return float(self.shape.slope(int(pattern_end), x)) / self._per_s(soc)
+
+    def advance(self, soc: float, dt: float, pattern_end: int = 0) -> float:
+        """One step of the PI law at the SOC estimate ``soc`` (the shape's level at the
+        horizon end's pattern ``pattern_end``); returns s(t). The law of
+        :meth:`emtmpc.control.ecms.ECMSController.equivalence_factor`, with the shape's level
+        added to s0: the integral is frozen while s is clipped (anti-windup)."""
+        p = self.params
+        e = self.soc_ref - soc
+        s = self.level(pattern_end, soc) + p.s0 + p.kp * e + p.ki * self._integral
+        if self.s_min < s < self.s_max:
+            self._integral += e * dt
+        self.s = min(max(s, self.s_min), self.s_max)
+        self.soc_now = float(soc)
+        self._slope = self.price_slope(self.s, self.soc_now)
+        return self.s
+
+    def values(self, k: int, horizon: int, pattern_end: int, socs: np.ndarray) -> np.ndarray:
+        socs = np.asarray(socs, dtype=float)
+        rel = socs - self.soc_now
+        out = self._slope * rel
+        if self.shape is not None:
+            # the shape's curvature around the present SOC; its level is replaced by s(t)
+            shift = self.soc0_shape - self.soc_ref
+            phi = np.asarray(self.shape.values(k, horizon, pattern_end, socs + shift), dtype=float)
+            out = out + phi - self.shape.slope(int(pattern_end), self.soc_now + shift) * rel
+        return out
+
+
+FORMAT = "emtmpc-mpc-price/1"
+#: the sources the price's tuning depends on: a change of any of them tunes again
+_SOURCES = ("emtmpc.control.mpc.price", "emtmpc.control.mpc.controller", "emtmpc.control.mpc.convexify",
+            "emtmpc.control.mpc.chainqp", "emtmpc.control.mpc.envelope_batch", "emtmpc.control.mpc.qpsolve",
+            "emtmpc.control.mpc.terminal", "emtmpc.control.preview", "emtmpc.control.ecms",
+            "emtmpc.model.fast", "emtmpc.model.emt", "emtmpc.model.components", "emtmpc.model.longitudinal",
+            "emtmpc.cycles", "emtmpc.accounting", "emtmpc.sim.loop", "emtmpc.sim.plant")
+
+
+def tune_price(train: list[str], cfg, shape, vehicle="heavy_tracked", ecms_cfg: ECMSConfig | None = None,
+               progress=None) -> ECMSParams:
+    """:func:`search_price` cached on disk (:func:`emtmpc.accounting.json_cache`), keyed by
+    everything it depends on: the format, the vehicle configuration, each training cycle's
+    contents, the MPC and ECMS configs, the shape and the code."""
+    from dp_offline import artifact
+    from emtmpc import accounting
+    from emtmpc.context import make_context
+
+    ecms_cfg = ecms_cfg or load_ecms_config()
+    train = list(train)
+    if not train:
+        from emtmpc.errors import ConfigError
+
+        raise ConfigError("the MPC's price tuning needs at least one training cycle")
+    ctxs = [make_context(name, vehicle=vehicle) for name in train]
+    key = {"format": FORMAT, "vehicle": artifact.vehicle_hash(ctxs[0].vehicle_cfg),
+           "train": [[c.cycle.name, artifact.cycle_hash(c.cycle)] for c in ctxs],
+           "mpc": cfg.model_dump(), "ecms": ecms_cfg.model_dump(),
+           "shape": None if shape is None else [shape.meta.get("hash"), shape.meta.get("cache_key")],
+           "source": accounting.source_digest(_SOURCES)}
+
+    def compute() -> dict:
+        best, scores = search_price(train, cfg, shape, vehicle=vehicle, ecms_cfg=ecms_cfg, progress=progress)
+        return {"s0": best.s0, "kp": best.kp, "ki": best.ki,
+                "scores": [[*k, v] for k, v in sorted(scores.items())]}
+
+    data = accounting.json_cache("mpc-price", key, compute)
+    return ECMSParams(float(data["s0"]), float(data["kp"]), float(data["ki"]))
+
+
+def priced_terminal_for(setup, cfg, exclude_cycle: str | None = None, train: list[str] | None = None,
+                        shape=None, progress=None) -> PricedTerminal:
+    """The priced terminal for ``setup`` and the MPC config ``cfg``: the shape (``shape``, else
+    trained as :func:`~emtmpc.control.mpc.terminal.causal_terminal_for` does) and the PI law
+    tuned by :func:`tune_price` with that MPC, both on ``train`` (default: the shipped cycles
+    other than ``exclude_cycle``); both cached."""
+    from emtmpc.control.mpc.terminal import causal_terminal_for
+    from emtmpc.objectives import j1_max
+    from emtmpc.resources import shipped_names
+
+    if train is None:
+        train = [n for n in shipped_names("cycles") if n != exclude_cycle]
+    if shape is None:
+        shape = causal_terminal_for(setup, train=train, fit_exclude_end_s=cfg.fit_exclude_end_s,
+                                    progress=progress)
+    params = tune_price(train, cfg, shape, vehicle=setup.vehicle_cfg, progress=progress)
+    term = PricedTerminal(shape, params, setup.model, j1_max(setup.vehicle_cfg.objective))
+    term.meta["trained_on"] = list(train)
+    term.meta["price"] = {"s0": params.s0, "kp": params.kp, "ki": params.ki}
+    log.info("priced terminal: price offset %.3f, kp %.1f, ki %.3f (tuned on %s)",
+             params.s0, params.kp, params.ki, ", ".join(train))
+    return term
+
+
+# ---------------------------------------------------------------------- tuning
+def rollout_mpc(spec, ctx, cfg, terminal) -> tuple[float, float]:
+    """Fuel [g] and final SOC of the causal MPC with ``terminal`` on ``spec``'s cycle (a
+    training cycle) in the closed loop of ``emt crossval``: quasi-static plant, true SOC,
+    predicted preview."""
+    from emtmpc.control.mpc.controller import MPCController
+    from emtmpc.control.rule import RuleController
+    from emtmpc.sim.build import build_setup
+    from emtmpc.sim.loop import simulate
+
+    setup = build_setup(spec, ctx, oracle=False)
+    ctrl = MPCController(setup, cfg, terminal, fallback=RuleController(setup.model, setup.rule_cfg),
+                         objective="fuel")
+    m = simulate(spec, ctx=ctx, strategy=ctrl).metrics
+    return float(m["fuel_g"]), float(m["soc_final"])
+
+
+def search_price(train: list[str], cfg, shape, vehicle="heavy_tracked", ecms_cfg: ECMSConfig | None = None,
+                 progress=None) -> tuple[ECMSParams, dict]:
+    """The priced terminal's PI law tuned on the ``train`` cycles by A-ECMS's criterion
+    (:func:`emtmpc.control.ecms._search`: the mean over the training cycles of
+    ``fuel_equiv_g / lossless_floor_g`` + ``sustain_penalty_per_soc * max(|dSOC| -
+    sustain_window, 0)``, penalty and window from the ECMS config) over the candidates
+    ``price_s0_values`` x ``price_kp_values`` x ``price_ki_values`` of the MPC config ``cfg``
+    (the offset on the shape's level and the gains), each candidate a whole closed-loop MPC
+    run per training cycle, its shape (if ``shape`` is not None) fitted on the other training
+    cycles. Returns the best (the lowest score; ties: the smallest parameters) and every
+    score."""
+    from emtmpc import accounting
+    from emtmpc.objectives import j1_max
+    from emtmpc.context import make_context
+    from emtmpc.sim.build import build_context
+    from emtmpc.sim.spec import RunSpec
+
+    from emtmpc.control.mpc.terminal import causal_terminal_for
+    from emtmpc.sim.build import build_setup
+
+    ecms_cfg = ecms_cfg or load_ecms_config()
+    items = []
+    for name in train:
+        spec = RunSpec(cycle=name, objective="fuel", strategy="mpc", horizon=cfg.horizon)
+        ctx = build_context(spec) if isinstance(vehicle, str) else make_context(name, vehicle=vehicle)
+        # the shape of each training run is fitted without that cycle (nested leave-one-out,
+        # as emt crossval fits it without the test cycle): tuned in-sample, the price would
+        # learn to trust a shape that already knows the cycle
+        rest = [t for t in train if t != name]
+        shp = (causal_terminal_for(build_setup(spec, ctx, oracle=False), train=rest,
+                                   fit_exclude_end_s=cfg.fit_exclude_end_s) if rest and shape is not None
+               else shape)
+        items.append((spec, ctx, shp, accounting.charge_value(ctx).g_per_soc, accounting.lossless_floor_g(ctx)))
+    scores: dict = {}
+    for s0 in cfg.price_s0_values:
+        for kp in cfg.price_kp_values:
+            for ki in cfg.price_ki_values:
+                params = ECMSParams(float(s0), float(kp), float(ki))
+                total = 0.0
+                for spec, ctx, shp, lam, floor in items:
+                    term = PricedTerminal(shp, params, ctx.model, j1_max(ctx.vehicle_cfg.objective),
+                                          ecms_cfg=ecms_cfg)
+                    soc0 = float(ctx.model.battery.soc0)
+                    fuel, soc_f = rollout_mpc(spec, ctx, cfg, term)
+                    excess = max(abs(soc_f - soc0) - ecms_cfg.sustain_window, 0.0)
+                    total += (accounting.fuel_equiv_g(fuel, soc0, soc_f, lam) / floor
+                              + ecms_cfg.sustain_penalty_per_soc * excess)
+                scores[(float(s0), float(kp), float(ki))] = total / len(items)
+                if progress is not None:
+                    progress(f"price search {len(scores)}: s0 {s0} kp {kp} ki {ki}: {scores[(s0, kp, ki)]:.6f}")
+    best = min(scores, key=lambda k: (scores[k], k))
+    return ECMSParams(*best), scores

@@ -1,0 +1,143 @@
+"""The priced terminal (emtmpc.control.mpc.price) and the MPC's exact command.
+
+* A-ECMS is the MPC's special case: with a horizon of one step, the linear terminal priced by
+  A-ECMS's PI law and A-ECMS's decision grid, the MPC's exact command equals A-ECMS's decision
+  at every stage of a whole (short) cycle, run in closed loop side by side.
+* The exact command is the brute-force argmin over the command grid of stage cost + W_0, with
+  W_0 from an independent evaluation of the QP's optimal value (Clarabel on the cvxpy twin with
+  u_0 fixed).
+* The priced terminal's PI law equals A-ECMS's closed form, and its shape is taken relative to
+  the run's SOC_0.
+"""
+
+import numpy as np
+import pytest
+
+from emtmpc.control.ecms import ECMSController, ECMSParams, load_ecms_config
+from emtmpc.control.mpc import MPCController, OracleTerminal, load_mpc_config
+from emtmpc.control.mpc.qp import cvxpy_problem, set_cvxpy_params
+from emtmpc.control.mpc.price import PricedTerminal
+from emtmpc.control.base import Observation
+from emtmpc.control.preview import PerfectPreview
+from emtmpc.context import make_context
+from emtmpc.cycles import Cycle
+from emtmpc.objectives import j1_max
+from _util import rule_fallback
+
+
+@pytest.fixture(scope="module")
+def ctx300():
+    ctx = make_context("reference")
+    n = 300
+    c = ctx.cycle
+    short = Cycle(name="reference-300", path=c.path, t_s=c.t_s[:n + 1], speed_m_s=c.speed_m_s[:n + 1],
+                  resistance_coeff=c.resistance_coeff[:n + 1], grade_pct=c.grade_pct[:n + 1],
+                  p_elec_w=c.p_elec_w[:n + 1], dt=c.dt, duration_s=float(n * c.dt))
+    return make_context(short)
+
+
+@pytest.fixture(scope="module")
+def oracle120(ctx300):
+    from dp_offline import DPSettings, build_problem, solve
+
+    return solve(build_problem(ctx300.model, ctx300.stages, ctx300.weights, ctx300.vehicle_cfg.objective,
+                               DPSettings(mode="fuel")))
+
+
+@pytest.mark.parametrize("k,soc", [(40, 0.55), (150, 0.42)])
+def test_exact_command_is_the_brute_force_argmin(ctx300, oracle120, k, soc):
+    """H = 8, the oracle V*: for each real stage-0 decision with an increment inside the QP's
+    breakpoints, W_0(z_now + u) is computed independently as the optimal value of the QP with
+    u_0 fixed to u and stage 0's own cost removed (Clarabel on the cvxpy twin; the fill
+    regularisation of stage 0, reg/2 M (fill/M)^2 at equal fills, and reg_u u^2/2 subtracted in
+    closed form). The exact command's decision attains the brute-force minimum of
+    scale * stage cost + W_0 over 40 decisions spread over the grid and itself, within
+    Clarabel's accuracy (1e-6 relative to costs of ~1e3)."""
+    import cvxpy as cp
+
+    cfg = load_mpc_config(horizon=8, reg=1e-4, reg_u=1e-4, command="exact")
+    mpc = MPCController(ctx300, cfg, OracleTerminal(oracle120), fallback=rule_fallback(ctx300),
+                        objective="fuel")
+    mpc.reset(0.55)
+    preview = PerfectPreview(ctx300.stages, 8).get(k)
+    cmd = mpc.step(Observation(k=k, t=float(k), soc=soc, w_e=200.0, v=float(ctx300.stages.v[k]),
+                               pattern=0), preview)
+    assert cmd.source == "qp"
+    d = mpc.convexifier.build(k, soc, preview).copy()      # the QP the step solved
+    pts = mpc.convexifier.stage0_points()
+    x_all, c_all, dec = pts.dsoc_permille.copy(), pts.cost.copy(), pts.decision.copy()
+    L = mpc.layout
+    q = d.q.copy()
+    q[L.i_s:L.i_s + L.M] = 0.0                       # stage 0's segment costs removed
+    prob, params, _ = cvxpy_problem(L)
+    rb = 4 * L.H + 1
+    inside = np.flatnonzero((x_all > L.b0 + 1e-6) & (x_all < L.b0 + L.M * L.delta - 1e-6))
+    chosen = int(np.flatnonzero((mpc.convexifier.w_cmd == cmd.w_e) & (mpc.convexifier.t_cmd == cmd.t_e))[0])
+    sel = inside[np.linspace(0, inside.size - 1, min(40, inside.size)).astype(int)]
+    sel = np.union1d(sel, np.flatnonzero(dec == chosen))
+    total = {}
+    for t in sel:
+        lo, hi = d.l.copy(), d.u.copy()
+        lo[rb] = hi[rb] = x_all[t]
+        set_cvxpy_params(params, L, d.c2, q, lo, hi)
+        prob.solve(solver=cp.CLARABEL)
+        assert prob.status == "optimal"
+        fill = (x_all[t] - L.b0) / L.delta
+        w0 = prob.value - L.reg / 2 * L.M * (fill / L.M) ** 2 - L.reg_u / 2 * x_all[t] ** 2
+        total[int(dec[t])] = cfg.cost_scale * c_all[t] + w0
+    best = min(total.values())
+    assert chosen in total                        # the chosen decision was brute-forced too
+    assert total[chosen] <= best + 1e-6 * abs(best)
+    assert len(total) >= 20
+
+
+def _ecms_cost(ctrl: ECMSController, r, d: int, soc: float, dt: float) -> float:
+    """A-ECMS's equivalent consumption of decision ``d`` at its present s (written out)."""
+    bat = ctrl.model.battery
+    p_ech = -r.dsoc[0, d] * bat.capacity_as * float(bat.v_oc(soc)) / dt
+    return float(r.fuel_rate[0, d] + ctrl.s / ctrl.model.engine.lhv_j_per_g * p_ech
+                 + ctrl.cfg.shortfall_penalty_g_per_kj / 1e3 * r.shortfall[0, d])
+
+
+def test_a_ecms_is_the_mpc_with_one_step_and_a_priced_linear_terminal(ctx300):
+    """Closed loop, both controllers fed the same SOC (the one A-ECMS's decisions lead to),
+    300 stages of the reference cycle with SOC feedback active (kp, ki nonzero): the MPC's
+    command equals A-ECMS's at every stage, or is an exact tie of A-ECMS's cost (to 1e-9
+    relative: the two compute the same sums in a different order and scale), and the price
+    s(t) is the same number."""
+    ecfg = load_ecms_config()
+    params = ECMSParams(s0=2.4, kp=80.0, ki=0.02)
+    ecms = ECMSController(ctx300.model, ecfg, params)
+    jm = j1_max(ctx300.vehicle_cfg.objective)
+    term = PricedTerminal(None, params, ctx300.model, jm, ecms_cfg=ecfg)
+    # A-ECMS's grid and shortfall price (100 g/kJ = 100/J1max V-units per kJ); reg tiny so the
+    # QP's strict-convexity terms (reg z^2 / 2 on the SOC, reg on the fills) cannot break a
+    # near-tie the other way
+    cfg = load_mpc_config(horizon=1, n_speed_cmd=ecfg.n_speed, n_torque_cmd=ecfg.n_torque,
+                          shortfall_penalty_per_kw=ecfg.shortfall_penalty_g_per_kj / jm,
+                          reg=1e-9, reg_u=1e-9, command="exact")
+    mpc = MPCController(ctx300, cfg, term, fallback=rule_fallback(ctx300), objective="fuel")
+    st = ctx300.stages
+    soc0 = 0.55
+    mpc.reset(soc0)
+    ecms.reset(soc0)
+    prev = PerfectPreview(st, 1)
+    soc, dt = soc0, float(st.dt)
+    same = ties = 0
+    for k in range(st.n):
+        obs = Observation(k=k, t=float(k), soc=soc, w_e=200.0, v=float(st.v[k]), pattern=int(st.pattern[k]))
+        cmd = mpc.step(obs, prev.get(k))
+        d, r = ecms.decide(float(st.v[k]), float(st.force[k]), float(st.p_c[k]), soc, dt)
+        assert cmd.source == "qp"
+        assert term.s == ecms.s                     # the same PI law, the same arithmetic
+        dm = int(np.flatnonzero((ecms.grid.w_e == cmd.w_e) & (ecms.grid.t_e == cmd.t_e))[0])
+        if dm == d:
+            same += 1
+        else:
+            best = _ecms_cost(ecms, r, d, soc, dt)
+            assert _ecms_cost(ecms, r, dm, soc, dt) == pytest.approx(best, rel=1e-9, abs=1e-12), k
+            ties += 1
+        soc += float(r.dsoc[0, d])
+    assert same + ties == st.n
+    assert same >= st.n - 3          # a tie is the exception: the test is not vacuous
+    assert abs(soc - soc0) > 1e-4    # and the SOC moved, so the price did adapt
