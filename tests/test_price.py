@@ -141,3 +141,36 @@ def test_a_ecms_is_the_mpc_with_one_step_and_a_priced_linear_terminal(ctx300):
     assert same + ties == st.n
     assert same >= st.n - 3          # a tie is the exception: the test is not vacuous
     assert abs(soc - soc0) > 1e-4    # and the SOC moved, so the price did adapt
+
+
+def test_priced_terminal_keeps_the_shape_and_prices_the_present_soc(ctx300):
+    """A hand-made shape (per-pattern quadratics plus a cubic in SOC, about the nominal SOC_0):
+    around the present SOC the priced terminal's slope is the price -s C V_oc / (Q_lhv J1max)
+    (A-ECMS's, in V-units per unit SOC), and its curvature is the shape's at the SOC shifted by
+    the run's SOC_0 against the nominal one. Checked by finite differences of ``values``
+    (step 1e-4 SOC on a quadratic: exact up to round-off, tolerance 1e-6 relative)."""
+    from emtmpc.control.mpc import CausalTerminal
+
+    grid = np.linspace(0.3, 0.8, 501)
+    curv = np.array([400.0, 900.0, 1600.0])                  # V-units per SOC^2, per pattern
+    # + a cubic: the curvature depends on SOC (curv + 12000 (SOC - 0.5)), so the shift shows
+    phi = (0.5 * curv[:, None] * (grid[None, :] - 0.5) ** 2 + 2000.0 * (grid[None, :] - 0.5) ** 3
+           - 30.0 * grid[None, :])
+    shape = CausalTerminal(grid, phi)
+    m = ctx300.model
+    jm = j1_max(ctx300.vehicle_cfg.objective)
+    term = PricedTerminal(shape, ECMSParams(2.0, 40.0, 0.0), m, jm, level="ecms")
+    term.reset(0.42)                                      # a run starting 0.08 below nominal
+    s = term.advance(0.40, 1.0, pattern_end=1)
+    assert s == pytest.approx(2.0 + 40.0 * 0.02, rel=1e-12)   # the PI law, closed form
+    h = 1e-4
+    socs = 0.40 + np.array([-h, 0.0, h])
+    v = term.values(0, 20, 1, socs)
+    price = -s * m.battery.capacity_as * float(m.battery.v_oc(0.40)) / (m.engine.lhv_j_per_g * jm)
+    assert (v[2] - v[0]) / (2 * h) == pytest.approx(price, rel=1e-6)
+    # the shape is piecewise linear on its grid (interpolated): its curvature over +-h around a
+    # grid point is the quadratic's to O(grid step / h) -- compare over a wider stencil instead
+    H2 = 0.01
+    v2 = term.values(0, 20, 1, 0.40 + np.array([-H2, 0.0, H2]))
+    # at the shifted SOC 0.40 + (0.5 - 0.42) = 0.48: 900 - 240 = 660 (unshifted it would be -300)
+    assert (v2[2] - 2 * v2[1] + v2[0]) / H2 ** 2 == pytest.approx(curv[1] + 12000.0 * (0.48 - 0.5), rel=1e-3)

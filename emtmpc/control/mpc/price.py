@@ -44,7 +44,9 @@ class PricedTerminal:
     ``shape``: a terminal with ``values`` and ``slope`` (:class:`CausalTerminal`), or None
     (linear: the pure price, A-ECMS's special case). ``params``: the PI law's ``s0`` (added to
     the shape's level; with no shape, the nominal factor itself), ``kp``, ``ki``;
-    ``ecms_cfg`` gives the clip ``[s_min, s_max]``. ``soc0_shape``: the initial SOC the
+    ``ecms_cfg`` gives the clip ``[s_min, s_max]``. ``level``: ``"ecms"`` (s(t) is A-ECMS's
+    law itself, s0 its nominal factor) or ``"shape"`` (s0 is an offset on the shape's own price
+    at the present SOC). ``soc0_shape``: the initial SOC the
     shape's training DPs were solved from. ``j1max``: the MPC's V-units per g/s of fuel. The
     price state is reset by :meth:`reset` (the run's SOC_0) and advanced by :meth:`advance`,
     once per step, before :meth:`values` is asked."""
@@ -52,8 +54,14 @@ class PricedTerminal:
     name = "priced"
 
     def __init__(self, shape, params: ECMSParams, model, j1max: float, *,
-                 soc0_shape: float | None = None, ecms_cfg: ECMSConfig | None = None) -> None:
+                 soc0_shape: float | None = None, ecms_cfg: ECMSConfig | None = None,
+                 level: str = "ecms") -> None:
+        if level not in ("ecms", "shape"):
+            from emtmpc.errors import ConfigError
+
+            raise ConfigError(f"priced terminal: level {level!r}; allowed: ecms, shape")
         self.shape = shape
+        self.level_source = level
         self.params = params
         cfg = ecms_cfg or load_ecms_config()
         self.s_min, self.s_max = float(cfg.s_min), float(cfg.s_max)
@@ -81,8 +89,10 @@ class PricedTerminal:
         return s * self._per_s(soc)
 
     def level(self, pattern_end: int, soc: float) -> float:
-        """The shape's price of charge at ``soc`` as an equivalence factor (0 without shape)."""
-        if self.shape is None:
+        """The level s0 is added to: the shape's price of charge at ``soc`` as an equivalence
+        factor (``level = "shape"``), or 0 (``"ecms"``, or no shape: s0 is A-ECMS's nominal
+        factor and s(t) is exactly A-ECMS's)."""
+        if self.shape is None or self.level_source == "ecms":
             return 0.0
         x = soc + self.soc0_shape - self.soc_ref
         return float(self.shape.slope(int(pattern_end), x)) / self._per_s(soc)
@@ -157,9 +167,11 @@ def tune_price(train: list[str], cfg, shape, vehicle="heavy_tracked", ecms_cfg: 
 def priced_terminal_for(setup, cfg, exclude_cycle: str | None = None, train: list[str] | None = None,
                         shape=None, progress=None) -> PricedTerminal:
     """The priced terminal for ``setup`` and the MPC config ``cfg``: the shape (``shape``, else
-    trained as :func:`~emtmpc.control.mpc.terminal.causal_terminal_for` does) and the PI law
-    tuned by :func:`tune_price` with that MPC, both on ``train`` (default: the shipped cycles
-    other than ``exclude_cycle``); both cached."""
+    trained as :func:`~emtmpc.control.mpc.terminal.causal_terminal_for` does) and the PI law —
+    ``cfg.price_level = "ecms"``: A-ECMS's own parameters (:func:`emtmpc.control.ecms.tune_ecms`,
+    the same tuner, search and cache as the strategy ``ecms``); ``"shape"``: tuned by
+    :func:`tune_price` with this MPC — both on ``train`` (default: the shipped cycles other than
+    ``exclude_cycle``); all cached."""
     from emtmpc.control.mpc.terminal import causal_terminal_for
     from emtmpc.objectives import j1_max
     from emtmpc.resources import shipped_names
@@ -169,8 +181,14 @@ def priced_terminal_for(setup, cfg, exclude_cycle: str | None = None, train: lis
     if shape is None:
         shape = causal_terminal_for(setup, train=train, fit_exclude_end_s=cfg.fit_exclude_end_s,
                                     progress=progress)
-    params = tune_price(train, cfg, shape, vehicle=setup.vehicle_cfg, progress=progress)
-    term = PricedTerminal(shape, params, setup.model, j1_max(setup.vehicle_cfg.objective))
+    if cfg.price_level == "ecms":
+        from emtmpc.control.ecms import tune_ecms
+
+        params = tune_ecms(train, vehicle=setup.vehicle_cfg)     # A-ECMS's own tuning (cached)
+    else:
+        params = tune_price(train, cfg, shape, vehicle=setup.vehicle_cfg, progress=progress)
+    term = PricedTerminal(shape, params, setup.model, j1_max(setup.vehicle_cfg.objective),
+                          level=cfg.price_level)
     term.meta["trained_on"] = list(train)
     term.meta["price"] = {"s0": params.s0, "kp": params.kp, "ki": params.ki}
     log.info("priced terminal: price offset %.3f, kp %.1f, ki %.3f (tuned on %s)",
@@ -236,7 +254,7 @@ def search_price(train: list[str], cfg, shape, vehicle="heavy_tracked", ecms_cfg
                 total = 0.0
                 for spec, ctx, shp, lam, floor in items:
                     term = PricedTerminal(shp, params, ctx.model, j1_max(ctx.vehicle_cfg.objective),
-                                          ecms_cfg=ecms_cfg)
+                                          ecms_cfg=ecms_cfg, level="shape")
                     soc0 = float(ctx.model.battery.soc0)
                     fuel, soc_f = rollout_mpc(spec, ctx, cfg, term)
                     excess = max(abs(soc_f - soc0) - ecms_cfg.sustain_window, 0.0)
