@@ -121,8 +121,11 @@ def test_compiled_hull_slopes_equal_numpy_hull(short_ctx, oracle):
 # ----------------------------------------------------------------------- the QP
 @pytest.mark.parametrize("k,soc", [(5, 0.5), (40, 0.49), (70, 0.51)])
 def test_qp_equals_independent_clarabel_solve(short_ctx, oracle, k, soc):
+    """On the QP with strong quadratic weights (reg 0.01, reg_u 1: the solution distance a
+    solver tolerance allows is small; with the shipped 1e-4 the chain solver is checked against
+    Clarabel by objective and strong-convexity distance in tests/test_chainqp.py)."""
     import cvxpy as cp
-    mpc = _mpc(short_ctx, oracle)
+    mpc = _mpc(short_ctx, oracle, reg=0.01, reg_u=1.0)
     d = mpc.convexifier.build(k, soc, _preview(short_ctx, mpc, k)).copy()
     # the convexified slopes are nondecreasing (the LP fills segments in order)
     assert np.all(np.diff(mpc.convexifier.slopes, axis=1) >= -1e-9)
