@@ -90,6 +90,19 @@ def targets(rows: list[dict]) -> dict[str, Any]:
     if ecms:
         out["ecms_mean_vs_dp_pct"] = mean(ecms)
         out["mpc_ahead_of_ecms_on_average"] = mean(mpc) < mean(ecms)      # type: ignore[operator]
+    # issue 19's targets: the oracle within 0.08 % on every cycle; the causal MPC
+    # charge-sustaining everywhere, mean <= 0.15 %, worst <= 0.30 %, below A-ECMS on every cycle
+    oracle = col("mpc-oracle")
+    if oracle:
+        out["oracle_max_vs_dp_pct"] = max(oracle)
+        out["oracle_within_0_08pct_on_every_cycle"] = max(oracle) <= 0.08
+    if mpc:
+        sustained = [bool(r["metrics"]["mpc"].get("charge_sustaining")) for r in rows if "mpc" in r["metrics"]]
+        out["mpc_charge_sustaining_on_every_cycle"] = all(sustained)
+        out["mpc_mean_within_0_15pct"] = mean(mpc) <= 0.15             # type: ignore[operator]
+        out["mpc_worst_within_0_30pct"] = max(mpc) <= 0.30
+    if mpc and ecms and len(mpc) == len(ecms):
+        out["mpc_below_ecms_on_every_cycle"] = all(a < b for a, b in zip(mpc, ecms))
     return out
 
 
