@@ -85,13 +85,6 @@ class MPCConfig(_Frozen):
     causal_file: str = ""
     blend_weights: bool = False
     fit_exclude_end_s: Annotated[float, Field(ge=0, le=100_000)] = 300.0
-    #: the priced terminal's price: A-ECMS's law and tuning ("ecms") or the shape's level plus a
-    #: PI law tuned with the MPC ("shape", over the candidates below)
-    price_level: Literal["ecms", "shape"] = "ecms"
-    #: the priced terminal's PI law: candidate gains and offsets of its tuning search
-    price_kp_values: list[Annotated[float, Field(ge=0, le=1e4)]] = [0.0, 10.0, 25.0, 50.0]
-    price_ki_values: list[Annotated[float, Field(ge=0, le=100)]] = [0.0, 0.005, 0.02]
-    price_s0_values: list[Annotated[float, Field(ge=-5, le=5)]] = [0.0]
     reg: Annotated[float, Field(gt=0, le=1e3)] = 0.01
     reg_u: Annotated[float, Field(gt=0, le=1e3)] = 1.0
     solver: Literal["chain", "osqp"] = "chain"

@@ -24,7 +24,8 @@ preview's stage costs and the shape's curvature.
 
 ``s0, kp, ki`` come from :func:`emtmpc.control.ecms.tune_ecms` on the training cycles (never
 the cycle under test): the same tuner, search and cache as A-ECMS's. :func:`priced_terminal_for`
-builds the whole terminal for a setup.
+builds the whole terminal for a setup. (``level="shape"`` — the shape's own level plus a PI
+tuned with the MPC — is the measured alternative, ``benchmarks/mpc_price_search.py``.)
 """
 
 from __future__ import annotations
@@ -124,54 +125,14 @@ class PricedTerminal:
         return out
 
 
-FORMAT = "emtmpc-mpc-price/1"
-#: the sources the price's tuning depends on: a change of any of them tunes again
-_SOURCES = ("emtmpc.control.mpc.price", "emtmpc.control.mpc.controller", "emtmpc.control.mpc.convexify",
-            "emtmpc.control.mpc.chainqp", "emtmpc.control.mpc.envelope_batch", "emtmpc.control.mpc.qpsolve",
-            "emtmpc.control.mpc.terminal", "emtmpc.control.preview", "emtmpc.control.ecms",
-            "emtmpc.model.fast", "emtmpc.model.emt", "emtmpc.model.components", "emtmpc.model.longitudinal",
-            "emtmpc.cycles", "emtmpc.accounting", "emtmpc.sim.loop", "emtmpc.sim.plant")
-
-
-def tune_price(train: list[str], cfg, shape, vehicle="heavy_tracked", ecms_cfg: ECMSConfig | None = None,
-               progress=None) -> ECMSParams:
-    """:func:`search_price` cached on disk (:func:`emtmpc.accounting.json_cache`), keyed by
-    everything it depends on: the format, the vehicle configuration, each training cycle's
-    contents, the MPC and ECMS configs, the shape and the code."""
-    from dp_offline import artifact
-    from emtmpc import accounting
-    from emtmpc.context import make_context
-
-    ecms_cfg = ecms_cfg or load_ecms_config()
-    train = list(train)
-    if not train:
-        from emtmpc.errors import ConfigError
-
-        raise ConfigError("the MPC's price tuning needs at least one training cycle")
-    ctxs = [make_context(name, vehicle=vehicle) for name in train]
-    key = {"format": FORMAT, "vehicle": artifact.vehicle_hash(ctxs[0].vehicle_cfg),
-           "train": [[c.cycle.name, artifact.cycle_hash(c.cycle)] for c in ctxs],
-           "mpc": cfg.model_dump(), "ecms": ecms_cfg.model_dump(),
-           "shape": None if shape is None else [shape.meta.get("hash"), shape.meta.get("cache_key")],
-           "source": accounting.source_digest(_SOURCES)}
-
-    def compute() -> dict:
-        best, scores = search_price(train, cfg, shape, vehicle=vehicle, ecms_cfg=ecms_cfg, progress=progress)
-        return {"s0": best.s0, "kp": best.kp, "ki": best.ki,
-                "scores": [[*k, v] for k, v in sorted(scores.items())]}
-
-    data = accounting.json_cache("mpc-price", key, compute)
-    return ECMSParams(float(data["s0"]), float(data["kp"]), float(data["ki"]))
-
-
 def priced_terminal_for(setup, cfg, exclude_cycle: str | None = None, train: list[str] | None = None,
                         shape=None, progress=None) -> PricedTerminal:
     """The priced terminal for ``setup`` and the MPC config ``cfg``: the shape (``shape``, else
-    trained as :func:`~emtmpc.control.mpc.terminal.causal_terminal_for` does) and the PI law —
-    ``cfg.price_level = "ecms"``: A-ECMS's own parameters (:func:`emtmpc.control.ecms.tune_ecms`,
-    the same tuner, search and cache as the strategy ``ecms``); ``"shape"``: tuned by
-    :func:`tune_price` with this MPC — both on ``train`` (default: the shipped cycles other than
-    ``exclude_cycle``); all cached."""
+    trained as :func:`~emtmpc.control.mpc.terminal.causal_terminal_for` does) and A-ECMS's own
+    PI law and parameters (:func:`emtmpc.control.ecms.tune_ecms`: the same tuner, search and
+    cache as the strategy ``ecms``), both on ``train`` (default: the shipped cycles other than
+    ``exclude_cycle``). The alternative ``level="shape"`` with a PI tuned by closed-loop MPC runs
+    was measured and not adopted (``benchmarks/mpc_price_search.py``, docs/mpc.md)."""
     from emtmpc.control.mpc.terminal import causal_terminal_for
     from emtmpc.objectives import j1_max
     from emtmpc.resources import shipped_names
@@ -181,87 +142,12 @@ def priced_terminal_for(setup, cfg, exclude_cycle: str | None = None, train: lis
     if shape is None:
         shape = causal_terminal_for(setup, train=train, fit_exclude_end_s=cfg.fit_exclude_end_s,
                                     progress=progress)
-    if cfg.price_level == "ecms":
-        from emtmpc.control.ecms import tune_ecms
+    from emtmpc.control.ecms import tune_ecms
 
-        params = tune_ecms(train, vehicle=setup.vehicle_cfg)     # A-ECMS's own tuning (cached)
-    else:
-        params = tune_price(train, cfg, shape, vehicle=setup.vehicle_cfg, progress=progress)
-    term = PricedTerminal(shape, params, setup.model, j1_max(setup.vehicle_cfg.objective),
-                          level=cfg.price_level)
+    params = tune_ecms(train, vehicle=setup.vehicle_cfg)     # A-ECMS's own tuning (cached)
+    term = PricedTerminal(shape, params, setup.model, j1_max(setup.vehicle_cfg.objective), level="ecms")
     term.meta["trained_on"] = list(train)
     term.meta["price"] = {"s0": params.s0, "kp": params.kp, "ki": params.ki}
     log.info("priced terminal: price offset %.3f, kp %.1f, ki %.3f (tuned on %s)",
              params.s0, params.kp, params.ki, ", ".join(train))
     return term
-
-
-# ---------------------------------------------------------------------- tuning
-def rollout_mpc(spec, ctx, cfg, terminal) -> tuple[float, float]:
-    """Fuel [g] and final SOC of the causal MPC with ``terminal`` on ``spec``'s cycle (a
-    training cycle) in the closed loop of ``emt crossval``: quasi-static plant, true SOC,
-    predicted preview."""
-    from emtmpc.control.mpc.controller import MPCController
-    from emtmpc.control.rule import RuleController
-    from emtmpc.sim.build import build_setup
-    from emtmpc.sim.loop import simulate
-
-    setup = build_setup(spec, ctx, oracle=False)
-    ctrl = MPCController(setup, cfg, terminal, fallback=RuleController(setup.model, setup.rule_cfg),
-                         objective="fuel")
-    m = simulate(spec, ctx=ctx, strategy=ctrl).metrics
-    return float(m["fuel_g"]), float(m["soc_final"])
-
-
-def search_price(train: list[str], cfg, shape, vehicle="heavy_tracked", ecms_cfg: ECMSConfig | None = None,
-                 progress=None) -> tuple[ECMSParams, dict]:
-    """The priced terminal's PI law tuned on the ``train`` cycles by A-ECMS's criterion
-    (:func:`emtmpc.control.ecms._search`: the mean over the training cycles of
-    ``fuel_equiv_g / lossless_floor_g`` + ``sustain_penalty_per_soc * max(|dSOC| -
-    sustain_window, 0)``, penalty and window from the ECMS config) over the candidates
-    ``price_s0_values`` x ``price_kp_values`` x ``price_ki_values`` of the MPC config ``cfg``
-    (the offset on the shape's level and the gains), each candidate a whole closed-loop MPC
-    run per training cycle, its shape (if ``shape`` is not None) fitted on the other training
-    cycles. Returns the best (the lowest score; ties: the smallest parameters) and every
-    score."""
-    from emtmpc import accounting
-    from emtmpc.objectives import j1_max
-    from emtmpc.context import make_context
-    from emtmpc.sim.build import build_context
-    from emtmpc.sim.spec import RunSpec
-
-    from emtmpc.control.mpc.terminal import causal_terminal_for
-    from emtmpc.sim.build import build_setup
-
-    ecms_cfg = ecms_cfg or load_ecms_config()
-    items = []
-    for name in train:
-        spec = RunSpec(cycle=name, objective="fuel", strategy="mpc", horizon=cfg.horizon)
-        ctx = build_context(spec) if isinstance(vehicle, str) else make_context(name, vehicle=vehicle)
-        # the shape of each training run is fitted without that cycle (nested leave-one-out,
-        # as emt crossval fits it without the test cycle): tuned in-sample, the price would
-        # learn to trust a shape that already knows the cycle
-        rest = [t for t in train if t != name]
-        shp = (causal_terminal_for(build_setup(spec, ctx, oracle=False), train=rest,
-                                   fit_exclude_end_s=cfg.fit_exclude_end_s) if rest and shape is not None
-               else shape)
-        items.append((spec, ctx, shp, accounting.charge_value(ctx).g_per_soc, accounting.lossless_floor_g(ctx)))
-    scores: dict = {}
-    for s0 in cfg.price_s0_values:
-        for kp in cfg.price_kp_values:
-            for ki in cfg.price_ki_values:
-                params = ECMSParams(float(s0), float(kp), float(ki))
-                total = 0.0
-                for spec, ctx, shp, lam, floor in items:
-                    term = PricedTerminal(shp, params, ctx.model, j1_max(ctx.vehicle_cfg.objective),
-                                          ecms_cfg=ecms_cfg, level="shape")
-                    soc0 = float(ctx.model.battery.soc0)
-                    fuel, soc_f = rollout_mpc(spec, ctx, cfg, term)
-                    excess = max(abs(soc_f - soc0) - ecms_cfg.sustain_window, 0.0)
-                    total += (accounting.fuel_equiv_g(fuel, soc0, soc_f, lam) / floor
-                              + ecms_cfg.sustain_penalty_per_soc * excess)
-                scores[(float(s0), float(kp), float(ki))] = total / len(items)
-                if progress is not None:
-                    progress(f"price search {len(scores)}: s0 {s0} kp {kp} ki {ki}: {scores[(s0, kp, ki)]:.6f}")
-    best = min(scores, key=lambda k: (scores[k], k))
-    return ECMSParams(*best), scores
