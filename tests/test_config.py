@@ -104,7 +104,7 @@ def test_mpc_override_out_of_range_is_one_config_error(override, key, limit):
 def test_mpc_literals_and_unknown_keys():
     from emtmpc.control.mpc import load_mpc_config
 
-    with pytest.raises(ConfigError, match="'causal', 'oracle' or 'none'"):
+    with pytest.raises(ConfigError, match="'priced', 'causal', 'oracle' or 'none'"):
         load_mpc_config(terminal="causl")
     with pytest.raises(ConfigError, match="'chain' or 'osqp'"):
         load_mpc_config(solver="cvxpy")
