@@ -45,7 +45,8 @@ def test_ecms_tuning_reports_its_candidates(tmp_path):
     """A tiny search (one kp, one ki, three coarse s0 and the fine steps around the best): the
     candidates counted by the reporter are the evaluations the search makes, ending at the
     announced total."""
-    from emtmpc.control.ecms import ECMSConfig, tune_ecms
+    from emtmpc.calibration.ecms import tune_ecms
+    from emtmpc.control.ecms import ECMSConfig
 
     cyc = short_cycle(tmp_path, 60)
     cfg = ECMSConfig(s0_lo=2.0, s0_hi=2.2, s0_coarse_step=0.1, s0_fine_step=0.05, kp_values=[50.0],

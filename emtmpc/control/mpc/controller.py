@@ -13,8 +13,10 @@ SOC terminal cost (docs/mpc.md).
 2. **The QP with its status policy** (:class:`~emtmpc.control.mpc.qpsolve.QPStage`): the exact
    chain solver (default) or OSQP (iteration-bounded, warm-started); which results are used,
    and the time budget only under a real-time clock.
-3. **Command selection** (:class:`~emtmpc.control.mpc.command.CommandSelector`): the stage-0 hull
-   vertex (a real decision) nearest to the planned SOC increment.
+3. **Command selection** (:class:`~emtmpc.control.mpc.command.CommandSelector`): ``command =
+   "exact"`` (the default) the real stage-0 decision on the command grid minimising its true
+   stage cost plus the chain solver's exact step-0 cost-to-go W_0 at the SOC it leads to;
+   ``"nearest"`` the stage-0 hull vertex nearest to the planned SOC increment.
 
 On failure: the previous plan shifted by one step, else the rule-based command. Counted,
 logged; the controller never raises inside the loop.
@@ -33,9 +35,9 @@ from pydantic import Field, model_validator
 
 from emtmpc.config import _Frozen, load_with_overrides
 from emtmpc.control.base import Command, Observation, Preview
-from emtmpc.control.setup import ControllerSetup, CostToGoNeed, Need, OracleDPNeed
+from emtmpc.control.setup import ControllerSetup, CostToGoNeed, ECMSTuningNeed, Need, OracleDPNeed
 from emtmpc.control.mpc.command import CommandSelector
-from emtmpc.control.mpc.convexify import Convexifier, Objective
+from emtmpc.control.mpc.convexify import Convexifier, Objective, Stage0Points
 from emtmpc.control.mpc.qp import QPLayout
 from emtmpc.control.mpc.qpsolve import QPStage
 from emtmpc.interrupt import reraise_if_interrupted
@@ -80,13 +82,14 @@ class MPCConfig(_Frozen):
     slack_penalty: Annotated[float, Field(gt=0, le=1e9)] = 100.0
     #: acts only under a real-time clock (the CAN HIL); 60 s is far beyond any stage period
     time_budget_ms: Annotated[float, Field(gt=0, le=60_000)] = 50.0
-    terminal: Literal["causal", "oracle", "none"] = "causal"
+    terminal: Literal["priced", "causal", "oracle", "none"] = "priced"
     causal_file: str = ""
     blend_weights: bool = False
     fit_exclude_end_s: Annotated[float, Field(ge=0, le=100_000)] = 300.0
     reg: Annotated[float, Field(gt=0, le=1e3)] = 0.01
     reg_u: Annotated[float, Field(gt=0, le=1e3)] = 1.0
     solver: Literal["chain", "osqp"] = "chain"
+    command: Literal["exact", "nearest"] = "exact"
     accept_max_iter: bool = True
     accept_prim_res: Annotated[float, Field(ge=0, le=1e3)] = 1e-2
     accept_dual_res: Annotated[float, Field(ge=0, le=1e9)] = 1.0
@@ -141,6 +144,13 @@ class MPCController:
                                        ctx.ahp_weights, cfg, self.layout, terminal, ctx.soc0, objective)
         self.qp = QPStage(self.layout, cfg, cfg.solver, realtime=realtime)
         self.selector = CommandSelector(self.convexifier.w_cmd, self.convexifier.t_cmd)
+        #: the chain solver whose W_0 the exact command uses (None: nearest vertex; OSQP has no
+        #: W_0, so with solver = "osqp" the command is always the nearest vertex)
+        self._chain = (self.qp.backend.solver if cfg.command == "exact" and cfg.solver == "chain"
+                       else None)
+        if cfg.command == "exact" and self._chain is None:
+            log.info("command = exact needs the chain solver's cost-to-go; solver %s: nearest "
+                     "hull vertex", cfg.solver)
         self.stats = MPCStats()
         self._plan: np.ndarray | None = None
 
@@ -158,6 +168,8 @@ class MPCController:
         self._plan = None
         self.stats = MPCStats()
         self.fallback.reset(soc0)
+        if hasattr(self.terminal, "reset"):        # a terminal with state (price.PricedTerminal)
+            self.terminal.reset(soc0)
 
     def step(self, obs: Observation, preview: Preview) -> Command:
         try:
@@ -210,9 +222,24 @@ class MPCController:
         h = lower_hull(x[0, idx], cost[0, idx], HULL_X_TOL)
         return Stage0Hull(idx[h], x[0, idx[h]])
 
+    def _stage0_points(self, preview: Preview, soc: float) -> Stage0Points:
+        if self.cfg.fast_model:
+            return self.convexifier.stage0_points()
+        x, cost, feas, _ = self.convexifier.reference_stage_costs(preview, soc, "cmd", 1, True)
+        idx = np.flatnonzero(feas[0]) if feas[0].any() else np.arange(x.shape[1])
+        return Stage0Points(np.ascontiguousarray(x[0, idx]), np.ascontiguousarray(cost[0, idx]), idx)
+
     def _step(self, obs: Observation, preview: Preview) -> Command:
         t0 = time.perf_counter()
+        if hasattr(self.terminal, "advance"):      # the price's online adaptation, once a step
+            self.terminal.advance(float(obs.soc), float(preview.dt),
+                                  int(preview.pattern[min(self.layout.H, preview.horizon) - 1]))
         data = self.build_qp(obs.k, float(obs.soc), preview)
+        pts = None
+        if self._chain is not None:
+            pts = self._stage0_points(preview, float(obs.soc))
+            self._chain.cmd_range = ((float(pts.dsoc_permille.min()), float(pts.dsoc_permille.max()))
+                                     if pts.decision.size else None)
         t1 = time.perf_counter()
         out = self.qp.solve(data)
         st = self.stats
@@ -225,6 +252,11 @@ class MPCController:
         L = self.layout
         if out.failure is None and out.x is not None:
             self._plan = np.array(out.x[L.iu:L.iu + L.H])
+            if pts is not None and pts.decision.size:
+                t = self._chain.choose(pts.dsoc_permille, pts.cost, pts.decision.size,
+                                       float(data.l[L.H]), self.cfg.cost_scale)
+                if t >= 0:
+                    return self.selector.command(int(pts.decision[t]), "qp")
             return self.selector.select(hull, float(self._plan[0]), "qp")
         self._count(st.failures, out.failure or "unknown")
         log.info("MPC step %d: solve failed (%s)", obs.k, out.failure)
@@ -264,9 +296,15 @@ class MPCOptions(_Frozen):
         """The causal MPC's terminal cost: the fitted cost-to-go (``causal``; from
         ``causal_file`` if given), none, or the DP of the cycle under test (``oracle``)."""
         cfg = self.mpc_config()
-        if cfg.terminal == "causal":
-            return (CostToGoNeed(fit_exclude_end_s=cfg.fit_exclude_end_s,
-                                 file=self.causal_file or (str(cfg.causal_file) if cfg.causal_file else "")),)
+        if cfg.terminal in ("causal", "priced"):
+            shape = CostToGoNeed(fit_exclude_end_s=cfg.fit_exclude_end_s,
+                                 file=self.causal_file or (str(cfg.causal_file) if cfg.causal_file else ""))
+            if cfg.terminal == "priced" and setup.objective == "fuel":
+                from emtmpc.control.ecms import load_ecms_config
+
+                # A-ECMS's own tuning (the same tuner, search, training set and cache as 'ecms')
+                return (shape, ECMSTuningNeed(config=load_ecms_config()))
+            return (shape,)
         if cfg.terminal == "oracle":
             return (OracleDPNeed(mode=_dp_mode(setup)),)
         return ()
@@ -291,8 +329,21 @@ def make_causal_mpc(setup: ControllerSetup, options: MPCOptions) -> MPCControlle
     cfg = options.mpc_config()
     name = options.name or "mpc"
     terminal: Any
-    if cfg.terminal == "causal":
+    if cfg.terminal in ("causal", "priced"):
         terminal = CausalTerminal.from_artifact(setup.artifact("causal-costtogo", name))
+        if cfg.terminal == "priced" and setup.objective == "fuel":
+            # the shape's curvature with A-ECMS's adaptive price of charge (.price); under the
+            # paper objective the stage cost's gamma1 and gamma2 terms price and hold charge, and
+            # the price would count it twice (docs/mpc.md): the stationary cost-to-go alone
+            from emtmpc.control.ecms import ECMSParams
+            from emtmpc.control.mpc.price import PricedTerminal
+            from emtmpc.objectives import j1_max
+
+            art = setup.artifact("ecms-tuning", name)
+            params = ECMSParams(**{k: float(art.data[k]) for k in ("s0", "kp", "ki")})
+            terminal = PricedTerminal(terminal, params, setup.model, j1_max(setup.vehicle_cfg.objective),
+                                      level="ecms")
+            terminal.meta["price"] = {"s0": params.s0, "kp": params.kp, "ki": params.ki}
     elif cfg.terminal == "none":
         terminal = ZeroTerminal()
     else:
