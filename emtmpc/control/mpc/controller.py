@@ -39,7 +39,8 @@ from emtmpc.control.setup import ControllerSetup, CostToGoNeed, ECMSTuningNeed, 
 from emtmpc.control.mpc.command import CommandSelector
 from emtmpc.control.mpc.convexify import Convexifier, Objective, Stage0Points
 from emtmpc.control.mpc.qp import QPLayout
-from emtmpc.control.mpc.qpsolve import QPStage
+from emtmpc.control.mpc.chainqp import ChainQP
+from emtmpc.control.mpc.qpsolve import ChainBackend, QPStage
 from emtmpc.interrupt import reraise_if_interrupted
 from emtmpc.resources import resolve
 
@@ -146,8 +147,9 @@ class MPCController:
         self.selector = CommandSelector(self.convexifier.w_cmd, self.convexifier.t_cmd)
         #: the chain solver whose W_0 the exact command uses (None: nearest vertex; OSQP has no
         #: W_0, so with solver = "osqp" the command is always the nearest vertex)
-        self._chain = (self.qp.backend.solver if cfg.command == "exact" and cfg.solver == "chain"
-                       else None)
+        backend = self.qp.backend
+        self._chain: ChainQP | None = (backend.solver if cfg.command == "exact"
+                                       and isinstance(backend, ChainBackend) else None)
         if cfg.command == "exact" and self._chain is None:
             log.info("command = exact needs the chain solver's cost-to-go; solver %s: nearest "
                      "hull vertex", cfg.solver)
@@ -252,7 +254,7 @@ class MPCController:
         L = self.layout
         if out.failure is None and out.x is not None:
             self._plan = np.array(out.x[L.iu:L.iu + L.H])
-            if pts is not None and pts.decision.size:
+            if pts is not None and pts.decision.size and self._chain is not None:
                 t = self._chain.choose(pts.dsoc_permille, pts.cost, pts.decision.size,
                                        float(data.l[L.H]), self.cfg.cost_scale)
                 if t >= 0:
