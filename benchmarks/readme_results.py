@@ -29,6 +29,7 @@ COMPARE = ("dp", "mpc", "mpc-oracle", "ecms", "rule", "rule-paper")
 def run() -> dict:
     from emtmpc.cli.crossval import crossval
     from emtmpc.control import is_available
+    from emtmpc.resources import shipped_names
     from emtmpc.sim.build import build_context
     from emtmpc.sim.loop import simulate
     from emtmpc.sim.spec import RunSpec
@@ -48,7 +49,7 @@ def run() -> dict:
                                                   "controller_errors")}
         doc["compare"][objective] = rows
         print(f"crossval {objective}", file=sys.stderr, flush=True)
-        cv = crossval(["reference", "hwfet_tracked", "udds_tracked", "us06_tracked"], objective,
+        cv = crossval(shipped_names("cycles"), objective,
                       progress=lambda msg: print(f"  {msg}", file=sys.stderr, flush=True))
         doc["crossval"][objective] = {"strategies": cv["strategies"], "targets": cv["targets"],
                                       "rows": [{"cycle": r["cycle"], "vs_dp": r["fuel_equiv_vs_dp_pct"],

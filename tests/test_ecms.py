@@ -141,7 +141,10 @@ def test_tuning_never_sees_the_cycle_under_test_and_is_cached(small_search, tmp_
     monkeypatch.setattr(cal_ecms, "tune_on",
                         lambda ctxs, cfg=None, **k: (seen.extend(c.cycle.name for c in ctxs), art)[1])
     prepare(setup, ECMSOptions(config=str(toml)).needs(setup), test_ctx, strategy="ecms")
-    assert "reference" not in seen and len(seen) == 3
+    from emtmpc.resources import shipped_names
+
+    # every other shipped cycle (none of them overlaps the reference cycle)
+    assert "reference" not in seen and sorted(seen) == sorted(set(shipped_names("cycles")) - {"reference"})
 
 
 def test_training_on_the_cycle_under_test_is_an_error(tmp_path):

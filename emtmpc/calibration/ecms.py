@@ -93,6 +93,7 @@ def _search(ctxs: Sequence[Any], cfg: ECMSConfig, progress: Any = None) -> ECMSP
         items.append((c, lam, accounting.lossless_floor_g(c)))
     ctrl = ECMSController(ctxs[0].model, cfg, ECMSParams(2.5, 0.0, 0.0))
     memo: dict[tuple[float, float, float], float] = {}
+    update = None
     n_coarse = int(round((cfg.s0_hi - cfg.s0_lo) / cfg.s0_coarse_step)) + 1
     n_fine = int(round(cfg.s0_coarse_step / cfg.s0_fine_step))
     n_total = n_coarse * len(cfg.kp_values) * len(cfg.ki_values) + 2 * n_fine + 1   # at most
@@ -128,5 +129,7 @@ def _search(ctxs: Sequence[Any], cfg: ECMSConfig, progress: Any = None) -> ECMSP
     fine = fine[(fine >= cfg.s_min) & (fine <= cfg.s_max)]
     best = min([best] + [(score(float(s0), kp, ki), float(s0), kp, ki) for s0 in fine])
     _, s0, kp, ki = best
+    if update is not None:    # the fine search may stop short of its bound (the window's edge)
+        update(n_total, n_total)
     log.info("ECMS search: %d evaluations, best score %.5f", len(memo), best[0])
     return ECMSParams(round(float(s0), 9), float(kp), float(ki))     # 2.42, not 2.4200000000000004
