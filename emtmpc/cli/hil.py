@@ -6,6 +6,7 @@
   ``--channel``, ``--bus-kwargs``), so that any python-can node can stand in for either side.
 * ``replay``: a log's PLANT frames fed to a controller node.
 * ``bench``: the timing figures.
+* ``vm``: one command in a throwaway VM whose kernel has ``vcan0`` (``hil/vm.py``).
 """
 
 from __future__ import annotations
@@ -305,6 +306,58 @@ def bench_command(
                    f"round trip median {t['transport_rtt']['median']:.3f} ms")
     typer.echo(f"smallest period with zero misses: {doc['smallest_period_zero_misses_ms']} ms; "
                f"histogram {doc.get('histogram_png')}")
+
+
+@hil_app.command("vm", context_settings={"allow_interspersed_args": False})
+def vm_command(
+    command: list[str] = typer.Argument(..., metavar="COMMAND...",
+        help="The command to run in the VM (after --)."),
+    kernel: Optional[Path] = typer.Option(None, "--kernel",
+        help="The kernel image (default: the newest /boot/vmlinuz-* with its modules installed)."),
+    modules: Optional[Path] = typer.Option(None, "--modules",
+        help="The kernel's modules folder (default /lib/modules/VERSION)."),
+    timeout_s: float = typer.Option(1800.0, "--timeout-s", min=1.0, max=86400.0,
+        help="Stop the VM when the command has not finished after this long [s]."),
+    force: bool = typer.Option(False, "--force", help="Boot the VM even where this host has vcan0."),
+    console: bool = typer.Option(False, "--console", help="Show the guest kernel's console on stderr."),
+) -> None:
+    """Run COMMAND in a throwaway VM with vcan0 up (no network); exit with its exit code."""
+    import subprocess
+
+    from hil.link import Interrupted
+    from hil.process import stop_on_signals
+    from hil.vm import VMError, host_has_vcan, run_in_vm
+
+    if host_has_vcan() and not force:
+        _note("hil vm: this host has vcan0, the VM is not needed: running the command here "
+              "(--force boots the VM anyway)")
+        try:
+            with stop_on_signals():
+                proc = subprocess.Popen(command)
+                try:
+                    raise typer.Exit(proc.wait())
+                finally:
+                    if proc.poll() is None:
+                        proc.terminate()
+                        proc.wait()
+        except FileNotFoundError:
+            _note(f"emt: error: command {command[0]!r} not found")
+            raise typer.Exit(127) from None
+        except Interrupted as exc:
+            _interrupted(exc)
+    try:
+        with stop_on_signals():
+            code = run_in_vm(command, kernel=kernel, modules=modules, timeout_s=timeout_s,
+                             stdout=sys.stdout.buffer, stderr=sys.stderr.buffer,
+                             console=sys.stderr.buffer if console else None, note=_note)
+    except Interrupted as exc:
+        _interrupted(exc)
+    except VMError as exc:
+        if exc.exit_code == 2:
+            raise
+        _note(f"emt: error: {exc}")
+        raise typer.Exit(exc.exit_code) from None
+    raise typer.Exit(code)
 
 
 def register(app: typer.Typer) -> None:
