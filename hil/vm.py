@@ -213,6 +213,11 @@ def modinfo_depends(path: Path) -> list[str]:
     """The modules ``path`` depends on, from ``modinfo -F depends``."""
     if shutil.which("modinfo") is None:
         raise VMError(f"modinfo not found: install the Debian package {PACKAGES['modinfo']}")
+    if path.suffix in (".xz", ".zst", ".gz"):     # kmod may be built without that decompressor
+        with tempfile.TemporaryDirectory(prefix="emt-vm-mod-") as tmp:
+            plain = Path(tmp) / path.name.rsplit(".", 1)[0]
+            plain.write_bytes(read_module(path))
+            return modinfo_depends(plain)
     r = subprocess.run(["modinfo", "-F", "depends", str(path)], capture_output=True, text=True)
     if r.returncode != 0:
         raise VMError(f"modinfo {path}: {r.stderr.strip() or 'failed'}")
@@ -459,29 +464,50 @@ def _inside(p: Path, folder: Path) -> bool:
     return p == folder or folder in p.parents
 
 
-def plan_shares(cwd: Path, read_only: Iterable[Path]) -> list[Share]:
-    """What the guest mounts, parents first: the read-only folders and ``cwd`` read-write.
+def plan_shares(cwd: Path, read_only: Iterable[Path], writable: Iterable[Path] = ()) -> list[Share]:
+    """What the guest mounts, parents first: the read-only folders, ``cwd`` and ``writable``
+    read-write.
 
-    A read-only folder inside another one is dropped (it is there already) unless ``cwd`` lies
-    between them; one inside ``cwd`` is mounted over it and stays read-only (the Python
-    environment of a project run from its own folder); ``cwd`` itself is read-write even where
-    it is a read-only folder too (the project, when run from its root)."""
+    A read-only folder inside another one is dropped (it is there already) unless a read-write
+    one lies between them; one inside a read-write folder is mounted over it and stays
+    read-only (the Python environment of a project run from its own folder); a folder that is
+    both is read-write (the project, when run from its root)."""
     cwd = cwd.resolve()
     if cwd == Path("/") or any(_inside(cwd, Path(g)) for g in ("/proc", "/sys", "/dev")):
         raise VMError(f"the current folder {cwd} cannot be shared read-write (it would share the "
                       "whole system or the guest's own /proc, /sys, /dev): run from a project folder")
-    ro = sorted({Path(p).resolve() for p in read_only} - {cwd}, key=lambda p: (len(p.parts), str(p)))
+    rw = sorted({cwd, *(Path(p).resolve() for p in writable)}, key=lambda p: (len(p.parts), str(p)))
+    ro = sorted({Path(p).resolve() for p in read_only} - set(rw), key=lambda p: (len(p.parts), str(p)))
     kept: list[Path] = []
     for p in ro:
-        if not any(_inside(p, k) and not (_inside(cwd, k) and _inside(p, cwd)) for k in kept):
+        if not any(_inside(p, k) and not any(w != k and _inside(w, k) and _inside(p, w) for w in rw)
+                   for k in kept):
             kept.append(p)
-    shares = [Share(p, False) for p in kept] + [Share(cwd, True)]
+    shares = [Share(p, False) for p in kept] + [Share(p, True) for p in rw]
     return sorted(shares, key=lambda s: len(s.path.parts))
 
 
+def guest_numba_cache() -> Path:
+    """numba's cache for the guest's CPU (QEMU's ``max`` model, not the host's): compiled once,
+    kept in the user cache folder for the next VM."""
+    from emtmpc.cache import cache_dir
+
+    path = cache_dir("vm") / "numba"
+    path.mkdir(exist_ok=True)
+    return path
+
+
 def default_shares(cwd: Path) -> tuple[list[Share], list[tuple[str, str]]]:
+    """The system, the Python environment, the project and emtmpc's cache folder (DP results
+    the guest would otherwise recompute under emulation) read-only; ``cwd`` and the guest's
+    numba cache read-write."""
+    from emtmpc.cache import cache_root
+
     system, links = _system_top()
-    return plan_shares(cwd, [*system, *_python_paths(), project_root()]), links
+    ro = [*system, *_python_paths(), project_root()]
+    if cache_root().is_dir():
+        ro.append(cache_root())
+    return plan_shares(cwd, ro, [guest_numba_cache()]), links
 
 
 # ------------------------------------------------------------------------------------- the job
@@ -504,11 +530,14 @@ def _etc() -> list[Entry]:
     return out
 
 
-def guest_environment(env: dict[str, str]) -> dict[str, str]:
+def guest_environment(env: dict[str, str], numba_cache: Optional[Path] = None) -> dict[str, str]:
     """The command's environment in the guest: the host's, less the variables that name parts
-    of the host's session (display, agents, runtime folder), plus ``EMT_HIL_VM=1``."""
+    of the host's session (display, agents, runtime folder), plus ``EMT_HIL_VM=1`` and numba's
+    cache for the guest's CPU."""
     out = {k: v for k, v in env.items() if _ENV_NAME.match(k) and k not in DROP_ENV}
     out["EMT_HIL_VM"] = "1"
+    if numba_cache is not None:
+        out["NUMBA_CACHE_DIR"] = str(numba_cache)
     return out
 
 
@@ -606,7 +635,8 @@ def run_in_vm(command: Sequence[str], *, kernel: Optional[Path] = None, modules:
     base = cached_initramfs(k, note)
     cwd = (cwd or Path.cwd()).resolve()
     shares, links = default_shares(cwd)
-    job = job_archive(command, cwd, shares, links, guest_environment(dict(os.environ if env is None else env)))
+    job = job_archive(command, cwd, shares, links, guest_environment(dict(os.environ if env is None else env),
+                                                                      guest_numba_cache()))
     log.info("hil vm: kernel %s, shares %s", k.version,
              ", ".join(f"{s.path} ({'rw' if s.writable else 'ro'})" for s in shares))
     with tempfile.TemporaryDirectory(prefix="emt-vm-") as tmp:
