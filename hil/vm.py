@@ -366,6 +366,9 @@ mount -t tmpfs -o mode=0755 run $R/run
 cp -a /job/etc/. $R/etc/
 cp /job/run.sh $R/.emt-vm/run.sh
 while read -r target name; do ln -s "$target" "$R/$name"; done < /job/links
+n=0      # the 9p devices are probed asynchronously: wait for every share's tag
+while [ "$(ls /sys/bus/virtio/drivers/9pnet_virtio 2>/dev/null | grep -c '^virtio')" \
+        -lt "$(grep -c . /job/shares)" ] && [ $n -lt 200 ]; do sleep 0.05; n=$((n + 1)); done
 while read -r tag opts path; do
     mkdir -p "$R$path" 2>/dev/null
     mount -t 9p -o "trans=virtio,version=9p2000.L,msize=$MSIZE,$opts" "$tag" "$R$path" 2>/tmp.err \

@@ -194,3 +194,249 @@ def test_kernel_without_vcan_is_one_line(tmp_path):
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"emt: error: kernel {k.version} has no vcan: module "), lines
     assert "CONFIG_CAN_VCAN" in lines[0] and "linux-image-amd64" in lines[0]
+
+
+# ------------------------------------------------------------------- the VM itself (one boot each)
+def _qemu_children(pid: int) -> list[int]:
+    """The qemu processes whose parent is ``pid``."""
+    out = []
+    for d in Path("/proc").glob("[0-9]*"):
+        try:
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        if int(stat[stat.rfind(")") + 2:].split()[1]) == pid and "qemu" in stat[stat.find("(") + 1:stat.rfind(")")]:
+            out.append(int(d.name))
+    return out
+
+
+def _gone(pids: list[int], timeout: float = 15.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if not any(Path("/proc", str(p)).exists() for p in pids):
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def test_exit_code_streams_and_shares(tmp_path):
+    """COMMAND's exit code comes back; its stdout and stderr come apart; the current folder is
+    read-write at the host's path, the project read-only; the guest's only interfaces are lo and
+    vcan0 (no network), and vcan0 is a vcan interface that is up."""
+    _vm_or_skip()
+    script = tmp_path / "probe.sh"
+    script.write_text(
+        "echo to-stdout; echo to-stderr >&2\n"
+        "pwd > where.txt\n"
+        f"touch {ROOT}/vm-write-probe 2>/dev/null && echo project-writable\n"
+        "ls /sys/class/net > net.txt\n"
+        "ip -details link show vcan0 > vcan0.txt\n"
+        "exit 7\n")
+    r = emt("hil", "vm", "--force", "--timeout-s", "600", "--", "sh", "probe.sh", cwd=tmp_path)
+    assert r.returncode == 7, r.stderr[-3000:]
+    assert r.stdout.splitlines() == ["to-stdout"]
+    assert "to-stderr" in r.stderr.splitlines() and "to-stdout" not in r.stderr
+    assert (tmp_path / "where.txt").read_text().strip() == str(tmp_path.resolve())
+    assert not (ROOT / "vm-write-probe").exists()
+    assert sorted((tmp_path / "net.txt").read_text().split()) == ["lo", "vcan0"]
+    info = (tmp_path / "vcan0.txt").read_text()
+    assert "vcan" in info.split("\n", 2)[-1] and ",UP," in info
+
+
+def test_command_not_found_in_the_guest(tmp_path):
+    _vm_or_skip()
+    r = emt("hil", "vm", "--force", "--", "no-such-command-xyz", "--flag", cwd=tmp_path)
+    assert r.returncode == 127
+    assert r.stderr.strip().splitlines()[-1].startswith(
+        "emt: error: command 'no-such-command-xyz' not found in the guest")
+    assert "Traceback" not in r.stderr
+
+
+def test_timeout_stops_the_vm(tmp_path):
+    """A guest that does not finish within --timeout-s: one line, exit 124, no qemu left."""
+    _vm_or_skip()
+    proc = subprocess.Popen([*EMT, "hil", "vm", "--force", "--timeout-s", "8", "--", "sleep", "600"],
+                            cwd=tmp_path, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    qemu: list[int] = []
+    deadline = time.monotonic() + 60
+    while not qemu and proc.poll() is None and time.monotonic() < deadline:
+        qemu = _qemu_children(proc.pid)
+        time.sleep(0.1)
+    out, err = proc.communicate(timeout=120)
+    assert qemu, "qemu never started"
+    assert proc.returncode == 124, err
+    assert err.strip().splitlines()[-1] == (
+        "emt: error: the guest did not finish within --timeout-s 8 s (sleep 600); the VM was stopped")
+    assert _gone(qemu)
+
+
+def test_ctrl_c_stops_the_vm_and_nothing_listens(tmp_path, listening_sockets):
+    """While the command runs: qemu has no network device and listens on nothing; Ctrl-C
+    (SIGINT) ends emt with 130 and leaves no qemu behind."""
+    _vm_or_skip()
+    proc = subprocess.Popen([*EMT, "hil", "vm", "--force", "--timeout-s", "600", "--", "sh", "-c",
+                             "echo ready; exec sleep 600"], cwd=tmp_path, env=ENV,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()          # the guest's own output, streamed
+        assert line == "ready\n", (line, proc.poll())
+        qemu = _qemu_children(proc.pid)
+        assert len(qemu) == 1
+        assert listening_sockets(qemu[0]) == set()
+        args = Path("/proc", str(qemu[0]), "cmdline").read_bytes().split(b"\0")
+        assert b"-nodefaults" in args and args[args.index(b"-nic") + 1] == b"none"
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, err
+    assert _gone(qemu)
+
+
+# --------------------------------------------------- socketcan in the guest (one boot for all)
+SESSION = r"""
+set -u
+ip -details link show vcan0 > vcan0.txt
+CD=
+if command -v candump >/dev/null; then candump -L vcan0 > candump.log & CD=$!; fi
+python -m pytest -v -p no:cacheprovider --rootdir "$ROOT" "$ROOT/tests/test_hil_transport.py" \
+    "$ROOT/tests/test_hil_link.py" -k "socketcan or vcan0" > pytest.txt 2>&1
+echo $? > pytest.rc
+emt hil run --strategy rule --cycle ref60.csv --transport socketcan --log lock.asc --json > lock.json 2> lock.err
+echo $? > lock.rc
+emt hil run --strategy rule --cycle ref120.csv --transport socketcan --faults few.toml --timeout-ms 2000 \
+    --json > faults.json 2> faults.err
+echo $? > faults.rc
+emt hil plant --spec run.toml -i socketcan -c vcan0 --clock realtime --period-ms 250 --stats plant.json \
+    > plant.out 2>&1 &
+P=$!
+emt hil controller --spec run.toml -i socketcan -c vcan0 --warm-up --stats ctl.json > ctl.out 2>&1
+echo $? > ctl.rc
+wait $P
+echo $? > plant.rc
+[ -n "$CD" ] && kill $CD
+exit 0
+"""
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    """One VM runs everything the socketcan path needs (a few minutes under emulation): the
+    skipped socketcan tests of this suite under pytest; ``emt hil run`` lockstep with a log, and
+    with a fault profile; the plant and the controller as standalone processes in real time;
+    candump on the same bus throughout. The tests below read what it left in its folder."""
+    from _util import short_cycle
+
+    _vm_or_skip()
+    if vm.host_has_vcan():
+        pytest.skip("this host has vcan0: the socketcan tests run here directly")
+    work = tmp_path_factory.mktemp("vm")
+    c60, c120 = short_cycle(work, 60), short_cycle(work, 120)     # ref60.csv, ref120.csv
+    (work / "run.toml").write_text(f'strategy = "rule"\ncycle = "{c60}"\n')
+    lines = ["seed = 5", "gap_stages = 4", "skip_stages = 5"]
+    for d in ("plant_to_ems", "ems_to_plant"):
+        lines += [f"[{d}]"] + ["lost = 1", "delayed = 1", "duplicated = 1", "corrupted = 1",
+                               "replayed = 1", "out_of_range = 1"]
+    lines += ["[plant_stop]", "count = 1", "stages = 2", "[controller_stop]", "count = 1", "stages = 1"]
+    (work / "few.toml").write_text("\n".join(lines) + "\n")
+    # the charge value of each cycle (a DP) on this host first: the guest reads it from the
+    # shared cache instead of solving the DP under emulation
+    from emtmpc.sim.loop import simulate
+    from emtmpc.sim.spec import RunSpec
+
+    for c in (c60, c120):        # c120 is also the cycle of tests/test_hil_link.py
+        simulate(RunSpec(cycle=str(c), strategy="rule"))
+    (work / "session.sh").write_text(f"ROOT={ROOT}\n" + SESSION)
+    t0 = time.monotonic()
+    r = emt("hil", "vm", "--timeout-s", "1500", "--", "sh", "session.sh", cwd=work, timeout=1600)
+    wall = time.monotonic() - t0
+    assert r.returncode == 0, r.stderr[-3000:]
+    return work, wall
+
+
+def _read(work: Path, name: str) -> str:
+    return (work / name).read_text()
+
+
+def _untimed(m: dict) -> str:
+    from test_nodes import TIMING
+
+    return json.dumps({k: v for k, v in m.items() if k not in TIMING}, sort_keys=True)
+
+
+def test_socketcan_tests_pass_in_the_guest(session):
+    work, _ = session
+    out = _read(work, "pytest.txt")
+    assert _read(work, "pytest.rc").strip() == "0", out[-3000:]
+    # the two tests that skip on this host ran in the guest, on its vcan0
+    assert "test_socketcan_vcan0_carries_frames PASSED" in out, out[-3000:]
+    assert "test_can_link_equals_dbc_link[socketcan] PASSED" in out, out[-3000:]
+
+
+def test_lockstep_over_vcan0_equals_the_dbc_link_here(session):
+    """The guest's ``emt hil run --transport socketcan`` lockstep run gives this host's
+    ``emt simulate --link dbc`` metrics bit for bit (JSON text equality)."""
+    from emtmpc.sim.loop import simulate
+    from emtmpc.sim.spec import RunSpec
+    from hil.link import make_dbc_link
+
+    work, _ = session
+    assert _read(work, "lock.rc").strip() == "0", _read(work, "lock.err")[-3000:]
+    doc = json.loads(_read(work, "lock.json"))
+    h = doc["hil"]
+    assert h["transport"] == "socketcan" and h["clock"] == "lockstep"
+    ref = simulate(RunSpec.model_validate(doc["spec"]), make_link=make_dbc_link)
+    assert _untimed(doc["metrics"]) == _untimed(json.loads(json.dumps(ref.metrics)))
+    n = doc["metrics"]["n_stages"]
+    assert n == 60
+    for name in ("PLANT_Clock", "EMS_Command", "EMS_Diag"):
+        assert h["messages"][name] == {"sent": n, "received": n, "lost": 0, "rejected": 0}
+
+
+def test_candump_sees_the_frames_on_the_kernel_bus(session):
+    """Every frame of the lockstep run's own log is on candump's record of vcan0, in order:
+    the frames went through the kernel's CAN stack, where any SocketCAN tool sees them."""
+    import can
+
+    work, _ = session
+    if not (work / "candump.log").exists():
+        pytest.skip("candump (Debian package can-utils) is not installed")
+    seen = []
+    for line in _read(work, "candump.log").splitlines():     # (time) vcan0 1A2#0011...
+        parts = line.split()
+        if len(parts) == 3 and "#" in parts[2]:
+            ident, data = parts[2].split("#", 1)
+            seen.append((int(ident, 16), bytes.fromhex(data)))
+    with can.LogReader(str(work / "lock.asc")) as reader:
+        logged = [(m.arbitration_id, bytes(m.data)) for m in reader]
+    assert logged
+    it = iter(seen)
+    assert all(f in it for f in logged)        # a subsequence: candump saw the other runs too
+
+
+def test_fault_profile_over_vcan0(session):
+    from hil.receive import FAULT_CLASSES, FRAME_FAULTS
+
+    work, _ = session
+    assert _read(work, "faults.rc").strip() == "0", _read(work, "faults.err")[-3000:]
+    h = json.loads(_read(work, "faults.json"))["hil"]
+    for c in FAULT_CLASSES:
+        want = 2 if c in FRAME_FAULTS else 1          # 1 per direction; stops: 1 each
+        assert h["faults"][c] == {"injected": want, "detected": want}, c
+    assert h["faults_ok"]
+
+
+def test_plant_and_controller_standalone_in_real_time(session):
+    """Each node as its own process on vcan0, the real-time clock: all 60 stages, every status
+    set and command accounted for."""
+    work, _ = session
+    assert _read(work, "plant.rc").strip() == "0", _read(work, "plant.out")[-3000:]
+    assert _read(work, "ctl.rc").strip() == "0", _read(work, "ctl.out")[-3000:]
+    p = json.loads(_read(work, "plant.json"))
+    c = json.loads(_read(work, "ctl.json"))
+    assert p["plant"]["transport"] == "socketcan" and p["plant"]["clock"] == "realtime"
+    assert p["plant"]["n_stages"] == p["metrics"]["n_stages"] == 60
+    assert c["end"] == "finished" and c["answered"] + c["held"] >= 1
