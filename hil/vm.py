@@ -7,8 +7,10 @@ runs one command in the host's own files:
 
 * shared over 9p (virtio), at the same paths as on the host: the system (``/usr`` and the
   top-level folders that are not links into it), the Python environment (``sys.prefix``,
-  ``sys.base_prefix`` and every folder on ``sys.path``) and the project, read-only; the current
-  working folder read-write (it holds the command's inputs and outputs);
+  ``sys.base_prefix`` and every folder on ``sys.path``), the project and emtmpc's cache folder
+  (the DP results the metrics need; solved again under emulation they take minutes), read-only;
+  the current working folder read-write (it holds the command's inputs and outputs), and
+  numba's cache for the guest's CPU, kept for the next VM;
 * the guest's own, in its memory: ``/tmp``, ``/run``, ``/dev/shm``, the home folder when it is
   not shared, and a minimal ``/etc`` (passwd and group lines, hosts, the loader's cache);
 * the command's standard output and error stream back through two virtio serial ports, its exit
@@ -575,7 +577,7 @@ def qemu_args(qemu: str, kernel: Kernel, initrd: Path, shares: list[Share], fds:
     args = [qemu, "-name", "emt-hil-vm", "-nodefaults", "-no-user-config", "-display", "none",
             "-nic", "none", "-machine", "pc", "-accel", "tcg", "-cpu", "max", "-smp", str(cpus),
             "-m", str(memory_mb), "-no-reboot", "-kernel", str(kernel.image), "-initrd", str(initrd),
-            "-append", "console=ttyS0 panic=-1 loglevel=7 printk.time=1 rdinit=/init",
+            "-append", "console=ttyS0 panic=-1 loglevel=4 printk.time=1 rdinit=/init",
             "-chardev", f"file,id=con,path=/dev/fd/{fds['console']}", "-serial", "chardev:con",
             "-device", "virtio-serial-pci,id=vser"]
     for nr, port in enumerate(("stdout", "stderr", "status"), start=1):
