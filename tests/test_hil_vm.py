@@ -302,8 +302,8 @@ set -u
 ip -details link show vcan0 > vcan0.txt
 CD=
 if command -v candump >/dev/null; then candump -L vcan0 > candump.log & CD=$!; fi
-python -m pytest -v -p no:cacheprovider --rootdir "$ROOT" "$ROOT/tests/test_hil_transport.py" \
-    "$ROOT/tests/test_hil_link.py" -k "socketcan or vcan0" > pytest.txt 2>&1
+python -m pytest -rA -p no:cacheprovider -p no:benchmark --rootdir "$ROOT" "$ROOT/tests/test_hil_transport.py" \
+    -k "vcan0" > pytest.txt 2>&1
 echo $? > pytest.rc
 emt hil run --strategy rule --cycle ref60.csv --transport socketcan --log lock.asc --json > lock.json 2> lock.err
 echo $? > lock.rc
@@ -340,7 +340,8 @@ def session(tmp_path_factory):
     for d in ("plant_to_ems", "ems_to_plant"):
         lines += [f"[{d}]"] + ["lost = 1", "delayed = 1", "duplicated = 1", "corrupted = 1",
                                "replayed = 1", "out_of_range = 1"]
-    lines += ["[plant_stop]", "count = 1", "stages = 2", "[controller_stop]", "count = 1", "stages = 1"]
+    # frame faults only: a node's stop and restart rebuilds it, minutes under emulation (the
+    # stops are tested across processes on this host, tests/test_hil_run.py)
     (work / "few.toml").write_text("\n".join(lines) + "\n")
     # the charge value of each cycle (a DP) on this host first: the guest reads it from the
     # shared cache instead of solving the DP under emulation
@@ -351,7 +352,7 @@ def session(tmp_path_factory):
         simulate(RunSpec(cycle=str(c), strategy="rule"))
     (work / "session.sh").write_text(f"ROOT={ROOT}\n" + SESSION)
     t0 = time.monotonic()
-    r = emt("hil", "vm", "--timeout-s", "1500", "--", "sh", "session.sh", cwd=work, timeout=1600)
+    r = emt("hil", "vm", "--timeout-s", "2400", "--", "sh", "session.sh", cwd=work, timeout=2500)
     wall = time.monotonic() - t0
     assert r.returncode == 0, r.stderr[-3000:]
     return work, wall
@@ -371,9 +372,10 @@ def test_socketcan_tests_pass_in_the_guest(session):
     work, _ = session
     out = _read(work, "pytest.txt")
     assert _read(work, "pytest.rc").strip() == "0", out[-3000:]
-    # the two tests that skip on this host ran in the guest, on its vcan0
-    assert "test_socketcan_vcan0_carries_frames PASSED" in out, out[-3000:]
-    assert "test_can_link_equals_dbc_link[socketcan] PASSED" in out, out[-3000:]
+    # the transport test that skips on this host ran in the guest, on its vcan0 (the link's
+    # lockstep equality over vcan0 is test_lockstep_over_vcan0_equals_the_dbc_link_here)
+    passed = {line.rsplit("::", 1)[-1] for line in out.splitlines() if line.startswith("PASSED ")}
+    assert "test_socketcan_vcan0_carries_frames" in passed, out[-3000:]
 
 
 def test_lockstep_over_vcan0_equals_the_dbc_link_here(session):
@@ -424,7 +426,7 @@ def test_fault_profile_over_vcan0(session):
     assert _read(work, "faults.rc").strip() == "0", _read(work, "faults.err")[-3000:]
     h = json.loads(_read(work, "faults.json"))["hil"]
     for c in FAULT_CLASSES:
-        want = 2 if c in FRAME_FAULTS else 1          # 1 per direction; stops: 1 each
+        want = 2 if c in FRAME_FAULTS else 0          # 1 per direction; no stops
         assert h["faults"][c] == {"injected": want, "detected": want}, c
     assert h["faults_ok"]
 
