@@ -305,9 +305,9 @@ if command -v candump >/dev/null; then candump -L vcan0 > candump.log & CD=$!; f
 python -m pytest -rA -p no:cacheprovider -p no:benchmark --rootdir "$ROOT" "$ROOT/tests/test_hil_transport.py" \
     -k "vcan0" > pytest.txt 2>&1
 echo $? > pytest.rc
-emt hil run --strategy rule --cycle ref60.csv --transport socketcan --log lock.asc --json > lock.json 2> lock.err
+emt hil run --strategy rule --cycle "$PWD/ref60.csv" --transport socketcan --log lock.asc --json > lock.json 2> lock.err
 echo $? > lock.rc
-emt hil run --strategy rule --cycle ref120.csv --transport socketcan --faults few.toml --timeout-ms 2000 \
+emt hil run --strategy rule --cycle "$PWD/ref120.csv" --transport socketcan --faults few.toml --timeout-ms 2000 \
     --json > faults.json 2> faults.err
 echo $? > faults.rc
 emt hil plant --spec run.toml -i socketcan -c vcan0 --clock realtime --period-ms 250 --stats plant.json \
