@@ -8,11 +8,14 @@ kernel without vcan, as real processes.
 With a VM (skipped, saying why, where qemu, a Debian kernel or busybox-static is missing): the exit
 code, the two streams, the read-write current folder and the read-only project, no network and
 nothing listening; a command not found, a timeout and Ctrl-C, each leaving no qemu behind; and,
-where this host has no vcan0, the socketcan tests that skip here run in the guest: the transport
-tests of tests/test_hil_transport.py and tests/test_hil_link.py (pytest in the guest), and
-``emt hil run --transport socketcan`` in lockstep (equal bit for bit to ``emt simulate --link
-dbc`` on this host), in real time and with a fault profile, both nodes standalone, with
-``candump`` on the same bus.
+where this host has no vcan0, the socketcan tests that skip here run in the guest, in one VM: the
+transport test of tests/test_hil_transport.py (pytest in the guest); ``emt hil run --transport
+socketcan`` in lockstep (equal bit for bit to ``emt simulate --link dbc`` on this host) and with
+a fault profile; both nodes standalone in real time; ``candump`` on the same bus throughout.
+
+Cost on 2 shared cores at load average 16-20: the tests without a VM about 13 s; the four
+single-boot tests about 3 min; the socketcan session 22 min (mostly Python starting under
+emulation, nine times).
 """
 
 from __future__ import annotations
