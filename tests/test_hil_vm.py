@@ -13,9 +13,9 @@ transport test of tests/test_hil_transport.py (pytest in the guest); ``emt hil r
 socketcan`` in lockstep (equal bit for bit to ``emt simulate --link dbc`` on this host) and with
 a fault profile; both nodes standalone in real time; ``candump`` on the same bus throughout.
 
-Cost on 2 shared cores at load average 16-20: the tests without a VM about 13 s; the four
-single-boot tests about 3 min; the socketcan session 22 min (mostly Python starting under
-emulation, nine times).
+Cost on 2 shared cores: the tests without a VM about 13 s; the four single-boot tests 96 s at
+load average 5 (about 3 min at 16-20); the socketcan session 329 s at load average 3-10 (22 min at
+16-20): mostly Python starting under emulation, nine times.
 """
 
 from __future__ import annotations
