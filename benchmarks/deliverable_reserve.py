@@ -22,11 +22,11 @@ def main() -> None:
     import numpy as np
 
     from dp_offline import DPSettings, run
+    from emtmpc.context import make_context
     from emtmpc.control.replay import DPReplay
     from emtmpc.control.rule import make_rule, make_rule_paper
     from emtmpc.model import EMTModel
     from emtmpc.objectives import comprehensive, normalised_from_point
-    from emtmpc.context import make_context
     from emtmpc.sim.loop import run_on_context
     from emtmpc.units import rad_s_to_rpm
 

@@ -59,13 +59,11 @@ def search_price(train: list[str], cfg, shape, vehicle="heavy_tracked", ecms_cfg
     cycles. Returns the best (the lowest score; ties: the smallest parameters) and every
     score."""
     from emtmpc.calibration import accounting
-    from emtmpc.objectives import j1_max
-    from emtmpc.context import make_context
-    from emtmpc.sim.build import build_context
-    from emtmpc.sim.spec import RunSpec
-
     from emtmpc.calibration.costtogo import causal_terminal_for
-    from emtmpc.sim.build import base_setup
+    from emtmpc.context import make_context
+    from emtmpc.objectives import j1_max
+    from emtmpc.sim.build import base_setup, build_context
+    from emtmpc.sim.spec import RunSpec
 
     ecms_cfg = ecms_cfg or load_ecms_config()
     items = []
@@ -118,7 +116,7 @@ def main() -> int:
     ctx = build_context(base)
     shape = causal_terminal_for(base_setup(base, ctx), test_stages=ctx.stages)
     cfg = load_mpc_config()
-    best, scores = search_price(train, cfg, shape, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    best, _scores = search_price(train, cfg, shape, progress=lambda m: print(m, file=sys.stderr, flush=True))
     term = PricedTerminal(shape, best, ctx.model, j1_max(ctx.vehicle_cfg.objective), level="shape")
     fuel, soc_f = rollout_mpc(base.replace(strategy="mpc"), ctx, cfg, term)
     from emtmpc.calibration import accounting

@@ -44,12 +44,11 @@ def measure(cycle: str) -> dict:
     import numpy as np
 
     from dp_offline import DPSettings, run
-    from emtmpc.calibration import accounting
-    from emtmpc.calibration import prepare, setup_from_context
+    from emtmpc.calibration import accounting, prepare, setup_from_context
+    from emtmpc.context import make_context
     from emtmpc.control.ecms import ECMSOptions, make_ecms
     from emtmpc.control.replay import DPReplay
     from emtmpc.control.rule import make_rule, make_rule_paper
-    from emtmpc.context import make_context
     from emtmpc.sim.loop import run_on_context
     from emtmpc.units import fuel_g_to_l, rad_s_to_rpm
 

@@ -78,7 +78,7 @@ def step(name: str, cmd: str, cwd: Path, env: dict, log: Path) -> dict:
 
 
 def _mmss(s: float) -> str:
-    return f"{int(s // 60)} min {int(round(s % 60))} s"
+    return f"{int(s // 60)} min {round(s % 60)} s"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,7 +5,7 @@ against and the source of the MPC's SOC cost-to-go."""
 import emtmpc  # noqa: F401
 from dp_offline.solver import DPProblem, DPSettings, DPSolution, build_problem, solve
 
-__all__ = ["DPProblem", "DPSettings", "DPSolution", "build_problem", "solve", "run"]
+__all__ = ["DPProblem", "DPSettings", "DPSolution", "build_problem", "run", "solve"]
 
 
 _MEMO: dict = {}

@@ -29,13 +29,12 @@ from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
 
 import numpy as np
-
 from pydantic import Field, ValidationError
 
 from dp_offline.kernel import BIG, stage_min
-from emtmpc.model.emt import BATT_DISCHARGE, SOC_WINDOW, EMTModel, decision_grid
 from emtmpc.config import _Frozen, format_validation
 from emtmpc.errors import ConfigError
+from emtmpc.model.emt import BATT_DISCHARGE, SOC_WINDOW, EMTModel, decision_grid
 from emtmpc.objectives import j1_max
 
 log = logging.getLogger(__name__)
@@ -118,17 +117,17 @@ class DPProblem:
         c0 = c0 + np.where(self.feasible[k, idx], 0.0, BIG)
         obj = self.model
         soc_terms = 0.0 if s.mode == "fuel" else 1.0     # mode fuel: no gamma1, no gamma2 term
-        return idx, dict(
-            p_s=np.ascontiguousarray(self.p_s[k, idx]),
-            p_floor=np.ascontiguousarray(self.p_floor[k, idx]), c0=np.ascontiguousarray(c0),
-            fuel_coef_dsoc=float(soc_terms * a[0] * self.gamma1 / self.j1max),
-            a2pd=float(dt * a[1] * st.p_d[k]), pemax=np.ascontiguousarray(self.pemax[k, idx]),
-            a3pc=float(dt * a[2] * st.p_c[k]), pab=np.ascontiguousarray(self.pab[k, idx]),
-            p_discharge_pen=float(dt * s.shortfall_penalty_per_kw / 1e3),
-            soc_lo=float(obj.battery.soc_min), soc_hi=float(obj.battery.soc_max),
-            soc0=float(self.soc0), gamma2_coef=float(soc_terms * dt * a[0] * self.gamma2 / self.j1max),
-            dt=dt, cap_as=float(obj.battery.capacity_as), p_ch_max=float(obj.battery.p_ch_max),
-            soc_regen=float(obj.battery.soc_max) - SOC_REGEN_MARGIN)
+        return idx, {
+            "p_s": np.ascontiguousarray(self.p_s[k, idx]),
+            "p_floor": np.ascontiguousarray(self.p_floor[k, idx]), "c0": np.ascontiguousarray(c0),
+            "fuel_coef_dsoc": float(soc_terms * a[0] * self.gamma1 / self.j1max),
+            "a2pd": float(dt * a[1] * st.p_d[k]), "pemax": np.ascontiguousarray(self.pemax[k, idx]),
+            "a3pc": float(dt * a[2] * st.p_c[k]), "pab": np.ascontiguousarray(self.pab[k, idx]),
+            "p_discharge_pen": float(dt * s.shortfall_penalty_per_kw / 1e3),
+            "soc_lo": float(obj.battery.soc_min), "soc_hi": float(obj.battery.soc_max),
+            "soc0": float(self.soc0), "gamma2_coef": float(soc_terms * dt * a[0] * self.gamma2 / self.j1max),
+            "dt": dt, "cap_as": float(obj.battery.capacity_as), "p_ch_max": float(obj.battery.p_ch_max),
+            "soc_regen": float(obj.battery.soc_max) - SOC_REGEN_MARGIN}
 
 
 def build_problem(model: EMTModel, stages, weights: np.ndarray, objective_cfg,

@@ -2,7 +2,8 @@
 
 import os as _os
 import sys as _sys
-from importlib.metadata import PackageNotFoundError, version as _version
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _version
 
 try:
     __version__ = _version("emtmpc")

@@ -90,10 +90,10 @@ def _fmt(x: float) -> str:
     """A judgment value as a short string: 5, 1/7, 0.25."""
     if x > 0 and np.isfinite(x):
         if abs(x - round(x)) < 1e-9:
-            return str(int(round(x)))
+            return str(round(x))
         inv = 1.0 / x
         if abs(inv - round(inv)) < 1e-9:
-            return f"1/{int(round(inv))}"
+            return f"1/{round(inv)}"
     return f"{x:.6g}"
 
 
@@ -365,7 +365,7 @@ class AHPConfig(_Frozen):
     paper_figures: dict[Pattern, PaperFigures] = Field(default_factory=dict)
 
     @model_validator(mode="after")
-    def _check(self) -> "AHPConfig":
+    def _check(self) -> AHPConfig:
         n = len(self.criteria)
         section = self.matrix if self.source == "matrix" else self.reported
         missing = [p for p in PATTERNS if p not in section]
@@ -390,7 +390,7 @@ class AHPConfig(_Frozen):
         if pattern not in self.matrix:
             raise ConfigError(f"ahp config has no matrix for pattern {pattern!r} "
                               f"(has: {', '.join(self.matrix) or 'none'})")
-        spec = self.matrix[pattern]  # type: ignore[index]
+        spec = self.matrix[pattern]
         return analyse(spec, method or self.method, where=f"matrix.{pattern}")
 
     def weights(self) -> dict[str, np.ndarray]:

@@ -14,14 +14,13 @@ figures are only meaningful on an idle machine.
 
 from __future__ import annotations
 
-from typing import Any
-
 import argparse
 import json
 import os
 import platform
 import sys
 import time
+from typing import Any
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
@@ -30,8 +29,8 @@ from emtmpc.config import load_vehicle
 from emtmpc.errors import ConfigError
 from emtmpc.estimation import BatterySensors, SocEKF, load_estimator_config, make_estimator
 from emtmpc.model.battery_rc import RCBattery
-from emtmpc.sim.estimation_run import charge_pattern
 from emtmpc.model.components import Battery
+from emtmpc.sim.estimation_run import charge_pattern
 from emtmpc.timing import time_calls
 
 TARGET_US = 50.0

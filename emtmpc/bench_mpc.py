@@ -38,12 +38,12 @@ from __future__ import annotations
 
 import gc
 import logging
-from typing import Any
 import os
 import platform
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -414,8 +414,8 @@ def bench_mpc(cycle: str = "reference", horizons=(20, 50), preview: str = "predi
     """Per horizon, ``repeats`` identical closed-loop runs (the controller is deterministic; only
     the timing varies); the run with the median step p99 is reported in full, every run's
     median and p99 beside it. ``progress(message)`` is called at every stage."""
-    from emtmpc.control.mpc import load_mpc_config
     from emtmpc.context import make_context
+    from emtmpc.control.mpc import load_mpc_config
 
     note = progress or (lambda msg: None)
     ctx = make_context(cycle)

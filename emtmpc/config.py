@@ -8,6 +8,7 @@ the model classes read SI properties only.
 
 from __future__ import annotations
 
+import itertools
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
@@ -30,7 +31,7 @@ class _Frozen(BaseModel):
 def _increasing(name: str, xs: tuple[float, ...] | list[float]) -> None:
     if len(xs) < 2:
         raise ValueError(f"{name} needs at least 2 points, got {len(xs)}")
-    if any(b <= a for a, b in zip(xs, xs[1:])):
+    if any(b <= a for a, b in itertools.pairwise(xs)):
         raise ValueError(f"{name} must be strictly increasing, got {list(xs)}")
 
 
@@ -63,7 +64,7 @@ class Engine(_Frozen):
     speed_time_constant_s: Annotated[float, Field(gt=0, le=10)] = 0.5
 
     @model_validator(mode="after")
-    def _check(self) -> "Engine":
+    def _check(self) -> Engine:
         _increasing("full_load_speed_rpm", self.full_load_speed_rpm)
         if len(self.full_load_torque_nm) != len(self.full_load_speed_rpm):
             raise ValueError(f"full_load_torque_nm has {len(self.full_load_torque_nm)} points, "
@@ -109,7 +110,7 @@ class Battery(_Frozen):
     soc0: Annotated[float, Field(ge=0, le=1)]
 
     @model_validator(mode="after")
-    def _check(self) -> "Battery":
+    def _check(self) -> Battery:
         _increasing("ocv_soc", self.ocv_soc)
         _increasing("r_soc", self.r_soc)
         if len(self.ocv_v) != len(self.ocv_soc):
@@ -162,7 +163,7 @@ class PatternConfig(_Frozen):
     blend_width_kmh: Annotated[float, Field(ge=0, le=20)] = 0.0
 
     @model_validator(mode="after")
-    def _check(self) -> "PatternConfig":
+    def _check(self) -> PatternConfig:
         if not self.low_max_kmh < self.medium_max_kmh:
             raise ValueError(f"low_max_kmh={self.low_max_kmh} must be below medium_max_kmh={self.medium_max_kmh}")
         return self
@@ -198,7 +199,7 @@ def format_validation(where: str | Path, exc: ValidationError, data: dict[str, A
     value: Any = data
     for key in err["loc"]:
         try:
-            value = value[key]  # type: ignore[index]
+            value = value[key]
         except (KeyError, IndexError, TypeError):
             value = err.get("input")
             break

@@ -172,7 +172,7 @@ def _step_problem(step: float, dt: float) -> str:
     the trips of a day log) or a non-uniform step (a trace to resample)."""
     ratio = step / dt
     if ratio > 1.5 and abs(ratio - round(ratio)) * dt <= STEP_TOL_S:
-        return f"a gap of {step:g} s ({int(round(ratio)) - 1} sample(s) of {dt:g} s missing)"
+        return f"a gap of {step:g} s ({round(ratio) - 1} sample(s) of {dt:g} s missing)"
     return f"a non-uniform step of {step:g} s"
 
 
@@ -284,8 +284,8 @@ def make_stages(cycle: Cycle, longitudinal: Longitudinal, patterns: PatternConfi
     # Classified in km/h rounded to 1e-9 km/h: the km/h -> m/s -> km/h round trip must not move
     # a mean speed that lies exactly on a boundary (e.g. 30 and 40 km/h -> 35) off it.
     pattern = classify_offline(np.round(vm * M_S_TO_KMH, 9), patterns)
-    arrays = dict(v=vm, a=a, f=f, grade_pct=grade, p_c=cycle.p_elec_w[:-1].copy(), force=force,
-                  p_d=p_d, pattern=pattern)
+    arrays = {"v": vm, "a": a, "f": f, "grade_pct": grade, "p_c": cycle.p_elec_w[:-1].copy(), "force": force,
+                  "p_d": p_d, "pattern": pattern}
     for x in arrays.values():
         x.setflags(write=False)
     return Stages(dt=cycle.dt, **arrays)

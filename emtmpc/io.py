@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 import tempfile
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import IO, Any
 
@@ -44,10 +44,8 @@ def atomic_open(path: str | Path, mode: str = "w", suffix: str = ".tmp") -> Iter
         os.chmod(tmp, 0o666 & ~_umask())   # mkstemp creates 0600; give the usual mode
         os.replace(tmp, path)
     except BaseException:
-        try:
+        with suppress(OSError):
             os.unlink(tmp)
-        except OSError:
-            pass
         raise
 
 

@@ -72,8 +72,8 @@ class CausalClassifier:
             raise ConfigError(f"pattern classifier: step dt = {dt!r} s must be a finite number > 0")
         self.cfg = cfg
         self.dt = float(dt)
-        self.n_window = max(1, int(round(cfg.window_s / self.dt)))
-        self.n_dwell = int(math.ceil(cfg.min_dwell_s / self.dt - 1e-9)) if cfg.min_dwell_s > 0 else 0
+        self.n_window = max(1, round(cfg.window_s / self.dt))
+        self.n_dwell = math.ceil(cfg.min_dwell_s / self.dt - 1e-9) if cfg.min_dwell_s > 0 else 0
         self._buf: deque[float] = deque(maxlen=self.n_window)
         self._pattern = LOW
         self._since_switch = 0

@@ -145,7 +145,7 @@ def bsfc_map(model: EMTModel, n_speed: int = 160, n_torque: int = 140) -> dict[s
     p = W * T
     with np.errstate(divide="ignore", invalid="ignore"):
         bsfc = np.where(p > 1.0, eng.fuel_rate(W, T) / p * 3.6e6, np.nan)   # g/s / W -> g/kWh
-    bsfc = np.where(T <= eng.t_max(W), bsfc, np.nan)
+    bsfc = np.where(eng.t_max(W) >= T, bsfc, np.nan)
     return {"rpm": w * RAD_S_TO_RPM, "torque_nm": tt, "bsfc": bsfc, "full_load_nm": t_full}
 
 
@@ -280,7 +280,7 @@ def _bubble_area(seconds: np.ndarray, s_ref: float) -> np.ndarray:
 
 
 def plot_engine_map(results: Mapping[str, SimResult], model: EMTModel, path: Path,
-                    band_rpm: tuple[float, float] | None | str = "rule") -> Path:
+                    band_rpm: tuple[float, float] | str | None = "rule") -> Path:
     """Per strategy: dwell-time-weighted engine points over the BSFC map. ``band_rpm`` "rule"
     draws the rule-based strategy's speed band from its config; ``None`` draws none."""
     facts = run_facts(results)
@@ -395,7 +395,7 @@ def _reference_seconds(s_max: float) -> list[float]:
 
 
 def write_plots(results: Mapping[str, SimResult], model: EMTModel, out_dir: Path,
-                dp_window: tuple[float, float] | None | str = "auto") -> list[Path]:
+                dp_window: tuple[float, float] | str | None = "auto") -> list[Path]:
     """Write the three PNGs of :data:`PLOT_FILES` into ``out_dir`` (created if missing, its
     parent must exist); return their paths. ``dp_window`` "auto": :func:`dp_final_window`."""
     out_dir = Path(out_dir)

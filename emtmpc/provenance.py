@@ -56,7 +56,7 @@ def provenance(spec_hash: str | None = None) -> dict[str, Any]:
     from emtmpc import __version__
 
     return {"version": __version__, "commit": git_commit(), "spec_hash": spec_hash,
-            "created_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}
+            "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")}
 
 
 def display_path(path: str | Path | None) -> str | None:

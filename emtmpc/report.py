@@ -34,8 +34,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from emtmpc.io import write_atomic
-from emtmpc.provenance import git_commit, provenance
 from emtmpc.patterns import PATTERN_NAMES
+from emtmpc.provenance import git_commit, provenance
 from emtmpc.units import KW, M_S_TO_KMH
 
 if TYPE_CHECKING:
@@ -428,6 +428,7 @@ def _engine_figure(results, model, band_rpm):
         r, c = i // cols + 1, i % cols + 1
         first = i == 0
         if m is not None:
+            assert iso is not None            # computed above whenever there is a map
             fig.add_trace(go.Scatter(x=iso["x"], y=iso["y"], mode="lines",
                                      line={"color": "#aaa", "width": 0.8}, hoverinfo="skip",
                                      name="BSFC contours [g/kWh]", showlegend=first,
@@ -614,7 +615,7 @@ def _paper_figure(doc):
                            x=0.5, y=ref["paper_rule_l"] * 1.12, xref="x2", yref="y2")
     lines = [f"{c['dp_label']} vs {c['rule']}: {fmt_number(c['saving_equiv_pct'], '+.1f')} % saving "
              "(SOC-corrected)" for c in comps]
-    top = max(values + [ref.get("paper_rule_l", 0.0)]) if values else 1.0
+    top = max([*values, ref.get("paper_rule_l", 0.0)]) if values else 1.0
     fig.update_yaxes(title_text="fuel [L]", range=[0, max(values or [1.0]) * 1.25], row=1, col=1)
     fig.update_yaxes(range=[0, ref.get("paper_rule_l", top) * 1.25], row=1, col=2)
     fig.update_layout(**_layout(title={"text": "<br>".join(lines) or "fuel against the paper", "y": 0.98,
@@ -706,8 +707,8 @@ overflow:auto;font-size:.8em}.note{color:#666;font-size:.9em}
 
 def render_report(doc: Mapping[str, Any], results: Mapping[str, SimResult], *,
                   model: EMTModel | None = None,
-                  dp_window: tuple[float, float] | None | str = "auto",
-                  band_rpm: tuple[float, float] | None | str = "rule") -> str:
+                  dp_window: tuple[float, float] | str | None = "auto",
+                  band_rpm: tuple[float, float] | str | None = "rule") -> str:
     """The report's HTML text (see :func:`write_report`)."""
     import plotly.io as pio
     import plotly.offline
@@ -817,8 +818,8 @@ def _model_for(doc: Mapping[str, Any]) -> EMTModel | None:
 
 def write_report(path: Path | str, doc: Mapping[str, Any], results: Mapping[str, SimResult], *,
                  model: EMTModel | None = None,
-                 dp_window: tuple[float, float] | None | str = "auto",
-                 band_rpm: tuple[float, float] | None | str = "rule") -> Path:
+                 dp_window: tuple[float, float] | str | None = "auto",
+                 band_rpm: tuple[float, float] | str | None = "rule") -> Path:
     """Write the comparison report to ``path`` (one HTML file, plotly.js inline, works offline).
 
     ``doc``: the results.json dict of ``emt compare``; ``results``: strategy name ->

@@ -63,7 +63,7 @@ class Case(_Frozen):
     soc0_guess: Annotated[float, Field(ge=0, le=1)] | None = None
 
     @model_validator(mode="after")
-    def _check(self) -> "Case":
+    def _check(self) -> Case:
         if self.truth.soc_sensor_bias != 0 and self.estimator not in (None, "truth"):
             raise ValueError(f"truth.soc_sensor_bias = {self.truth.soc_sensor_bias} biases the ideal SOC "
                              f"sensor of estimator 'truth', but the case sets estimator = {self.estimator!r}")

@@ -40,7 +40,7 @@ def truncated_cycle(spec, stages: int, folder: Path) -> Path:
         raise CANError(f"bench: cycle {spec.cycle} has {len(rows) - 1} stages, fewer than "
                        f"--stages {stages}")
     out = folder / f"{src.stem}-first{stages}.csv"
-    out.write_text("\n".join([header] + rows[: stages + 1]) + "\n")
+    out.write_text("\n".join([header, *rows[:stages + 1]]) + "\n")
     return out
 
 

@@ -47,8 +47,7 @@ import can
 from emtmpc.errors import CANError
 from emtmpc.messages import SOURCES, Command, ControllerDiag, DriverDemand, PlantStatus
 from emtmpc.units import KMH_TO_M_S, KW, M_S_TO_KMH, rad_s_to_rpm, rpm_to_rad_s
-from hil.dbc import (ALIVE, CLOCK, COMMAND, COUNTER_MODULO, DIAG, RUN, STATUS_SET, Database,
-                     load_database, protect)
+from hil.dbc import ALIVE, CLOCK, COMMAND, COUNTER_MODULO, DIAG, RUN, STATUS_SET, Database, load_database, protect
 
 log = logging.getLogger(__name__)
 

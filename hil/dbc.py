@@ -85,7 +85,7 @@ def load_database(path: str | Path = "emt") -> Database:
     file = resolve("can", path)
     try:
         db = cantools.database.load_file(str(file), strict=True)
-    except Exception as exc:  # cantools raises many types; one clear error
+    except Exception as exc:  # noqa: BLE001 -- cantools raises many types; one clear error
         raise CANError(f"{file}: not a valid DBC: {exc}") from None
     if not isinstance(db, cantools.database.can.Database):
         raise CANError(f"{file}: not a CAN database")

@@ -49,7 +49,7 @@ from hil.receive import FRAME_FAULTS
 log = logging.getLogger(__name__)
 
 DIRECTIONS = {"plant_to_ems": PLANT, "ems_to_plant": EMS}
-_DEFAULT_MESSAGES = {"plant_to_ems": STATUS_SET + (CLOCK,), "ems_to_plant": (COMMAND,)}
+_DEFAULT_MESSAGES = {"plant_to_ems": (*STATUS_SET, CLOCK), "ems_to_plant": (COMMAND,)}
 _Count = Annotated[int, Field(ge=0, le=10000)]
 
 
@@ -85,7 +85,7 @@ class FaultProfile(_Frozen):
     controller_stop: NodeStop = NodeStop()
 
     @model_validator(mode="after")
-    def _messages_exist(self) -> "FaultProfile":
+    def _messages_exist(self) -> FaultProfile:
         db = load_database()
         for direction, sender in DIRECTIONS.items():
             for name in getattr(self, direction).messages:
@@ -189,7 +189,7 @@ class TxFaults:
                 self._stops[e.stage] = e
 
     @classmethod
-    def for_node(cls, profile: FaultProfile, n_stages: int, node: str, codec: Codec) -> "TxFaults":
+    def for_node(cls, profile: FaultProfile, n_stages: int, node: str, codec: Codec) -> TxFaults:
         direction = "plant_to_ems" if node == PLANT else "ems_to_plant"
         return cls(events=schedule(profile, n_stages), node=node, codec=codec,
                    messages=profile.messages(direction))

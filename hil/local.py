@@ -88,7 +88,7 @@ class LocalCanLink:
         if not self._started:
             self._started = True
             self.link.start(timeout_s=self._start_timeout_s,
-                            clients=(lambda: self.hub.clients) if self.hub else None,  # type: ignore[union-attr]
+                            clients=(lambda: self.hub.clients) if self.hub else None,
                             min_clients=1 if self.hub else 0)
         return self.link.exchange(status)
 

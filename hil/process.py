@@ -178,7 +178,7 @@ def plant_main(spec, opts: PlantOptions, progress: Progress | None = None,
                     on_hub(hub)
             link = CanLink(port, ep, clock, parent_pid=opts.parent_pid)
             link.start(timeout_s=opts.start_timeout_s,
-                       clients=(lambda: hub.clients) if hub is not None else None,  # type: ignore[union-attr]
+                       clients=(lambda: hub.clients) if hub is not None else None,
                        min_clients=opts.min_clients if hub is not None else 0)
             diags = run_loop(plant, link, progress)
             link.finish("finished")
@@ -323,8 +323,8 @@ def merge_reports(plant: dict[str, Any], ctrl: dict[str, Any], *, transport: str
             fi = frames_in.get(name, {})
             messages[name] = {"sent": int(sent.get(name, 0)), "received": fi.get("received", 0),
                               "lost": fi.get("lost", 0), "rejected": fi.get("rejected", 0)}
-    injected = {**{k: 0 for k in FAULT_CLASSES}}
-    detected = {**{k: 0 for k in FAULT_CLASSES}}
+    injected = {**dict.fromkeys(FAULT_CLASSES, 0)}
+    detected = {**dict.fromkeys(FAULT_CLASSES, 0)}
     for side in (p, ctrl):
         for k, v in side["injected"].items():
             injected[k] += v
@@ -431,22 +431,22 @@ def run_hil(spec, opts: RunOptions, child: list[str], progress: Progress | None 
             common += ["--auth", "off"]
         if opts.faults:
             common += ["--faults", str(opts.faults)]
-        plant_cmd = child + ["plant", *common, "--clock", opts.clock,
-                             "--period-ms", str(opts.period_ms), "--timeout-ms", str(opts.timeout_ms),
-                             "--start-timeout-s", str(opts.start_timeout_s), "--stats", str(pstats)]
+        plant_cmd = [*child, "plant", *common, "--clock", opts.clock, "--period-ms", str(opts.period_ms),
+                     "--timeout-ms", str(opts.timeout_ms), "--start-timeout-s", str(opts.start_timeout_s),
+                     "--stats", str(pstats)]
         if opts.log_path is not None:
             plant_cmd += ["--log", str(opts.log_path)]
-        ctrl_cmd = child + ["controller", *common, "--stats", str(cstats), "--setup", str(setup_file)]
+        ctrl_cmd = [*child, "controller", *common, "--stats", str(cstats), "--setup", str(setup_file)]
         if opts.clock == "realtime":
             ctrl_cmd.append("--warm-up")
         bus_args = _bus_args(opts)
         with _Children(opts.stop_timeout_s, opts.log_path, pstats) as kids:
             if opts.transport == "remote":
                 port_file = work / "hub.url"
-                kids.start("plant", plant_cmd + ["--interface", "virtual", "--serve", "127.0.0.1:0",
-                                                 "--port-file", str(port_file)])
+                kids.start("plant", [*plant_cmd, "--interface", "virtual", "--serve", "127.0.0.1:0",
+                                     "--port-file", str(port_file)])
                 url = kids.wait_file(port_file, opts.start_timeout_s, "plant")
-                kids.start("controller", ctrl_cmd + ["--interface", "remote", "--channel", url])
+                kids.start("controller", [*ctrl_cmd, "--interface", "remote", "--channel", url])
             else:
                 kids.start("plant", plant_cmd + bus_args)
                 kids.start("controller", ctrl_cmd + bus_args)
@@ -525,7 +525,7 @@ class _Children:
         self.procs: dict[str, subprocess.Popen] = {}
         self._signals: contextlib.AbstractContextManager = stop_on_signals()
 
-    def __enter__(self) -> "_Children":
+    def __enter__(self) -> _Children:
         self._signals.__enter__()
         return self
 

@@ -161,7 +161,7 @@ class BusRecorder:
             raise CANError(f"--log {self.path}: {self.write_errors} of {self.frames} frames could "
                            f"not be written ({self.first_error})")
 
-    def __enter__(self) -> "BusRecorder":
+    def __enter__(self) -> BusRecorder:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -21,6 +21,7 @@ the transport, why, and what to use instead.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import ipaddress
 import json
@@ -141,7 +142,7 @@ class BusPort:
         except Exception as exc:  # noqa: BLE001 -- closing a dead connection must not fail
             log.debug("closing %s: %s", self.config.describe(), exc)
 
-    def __enter__(self) -> "BusPort":
+    def __enter__(self) -> BusPort:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -270,14 +271,12 @@ class Hub:
         self.server.shutdown()
         self.server.server_close()
         for proto in list(self.server.clients):   # still connected: close their sockets
-            try:
+            with contextlib.suppress(Exception):   # a socket already gone: nothing to close
                 proto.close()
-            except Exception:  # noqa: BLE001
-                pass
         self._thread.join(5.0)
         self._thread = None  # type: ignore[assignment]
 
-    def __enter__(self) -> "Hub":
+    def __enter__(self) -> Hub:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -34,6 +34,7 @@ With QEMU's default CPU model the host's Python (built for the host's instructio
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import logging
@@ -51,9 +52,10 @@ import tempfile
 import threading
 import time
 from collections import deque
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO, Callable, Iterable, Optional, Sequence
+from typing import BinaryIO
 
 from emtmpc.errors import EmtError
 
@@ -138,7 +140,7 @@ def _version_key(v: str) -> tuple:
     return tuple(int(p) if p.isdigit() else 0 for p in re.split(r"[.\-+]", v))
 
 
-def find_kernel(image: Optional[Path] = None, modules: Optional[Path] = None) -> Kernel:
+def find_kernel(image: Path | None = None, modules: Path | None = None) -> Kernel:
     """The kernel to boot: ``image`` (its version from its header), else the newest
     ``/boot/vmlinuz-*`` whose modules are installed; its modules in ``modules``, else
     ``/lib/modules/VERSION``."""
@@ -273,7 +275,7 @@ def read_module(path: Path) -> bytes:
         return gzip.decompress(data)
     if path.name.endswith(".zst"):
         try:
-            import zstandard  # type: ignore[import-not-found]
+            import zstandard
 
             return zstandard.ZstdDecompressor().decompressobj().decompress(data)
         except ImportError:
@@ -535,7 +537,7 @@ def _etc() -> list[Entry]:
     return out
 
 
-def guest_environment(env: dict[str, str], numba_cache: Optional[Path] = None) -> dict[str, str]:
+def guest_environment(env: dict[str, str], numba_cache: Path | None = None) -> dict[str, str]:
     """The command's environment in the guest: the host's, less the variables that name parts
     of the host's session (display, agents, runtime folder), plus ``EMT_HIL_VM=1`` and numba's
     cache for the guest's CPU."""
@@ -590,15 +592,13 @@ def qemu_args(qemu: str, kernel: Kernel, initrd: Path, shares: list[Share], fds:
 
 
 def _die_with_parent() -> None:       # runs in the child between fork and exec
-    try:
+    with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)     # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
 
 
-def _pump(fd: int, sink: Optional[BinaryIO], keep: Optional[deque] = None) -> threading.Thread:
+def _pump(fd: int, sink: BinaryIO | None, keep: deque | None = None) -> threading.Thread:
     """Copy what comes on pipe ``fd`` to ``sink`` as it comes (and keep it in ``keep``)."""
-    def run(out: Optional[BinaryIO]) -> None:
+    def run(out: BinaryIO | None) -> None:
         with os.fdopen(fd, "rb", buffering=0) as f:
             while chunk := f.read(65536):
                 if keep is not None:
@@ -621,10 +621,10 @@ def _last_line(chunks: Iterable[bytes]) -> str:
     return lines[-1] if lines else ""
 
 
-def run_in_vm(command: Sequence[str], *, kernel: Optional[Path] = None, modules: Optional[Path] = None,
-              timeout_s: float = 600.0, stdout: Optional[BinaryIO] = None, stderr: Optional[BinaryIO] = None,
-              console: Optional[BinaryIO] = None, cwd: Optional[Path] = None,
-              env: Optional[dict[str, str]] = None, note: Callable[[str], None] = log.info,
+def run_in_vm(command: Sequence[str], *, kernel: Path | None = None, modules: Path | None = None,
+              timeout_s: float = 600.0, stdout: BinaryIO | None = None, stderr: BinaryIO | None = None,
+              console: BinaryIO | None = None, cwd: Path | None = None,
+              env: dict[str, str] | None = None, note: Callable[[str], None] = log.info,
               memory_mb: int = MEMORY_MB, cpus: int = CPUS) -> int:
     """Run ``command`` in a throwaway VM with ``vcan0`` up; return its exit code.
 

@@ -9,8 +9,16 @@ import pytest
 
 from dp_offline import DPSettings, build_problem, solve
 from emtmpc.calibration import accounting
-from emtmpc.calibration.accounting import (ChargeValue, best_bsfc_g_per_kwh, charge_sustaining, corrected,
-                               fuel_equiv_g, json_cache, lossless_floor_g, value_from_solution)
+from emtmpc.calibration.accounting import (
+    ChargeValue,
+    best_bsfc_g_per_kwh,
+    charge_sustaining,
+    corrected,
+    fuel_equiv_g,
+    json_cache,
+    lossless_floor_g,
+    value_from_solution,
+)
 from emtmpc.errors import ConfigError
 
 
@@ -84,7 +92,7 @@ def test_closed_forms_and_flags():
 
 
 def test_value_needs_the_fuel_mode_dp(us06):
-    ctx, _ = us06
+    _ctx, _ = us06
     from types import SimpleNamespace
     fake = SimpleNamespace(problem=SimpleNamespace(settings=DPSettings(mode="multi")))
     with pytest.raises(ConfigError, match="mode 'fuel'"):

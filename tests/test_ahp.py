@@ -18,8 +18,18 @@ import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from emtmpc.ahp import (CR_LIMIT, METHODS, RI_PAPER, AHPConfig, analyse, compose, load_ahp,
-                        parse_matrix, pattern_weights, validate_matrix)
+from emtmpc.ahp import (
+    CR_LIMIT,
+    METHODS,
+    RI_PAPER,
+    AHPConfig,
+    analyse,
+    compose,
+    load_ahp,
+    parse_matrix,
+    pattern_weights,
+    validate_matrix,
+)
 from emtmpc.cli import main as cli_main
 from emtmpc.errors import AHPError, ConfigError, EmtError
 from emtmpc.objectives import blended_weights

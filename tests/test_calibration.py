@@ -98,7 +98,6 @@ def test_dp_solution_is_solved_once_and_decides_alike_from_the_cache(short, tmp_
     (the problem is rebuilt, deterministic); another settings value is another artifact."""
     import dp_offline
     from dp_offline import DPSettings
-
     from emtmpc.calibration import dp as cal_dp
 
     _, ctx = short

@@ -5,6 +5,7 @@ active soft bounds, a SOC outside the window, one-step horizons)."""
 import cvxpy as cp
 import numpy as np
 import pytest
+from _util import rule_fallback
 
 from emtmpc.control.mpc.chainqp import OK, ChainQP
 from emtmpc.control.mpc.qp import (
@@ -15,7 +16,6 @@ from emtmpc.control.mpc.qp import (
     set_cvxpy_params,
     vectors,
 )
-from _util import rule_fallback
 
 # Clarabel at gap 1e-10 absolute / 1e-12 relative, feasibility 1e-11
 CLARABEL = {"solver": cp.CLARABEL, "tol_gap_abs": 1e-10, "tol_gap_rel": 1e-12, "tol_feas": 1e-11,
@@ -96,10 +96,9 @@ def test_soc_outside_the_window_pays_the_soft_bound():
 def test_mpc_qps_equal_clarabel():
     """The QPs the controller builds (reference cycle, causal-free oracle-free: zero terminal)
     at SOCs across and beyond the window."""
-    from emtmpc.control.mpc import ZeroTerminal
-    from emtmpc.control.mpc import MPCController, load_mpc_config
-    from emtmpc.control.preview import PerfectPreview
     from emtmpc.context import make_context
+    from emtmpc.control.mpc import MPCController, ZeroTerminal, load_mpc_config
+    from emtmpc.control.preview import PerfectPreview
 
     ctx = make_context("reference")
     for objective in ("paper", "fuel"):
@@ -115,10 +114,9 @@ def test_bench_solver_adapters_pose_the_same_qp():
     """The solver comparison of `emt bench mpc --solvers` hands each solver the same QP: on a
     few of the controller's QPs every adapter's solution has the tight reference's objective."""
     from emtmpc.bench_mpc import compare_solvers
-    from emtmpc.control.mpc import ZeroTerminal
-    from emtmpc.control.mpc import MPCController, load_mpc_config
-    from emtmpc.control.preview import PerfectPreview
     from emtmpc.context import make_context
+    from emtmpc.control.mpc import MPCController, ZeroTerminal, load_mpc_config
+    from emtmpc.control.preview import PerfectPreview
 
     ctx = make_context("reference")
     mpc = MPCController(ctx, load_mpc_config(horizon=8), ZeroTerminal(), fallback=rule_fallback(ctx))
@@ -141,10 +139,9 @@ def test_bench_solver_adapters_pose_the_same_qp():
 def test_warm_started_windows_change_nothing(window):
     """A sequence of the controller's QPs solved with the warm-start windows (the shipped ones,
     and ones so tight that the second pass is needed) gives the cold solver's solutions."""
-    from emtmpc.control.mpc import ZeroTerminal
-    from emtmpc.control.mpc import MPCController, load_mpc_config
-    from emtmpc.control.preview import PerfectPreview
     from emtmpc.context import make_context
+    from emtmpc.control.mpc import MPCController, ZeroTerminal, load_mpc_config
+    from emtmpc.control.preview import PerfectPreview
 
     ctx = make_context("reference")
     mpc = MPCController(ctx, load_mpc_config(), ZeroTerminal(), fallback=rule_fallback(ctx))

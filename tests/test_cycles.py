@@ -22,8 +22,8 @@ GOOD_ROWS = ["0,0,0.05,0,40", "1,3.6,0.05,0,40", "2,7.2,0.05,1,50", "3,7.2,0.05,
 BODY = load_vehicle().vehicle
 LON = Longitudinal.from_config(BODY)
 PATTERNS = load_patterns()
-LIMITS = dict(max_accel_m_s2=BODY.max_accel_m_s2, max_decel_m_s2=BODY.max_decel_m_s2,
-              max_speed_kmh=BODY.max_speed_kmh)
+LIMITS = {"max_accel_m_s2": BODY.max_accel_m_s2, "max_decel_m_s2": BODY.max_decel_m_s2,
+              "max_speed_kmh": BODY.max_speed_kmh}
 
 
 def write(tmp_path: Path, lines: list[str], name: str = "c.csv") -> Path:

@@ -193,7 +193,7 @@ def _numpy_full_scan(prob, k, v_next):
     """Bellman minimisation of stage k over every (SOC, feasible decision) pair in float64
     numpy, eq (11) from the battery model: the reference for the kernel's float32 branch and
     bound."""
-    idx, a = prob.stage_args(k)
+    _idx, a = prob.stage_args(k)
     bat = prob.model.battery
     g = prob.soc_grid
     soc = g[:, None]
@@ -220,7 +220,7 @@ def test_branch_and_bound_kernel_equals_float64_full_scan(reference_dp):
     (including the last ones, where V* is steep from the final-SOC penalty) its minimum equals
     a float64 full scan, and the decision it picks costs the same to float32 accuracy."""
     from dp_offline.kernel import stage_min
-    ctx, sol = reference_dp
+    _ctx, sol = reference_dp
     prob = sol.problem
     g = prob.soc_grid
     for k in (0, 300, 700, 1100, 1400, prob.n - 5, prob.n - 1):
@@ -239,7 +239,7 @@ def test_branch_and_bound_kernel_equals_float64_full_scan(reference_dp):
 def test_artifact_roundtrip_and_hash_refusal(reference_dp, tmp_path):
     ctx, sol = reference_dp
     path = artifact.save(tmp_path / "v.npz", sol, ctx)
-    value, grid, meta = artifact.load(path, expect=artifact.expectations(ctx, sol.problem.weights))
+    value, _grid, meta = artifact.load(path, expect=artifact.expectations(ctx, sol.problem.weights))
     assert np.array_equal(value, sol.value) and meta["mode"] == "multi"
     other = np.array(sol.problem.weights, copy=True)
     other[0] = [1.0, 0.0, 0.0]
@@ -253,8 +253,8 @@ def test_artifact_roundtrip_and_hash_refusal(reference_dp, tmp_path):
 
 def test_grid_refinement_changes_fuel_little():
     """SOC 501 -> 1001 -> 2001 and decision grid x2 change fuel by < 0.5 % (issue 4 (c))."""
-    from emtmpc.control.replay import DPReplay
     from emtmpc.context import make_context
+    from emtmpc.control.replay import DPReplay
     from emtmpc.sim.loop import run_on_context
     ctx = make_context("reference")
     fuel = {}

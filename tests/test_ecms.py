@@ -5,10 +5,9 @@ factor, causality and caching of the tuning, and the closed loop against the fue
 import numpy as np
 import pytest
 
-from emtmpc.config import load_vehicle
 from emtmpc.calibration.ecms import rollout, tune_ecms
-from emtmpc.control.ecms import (ECMSConfig, ECMSController, ECMSOptions, ECMSParams, load_ecms_config,
-                                 make_ecms)
+from emtmpc.config import load_vehicle
+from emtmpc.control.ecms import ECMSConfig, ECMSController, ECMSOptions, ECMSParams, load_ecms_config, make_ecms
 from emtmpc.errors import ConfigError
 from emtmpc.model import EMTModel
 from emtmpc.model.emt import decision_grid
@@ -93,8 +92,9 @@ def test_charging_grows_with_the_equivalence_factor():
 @pytest.fixture(scope="module")
 def small_search():
     """A search of a few points (the shipped one evaluates ~180): enough to test the machinery."""
-    return load_ecms_config().model_copy(update=dict(
-        kp_values=[50.0], ki_values=[0.0], s0_lo=2.2, s0_hi=2.8, s0_coarse_step=0.3, s0_fine_step=0.15))
+    return load_ecms_config().model_copy(update={
+        "kp_values": [50.0], "ki_values": [0.0], "s0_lo": 2.2, "s0_hi": 2.8, "s0_coarse_step": 0.3,
+        "s0_fine_step": 0.15})
 
 
 def test_tuning_never_sees_the_cycle_under_test_and_is_cached(small_search, tmp_path, monkeypatch):
@@ -150,12 +150,13 @@ def test_tuning_never_sees_the_cycle_under_test_and_is_cached(small_search, tmp_
 def test_training_on_the_cycle_under_test_is_an_error(tmp_path):
     """A renamed copy and a prefix of the cycle under test are recognised by content: named
     explicitly they are a ConfigError; in the default set they are left out."""
+    from _util import short_cycle
+
     from emtmpc.calibration import prepare
     from emtmpc.context import make_context
     from emtmpc.resources import resolve
     from emtmpc.sim.build import base_setup
     from emtmpc.sim.spec import RunSpec
-    from _util import short_cycle
     copy = tmp_path / "not_us06.csv"
     copy.write_bytes(resolve("cycles", "us06_tracked").read_bytes())
     ctx = make_context("us06_tracked")
@@ -178,9 +179,9 @@ def test_closed_loop_is_deterministic_sustains_charge_and_is_near_the_dp():
     from dp_offline import DPSettings, run
     from emtmpc.calibration import setup_from_context
     from emtmpc.calibration.accounting import fuel_equiv_g, value_from_solution
-    from emtmpc.control.rule import RuleConfig
-    from emtmpc.control.replay import DPReplay
     from emtmpc.context import make_context
+    from emtmpc.control.replay import DPReplay
+    from emtmpc.control.rule import RuleConfig
     from emtmpc.sim.loop import run_on_context
     ctx = make_context("us06_tracked")
     opts = ECMSOptions(params={"s0": 2.5, "kp": 50.0, "ki": 0.0})

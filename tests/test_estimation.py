@@ -20,13 +20,22 @@ from scipy.stats import binom, chi2
 
 from emtmpc.config import load_vehicle
 from emtmpc.errors import ConfigError, EmtError
-from emtmpc.estimation import (BatterySensors, EstimationError, EstimatorConfig, FilterConfig,
-                               SensorConfig, SocEKF, SocUKF, TruthEstimator,
-                               load_estimator_config, make_estimator)
+from emtmpc.estimation import (
+    BatterySensors,
+    EstimationError,
+    EstimatorConfig,
+    FilterConfig,
+    SensorConfig,
+    SocEKF,
+    SocUKF,
+    TruthEstimator,
+    load_estimator_config,
+    make_estimator,
+)
 from emtmpc.estimation.ekf import _Model
 from emtmpc.model.battery_rc import RCBattery
-from emtmpc.sim.estimation_run import charge_pattern, power_profile_from_cycle, run_estimation
 from emtmpc.model.components import Battery
+from emtmpc.sim.estimation_run import charge_pattern, power_profile_from_cycle, run_estimation
 
 
 @pytest.fixture(scope="module")

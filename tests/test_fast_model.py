@@ -17,8 +17,17 @@ from hypothesis import strategies as st
 
 import emtmpc.config
 from emtmpc.model import EMTModel
-from emtmpc.model.emt import (A_SPEED, A_TORQUE, B_GEN_LIMIT, B_SPEED, BATT_CHARGE, BATT_DISCHARGE,
-                              ENGINE_SPEED, ENGINE_TORQUE, SOC_WINDOW)
+from emtmpc.model.emt import (
+    A_SPEED,
+    A_TORQUE,
+    B_GEN_LIMIT,
+    B_SPEED,
+    BATT_CHARGE,
+    BATT_DISCHARGE,
+    ENGINE_SPEED,
+    ENGINE_TORQUE,
+    SOC_WINDOW,
+)
 from emtmpc.model.fast import FastGrid, evaluate_grid, pack
 
 CFG = emtmpc.config.load_vehicle()

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _util import short_cycle
 from test_nodes import TIMING, check_conformance
 
 from emtmpc.context import make_context
@@ -23,7 +24,6 @@ from hil.faults import FaultProfile, FrameFaults, NodeStop
 from hil.link import Lockstep, make_dbc_link
 from hil.local import can_link_factory
 from hil.receive import FAULT_CLASSES, FRAME_FAULTS
-from _util import short_cycle
 
 HAS_VCAN0 = Path("/sys/class/net/vcan0").exists()
 TRANSPORTS = ["virtual", "remote", pytest.param("socketcan", marks=pytest.mark.skipif(
@@ -76,7 +76,7 @@ def test_every_fault_class_detected_as_injected(tmp_path):
     receivers know nothing of the schedule. Nothing crashes, and the run finishes."""
     path = short_cycle(tmp_path, 200)
     spec, ctx = RunSpec(cycle=str(path), strategy="rule"), make_context(path)
-    frames = FrameFaults(**{c: 2 for c in FRAME_FAULTS})
+    frames = FrameFaults(**dict.fromkeys(FRAME_FAULTS, 2))
     profile = FaultProfile(seed=3, plant_to_ems=frames, ems_to_plant=frames,
                            plant_stop=NodeStop(count=2, stages=2),
                            controller_stop=NodeStop(count=2, stages=1))

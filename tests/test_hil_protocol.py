@@ -7,6 +7,7 @@ counts from the profile.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import can
@@ -96,7 +97,7 @@ def test_status_round_trip_within_half_a_quantum():
     clock = dec.pop(CLOCK)
     got = codec.status_from(dec, clock)
     # half a quantum of each signal, in SI (scale from the DBC; conversions from emtmpc.units)
-    q = lambda msg, sig: codec.db.message(msg).get_signal_by_name(sig).scale / 2 * (1 + 1e-9)  # noqa: E731
+    q = lambda msg, sig: codec.db.message(msg).get_signal_by_name(sig).scale / 2 * (1 + 1e-9)
     assert got.k == st.k and got.t == st.t
     assert abs(got.v - st.v) <= q("PLANT_Speed", "VehSpeed_kmh") * KMH_TO_M_S
     assert abs(got.w_e - st.w_e) <= q("PLANT_Speed", "EngSpeed_rpm") * RPM_TO_RAD_S
@@ -146,7 +147,7 @@ def _commands(n: int) -> tuple[Codec, list[can.Message]]:
 
 
 def test_receiver_verdicts_by_hand():
-    codec, frames = _commands(8)
+    _codec, frames = _commands(8)
     rx = Receiver(Codec(sender=PLANT), EMS)
     kinds = [rx.check(frames[0], -1).kind, rx.check(frames[1], 0).kind,
              rx.check(frames[1], 1).kind,                      # same frame again
@@ -185,7 +186,7 @@ def test_schedule_places_every_injection_apart():
     assert len(ev) == prof.injections() == 10
     assert ev == schedule(prof, 400)                     # the seed fixes it
     assert ev != schedule(prof.model_copy(update={"seed": 6}), 400)
-    for a, b in zip(ev, ev[1:]):
+    for a, b in itertools.pairwise(ev):
         assert b.stage >= a.stage + a.stages + prof.gap_stages
     assert ev[0].stage >= prof.skip_stages and ev[-1].stage + ev[-1].stages <= 400 - prof.skip_stages
     with pytest.raises(ConfigError, match="injections need"):

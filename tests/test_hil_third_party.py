@@ -58,7 +58,7 @@ def test_third_party_ems_runs_a_whole_cycle_against_the_plant(tmp_path, auth):
         ems = subprocess.run([sys.executable, str(EXAMPLE), "--channel", url_file.read_text().strip(),
                               "--spec", str(spec_file), *key_args], capture_output=True, text=True,
                              timeout=180, env={k: v for k, v in os.environ.items() if k != "PYTHONPATH"})
-        out, err = plant.communicate(timeout=60)
+        _out, err = plant.communicate(timeout=60)
     finally:
         if plant.poll() is None:
             plant.kill()

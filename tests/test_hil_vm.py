@@ -82,7 +82,7 @@ def _modules_dep(kernel: vm.Kernel) -> dict[str, list[str]]:
     out = {}
     for line in (kernel.modules / "modules.dep").read_text().splitlines():
         mod, _, deps = line.partition(":")
-        name = lambda p: Path(p).name.split(".ko")[0].replace("-", "_")   # noqa: E731
+        name = lambda p: Path(p).name.split(".ko")[0].replace("-", "_")
         out[name(mod)] = [name(d) for d in deps.split()]
     return out
 
@@ -265,7 +265,7 @@ def test_timeout_stops_the_vm(tmp_path):
     while not qemu and proc.poll() is None and time.monotonic() < deadline:
         qemu = _qemu_children(proc.pid)
         time.sleep(0.1)
-    out, err = proc.communicate(timeout=120)
+    _out, err = proc.communicate(timeout=120)
     assert qemu, "qemu never started"
     assert proc.returncode == 124, err
     assert err.strip().splitlines()[-1] == (
@@ -341,8 +341,8 @@ def session(tmp_path_factory):
     (work / "run.toml").write_text(f'strategy = "rule"\ncycle = "{c60}"\n')
     lines = ["seed = 5", "gap_stages = 4", "skip_stages = 5"]
     for d in ("plant_to_ems", "ems_to_plant"):
-        lines += [f"[{d}]"] + ["lost = 1", "delayed = 1", "duplicated = 1", "corrupted = 1",
-                               "replayed = 1", "out_of_range = 1"]
+        lines += [f"[{d}]", "lost = 1", "delayed = 1", "duplicated = 1", "corrupted = 1", "replayed = 1",
+                  "out_of_range = 1"]
     # frame faults only: a node's stop and restart rebuilds it, minutes under emulation (the
     # stops are tested across processes on this host, tests/test_hil_run.py)
     (work / "few.toml").write_text("\n".join(lines) + "\n")

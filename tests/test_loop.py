@@ -10,19 +10,19 @@ import json
 
 import numpy as np
 import pytest
+from _util import short_cycle
 
+from emtmpc.calibration import setup_from_context
 from emtmpc.context import make_context
 from emtmpc.control import make_controller
 from emtmpc.control.preview import PerfectPreview, PredictedPreview, slice_stages
 from emtmpc.control.rule import RuleConfig, RuleController
-from emtmpc.calibration import setup_from_context
 from emtmpc.cycles import Stages
 from emtmpc.errors import ConfigError
 from emtmpc.messages import Command
 from emtmpc.sim.loop import run_on_context
 from emtmpc.sim.metrics import energy_balance
 from emtmpc.sim.plant import Plant
-from _util import short_cycle
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 METRIC_KEYS = {"fuel_g", "fuel_l", "soc_final", "fuel_equiv_g", "soc_rms_dev", "cost_v",
@@ -253,7 +253,7 @@ def test_compare_writes_json_and_plots(tmp_path, capsys):
     assert doc["reference"]["paper_dp_l"] == 68.69 and doc["reference"]["paper_rule_l"] == 81.38
     assert set(doc["strategies"]) == {"rule"}
     metrics = doc["strategies"]["rule"]
-    assert METRIC_KEYS <= set(metrics)
+    assert set(metrics) >= METRIC_KEYS
     assert set(metrics["j_mean_per_pattern"]) == {"low", "medium", "high"}
     assert all(set(v) == {"J1", "J2", "J3"} for v in metrics["j_mean_per_pattern"].values() if v)
     assert metrics["sources"] == {"rule": 200} and metrics["fallbacks"] == {}

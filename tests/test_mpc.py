@@ -5,21 +5,20 @@ simulated run, the fuel objective, and a whole-cycle horizon against the DP."""
 import numpy as np
 import osqp
 import pytest
+from _util import rule_fallback
 
 from dp_offline import DPSettings, build_problem, solve
-from emtmpc.control.base import Observation
-from emtmpc.control.mpc.convexify import HULL_X_TOL, QPData
 from emtmpc.calibration.costtogo import fit_causal
-from emtmpc.control.mpc import OracleTerminal
+from emtmpc.context import make_context
+from emtmpc.control.base import Observation
+from emtmpc.control.mpc import MPCController, OracleTerminal, load_mpc_config
+from emtmpc.control.mpc.convexify import HULL_X_TOL, QPData
 from emtmpc.control.mpc.envelope import clamp_slopes, hull_at, lower_hull
 from emtmpc.control.mpc.envelope_batch import envelopes
-from emtmpc.control.mpc import MPCController, load_mpc_config
-from emtmpc.control.preview import PerfectPreview
 from emtmpc.control.mpc.qp import OSQPProblem, cvxpy_problem, set_cvxpy_params
+from emtmpc.control.preview import PerfectPreview
 from emtmpc.cycles import Cycle
-from emtmpc.context import make_context
 from emtmpc.sim.loop import run_on_context
-from _util import rule_fallback
 
 
 @pytest.fixture(scope="module")

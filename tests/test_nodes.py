@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 import pytest
+from _util import short_cycle
 
 from emtmpc.context import StrategyContext, make_context
 from emtmpc.control import known_strategies
@@ -24,7 +25,6 @@ from emtmpc.sim.loop import run_loop, simulate
 from emtmpc.sim.plant import Plant
 from emtmpc.sim.plant_node import PlantNode
 from emtmpc.sim.spec import RunSpec
-from _util import short_cycle
 
 TIMING = ("step_time_ms", "startup_ms", "controller")
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from emtmpc.context import make_context
 from emtmpc.plots import (
     PLOT_FILES,
     bsfc_map,
@@ -15,7 +16,6 @@ from emtmpc.plots import (
     write_plots,
 )
 from emtmpc.resources import resolve
-from emtmpc.context import make_context
 from emtmpc.sim.loop import run_on_context
 from emtmpc.units import RAD_S_TO_RPM
 

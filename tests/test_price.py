@@ -12,17 +12,17 @@
 
 import numpy as np
 import pytest
+from _util import rule_fallback
 
+from emtmpc.context import make_context
+from emtmpc.control.base import Observation
 from emtmpc.control.ecms import ECMSController, ECMSParams, load_ecms_config
 from emtmpc.control.mpc import MPCController, OracleTerminal, load_mpc_config
-from emtmpc.control.mpc.qp import cvxpy_problem, set_cvxpy_params
 from emtmpc.control.mpc.price import PricedTerminal
-from emtmpc.control.base import Observation
+from emtmpc.control.mpc.qp import cvxpy_problem, set_cvxpy_params
 from emtmpc.control.preview import PerfectPreview
-from emtmpc.context import make_context
 from emtmpc.cycles import Cycle
 from emtmpc.objectives import j1_max
-from _util import rule_fallback
 
 
 @pytest.fixture(scope="module")

@@ -66,7 +66,7 @@ def test_every_command_takes_json_as_the_readme_says():
 
 def test_usage_table_options_exist():
     """Every option the README's command table shows exists on that command."""
-    leaves = {path: opts for path, opts in _leaves()}
+    leaves = dict(_leaves())
     text = (ROOT / "README.md").read_text()
     rows = [line for line in text.splitlines() if line.startswith("| `emt ")]
     assert len(rows) >= 10
@@ -79,7 +79,7 @@ def test_usage_table_options_exist():
                     break
                 head.append(w)
             # "run\|plant\|..." names alternatives of the last word
-            alternatives = [tuple(head[:-1]) + (alt,) for alt in head[-1].split("\\|")] if head else []
+            alternatives = [(*tuple(head[:-1]), alt) for alt in head[-1].split("\\|")] if head else []
             cmds = [p for p in leaves if any(p[:len(a)] == a for a in alternatives)]
             assert cmds, usage
             for opt in re.findall(r"(--[a-z][a-z0-9-]*)", usage):

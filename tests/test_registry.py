@@ -9,8 +9,15 @@ import numpy as np
 import pytest
 from _util import short_cycle
 
-from emtmpc.control import (REGISTRY, StrategyEntry, known_strategies, label, make_controller, register_strategy,
-                            unregister_strategy)
+from emtmpc.control import (
+    REGISTRY,
+    StrategyEntry,
+    known_strategies,
+    label,
+    make_controller,
+    register_strategy,
+    unregister_strategy,
+)
 from emtmpc.errors import ConfigError
 from emtmpc.messages import SOURCES
 from emtmpc.resources import resolve

@@ -17,7 +17,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _util import short_cycle
 
+from emtmpc.context import make_context
 from emtmpc.report import (
     OBJECTIVES,
     PLOT_IDS,
@@ -26,9 +28,7 @@ from emtmpc.report import (
     provenance,
     render_report,
 )
-from emtmpc.context import make_context
 from emtmpc.sim.loop import run_on_context
-from _util import short_cycle
 
 CHROMIUM_FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                   "--disable-background-networking", "--disable-component-update",

@@ -16,6 +16,7 @@ import types
 
 import numpy as np
 import pytest
+from _util import short_cycle
 
 from emtmpc.config import load_vehicle
 from emtmpc.context import make_context
@@ -26,7 +27,6 @@ from emtmpc.sim.link import InProcessLink
 from emtmpc.sim.loop import run_loop, simulate
 from emtmpc.sim.plant import true_context
 from emtmpc.sim.spec import PlantTruth, RunSpec, spec_from_dict
-from _util import short_cycle
 
 AGED = {"battery_capacity_scale": 0.8, "battery_resistance_scale": 1.3}
 
@@ -251,7 +251,7 @@ def test_the_targets_are_judged_as_the_issue_states_them():
     # by hand: x/ecms has errors; x/mpc not CS; aged/mpc 2.5 > 1.0 + 1.0; aged: 2.5 > 2.4 + 0.05;
     # means 5.0/3 < 5.9/3; the aged DP 1010 differs from 1000
     assert list(holds.values()) == [False, False, False, False, True, True]
-    assert "x/ecms" in list(t.values())[0]["detail"] and "aged" in list(t.values())[3]["detail"]
+    assert "x/ecms" in next(iter(t.values()))["detail"] and "aged" in list(t.values())[3]["detail"]
 
 
 def test_the_heatmap_is_drawn_from_the_records(tmp_path):

@@ -75,8 +75,8 @@ def test_closed_loop_spreads_over_the_band_and_sustains_charge():
     SOC_0 +- 0.01. The engine is below the band only at launch, where machine B alone cannot
     deliver the output torque and the ring must (rule.toml, traction_margin): there it is
     loaded (T_e > 0, never idling) and the vehicle is slow (< 20 km/h)."""
-    from emtmpc.control.rule import make_rule, make_rule_paper
     from emtmpc.context import make_context
+    from emtmpc.control.rule import make_rule, make_rule_paper
     from emtmpc.sim.loop import run_on_context
     ctx = make_context("hwfet_tracked")
     res = run_on_context(ctx, make_rule_paper(ctx))

@@ -10,11 +10,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from _util import short_cycle
 
 from emtmpc.errors import ConfigError
 from emtmpc.sim.spec import RunSpec, spec_from_dict
-
-from _util import short_cycle
 
 ROOT = Path(__file__).resolve().parent.parent
 WINDOW = "(0.3, 0.8)"        # configs/vehicle/heavy_tracked.toml: soc_min 0.3, soc_max 0.8

@@ -40,7 +40,7 @@ def test_gaps_against_an_independent_computation():
 @pytest.mark.parametrize("objective,lead", [("paper", ["V-cost", "V vs DP %"]),
                                             ("fuel", ["corr. fuel g", "corr. vs DP %"])])
 def test_the_objectives_own_measure_leads(objective, lead):
-    headers, rows, _ = comparison_table(_doc(objective), wide=False)
+    headers, _rows, _ = comparison_table(_doc(objective), wide=False)
     assert headers[:4] == ["strategy", "fuel L", *lead]
     assert not any("step" in h or h == "fuel g" for h in headers)       # timing only with --wide
     wide, _, _ = comparison_table(_doc(objective), wide=True)

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _util import short_cycle
 
 from emtmpc.errors import ConfigError
 from emtmpc.resources import resolve
@@ -29,7 +30,6 @@ from emtmpc.sweep.pareto import j_triple, non_dominated, pareto_view, write_pare
 from emtmpc.sweep.runner import LocalPool, run_sweep
 from emtmpc.sweep.spec import run_key, simplex_grid
 from emtmpc.sweep.table import is_timing_column, read_table, runs_dir
-from _util import short_cycle
 
 ROOT = Path(__file__).resolve().parent.parent
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -106,7 +106,7 @@ seed = 7
     # 3 x 2 product points plus one listed point, in product order then the list
     expected = [(s, lag) for s in (0, 1, 2) for lag in (False, True)]
     got = [(r.spec.seed, r.spec.plant.engine_lag) for r in sw.runs]
-    assert got == expected + [(7, False)]
+    assert got == [*expected, (7, False)]
     assert sw.runs[-1].spec.plant.sensor_noise is True
     assert all(r.spec.strategy == "rule" and r.spec.cycle == str(cycle) for r in sw.runs)
     assert len({r.key for r in sw.runs}) == 7
@@ -132,7 +132,7 @@ def test_simplex_grid_is_every_lattice_point():
         brute = {(i, j, k) for i in range(n + 1) for j in range(n + 1) for k in range(n + 1) if i + j + k == n}
         assert len(grid) == len(brute) == (n + 1) * (n + 2) // 2
         # grid values are i/n: multiplying back by n recovers integers to rounding (1e-9)
-        as_int = {tuple(int(round(x * n)) for x in w) for w in grid}
+        as_int = {tuple(round(x * n) for x in w) for w in grid}
         assert as_int == brute
         for w in grid:
             assert abs(sum(w) - 1.0) < 1e-12       # three divisions by n: a few ulps

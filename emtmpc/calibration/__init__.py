@@ -21,8 +21,16 @@ from collections.abc import Iterable
 from typing import Any
 
 from emtmpc.calibration.artifact import overlaps, stages_hash
-from emtmpc.control.setup import (CalibrationArtifact, ControllerSetup, CostToGoNeed, ECMSTuningNeed, Need,
-                                  Objective, OracleDPNeed, OracleInput)
+from emtmpc.control.setup import (
+    CalibrationArtifact,
+    ControllerSetup,
+    CostToGoNeed,
+    ECMSTuningNeed,
+    Need,
+    Objective,
+    OracleDPNeed,
+    OracleInput,
+)
 from emtmpc.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -62,7 +70,6 @@ def prepare(setup: ControllerSetup, needs: Iterable[Need], ctx: Any, *, oracle: 
                 raise ConfigError(f"{what} needs the oracle input (the DP solution of the cycle under "
                                   "test), which this run does not provide")
             from dp_offline import DPSettings
-
             from emtmpc.calibration.dp import solve_dp
 
             settings = DPSettings(**{**dict(need.overrides), "mode": need.mode})

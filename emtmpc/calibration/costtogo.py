@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from emtmpc.calibration.artifact import cached, stages_hash, vehicle_hash, weights_hash
 from emtmpc.cache import source_digest
+from emtmpc.calibration.artifact import cached, stages_hash, vehicle_hash, weights_hash
 from emtmpc.control.mpc.terminal import CausalTerminal
 from emtmpc.control.setup import CalibrationArtifact
 from emtmpc.errors import ArtifactError
@@ -50,7 +50,7 @@ def fit_phi(solutions_and_patterns: Sequence[tuple[Any, Any, str]], exclude_end_
         elif g.size != grid.size or not np.allclose(g, grid):
             raise ArtifactError("training DP solutions use different SOC grids")
         n = sol.problem.n
-        last = max(1, n - int(round(exclude_end_s / dt)))
+        last = max(1, n - round(exclude_end_s / dt))
         grad = np.diff(sol.value[:last], axis=1) / np.diff(g)[None, :]      # (last, S-1)
         pat = np.asarray(pattern[:last], dtype=int)
         ok = np.all(sol.value[:last] < 1e5, axis=1)                        # skip BIG states' rows
@@ -88,7 +88,6 @@ def costtogo_artifact(setup: Any, train_ctxs: Sequence[Any], settings: Any = Non
     """The cost-to-go artifact of the training contexts (already free of the cycle under test)
     with the DP ``settings`` (default: mode ``fuel`` under the fuel objective, else ``multi``)."""
     from dp_offline import DPSettings
-
     from emtmpc.calibration.dp import solve_dp
 
     if settings is None:

@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from emtmpc.calibration.artifact import cached, stages_hash, vehicle_hash
 from emtmpc.cache import source_digest
+from emtmpc.calibration.artifact import cached, stages_hash, vehicle_hash
 from emtmpc.control.setup import CalibrationArtifact, artifact_key
 
 log = logging.getLogger(__name__)

@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from emtmpc.calibration.artifact import cached, stages_hash, vehicle_hash
 from emtmpc.cache import source_digest
+from emtmpc.calibration.artifact import cached, stages_hash, vehicle_hash
 from emtmpc.control.ecms import ECMSConfig, ECMSController, ECMSParams, load_ecms_config
 from emtmpc.control.setup import CalibrationArtifact
 from emtmpc.errors import ConfigError
@@ -94,8 +94,8 @@ def _search(ctxs: Sequence[Any], cfg: ECMSConfig, progress: Any = None) -> ECMSP
     ctrl = ECMSController(ctxs[0].model, cfg, ECMSParams(2.5, 0.0, 0.0))
     memo: dict[tuple[float, float, float], float] = {}
     update = None
-    n_coarse = int(round((cfg.s0_hi - cfg.s0_lo) / cfg.s0_coarse_step)) + 1
-    n_fine = int(round(cfg.s0_coarse_step / cfg.s0_fine_step))
+    n_coarse = round((cfg.s0_hi - cfg.s0_lo) / cfg.s0_coarse_step) + 1
+    n_fine = round(cfg.s0_coarse_step / cfg.s0_fine_step)
     n_total = n_coarse * len(cfg.kp_values) * len(cfg.ki_values) + 2 * n_fine + 1   # at most
     if progress is None:          # the front end's reporter, if it installed one
         from emtmpc import progress as ambient
@@ -122,8 +122,8 @@ def _search(ctxs: Sequence[Any], cfg: ECMSConfig, progress: Any = None) -> ECMSP
         return memo[k]
 
     coarse = np.linspace(cfg.s0_lo, cfg.s0_lo + (n_coarse - 1) * cfg.s0_coarse_step, n_coarse)
-    best = min(((score(float(s0), kp, ki), float(s0), kp, ki)
-                for kp in cfg.kp_values for ki in cfg.ki_values for s0 in coarse))
+    best = min((score(float(s0), kp, ki), float(s0), kp, ki)
+                for kp in cfg.kp_values for ki in cfg.ki_values for s0 in coarse)
     _, s0_best, kp, ki = best
     fine = s0_best + cfg.s0_fine_step * np.arange(-n_fine, n_fine + 1)
     fine = fine[(fine >= cfg.s_min) & (fine <= cfg.s_max)]

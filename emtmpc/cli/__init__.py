@@ -43,8 +43,7 @@ def _root(
 
 
 def _register() -> None:
-    from emtmpc.cli import ahp, bench, cache, compare, crossval, cycle, dp, estimate, hil, sweep  # noqa: F401
-    from emtmpc.cli import robustness
+    from emtmpc.cli import ahp, bench, cache, compare, crossval, cycle, dp, estimate, hil, robustness, sweep
 
     for mod in (cycle, ahp, dp, compare, crossval, estimate, bench, cache, hil, sweep, robustness):
         mod.register(app)
@@ -66,7 +65,7 @@ def _click_modules() -> list:
     (``typer._click``); older typer uses the ``click`` package. Both are handled."""
     mods = []
     try:
-        from typer import _click as vendored  # type: ignore[attr-defined]
+        from typer import _click as vendored
         mods.append(vendored)
     except ImportError:
         pass
@@ -83,8 +82,8 @@ def _classes(name: str) -> tuple:
 
 
 _CLICK = _click_modules()
-_EXIT = _classes("Exit") + (typer.Exit,)
-_ABORT = _classes("Abort") + (typer.Abort,)
+_EXIT = (*_classes("Exit"), typer.Exit)
+_ABORT = (*_classes("Abort"), typer.Abort)
 _USAGE = _classes("ClickException")
 
 

@@ -8,8 +8,8 @@ import os
 import sys
 import textwrap
 import time
-from pathlib import Path
 from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
 from types import TracebackType
 from typing import Any, Literal, TextIO
 

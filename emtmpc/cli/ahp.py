@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 import typer
@@ -24,7 +24,7 @@ def _entry(res: AHPResult, cfg: AHPConfig | None, pattern: str | None) -> dict[s
     if cfg is None or pattern is None:
         return out
     if pattern in cfg.reported:
-        rep = np.asarray(cfg.reported[pattern], dtype=float)  # type: ignore[index]
+        rep = np.asarray(cfg.reported[pattern], dtype=float)
         out["reported_weights"] = rep.tolist()
         out["weight_diff"] = (res.weights - rep).tolist()
     fig = cfg.paper_figures.get(pattern)  # type: ignore[call-overload]
@@ -72,10 +72,10 @@ def _print_table(results: dict[str, dict[str, Any]], labels: list[str], caption:
 def ahp_command(
     config: str = typer.Option("paper", "--config", "-c",
                                help="AHP preset: a shipped name (paper) or a TOML file."),
-    method: Optional[str] = typer.Option(
+    method: str | None = typer.Option(
         None, "--method", "-m", help=f"Priority method: {', '.join(METHODS)} "
                                      "(default: the config's, 'sum' for paper)."),
-    matrix: Optional[str] = typer.Option(
+    matrix: str | None = typer.Option(
         None, "--matrix", help='Analyse only this matrix, e.g. "1,1/5,1/9;5,1,1/7;9,7,1".'),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
 ) -> None:

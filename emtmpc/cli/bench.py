@@ -6,7 +6,6 @@ import json
 import subprocess
 import sys
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -66,7 +65,7 @@ def bench_mpc(
                                      "e.g. chain,osqp,daqp,piqp,clarabel "
                                      "(takes minutes)."),
     other_cycle: str = typer.Option("us06_tracked", "--other-cycle", help="Second cycle of the solver comparison."),
-    plot: Optional[Path] = typer.Option(None, "--plot",
+    plot: Path | None = typer.Option(None, "--plot",
                                         help="Also write the latency histogram and CDF (PNG) to this file."),
     as_json: bool = typer.Option(False, "--json"),
 ) -> None:

@@ -12,14 +12,14 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import typer
 
 from emtmpc.cli._common import OutputFolder, ProgressReporter, check_out_file, dumps, echo_wrapped, print_table
+from emtmpc.errors import ConfigError, EmtError
 from emtmpc.io import write_atomic
 from emtmpc.provenance import display_path, provenance
-from emtmpc.errors import ConfigError, EmtError
 
 #: strategies run by default, in this order, when their modules are importable
 DEFAULT_STRATEGIES = ("dp", "mpc", "mpc-oracle", "ecms", "rule", "rule-paper")
@@ -45,7 +45,7 @@ def _parse_list(text: str) -> list[str]:
     return seen
 
 
-def _choose_strategies(requested: Optional[str]) -> list[str]:
+def _choose_strategies(requested: str | None) -> list[str]:
     from emtmpc.control import is_available, known_strategies
 
     if requested is not None:
@@ -86,7 +86,7 @@ def _check_choice(option: str, value: str, allowed: tuple[str, ...]) -> str:
 PLANT_KEYS = ("engine_lag", "rc_battery", "sensor_noise")
 
 
-def build_spec(spec_file: Optional[Path] = None, **options: Any):
+def build_spec(spec_file: Path | None = None, **options: Any):
     """The RunSpec of the CLI options: the spec file's (if any), then every option the user
     gave (None: not given) on top. Errors name what the user wrote: the spec file and its
     dotted key (its overrides of the MPC, vehicle and DP files checked here, before any work),
@@ -205,30 +205,32 @@ def _table(doc: dict[str, Any], title: str, *, wide: bool = False, tell: bool = 
 
 def _run_options():
     """The options shared by compare and simulate (None: not given, the spec's default)."""
-    return dict(
-        cycle=typer.Option(None, "--cycle", help="Cycle: a shipped name or a CSV path (default reference)."),
-        objective=typer.Option(None, "--objective",
+    return {
+        "cycle": typer.Option(None, "--cycle", help="Cycle: a shipped name or a CSV path (default reference)."),
+        "objective": typer.Option(None, "--objective",
             help="paper (V of eq 16, the default) or fuel (fuel only, charge-sustaining)."),
-        estimator=typer.Option(None, "--estimator", help="SOC the controllers see: truth (default), ekf or ukf."),
-        preview=typer.Option(None, "--preview",
+        "estimator": typer.Option(None, "--estimator", help="SOC the controllers see: truth (default), ekf or ukf."),
+        "preview": typer.Option(None, "--preview",
             help="auto (default: the oracle strategies perfect, the causal ones predicted), perfect or predicted."),
-        horizon=typer.Option(None, "--horizon", min=1, max=500, help="Preview and MPC horizon [stages] (default 20)."),
-        vehicle=typer.Option(None, "--vehicle",
+        "horizon": typer.Option(None, "--horizon", min=1, max=500,
+                                help="Preview and MPC horizon [stages] (default 20)."),
+        "vehicle": typer.Option(None, "--vehicle",
             help="Vehicle config: shipped name or TOML path (default heavy_tracked)."),
-        ahp=typer.Option(None, "--ahp", help="AHP preset: shipped name or TOML path (default paper)."),
-        mpc_config=typer.Option(None, "--mpc-config", help="MPC config: shipped name or TOML path (default mpc)."),
-        rule_config=typer.Option(None, "--rule-config", help="Rule config: shipped name or TOML path (default rule)."),
-        causal=typer.Option(None, "--causal", help="Causal cost-to-go file (emt dp --export-causal) for the MPC."),
-        sensor_noise=typer.Option(None, "--sensor-noise/--no-sensor-noise",
+        "ahp": typer.Option(None, "--ahp", help="AHP preset: shipped name or TOML path (default paper)."),
+        "mpc_config": typer.Option(None, "--mpc-config", help="MPC config: shipped name or TOML path (default mpc)."),
+        "rule_config": typer.Option(None, "--rule-config",
+                                    help="Rule config: shipped name or TOML path (default rule)."),
+        "causal": typer.Option(None, "--causal", help="Causal cost-to-go file (emt dp --export-causal) for the MPC."),
+        "sensor_noise": typer.Option(None, "--sensor-noise/--no-sensor-noise",
             help="Noisy battery sensors (with ekf/ukf)."),
-        engine_lag=typer.Option(None, "--engine-lag/--no-engine-lag", help="Plant: first-order engine-speed lag."),
-        rc_battery=typer.Option(None, "--rc-battery/--no-rc-battery",
+        "engine_lag": typer.Option(None, "--engine-lag/--no-engine-lag", help="Plant: first-order engine-speed lag."),
+        "rc_battery": typer.Option(None, "--rc-battery/--no-rc-battery",
             help="Plant: 1-RC battery (default: on with ekf/ukf, off with truth)."),
-        seed=typer.Option(None, "--seed", min=0, help="Sensor-noise seed (default 0)."),
-        soc0=typer.Option(None, "--soc0",
+        "seed": typer.Option(None, "--seed", min=0, help="Sensor-noise seed (default 0)."),
+        "soc0": typer.Option(None, "--soc0",
             help="Initial SOC of the run, inside the vehicle's SOC window (default: the vehicle's soc0)."),
-        spec_file=typer.Option(None, "--spec", help="A run spec (TOML or JSON); the options above override it."),
-    )
+        "spec_file": typer.Option(None, "--spec", help="A run spec (TOML or JSON); the options above override it."),
+    }
 
 
 _O = _run_options()
@@ -252,19 +254,19 @@ def _check_files(spec) -> None:
 
 
 def compare_command(
-    strategies: Optional[str] = typer.Option(
+    strategies: str | None = typer.Option(
         None, "--strategies", help="Comma-separated strategies (default: every available one of "
                                    "dp, mpc, mpc-oracle, ecms, rule, rule-paper)."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default "
+    out: Path | None = typer.Option(None, "--out", help="Output folder (default "
                                                            "results/compare-<cycle>)."),
-    cycle: Optional[str] = _O["cycle"], objective: Optional[str] = _O["objective"],
-    estimator: Optional[str] = _O["estimator"], preview: Optional[str] = _O["preview"],
-    horizon: Optional[int] = _O["horizon"], vehicle: Optional[str] = _O["vehicle"],
-    ahp: Optional[str] = _O["ahp"], mpc_config: Optional[str] = _O["mpc_config"],
-    rule_config: Optional[str] = _O["rule_config"], causal: Optional[str] = _O["causal"],
-    sensor_noise: Optional[bool] = _O["sensor_noise"], engine_lag: Optional[bool] = _O["engine_lag"],
-    rc_battery: Optional[bool] = _O["rc_battery"], seed: Optional[int] = _O["seed"],
-    soc0: Optional[float] = _O["soc0"], spec_file: Optional[Path] = _O["spec_file"],
+    cycle: str | None = _O["cycle"], objective: str | None = _O["objective"],
+    estimator: str | None = _O["estimator"], preview: str | None = _O["preview"],
+    horizon: int | None = _O["horizon"], vehicle: str | None = _O["vehicle"],
+    ahp: str | None = _O["ahp"], mpc_config: str | None = _O["mpc_config"],
+    rule_config: str | None = _O["rule_config"], causal: str | None = _O["causal"],
+    sensor_noise: bool | None = _O["sensor_noise"], engine_lag: bool | None = _O["engine_lag"],
+    rc_battery: bool | None = _O["rc_battery"], seed: int | None = _O["seed"],
+    soc0: float | None = _O["soc0"], spec_file: Path | None = _O["spec_file"],
     report: bool = typer.Option(False, "--report",
         help="Also write report.html: one self-contained interactive page (works offline)."),
     wide: bool = typer.Option(False, "--wide",
@@ -356,20 +358,20 @@ def _save_partial(folder, ctx, metrics, options, hashes, base_hash) -> None:
 
 
 def simulate_command(
-    strategy: Optional[str] = typer.Option(None, "--strategy",
+    strategy: str | None = typer.Option(None, "--strategy",
         help="Strategy name (e.g. rule, dp, mpc); required unless --spec names one."),
-    cycle: Optional[str] = _O["cycle"], objective: Optional[str] = _O["objective"],
-    estimator: Optional[str] = _O["estimator"], preview: Optional[str] = _O["preview"],
-    horizon: Optional[int] = _O["horizon"], vehicle: Optional[str] = _O["vehicle"],
-    ahp: Optional[str] = _O["ahp"], mpc_config: Optional[str] = _O["mpc_config"],
-    rule_config: Optional[str] = _O["rule_config"], causal: Optional[str] = _O["causal"],
-    sensor_noise: Optional[bool] = _O["sensor_noise"], engine_lag: Optional[bool] = _O["engine_lag"],
-    rc_battery: Optional[bool] = _O["rc_battery"], seed: Optional[int] = _O["seed"],
-    soc0: Optional[float] = _O["soc0"], spec_file: Optional[Path] = _O["spec_file"],
+    cycle: str | None = _O["cycle"], objective: str | None = _O["objective"],
+    estimator: str | None = _O["estimator"], preview: str | None = _O["preview"],
+    horizon: int | None = _O["horizon"], vehicle: str | None = _O["vehicle"],
+    ahp: str | None = _O["ahp"], mpc_config: str | None = _O["mpc_config"],
+    rule_config: str | None = _O["rule_config"], causal: str | None = _O["causal"],
+    sensor_noise: bool | None = _O["sensor_noise"], engine_lag: bool | None = _O["engine_lag"],
+    rc_battery: bool | None = _O["rc_battery"], seed: int | None = _O["seed"],
+    soc0: float | None = _O["soc0"], spec_file: Path | None = _O["spec_file"],
     link: str = typer.Option("inproc", "--link",
         help="inproc (a direct call) or dbc (every message encoded and decoded through "
              "configs/can/emt.dbc: what CAN quantisation alone does)."),
-    write_spec: Optional[Path] = typer.Option(None, "--write-spec",
+    write_spec: Path | None = typer.Option(None, "--write-spec",
         help="Also write the run's spec (TOML) to this file."),
     as_json: bool = typer.Option(False, "--json", help="Print the metrics JSON on stdout."),
 ) -> None:

@@ -13,7 +13,7 @@ a terminal cost (``mpc-no-terminal``) and greedy (horizon 1, no terminal cost,
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import typer
 
@@ -167,14 +167,14 @@ def targets(rows: list[dict]) -> dict[str, Any]:
 
 
 def crossval_command(
-    cycles: Optional[str] = typer.Option(None, "--cycles",
+    cycles: str | None = typer.Option(None, "--cycles",
                                          help="Comma-separated test cycles (default: every shipped cycle)."),
     objective: str = typer.Option("paper", "--objective",
                                   help="paper (V of eq 16) or fuel (fuel only, charge-sustaining)."),
-    soc0: Optional[float] = typer.Option(None, "--soc0",
+    soc0: float | None = typer.Option(None, "--soc0",
         help="Initial SOC of every run, inside the vehicle's SOC window (default: the vehicle's "
              "soc0); charge-sustaining and the SOC correction are relative to it."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Also write the JSON to this file."),
+    out: Path | None = typer.Option(None, "--out", help="Also write the JSON to this file."),
     as_json: bool = typer.Option(False, "--json", help="Print the JSON on stdout."),
 ) -> None:
     """Leave-one-cycle-out test of every causal strategy.

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -20,12 +19,12 @@ def dp_command(
     n_torque: int = typer.Option(21, "--n-torque", help="Engine-torque decision points (0..full load)."),
     vehicle: str = typer.Option("heavy_tracked", "--vehicle", help="Vehicle config name or path."),
     ahp: str = typer.Option("paper", "--ahp", help="AHP preset name or path."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default results/dp-<cycle>-<mode>)."),
+    out: Path | None = typer.Option(None, "--out", help="Output folder (default results/dp-<cycle>-<mode>)."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON on stdout."),
-    export_causal: Optional[Path] = typer.Option(
+    export_causal: Path | None = typer.Option(
         None, "--export-causal", help="Also fit the MPC's causal SOC cost-to-go from the DP on the "
                                       "--train cycles and write it (.npz) here."),
-    train: Optional[str] = typer.Option(
+    train: str | None = typer.Option(
         None, "--train", help="Training cycles for --export-causal, comma-separated (default: every "
                               "shipped cycle except --cycle)."),
 ) -> None:
@@ -35,8 +34,8 @@ def dp_command(
     SOC_0 and saves the value function V*(k, SOC), the MPC's oracle terminal cost.
     """
     from dp_offline import DPSettings, artifact, build_problem, solve
-    from emtmpc.io import write_atomic
     from emtmpc.control.replay import DPReplay
+    from emtmpc.io import write_atomic
     from emtmpc.sim.build import build_context
     from emtmpc.sim.loop import simulate
     from emtmpc.sim.spec import spec_from_dict
@@ -97,7 +96,7 @@ def dp_command(
     echo_wrapped(f"  wrote {path} and {out / 'dp.json'}")
 
 
-def _train_list(train: Optional[str], export_causal: Optional[Path], settings) -> list[str] | None:
+def _train_list(train: str | None, export_causal: Path | None, settings) -> list[str] | None:
     """The --train cycles, validated (each must resolve) before any work starts."""
     from emtmpc.resources import resolve
 

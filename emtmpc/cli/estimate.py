@@ -36,8 +36,8 @@ def estimate(
 ) -> None:
     from emtmpc.config import load_vehicle
     from emtmpc.estimation.ekf import KINDS, load_estimator_config
-    from emtmpc.sim.estimation_run import power_profile_from_cycle, run_estimation
     from emtmpc.model.components import Battery
+    from emtmpc.sim.estimation_run import power_profile_from_cycle, run_estimation
 
     if filter_kind not in KINDS:
         raise EmtError(f"--estimator {filter_kind!r}: unknown; choose one of {', '.join(KINDS)}")

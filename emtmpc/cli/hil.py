@@ -12,8 +12,9 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import Any
 
 import typer
 
@@ -31,13 +32,13 @@ def _note(msg: str) -> None:
     typer.echo(msg, err=True)
 
 
-def _spec(spec_file: Optional[Path], **options: Any):
+def _spec(spec_file: Path | None, **options: Any):
     from emtmpc.cli.compare import build_spec
 
     return build_spec(spec_file, **options)
 
 
-def _interrupted(exc, log: Optional[Path] = None) -> None:
+def _interrupted(exc, log: Path | None = None) -> None:
     """The stop path (SIGINT/SIGTERM here or to a child; everything closed by then): one line
     with what the log holds, exit 128 + the signal (130 SIGINT, 143 SIGTERM)."""
     from hil.record import log_summary
@@ -47,7 +48,7 @@ def _interrupted(exc, log: Optional[Path] = None) -> None:
     raise typer.Exit(exc.exit_code)
 
 
-def _key(auth: str, key_file: Optional[Path]) -> Optional[bytes]:
+def _key(auth: str, key_file: Path | None) -> bytes | None:
     """The SecOC key of a standalone node: from --key-file, or None with --auth off."""
     from hil.secoc import load_key
 
@@ -75,7 +76,7 @@ class _Bar:
             _note(f"{self.label}: stage {k}/{n}")
 
 
-def _node_report(doc: dict[str, Any], stats: Optional[Path], as_json: bool,
+def _node_report(doc: dict[str, Any], stats: Path | None, as_json: bool,
                  summary: Callable[[], str]) -> None:
     """A node's report: to ``--stats`` (for the ``hil run`` parent), as JSON on stdout with
     ``--json``, else its one summary line when nothing else was asked for."""
@@ -89,7 +90,7 @@ def _node_report(doc: dict[str, Any], stats: Optional[Path], as_json: bool,
         typer.echo(summary())
 
 
-def _bus(interface: Optional[str], channel: Optional[str], bus_kwargs: Optional[list[str]]):
+def _bus(interface: str | None, channel: str | None, bus_kwargs: list[str] | None):
     from hil.transport import BusConfig, parse_bus_kwargs
 
     if interface is None:
@@ -97,7 +98,7 @@ def _bus(interface: Optional[str], channel: Optional[str], bus_kwargs: Optional[
     return BusConfig(interface, channel, parse_bus_kwargs(bus_kwargs))
 
 
-def _profile(faults: Optional[str]):
+def _profile(faults: str | None):
     from hil.faults import load_profile
 
     return load_profile(faults) if faults else None
@@ -122,25 +123,25 @@ _KEYFILE = typer.Option(None, "--key-file", help="The SecOC key: 16 bytes or 32 
                         "0600, the same for both nodes (--auth on).")
 
 
-def _strategy_default(spec_file: Optional[Path], strategy: Optional[str]) -> Optional[str]:
+def _strategy_default(spec_file: Path | None, strategy: str | None) -> str | None:
     return strategy if strategy is not None or spec_file is not None else "mpc"
 
 
 @hil_app.command("run")
 def run_command(
-    strategy: Optional[str] = _STRATEGY, cycle: Optional[str] = _CYCLE,
-    estimator: Optional[str] = _ESTIMATOR, spec_file: Optional[Path] = _SPEC,
+    strategy: str | None = _STRATEGY, cycle: str | None = _CYCLE,
+    estimator: str | None = _ESTIMATOR, spec_file: Path | None = _SPEC,
     transport: str = typer.Option("remote", "--transport",
         help="remote (user-space hub, default), socketcan (vcan0), virtual (one process) or "
              "udp_multicast (opt-in, see docs/hil.md)."),
-    channel: Optional[str] = typer.Option(None, "--channel",
+    channel: str | None = typer.Option(None, "--channel",
         help="socketcan: the interface (vcan0); udp_multicast: the group."),
     clock: str = _CLOCK, period_ms: float = _PERIOD, timeout_ms: float = _TIMEOUT,
-    faults: Optional[str] = _FAULTS,
-    log: Optional[Path] = typer.Option(None, "--log", help="Log every frame (FILE.asc, FILE.blf or FILE.mf4)."),
+    faults: str | None = _FAULTS,
+    log: Path | None = typer.Option(None, "--log", help="Log every frame (FILE.asc, FILE.blf or FILE.mf4)."),
     auth: str = typer.Option("on", "--auth", help="on: a key drawn for this run, handed to both "
                              "nodes in a 0600 file; off: the unauthenticated protocol."),
-    junit: Optional[Path] = typer.Option(None, "--junit", help="Write the run's verdicts as JUnit "
+    junit: Path | None = typer.Option(None, "--junit", help="Write the run's verdicts as JUnit "
                                          "XML here (one test case per verdict)."),
     as_json: bool = _JSON,
 ) -> None:
@@ -198,24 +199,24 @@ def run_command(
 @hil_app.command("plant")
 def plant_command(
     spec_file: Path = typer.Option(..., "--spec", help="The run spec (TOML or JSON)."),
-    interface: Optional[str] = _IFACE, channel: Optional[str] = _CHANNEL,
-    bus_kwargs: Optional[list[str]] = _KWARGS,
-    serve: Optional[str] = typer.Option(None, "--serve",
+    interface: str | None = _IFACE, channel: str | None = _CHANNEL,
+    bus_kwargs: list[str] | None = _KWARGS,
+    serve: str | None = typer.Option(None, "--serve",
         help="Embed the remote hub on [HOST:]PORT (0: any free port; HOST 127.0.0.1) on the "
              "virtual channel --channel."),
     allow_non_loopback: bool = typer.Option(False, "--allow-non-loopback",
         help="Let --serve listen on an address other than 127.0.0.1 (no authentication!)."),
-    port_file: Optional[Path] = typer.Option(None, "--port-file", help="Write the hub's URL here."),
+    port_file: Path | None = typer.Option(None, "--port-file", help="Write the hub's URL here."),
     wait_clients: int = typer.Option(1, "--wait-clients", min=0,
         help="With --serve: hub clients to wait for before stage 0 (late clients miss frames)."),
     clock: str = _CLOCK, period_ms: float = _PERIOD, timeout_ms: float = _TIMEOUT,
-    faults: Optional[str] = _FAULTS,
-    log: Optional[Path] = typer.Option(None, "--log", help="Log every frame (FILE.asc, FILE.blf or FILE.mf4)."),
+    faults: str | None = _FAULTS,
+    log: Path | None = typer.Option(None, "--log", help="Log every frame (FILE.asc, FILE.blf or FILE.mf4)."),
     start_timeout_s: float = typer.Option(600.0, "--start-timeout-s", min=1.0,
         help="Longest wait for the controller's EMS_Alive."),
-    stats: Optional[Path] = typer.Option(None, "--stats", help="Write the plant's report (JSON) here."),
-    parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
-    auth: str = _AUTH, key_file: Optional[Path] = _KEYFILE,
+    stats: Path | None = typer.Option(None, "--stats", help="Write the plant's report (JSON) here."),
+    parent_pid: int | None = typer.Option(None, "--parent-pid", hidden=True),
+    auth: str = _AUTH, key_file: Path | None = _KEYFILE,
     as_json: bool = _JSON,
 ) -> None:
     """The plant node (vehicle side) on a CAN bus. Exit 4 if the controller went silent and
@@ -267,17 +268,17 @@ def _plant_line(p: dict[str, Any], m: dict[str, Any]) -> str:
 def controller_command(
     spec_file: Path = typer.Option(..., "--spec", help="The run spec (TOML or JSON)."),
     interface: str = typer.Option("remote", "--interface", "-i", help="python-can interface."),
-    channel: Optional[str] = _CHANNEL, bus_kwargs: Optional[list[str]] = _KWARGS,
-    faults: Optional[str] = _FAULTS,
+    channel: str | None = _CHANNEL, bus_kwargs: list[str] | None = _KWARGS,
+    faults: str | None = _FAULTS,
     idle_timeout_s: float = typer.Option(600.0, "--idle-timeout-s", min=1.0,
         help="Give up when nothing comes from the plant for this long."),
     warm: bool = typer.Option(False, "--warm-up",
         help="Real-time runs: a few steps on a made-up status before announcing the node, so "
              "its one-off costs (compiled code, solver set-up) are not paid in stage 0."),
-    stats: Optional[Path] = typer.Option(None, "--stats", help="Write the controller's report (JSON) here."),
-    parent_pid: Optional[int] = typer.Option(None, "--parent-pid", hidden=True),
-    auth: str = _AUTH, key_file: Optional[Path] = _KEYFILE,
-    setup_file: Optional[Path] = typer.Option(None, "--setup",
+    stats: Path | None = typer.Option(None, "--stats", help="Write the controller's report (JSON) here."),
+    parent_pid: int | None = typer.Option(None, "--parent-pid", hidden=True),
+    auth: str = _AUTH, key_file: Path | None = _KEYFILE,
+    setup_file: Path | None = typer.Option(None, "--setup",
         help="The prepared controller setup (emt hil setup): the run's length and calibration, "
              "so this process never opens the cycle file. Default: prepared here from the cycle."),
     as_json: bool = _JSON,
@@ -325,11 +326,11 @@ def setup_command(
 @hil_app.command("replay")
 def replay_command(
     log: Path = typer.Argument(..., help="A bus log of emt hil run (ASC or BLF)."),
-    strategy: Optional[str] = _STRATEGY, cycle: Optional[str] = _CYCLE,
-    estimator: Optional[str] = _ESTIMATOR, spec_file: Optional[Path] = _SPEC,
-    faults: Optional[str] = typer.Option(None, "--faults",
+    strategy: str | None = _STRATEGY, cycle: str | None = _CYCLE,
+    estimator: str | None = _ESTIMATOR, spec_file: Path | None = _SPEC,
+    faults: str | None = typer.Option(None, "--faults",
         help="The run's fault profile (re-enacts the controller's own stops and injections)."),
-    key_file: Optional[Path] = typer.Option(None, "--key-file",
+    key_file: Path | None = typer.Option(None, "--key-file",
         help="The run's SecOC key, to verify the log's authenticators (default: LOG.key if there)."),
     as_json: bool = _JSON,
 ) -> None:
@@ -366,7 +367,7 @@ def replay_command(
 def export_command(
     log: Path = typer.Argument(..., help="A bus log (ASC, BLF or MF4)."),
     mf4: Path = typer.Option(..., "--mf4", help="Write the decoded signals (with units) here, ASAM MDF 4."),
-    key_file: Optional[Path] = typer.Option(None, "--key-file",
+    key_file: Path | None = typer.Option(None, "--key-file",
         help="The run's SecOC key: export only frames that verify (default: LOG.key if there)."),
     as_json: bool = _JSON,
 ) -> None:
@@ -387,8 +388,8 @@ def export_command(
 
 @hil_app.command("bench")
 def bench_command(
-    strategy: Optional[str] = _STRATEGY, cycle: Optional[str] = _CYCLE,
-    spec_file: Optional[Path] = _SPEC,
+    strategy: str | None = _STRATEGY, cycle: str | None = _CYCLE,
+    spec_file: Path | None = _SPEC,
     stages: int = typer.Option(1200, "--stages", min=10, help="Real-time stages per period."),
     periods: str = typer.Option("100,50,20", "--periods", help="Real-time periods to test [ms], comma-separated."),
     transport: str = typer.Option("remote", "--transport", help="remote (default), socketcan or udp_multicast."),
@@ -444,9 +445,9 @@ def bench_command(
 def vm_command(
     command: list[str] = typer.Argument(..., metavar="COMMAND...",
         help="The command to run in the VM (after --)."),
-    kernel: Optional[Path] = typer.Option(None, "--kernel",
+    kernel: Path | None = typer.Option(None, "--kernel",
         help="The kernel image (default: the newest /boot/vmlinuz-* with its modules installed)."),
-    modules: Optional[Path] = typer.Option(None, "--modules",
+    modules: Path | None = typer.Option(None, "--modules",
         help="The kernel's modules folder (default /lib/modules/VERSION)."),
     timeout_s: float = typer.Option(1800.0, "--timeout-s", min=1.0, max=86400.0,
         help="Stop the VM when the command has not finished after this long [s]."),

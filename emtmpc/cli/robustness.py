@@ -13,7 +13,7 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import typer
 
@@ -55,12 +55,12 @@ def robustness_command(
                                    "(default: the shipped matrix)."),
     estimator: str = typer.Option("truth", "--estimator", metavar="<str>", show_default=False,
                                   help="SOC the controllers see where a case names none: truth (default), ekf or ukf."),
-    scheduler: Optional[str] = typer.Option(None, "--scheduler", metavar="<address>",
+    scheduler: str | None = typer.Option(None, "--scheduler", metavar="<address>",
                                             help="A running Dask scheduler (tcp://HOST:PORT); default: a local "
                                                  "process pool."),
-    workers: Optional[int] = typer.Option(None, "--workers", min=1,
+    workers: int | None = typer.Option(None, "--workers", min=1,
                                           help="Processes of the local pool (default: the number of cores)."),
-    out: Optional[Path] = typer.Option(None, "--out", metavar="<path>",
+    out: Path | None = typer.Option(None, "--out", metavar="<path>",
                                        help="Results table, .parquet or .csv (default results/robustness-"
                                             "<cases>-<cycle>-<estimator>.parquet); the records beside it "
                                             "(<stem>.runs/) make a second call resume."),
@@ -107,7 +107,7 @@ def robustness_command(
     _print(doc)
 
 
-def _table_path(out: Optional[Path], stem: str) -> Path:
+def _table_path(out: Path | None, stem: str) -> Path:
     from emtmpc.sweep.table import check_table_path
 
     if out is None:

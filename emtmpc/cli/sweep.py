@@ -13,7 +13,7 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import typer
 
@@ -30,7 +30,7 @@ def _note(msg: str) -> None:
 def _duration(s: float | None) -> str:
     if s is None:
         return "?"
-    s = int(round(s))
+    s = round(s)
     h, rem = divmod(s, 3600)
     m, sec = divmod(rem, 60)
     return f"{h}h{m:02d}m{sec:02d}s" if h else f"{m}m{sec:02d}s" if m else f"{sec}s"
@@ -54,7 +54,7 @@ class _SweepProgress:
                                            failed="", eta="?")
         self._last_line = 0.0
 
-    def __enter__(self) -> "_SweepProgress":
+    def __enter__(self) -> _SweepProgress:
         self.progress.__enter__()
         return self
 
@@ -78,7 +78,7 @@ class _SweepProgress:
                   f"{_duration(state.elapsed_s)}, ETA {_duration(state.eta_s)}")
 
 
-def _table_path(out: Optional[Path], name: str, create: bool) -> Path:
+def _table_path(out: Path | None, name: str, create: bool) -> Path:
     from emtmpc.sweep.table import check_table_path
 
     if out is None:
@@ -122,12 +122,12 @@ def _print_rows(sweep, table: Path) -> None:
 
 def sweep_command(
     spec: Path = typer.Argument(..., help="The sweep spec (TOML), e.g. configs/sweeps/small.toml."),
-    scheduler: Optional[str] = typer.Option(None, "--scheduler",
+    scheduler: str | None = typer.Option(None, "--scheduler",
         help="Address of a running Dask scheduler (e.g. tcp://10.0.0.5:8786, started with "
              "`dask scheduler`); default: a local process pool."),
-    workers: Optional[int] = typer.Option(None, "--workers", min=1,
+    workers: int | None = typer.Option(None, "--workers", min=1,
         help="Processes of the local pool (default: the number of cores)."),
-    out: Optional[Path] = typer.Option(None, "--out",
+    out: Path | None = typer.Option(None, "--out",
         help="Results table, .parquet or .csv (default results/sweep-<name>.parquet); the runs "
              "folder beside it (<stem>.runs/) keeps one record per finished run."),
     retry_failed: bool = typer.Option(False, "--retry-failed", help="Run the failed runs again."),

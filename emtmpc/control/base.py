@@ -33,7 +33,7 @@ class Preview:
 
     @property
     def horizon(self) -> int:
-        return int(len(self.v))
+        return len(self.v)
 
 
 @dataclass(frozen=True)

@@ -63,8 +63,8 @@ class ECMSConfig(_Frozen):
     s0_hi: Annotated[float, Field(gt=0, le=20)] = 3.6
     s0_coarse_step: Annotated[float, Field(gt=0, le=5)] = 0.1
     s0_fine_step: Annotated[float, Field(gt=0, le=5)] = 0.02
-    kp_values: list[Annotated[float, Field(ge=0, le=1e4)]] = [25.0, 50.0, 100.0]
-    ki_values: list[Annotated[float, Field(ge=0, le=100)]] = [0.0, 0.02]
+    kp_values: list[Annotated[float, Field(ge=0, le=1e4)]] = [25.0, 50.0, 100.0]  # noqa: RUF012 -- pydantic copies defaults
+    ki_values: list[Annotated[float, Field(ge=0, le=100)]] = [0.0, 0.02]  # noqa: RUF012 -- pydantic copies defaults
     sustain_penalty_per_soc: Annotated[float, Field(ge=0, le=1e6)] = 10.0
     sustain_window: Annotated[float, Field(gt=0, le=0.1)] = 0.005
 

@@ -103,7 +103,7 @@ class PredictedPreview:
             raise ConfigError(f"predicted preview at stage {k} was given {seen.n} stages; it must "
                               f"see exactly the stages 0..{k} (past and current)")
         dt = float(seen.dt)
-        n_win = max(1, int(round(self.cfg.window_s / dt)))
+        n_win = max(1, round(self.cfg.window_s / dt))
         v_k, a_k = float(seen.v[k]), float(seen.a[k])
         v_now = max(v_k + 0.5 * a_k * dt, 0.0)          # speed at the end of the current stage
         v_mean = float(np.mean(seen.v[max(0, k + 1 - n_win):k + 1]))

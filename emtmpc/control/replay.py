@@ -9,7 +9,6 @@ when the plant or the estimate differs from the model.
 from __future__ import annotations
 
 import logging
-
 from typing import Any, Literal
 
 from emtmpc.config import _Frozen
@@ -40,7 +39,7 @@ class DPOptions(_Frozen):
     ``dp`` dict; validated by the calibration that solves it), the DP ``mode`` (default: ``fuel``
     under the fuel objective, else ``multi``: V of eq 16), ``name``."""
 
-    dp: dict[str, float | int | str] = {}
+    dp: dict[str, float | int | str] = {}  # noqa: RUF012 -- pydantic copies defaults
     mode: Literal["multi", "fuel"] | None = None
     name: str = ""
 

@@ -77,7 +77,7 @@ class RuleConfig(_Frozen):
     schedule_power_kw: Annotated[float, Field(gt=0, le=1e4)] | None = None
 
     @model_validator(mode="after")
-    def _check(self) -> "RuleConfig":
+    def _check(self) -> RuleConfig:
         if not self.band_min_rpm < self.band_max_rpm:
             raise ValueError(f"band_min_rpm={self.band_min_rpm} must be below band_max_rpm={self.band_max_rpm}")
         if not self.soc_low < self.soc_target < self.soc_high:
@@ -188,10 +188,7 @@ class RuleController:
                 t_low = self._torque_cap(low, w_out)
                 enough = low[t_low >= t_min]
                 w_goal = p_speed / t_min
-                if enough.size:
-                    w = float(enough[np.argmin(np.abs(enough - w_goal))])
-                else:
-                    w = float(low[np.argmax(t_low)])
+                w = float(enough[np.argmin(np.abs(enough - w_goal))]) if enough.size else float(low[np.argmax(t_low)])
         t_cap = float(self._torque_cap(w, w_out))
 
         # torque: battery power = P_soc from the model's balance, at least the minimum engine

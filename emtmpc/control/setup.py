@@ -147,7 +147,7 @@ class OracleInput:
     and, for the DP-based oracle strategies, that cycle's DP solution (duck-typed: an object with
     ``value``, ``problem`` and ``decision(k, soc)``, from :mod:`dp_offline`)."""
 
-    stages: "Stages"
+    stages: Stages
     stages_hash: str
     solution: Any = None
     solution_artifact: CalibrationArtifact | None = None
@@ -165,11 +165,11 @@ class OracleInput:
 class ControllerSetup:
     """The calibration a controller node is built from (no cycle arrays, no plant)."""
 
-    vehicle_cfg: "VehicleConfig"
-    model: "EMTModel"
-    pattern_cfg: "PatternConfig"
+    vehicle_cfg: VehicleConfig
+    model: EMTModel
+    pattern_cfg: PatternConfig
     ahp_weights: dict[str, np.ndarray]      # {"low": (3,), "medium": (3,), "high": (3,)}
-    rule_cfg: "RuleConfig"                  # thresholds of the one rule-based fallback
+    rule_cfg: RuleConfig                  # thresholds of the one rule-based fallback
     dt: float
     vehicle_name: str = "heavy_tracked"
     ahp_name: str = "paper"

@@ -97,7 +97,7 @@ class _Table:
     """Piecewise-linear table for scalars: value as ``np.interp`` (held beyond the ends), slope
     as :meth:`Battery.dv_oc_dsoc` (right-hand slope, end segments beyond the ends)."""
 
-    __slots__ = ("xp", "fp", "slopes", "n")
+    __slots__ = ("fp", "n", "slopes", "xp")
 
     def __init__(self, xp, fp, scale: float = 1.0) -> None:
         self.xp = [float(v) for v in xp]
@@ -325,6 +325,8 @@ class SocEKF(_KalmanBase):
 class _ZohEKF(ExtendedKalmanFilter):
     """filterpy's EKF with the exact ZOH state propagation in place of ``F x + B u``."""
 
+    P: np.ndarray          # filterpy's state covariance (set in its __init__)
+
     def __init__(self, model: _Model) -> None:
         super().__init__(dim_x=3, dim_z=1)
         self._model = model
@@ -349,9 +351,9 @@ class _ZohEKF(ExtendedKalmanFilter):
             args = (args,)
         if not isinstance(hx_args, tuple):
             hx_args = (hx_args,)
-        R = self.R if R is None else (np.array([[float(R)]]) if np.isscalar(R) else np.asarray(R))
-        r = float(R[0, 0])
-        zf = float(z) if np.isscalar(z) else float(np.asarray(z).ravel()[0])
+        R = self.R if R is None else (np.array([[float(np.asarray(R).item())]]) if np.isscalar(R) else np.asarray(R))
+        r = float(np.asarray(R, dtype=float)[0, 0].item())
+        zf = float(np.asarray(z).item()) if np.isscalar(z) else float(np.asarray(z).ravel()[0].item())
         H = HJacobian(self.x, *args)
         PHT = self.P @ H.T
         s = (H @ PHT)[0, 0] + r

@@ -4,5 +4,14 @@ from emtmpc.model.components import Battery, Engine, Machine, Planetary
 from emtmpc.model.emt import EMTModel, OperatingPoint, decision_grid, reasons
 from emtmpc.model.longitudinal import Longitudinal
 
-__all__ = ["Battery", "Engine", "Machine", "Planetary", "EMTModel", "OperatingPoint", "decision_grid", "reasons",
-           "Longitudinal"]
+__all__ = [
+           "Battery",
+           "EMTModel",
+           "Engine",
+           "Longitudinal",
+           "Machine",
+           "OperatingPoint",
+           "Planetary",
+           "decision_grid",
+           "reasons",
+]

@@ -37,7 +37,7 @@ class Engine:
     tau_speed: float
 
     @classmethod
-    def from_config(cls, c: EngineCfg) -> "Engine":
+    def from_config(cls, c: EngineCfg) -> Engine:
         return cls(w_min=rpm_to_rad_s(c.n_idle_rpm), w_max=rpm_to_rad_s(c.n_max_rpm),
                    curve_w=rpm_to_rad_s(np.asarray(c.full_load_speed_rpm)),
                    curve_t=np.asarray(c.full_load_torque_nm, dtype=float),
@@ -91,7 +91,7 @@ class Machine:
     c0: float
 
     @classmethod
-    def from_config(cls, c: MachineCfg) -> "Machine":
+    def from_config(cls, c: MachineCfg) -> Machine:
         return cls(t_max=c.t_max_nm, p_max=c.p_max_kw * KW, w_max=rpm_to_rad_s(c.n_max_rpm),
                    gear=c.gear_ratio, kc=c.loss_copper_w_per_nm2, ki=c.loss_iron_w_per_rad_s,
                    kw=c.loss_windage_w_per_rad_s3, c0=c.loss_const_w)
@@ -166,7 +166,7 @@ class Battery:
     soc0: float
 
     @classmethod
-    def from_config(cls, c: BatteryCfg) -> "Battery":
+    def from_config(cls, c: BatteryCfg) -> Battery:
         return cls(capacity_ah=c.capacity_ah, ocv_soc=np.asarray(c.ocv_soc, dtype=float),
                    ocv_v=np.asarray(c.ocv_v, dtype=float), r_soc=np.asarray(c.r_soc, dtype=float),
                    r_ohm=np.asarray(c.r_internal_ohm, dtype=float), r1_fraction=c.rc_r1_fraction,
@@ -231,7 +231,7 @@ class Planetary:
     i_e: float
 
     @classmethod
-    def from_config(cls, c: PlanetaryCfg) -> "Planetary":
+    def from_config(cls, c: PlanetaryCfg) -> Planetary:
         return cls(k=c.ring_sun_ratio, i_e=c.engine_carrier_ratio)
 
     def carrier_speed(self, w_e):

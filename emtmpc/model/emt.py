@@ -119,7 +119,7 @@ class EMTModel:
     deliverable_reserve: bool = False
 
     @classmethod
-    def from_config(cls, cfg: VehicleConfig) -> "EMTModel":
+    def from_config(cls, cfg: VehicleConfig) -> EMTModel:
         return cls(engine=Engine.from_config(cfg.engine),
                    machine_a=Machine.from_config(cfg.machine_a),
                    machine_b=Machine.from_config(cfg.machine_b),
@@ -287,7 +287,7 @@ class EMTModel:
             p_bmax=mb.p_gen_max(w_b), p_smax=p_smax, mask=mask)
 
 
-def decision_grid(model: "EMTModel", n_speed: int, n_torque: int):
+def decision_grid(model: EMTModel, n_speed: int, n_torque: int):
     """The grid of the two free decisions (docs/model.md §2) used by the DP and the MPC:
     ``n_speed`` engine speeds from idle to maximum x ``n_torque`` fractions 0..1 of the
     full-load torque at that speed (every point on or inside the external characteristic).

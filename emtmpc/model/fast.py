@@ -34,8 +34,18 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from emtmpc.model.emt import (A_SPEED, A_TORQUE, B_GEN_LIMIT, B_SPEED, BATT_CHARGE, BATT_DISCHARGE,
-                              ENGINE_SPEED, ENGINE_TORQUE, SOC_WINDOW, EMTModel)
+from emtmpc.model.emt import (
+    A_SPEED,
+    A_TORQUE,
+    B_GEN_LIMIT,
+    B_SPEED,
+    BATT_CHARGE,
+    BATT_DISCHARGE,
+    ENGINE_SPEED,
+    ENGINE_TORQUE,
+    SOC_WINDOW,
+    EMTModel,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -377,10 +387,7 @@ def grid_rows_into(params, bits, cols, col_mask, v, force, p_c, soc, dt, out, ma
         fh = force[h]
         w_out = vh / radius * i_final
         t_spr = fh * radius
-        if t_spr >= 0.0:
-            t_out_req = t_spr / i_eta_final
-        else:
-            t_out_req = t_spr * eta_final / i_final
+        t_out_req = t_spr / i_eta_final if t_spr >= 0.0 else t_spr * eta_final / i_final
         p_d_demand = fh * vh
         pdd_tol = 1e-6 * abs(p_d_demand) + 1e-6
         k_wout = k * w_out

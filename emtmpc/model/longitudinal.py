@@ -29,7 +29,7 @@ class Longitudinal:
     g: float
 
     @classmethod
-    def from_config(cls, body: VehicleBody) -> "Longitudinal":
+    def from_config(cls, body: VehicleBody) -> Longitudinal:
         return cls(mass=body.mass_kg, delta=body.rotating_mass_factor, radius=body.sprocket_radius_m,
                    cd_a=body.drag_coeff * body.frontal_area_m2, rho=body.air_density_kg_m3,
                    g=body.gravity_m_s2)

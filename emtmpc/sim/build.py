@@ -156,7 +156,8 @@ def read_controller_setup(spec: RunSpec, path: Any) -> tuple[ControllerSetup, di
     from emtmpc.calibration.handover import restore
 
     try:
-        doc = json.loads(open(path, encoding="utf-8").read())
+        with open(path, encoding="utf-8") as fh:
+            doc = json.loads(fh.read())
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read the controller setup: {exc.strerror}") from None
     except ValueError as exc:

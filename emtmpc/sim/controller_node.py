@@ -63,8 +63,8 @@ class _History:
             self._pattern = np.resize(self._pattern, cap).astype(np.int8)
             self._cap = cap
         i = self.n
-        vals = dict(v=d.v, a=d.a, f=d.resistance_coeff, grade_pct=d.grade_pct, p_c=d.p_c,
-                    force=d.force, p_d=d.p_d)
+        vals = {"v": d.v, "a": d.a, "f": d.resistance_coeff, "grade_pct": d.grade_pct, "p_c": d.p_c,
+                    "force": d.force, "p_d": d.p_d}
         for f in _FIELDS:
             self._a[f][i] = vals[f]
         # the offline rule on the stage mean speed, rounded as emtmpc.cycles.make_stages does
@@ -110,7 +110,7 @@ class ControllerNode:
         """Under a real-time clock the strategy's time budget applies (never in simulation)."""
         self._realtime = bool(value)
         if hasattr(self.strategy, "realtime"):
-            self.strategy.realtime = self._realtime  # type: ignore[attr-defined]
+            self.strategy.realtime = self._realtime
 
     # ------------------------------------------------------------------ protocol
     def reset(self) -> None:

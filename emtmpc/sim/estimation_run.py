@@ -33,9 +33,9 @@ from scipy.stats import chi2
 
 from emtmpc.config import load_model
 from emtmpc.errors import CycleError, EstimationError
-from emtmpc.model.battery_rc import RCBattery
 from emtmpc.estimation.ekf import EstimatorConfig, TruthEstimator, make_estimator
 from emtmpc.estimation.sensors import BatterySensors, SensorConfig
+from emtmpc.model.battery_rc import RCBattery
 from emtmpc.model.components import Battery
 
 log = logging.getLogger(__name__)
@@ -55,7 +55,7 @@ def charge_pattern(n: int, dt: float, seed: int, amplitude_w: float = PATTERN_AM
     out = np.empty(n)
     k = 0
     while k < n:
-        length = max(1, int(round(rng.uniform(*segment_s) / dt)))
+        length = max(1, round(rng.uniform(*segment_s) / dt))
         out[k:k + length] = rng.uniform(-amplitude_w, amplitude_w)
         k += length
     return out

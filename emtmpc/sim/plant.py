@@ -55,7 +55,7 @@ from emtmpc.messages import Command
 from emtmpc.model.emt import EMTModel, OperatingPoint, reasons
 
 if TYPE_CHECKING:              # the spec's type only: the plant side must not reach the spec's
-    from emtmpc.sim.spec import PlantTruth     # strategy registry at run time
+    from emtmpc.sim.spec import PlantTruth  # strategy registry at run time
 
 log = logging.getLogger(__name__)
 

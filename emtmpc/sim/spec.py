@@ -160,7 +160,7 @@ class RunSpec(_Frozen):
         return v
 
     @model_validator(mode="after")
-    def _check(self) -> "RunSpec":
+    def _check(self) -> RunSpec:
         h = self.mpc.get("horizon")
         if h is not None and self.horizon is not None and int(h) != self.horizon:
             raise ValueError(f"horizon={self.horizon} and mpc.horizon={h} disagree; give one")
@@ -213,13 +213,13 @@ class RunSpec(_Frozen):
         """SHA-256 (hex) of the canonical JSON: equal specs have equal hashes across runs."""
         return hashlib.sha256(self.to_json().encode()).hexdigest()
 
-    def replace(self, **changes: Any) -> "RunSpec":
+    def replace(self, **changes: Any) -> RunSpec:
         """A validated copy with ``changes`` (dotted keys such as ``plant.engine_lag`` or
         ``mpc.horizon`` reach into nested fields)."""
         return spec_from_dict(apply_dotted(self.to_dict(), changes), where="spec")
 
     @classmethod
-    def load(cls, path: str | Path) -> "RunSpec":
+    def load(cls, path: str | Path) -> RunSpec:
         """Read a spec from a ``.toml`` or ``.json`` file (one clear ConfigError on bad input)."""
         path = Path(path)
         if path.suffix == ".json":

@@ -109,7 +109,7 @@ def _one_line(exc: BaseException) -> str:
 
 
 def _now() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
 
 
 def _limit_threads(n: int) -> None:

@@ -43,8 +43,7 @@ from typing import Annotated, Any
 from pydantic import Field, ValidationError
 
 from emtmpc.config import VehicleConfig, _Frozen, format_validation, read_toml
-from emtmpc.errors import EmtError
-from emtmpc.errors import ConfigError
+from emtmpc.errors import ConfigError, EmtError
 from emtmpc.sim.spec import PATTERN_KEYS, PlantSpec, PlantTruth, RunSpec, apply_dotted, spec_from_dict
 
 log = logging.getLogger(__name__)

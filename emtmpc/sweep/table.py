@@ -121,7 +121,7 @@ def flatten(obj: Any, prefix: str) -> dict[str, Any]:
     return out
 
 
-def build_rows(sweep: "Sweep", records: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+def build_rows(sweep: Sweep, records: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per run of ``sweep``, in its order (runs without a record: ``pending``)."""
     rows = []
     for run in sweep.runs:
@@ -147,7 +147,7 @@ def columns_of(rows: list[dict[str, Any]], param_names: Iterable[str]) -> list[s
             if k not in seen:
                 seen.add(k)
                 cols.append(k)
-    return cols + ["spec"]
+    return [*cols, "spec"]
 
 
 def write_table(path: Path, rows: list[dict[str, Any]], param_names: Iterable[str]) -> Path:

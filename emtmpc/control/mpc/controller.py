@@ -35,12 +35,12 @@ from pydantic import Field, model_validator
 
 from emtmpc.config import _Frozen, load_with_overrides
 from emtmpc.control.base import Command, Observation, Preview
-from emtmpc.control.setup import ControllerSetup, CostToGoNeed, ECMSTuningNeed, Need, OracleDPNeed
+from emtmpc.control.mpc.chainqp import ChainQP
 from emtmpc.control.mpc.command import CommandSelector
 from emtmpc.control.mpc.convexify import Convexifier, Objective, Stage0Points
 from emtmpc.control.mpc.qp import QPLayout
-from emtmpc.control.mpc.chainqp import ChainQP
 from emtmpc.control.mpc.qpsolve import ChainBackend, QPStage
+from emtmpc.control.setup import ControllerSetup, CostToGoNeed, ECMSTuningNeed, Need, OracleDPNeed
 from emtmpc.interrupt import reraise_if_interrupted
 from emtmpc.resources import resolve
 
@@ -278,12 +278,12 @@ class MPCOptions(_Frozen):
     exported causal cost-to-go ``causal_file`` (RunSpec's ``causal``); ``name``."""
 
     config: str = "mpc"
-    overrides: dict[str, float | int | bool | str] = {}
+    overrides: dict[str, float | int | bool | str] = {}  # noqa: RUF012 -- pydantic copies defaults
     causal_file: str = ""
     name: str = ""
 
     @model_validator(mode="after")
-    def _valid_config(self) -> "MPCOptions":
+    def _valid_config(self) -> MPCOptions:
         self.mpc_config()                 # a ConfigError naming the key, value and limit
         return self
 

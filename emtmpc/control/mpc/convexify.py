@@ -197,7 +197,7 @@ class Convexifier:
         if objective == "fuel":
             self.wtable = np.tile([1.0, 0.0, 0.0], (3, 1))
             self.gamma1, self.gamma2 = 0.0, 0.0
-            self.ahp = {p: self.wtable[0] for p in ("low", "medium", "high")}
+            self.ahp = dict.fromkeys(("low", "medium", "high"), self.wtable[0])
         else:
             self.ahp = ahp_weights
             self.wtable = np.stack([np.asarray(ahp_weights[p], dtype=float)

@@ -28,8 +28,8 @@ solves and the plain-cvxpy benchmark.
 from __future__ import annotations
 
 import logging
-from typing import Any
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -83,7 +83,9 @@ def build_matrices(L: QPLayout):
     r = 0
 
     def add(row, col, val):
-        rows.append(row), cols.append(col), vals.append(val)
+        rows.append(row)
+        cols.append(col)
+        vals.append(val)
 
     # E1: u_j - sum_m delta s_jm = b0
     for j in range(H):
@@ -173,7 +175,7 @@ class OSQPProblem:
         if self.solver is None:
             self._setup(d, q, lo, hi)
         else:
-            if not np.array_equal(d, self._pdiag):
+            if self._pdiag is None or not np.array_equal(d, self._pdiag):
                 self.solver.update(Px=d)       # diagonal P: data order = diagonal order
                 self._pdiag = d
                 self.refactorisations += 1

@@ -60,7 +60,7 @@ class CausalTerminal:
         return np.interp(socs, self.grid, self.phi[int(pattern_end)])
 
     @classmethod
-    def from_artifact(cls, art: CalibrationArtifact) -> "CausalTerminal":
+    def from_artifact(cls, art: CalibrationArtifact) -> CausalTerminal:
         """The runtime cost-to-go of a ``causal-costtogo`` calibration artifact."""
         meta = {"trained_on": str(art.data.get("trained_on", "")).split(","), "key": art.key,
                 "hash": art.digest[:16], "exclude_end_s": float(art.data.get("exclude_end_s", 0.0)),
@@ -78,7 +78,7 @@ class CausalTerminal:
         return Path(path)
 
     @classmethod
-    def load(cls, path: str | Path) -> "CausalTerminal":
+    def load(cls, path: str | Path) -> CausalTerminal:
         import zipfile
 
         if not zipfile.is_zipfile(path):      # numpy would suggest unpickling it: never
