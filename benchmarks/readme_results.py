@@ -49,7 +49,7 @@ def run() -> dict:
                                                   "controller_errors")}
         doc["compare"][objective] = rows
         print(f"crossval {objective}", file=sys.stderr, flush=True)
-        cv = crossval(shipped_names("cycles"), objective,
+        cv = crossval(CROSSVAL_CYCLES[objective](shipped_names), objective,
                       progress=lambda msg: print(f"  {msg}", file=sys.stderr, flush=True))
         doc["crossval"][objective] = {"strategies": cv["strategies"], "targets": cv["targets"],
                                       "rows": [{"cycle": r["cycle"], "vs_dp": r["fuel_equiv_vs_dp_pct"],
@@ -63,6 +63,12 @@ def _pct(x) -> str:
 
     return "—" if x is None else fmt_number(x, "+.2f") + " %"
 
+
+#: the cycles of each leave-one-out table: under ``fuel`` (the standard benchmark, where the
+#: issue's targets are set) every shipped cycle; under ``paper`` the four original ones (the DP
+#: of the other six under V costs another half hour; ``emt crossval --objective paper`` runs all)
+CROSSVAL_CYCLES = {"fuel": lambda shipped: shipped("cycles"),
+                   "paper": lambda shipped: ["reference", "hwfet_tracked", "udds_tracked", "us06_tracked"]}
 
 #: the objectives in the CLI's order: its default (RunSpec().objective, "paper") first
 OBJECTIVES = {"paper": "the paper's V of eq (16), eq (15) weights; the CLI's default",
