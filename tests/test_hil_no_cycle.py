@@ -57,9 +57,12 @@ def test_controller_process_runs_without_the_cycle_file(tmp_path):
     assert str(cycle) not in setup_file.read_text()          # no path to the cycle in the setup
 
     hub_file, pstats, cstats = tmp_path / "hub.url", tmp_path / "plant.json", tmp_path / "ctrl.json"
+    key = tmp_path / "run.key"                              # both nodes authenticated (SecOC)
+    key.write_bytes(os.urandom(16))
+    key.chmod(0o600)
     procs = [subprocess.Popen([*EMT, "hil", "plant", "--spec", str(spec_file), "--interface", "virtual",
                                "--serve", "127.0.0.1:0", "--port-file", str(hub_file), "--stats", str(pstats),
-                               "--start-timeout-s", "120"],
+                               "--start-timeout-s", "120", "--key-file", str(key)],
                               env=ENV, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)]
     try:
         deadline = time.monotonic() + 120
@@ -70,7 +73,7 @@ def test_controller_process_runs_without_the_cycle_file(tmp_path):
         cycle.unlink()                                       # gone before the controller starts
         procs.append(subprocess.Popen([*EMT, "hil", "controller", "--spec", str(spec_file), "--interface",
                                        "remote", "--channel", hub_file.read_text().strip(),
-                                       "--setup", str(setup_file), "--stats", str(cstats)],
+                                       "--setup", str(setup_file), "--stats", str(cstats), "--key-file", str(key)],
                                       env=ENV, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                       text=True))
         _wait(procs, 300)
