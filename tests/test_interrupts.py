@@ -39,20 +39,19 @@ class _Raising:
 
 def _strategy(name: str, spec, ctx):
     """Strategy ``name`` built as the run builds it, without a training (small horizons, the
-    A-ECMS parameters given, the MPC without the trained terminal cost)."""
-    from emtmpc.control import make_controller
-    from emtmpc.control.mpc import load_mpc_config
-    from emtmpc.control.rule import RuleController
-    from emtmpc.sim.build import build_setup, strategy_options
+    A-ECMS parameters given, the MPC without the trained terminal cost; the oracle strategies
+    get their DP of this short cycle)."""
+    from emtmpc.control import make_controller, strategy
+    from emtmpc.sim.build import base_setup, build_setup
 
-    setup = build_setup(spec, ctx)
-    fallback = RuleController(setup.model, setup.rule_cfg, source="fallback-rule")
+    entry = strategy(name)
+    setup = build_setup(spec, ctx) if entry.oracle else base_setup(spec, ctx)
     if name == "ecms":
-        return make_controller(name, setup, params={"s0": 2.5, "kp": 0.0, "ki": 0.0})
+        return make_controller(name, setup, {"params": {"s0": 2.5, "kp": 0.0, "ki": 0.0}})
     if name.startswith("mpc"):
-        cfg = load_mpc_config(horizon=5, **({"terminal": "none"} if name == "mpc" else {}))
-        return make_controller(name, setup, config=cfg, fallback=fallback)
-    return make_controller(name, setup, **strategy_options(spec, fallback))
+        overrides = {"horizon": 5, **({"terminal": "none"} if name == "mpc" else {})}
+        return make_controller(name, setup, {"overrides": overrides})
+    return make_controller(name, setup, entry.options_from_spec(spec))
 
 
 @pytest.fixture(scope="module")
