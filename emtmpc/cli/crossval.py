@@ -44,13 +44,18 @@ def content_hash(name_or_path: str | Path) -> str:
 
 def training_set(test: str | Path, pool: list[str] | None = None) -> list[tuple[str, str]]:
     """``(name, content hash)`` of the cycles of ``pool`` (default: every shipped cycle) whose
-    CONTENT differs from the test cycle's: a copy of the test cycle under another name is left
-    out too, and two shipped cycles of equal content are both left out."""
+    CONTENT differs from the test cycle's and whose stages do not overlap it (the calibration's
+    rule, :func:`emtmpc.calibration.artifact.overlaps`): a copy of the test cycle under another
+    name, a cycle it is a prefix or a window of, and one that is a piece of it are all left out."""
+    from emtmpc.calibration.artifact import overlaps
+    from emtmpc.context import make_context
     from emtmpc.resources import shipped_names
 
     test_hash = content_hash(test)
+    test_stages = make_context(test).stages
     pool = shipped_names("cycles") if pool is None else pool
-    return [(n, h) for n in pool if (h := content_hash(n)) != test_hash]
+    return [(n, h) for n in pool
+            if (h := content_hash(n)) != test_hash and not overlaps(make_context(n).stages, test_stages)]
 
 
 def crossval(cycles: list[str], objective: str = "paper", progress=None,
