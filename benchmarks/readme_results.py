@@ -109,7 +109,7 @@ def render(doc: dict) -> str:
         what = ("V-cost against the DP (SOC-corrected fuel against the DP beside it)" if paper
                 else "SOC-corrected fuel against the DP")
         out.append(f"**`emt crossval --objective {objective}`: {what}; each causal strategy trained "
-                   f"or tuned on the other three cycles.**")
+                   f"or tuned on the other shipped cycles (the cycle under test left out by content).**")
         out.append("")
         out.append("| cycle | " + " | ".join(strategies) + " |")
         out.append("|---|" + "---:|" * len(strategies))

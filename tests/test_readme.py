@@ -60,8 +60,10 @@ def _leaves(cmd=None, path=()):
 def test_every_command_takes_json_as_the_readme_says():
     text = (ROOT / "README.md").read_text()
     assert "Every command takes `--json`" in text
+    # the one exception the README names: hil vm passes another command's output through
+    assert "(but `emt hil vm`, which runs" in text
     missing = [" ".join(path) for path, opts in _leaves() if "--json" not in opts]
-    assert missing == []
+    assert missing == ["hil vm"]
 
 
 def test_usage_table_options_exist():
