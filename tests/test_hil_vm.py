@@ -313,10 +313,12 @@ echo $? > lock.rc
 emt hil run --strategy rule --cycle "$PWD/ref120.csv" --transport socketcan --faults few.toml --timeout-ms 2000 \
     --json > faults.json 2> faults.err
 echo $? > faults.rc
+(umask 077; python -c "import secrets; print(secrets.token_hex(16))" > run.key)   # both nodes: SecOC
 emt hil plant --spec run.toml -i socketcan -c vcan0 --clock realtime --period-ms 250 --stats plant.json \
-    > plant.out 2>&1 &
+    --key-file run.key > plant.out 2>&1 &
 P=$!
-emt hil controller --spec run.toml -i socketcan -c vcan0 --warm-up --stats ctl.json > ctl.out 2>&1
+emt hil controller --spec run.toml -i socketcan -c vcan0 --warm-up --stats ctl.json --key-file run.key \
+    > ctl.out 2>&1
 echo $? > ctl.rc
 wait $P
 echo $? > plant.rc
