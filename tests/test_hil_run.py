@@ -323,20 +323,27 @@ def test_sigterm_to_a_child_is_the_stop_path(tmp_path, who):
     assert f"log {log}: {n} frames (read back)" in err     # the message says what was saved
 
 
-def test_controller_crash_stops_the_plant_and_closes_the_log(tmp_path):
-    log = tmp_path / "run.blf"
-    proc, plant, ctrl = _start_long_run(tmp_path, log)
+def _kill_mid_run(proc, pid: int, timeout: float):
+    """SIGKILL ``pid`` (a child of the run, or the run itself) 1.5 s into ``proc``'s run, an
+    outside listener on the hub meanwhile; the frames it heard and the kill's time."""
     heard, stop = _listen(_hub_url(proc))
     try:
         time.sleep(1.5)
         killed_at = time.monotonic()
-        os.kill(ctrl, signal.SIGKILL)
-        proc.communicate(timeout=60)
+        os.kill(pid, signal.SIGKILL)
+        proc.communicate(timeout=timeout)
     finally:
         stop()
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
+    return heard, killed_at
+
+
+def test_controller_crash_stops_the_plant_and_closes_the_log(tmp_path):
+    log = tmp_path / "run.blf"
+    proc, plant, ctrl = _start_long_run(tmp_path, log)
+    heard, killed_at = _kill_mid_run(proc, ctrl, 60)
     assert proc.returncode == 2
     assert "controller process ended with signal 9 (no message of its own)" in _stderr(proc)
     _wait_gone(plant)
@@ -347,15 +354,8 @@ def test_controller_crash_stops_the_plant_and_closes_the_log(tmp_path):
 def test_children_stop_when_the_parent_is_killed(tmp_path):
     log = tmp_path / "run.asc"
     proc, plant, ctrl = _start_long_run(tmp_path, log)
-    heard, stop = _listen(_hub_url(proc))
-    try:
-        time.sleep(1.5)
-        killed_at = time.monotonic()
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.communicate(timeout=30)
-        _wait_gone(plant, ctrl)           # each node watches its parent
-    finally:
-        stop()
+    heard, killed_at = _kill_mid_run(proc, proc.pid, 30)
+    _wait_gone(plant, ctrl)               # each node watches its parent
     _assert_log_holds(log, heard, killed_at - 1.0)
 
 
@@ -366,17 +366,7 @@ def test_log_survives_sigkill_of_the_plant(tmp_path, suffix):
     the hub gives the frames that were on the bus."""
     log = tmp_path / f"run{suffix}"
     proc, plant, ctrl = _start_long_run(tmp_path, log)
-    heard, stop = _listen(_hub_url(proc))
-    try:
-        time.sleep(1.5)
-        killed_at = time.monotonic()
-        os.kill(plant, signal.SIGKILL)
-        proc.communicate(timeout=60)
-    finally:
-        stop()
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+    heard, killed_at = _kill_mid_run(proc, plant, 60)
     err = _stderr(proc)
     assert proc.returncode == 2 and "the plant process ended with signal 9" in err, err[-2000:]
     _wait_gone(ctrl)
