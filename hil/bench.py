@@ -50,6 +50,8 @@ def run_bench(spec, *, child: list[str], stages: int = 1200,
               auth: bool = True) -> dict[str, Any]:
     from emtmpc.sim.loop import simulate
 
+    with tempfile.TemporaryDirectory(prefix="emt-bench-") as tmp:   # refused before any work
+        truncated_cycle(spec, stages, Path(tmp))
     out: dict[str, Any] = {"strategy": spec.label, "cycle": spec.cycle, "transport": transport,
                            "auth": "on" if auth else "off"}
     note(f"in-process simulate of {spec.label} on {spec.cycle} (reference time; a first run "
