@@ -154,6 +154,8 @@ class ThirdPartyEMS:
 
     def on_frame(self, f: dict, newest_clock: int) -> None:
         name, k = f["name"], f["stage"]
+        if name == "PLANT_RunInfo":
+            return                              # the run's length: this node does not need it
         if name == "PLANT_Run":
             if f["PlantSpecHash"] != self.spec_hash:
                 return                          # another run's plant: not this session

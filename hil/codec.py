@@ -47,7 +47,19 @@ import can
 from emtmpc.errors import CANError
 from emtmpc.messages import SOURCES, Command, ControllerDiag, DriverDemand, PlantStatus
 from emtmpc.units import KMH_TO_M_S, KW, M_S_TO_KMH, rad_s_to_rpm, rpm_to_rad_s
-from hil.dbc import ALIVE, CLOCK, COMMAND, COUNTER_MODULO, DIAG, RUN, STATUS_SET, Database, load_database, protect
+from hil.dbc import (
+    ALIVE,
+    CLOCK,
+    COMMAND,
+    COUNTER_MODULO,
+    DIAG,
+    RUN,
+    RUN_INFO,
+    STATUS_SET,
+    Database,
+    load_database,
+    protect,
+)
 
 log = logging.getLogger(__name__)
 
@@ -229,6 +241,12 @@ class Codec:
                   spec_hash: int) -> can.Message:
         return self.frame(RUN, stage, {"RunState": RUN_STATES.index(state), "PlantBoot": boot % 16,
                                        "RealtimeClock": int(realtime), "PlantSpecHash": spec_hash})
+
+    def run_info_frame(self, stage: int, *, n_stages: int, dt: float) -> can.Message:
+        """PLANT_RunInfo: the run's number of stages and its stage length [s] (sent in ms)."""
+        ms = float(dt) * 1e3
+        whole = round(ms) if abs(ms - round(ms)) < 1e-6 and 1 <= round(ms) <= 0xFFFF else 0
+        return self.frame(RUN_INFO, stage, {"RunStages": int(n_stages), "StageTime_ms": whole})
 
     def alive_frame(self, state: str, stage: int, *, boot: int, sends_diag: bool,
                     spec_hash: int) -> can.Message:

@@ -37,6 +37,8 @@ STATUS_SET = ("PLANT_Speed", "PLANT_Machine", "PLANT_Battery", "PLANT_Demand",
               "PLANT_DemandForce", "PLANT_DemandElec", "PLANT_Grade", "PLANT_Oracle")
 CLOCK = "PLANT_Clock"
 RUN = "PLANT_Run"
+#: the run's length and stage time, sent right before every PLANT_Run waiting / running
+RUN_INFO = "PLANT_RunInfo"
 COMMAND = "EMS_Command"
 DIAG = "EMS_Diag"
 ALIVE = "EMS_Alive"

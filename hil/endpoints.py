@@ -21,7 +21,7 @@ import can
 from emtmpc.errors import CANError
 from emtmpc.messages import Command, ControllerDiag, ControlReply, PlantStatus
 from hil.codec import EMS_STATES, RUN_STATES, Codec, Decoded
-from hil.dbc import ALIVE, CLOCK, COMMAND, DIAG, EMS, PLANT, RUN
+from hil.dbc import ALIVE, CLOCK, COMMAND, DIAG, EMS, PLANT, RUN, RUN_INFO
 from hil.faults import TxFaults
 from hil.ratelog import RateLimited
 from hil.receive import Receiver
@@ -79,6 +79,10 @@ class ControllerEndpoint:
     _last_diag: ControllerDiag | None = None
     _down_until: int | None = None
     _heard_stage: int = -1             # newest stage of a plant frame taken
+    #: the session's (n_stages, dt [s]) from the PLANT_RunInfo right before the first
+    #: PLANT_Run of the session's spec hash (None until then; dt 0.0: not sent in whole ms)
+    run_info: tuple[int, float] | None = None
+    _info_heard: tuple[int, int, float] | None = None
     session: RateLimited = field(init=False)
 
     def __post_init__(self) -> None:
@@ -100,6 +104,12 @@ class ControllerEndpoint:
         mid = msg.arbitration_id
         if mid == db.frame_id(RUN):
             self._on_run(msg)
+            return []
+        if mid == db.frame_id(RUN_INFO):
+            dec = self.rx.lifecycle(msg)
+            if dec is not None:
+                self._info_heard = (dec.stage, int(dec.values["RunStages"]),
+                                    float(dec.values["StageTime_ms"]) / 1e3)
             return []
         if db.sender(mid) != PLANT:
             return []
@@ -148,6 +158,9 @@ class ControllerEndpoint:
             self.session.note("state", f"PLANT_Run with RunState {code}")
             return
         state = RUN_STATES[code]
+        info = self._info_heard
+        if self.run_info is None and info is not None and info[0] == dec.stage:
+            self.run_info = (info[1], info[2])      # bound to the session's first PLANT_Run
         boot = int(v["PlantBoot"])
         if self.plant_boot is not None and boot != self.plant_boot:
             restart = (boot == (self.plant_boot + 1) % 16 and dec.stage > self._heard_stage + 1
@@ -281,6 +294,10 @@ class PlantEndpoint:
     #: frames reach this endpoint only after SecOC verification (hil.secoc)
     authenticated: bool = False
     spec_mismatches: int = 0            # EMS_Alive with another spec hash
+    #: the run's number of stages and stage length [s]: announced in PLANT_RunInfo before
+    #: every PLANT_Run waiting / running (a controller without a prepared setup needs them)
+    n_stages: int | None = None
+    dt: float | None = None
     _heard_stage: int = -2              # the stage during which the controller was last heard
     session: RateLimited = field(init=False)
 
@@ -291,6 +308,13 @@ class PlantEndpoint:
     def run_frame(self, state: str, stage: int) -> can.Message:
         return self.codec.run_frame(state, stage, boot=self.boot, realtime=self.realtime,
                                     spec_hash=self.spec_hash)
+
+    def run_frames(self, state: str, stage: int) -> list[can.Message]:
+        """PLANT_Run of ``state``, after PLANT_RunInfo when the run's length is known."""
+        frames = [self.run_frame(state, stage)]
+        if self.n_stages is not None and self.dt is not None:
+            frames.insert(0, self.codec.run_info_frame(stage, n_stages=self.n_stages, dt=self.dt))
+        return frames
 
     def begin(self, status: PlantStatus) -> list[can.Message]:
         """Start stage ``status.k``: the frames to send."""

@@ -150,7 +150,8 @@ class CanLink:
         while True:
             now = time.monotonic()
             if now >= next_beat:
-                self.port.send(self.ep.run_frame("waiting", 0))
+                for f in self.ep.run_frames("waiting", 0):
+                    self.port.send(f)
                 next_beat = now + heartbeat_s
             msg = self.port.recv(min(0.05, max(deadline - now, 0.0)))
             if msg is not None:
@@ -163,7 +164,8 @@ class CanLink:
                                f"{self.port.config.describe()} (python-can's virtual interface "
                                f"does not cross processes: use remote)")
             self._watch()
-        self.port.send(self.ep.run_frame("running", 0))
+        for f in self.ep.run_frames("running", 0):
+            self.port.send(f)
         self._t0 = time.perf_counter()
         self.timing.started_at = self._t0
 
@@ -275,7 +277,8 @@ class CanLink:
         self.ep.restart()
         while self.port.recv(0.0) is not None:   # what arrived while stopped is not heard
             pass
-        self.port.send(self.ep.run_frame("running", k))
+        for f in self.ep.run_frames("running", k):
+            self.port.send(f)
         log.info("stage %d: plant node restarted (boot %d)", k, self.ep.boot)
 
     def _watch(self) -> None:

@@ -28,11 +28,11 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
-from emtmpc.errors import CANError, EmtError
+from emtmpc.errors import CANError, ConfigError, EmtError
 from hil.codec import Codec, spec_hash28
 from hil.dbc import EMS, PLANT
 from hil.endpoints import ControllerEndpoint, PlantEndpoint
@@ -41,7 +41,7 @@ from hil.link import CanLink, Interrupted, Lockstep, Realtime
 from hil.receive import FAULT_CLASSES
 from hil.record import BusRecorder, check_log_path, log_summary
 from hil.secoc import AUTH_OFF, SecOC, new_key, write_key
-from hil.serve import serve
+from hil.serve import await_run_info, serve
 from hil.transport import BusConfig, Hub, new_virtual_channel, open_bus
 
 log = logging.getLogger(__name__)
@@ -150,6 +150,7 @@ def plant_main(spec, opts: PlantOptions, progress: Progress | None = None,
               if opts.faults is not None else None)
     ep = PlantEndpoint(codec, spec_hash, realtime=clock.realtime, faults=faults,
                        authenticated=opts.key is not None)
+    ep.n_stages, ep.dt = plant.n_stages, float(plant.dt)     # announced in PLANT_RunInfo
     secoc = SecOC(opts.key, PLANT) if opts.key is not None else None
     hub = recorder = port = link = None
     done = False
@@ -257,32 +258,72 @@ def warm_up(node, steps: int = 3) -> float:
     return time.perf_counter() - t0
 
 
+def check_setup_free(spec) -> None:
+    """A controller without a prepared setup (``emt hil controller`` without ``--setup``) builds
+    its setup from the spec's configuration files and the run's length from PLANT_RunInfo: only
+    for a strategy that declares no calibration and no oracle input. Otherwise one ConfigError
+    naming what the strategy needs and ``emt hil setup`` (docs/hil.md)."""
+    from emtmpc.control import strategy as strategy_entry
+    from emtmpc.sim.build import needs_oracle, setup_from_spec
+
+    entry = strategy_entry(spec.strategy)
+    base = setup_from_spec(spec, dt=1.0)     # configuration only: the needs do not read dt
+    needs = [n.kind for n in entry.needs(base, entry.options_from_spec(spec))]
+    if needs_oracle(spec, base) and "oracle-dp" not in needs:
+        needs.append("oracle input of the cycle under test")
+    if needs:
+        raise ConfigError(f"--setup: strategy {spec.strategy!r} needs {', '.join(needs)}, prepared "
+                          f"from whole cycles: run `emt hil setup --spec SPEC --out SETUP` where "
+                          f"the cycle is and give --setup SETUP (this process never opens the "
+                          f"cycle file)")
+
+
 def controller_main(spec, opts: ControllerOptions,
                     stop: threading.Event | None = None) -> dict[str, Any]:
-    """Run the controller node of ``spec`` on a bus until the plant ends the run; its report."""
-    from emtmpc.sim.build import build_context, build_setup, controller_node_from_setup, read_controller_setup
+    """Run the controller node of ``spec`` on a bus until the plant ends the run; its report.
 
+    The process never opens the cycle file: the setup is the prepared one of ``--setup`` (the
+    calibration and the run's length), or, for a strategy that needs no calibration, built
+    from the spec's configuration files with the run's length and stage time that the plant
+    announces in PLANT_RunInfo (:func:`check_setup_free`)."""
+    from emtmpc.sim.build import controller_node_from_setup, read_controller_setup, setup_from_spec
+    from emtmpc.sim.controller_node import ControllerNode
+
+    node: ControllerNode | None = None
+    n_stages: int | None = None
     if opts.setup_file is not None:
         setup, handed = read_controller_setup(spec, opts.setup_file)
         n_stages = int(handed["n_stages"])
+        node = controller_node_from_setup(spec, setup, n_stages=n_stages)
     else:
-        log.info("no prepared setup: the controller process calibrates from the spec's cycle")
-        ctx = build_context(spec)
-        setup, n_stages = build_setup(spec, ctx), ctx.stages.n
-        del ctx
-    node = controller_node_from_setup(spec, setup, n_stages=n_stages)
+        check_setup_free(spec)
     codec = Codec(sender=EMS)
-    # the fault injector (not the node) needs the run's length to place its injections
-    faults = (TxFaults.for_node(opts.faults, n_stages, EMS, codec)
-              if opts.faults is not None else None)
-    ep = ControllerEndpoint(node, codec, spec_hash28(spec.spec_hash()), faults=faults)
-    ep.authenticated, ep.n_stages = opts.key is not None, n_stages
+    ep = ControllerEndpoint(node, codec, spec_hash28(spec.spec_hash()))
+    ep.authenticated = opts.key is not None
     secoc = SecOC(opts.key, EMS) if opts.key is not None else None
-    warm_s = warm_up(node) if opts.warm_up else 0.0
+    faults: TxFaults | None = None
+    warm_s = 0.0
     port = None
     with stop_on_signals():
         try:
             port = open_bus(opts.bus, EMS, secoc)
+            if node is None:
+                n_stages, dt = await_run_info(port, ep, timeout_s=opts.idle_timeout_s,
+                                              parent_pid=opts.parent_pid, stop=stop)
+                if dt <= 0.0:
+                    raise ConfigError("the plant's stage length is not a whole number of ms "
+                                      "(PLANT_RunInfo StageTime_ms 0): prepare the setup with emt "
+                                      "hil setup and give --setup")
+                log.info("run of %d stages of %g s announced by the plant", n_stages, dt)
+                node = controller_node_from_setup(spec, setup_from_spec(spec, dt=dt),
+                                                  n_stages=n_stages)
+                ep.node = node
+            length = cast("int", n_stages)     # set on both paths above
+            # the fault injector (not the node) needs the run's length to place its injections
+            faults = (TxFaults.for_node(opts.faults, length, EMS, codec)
+                      if opts.faults is not None else None)
+            ep.faults, ep.n_stages = faults, length
+            warm_s = warm_up(node) if opts.warm_up else 0.0
             stats = serve(port, ep, idle_timeout_s=opts.idle_timeout_s,
                           parent_pid=opts.parent_pid, stop=stop)
         finally:
@@ -290,6 +331,8 @@ def controller_main(spec, opts: ControllerOptions,
                 with contextlib.suppress(CANError):
                     port.send(ep.alive_frame("stopped"))
                 port.close()
+    if node is None:                             # not reached: serve() needs the node
+        raise CANError("the controller node was never built")
     return {
         "answered": ep.answered, "held": ep.held, "unanswered": ep.unanswered,
         "restarts": ep.restarts, "skipped": ep.skipped, "end": ep.finished,

@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass, field
 
 from emtmpc.errors import CANError
-from hil.dbc import CLOCK, COMMAND, crc_ok
+from hil.dbc import CLOCK, COMMAND, RUN, RUN_INFO, crc_ok
 from hil.endpoints import ControllerEndpoint
 from hil.link import Interrupted
 from hil.transport import BusPort
@@ -91,6 +91,36 @@ def serve(port: BusPort, ep: ControllerEndpoint, *, heartbeat_s: float = 0.1,
     log.info("controller: run %s after %d answered, %d held, %d unanswered stage(s)",
              ep.finished, ep.answered, ep.held, ep.unanswered)
     return stats
+
+
+def await_run_info(port: BusPort, ep: ControllerEndpoint, *, timeout_s: float = 600.0,
+                   parent_pid: int | None = None,
+                   stop: threading.Event | None = None) -> tuple[int, float]:
+    """The run's (number of stages, stage length [s]) from the plant's PLANT_RunInfo, heard
+    before this node announces itself (no EMS_Alive yet: the plant waits for it, repeating
+    PLANT_RunInfo and PLANT_Run waiting every 100 ms). Only the life-cycle frames are taken;
+    what else arrives meanwhile belongs to no session of this node yet."""
+    run_id, info_id = ep.codec.db.frame_id(RUN), ep.codec.db.frame_id(RUN_INFO)
+    deadline = time.monotonic() + timeout_s
+    next_watch = 0.0
+    while ep.run_info is None:
+        msg = port.recv(0.05)
+        if msg is not None and msg.arbitration_id in (run_id, info_id):
+            ep.on_frame(msg)
+            continue
+        now = time.monotonic()
+        if now > deadline:
+            raise CANError(f"no PLANT_RunInfo from a plant of this spec within {timeout_s:g} s on "
+                           f"{port.config.describe()}: a controller without --setup learns the "
+                           f"run's length from it (prepare a setup with emt hil setup for a plant "
+                           f"that does not send it)")
+        if stop is not None and stop.is_set():
+            raise Interrupted("stop requested", 15)
+        if parent_pid is not None and now >= next_watch:
+            next_watch = now + 0.5
+            if os.getppid() != parent_pid:
+                raise Interrupted("parent process gone", 15)
+    return ep.run_info
 
 
 def _clock_stage(ep: ControllerEndpoint, msg, clock_id: int) -> int:

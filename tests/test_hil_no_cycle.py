@@ -88,3 +88,61 @@ def test_controller_process_runs_without_the_cycle_file(tmp_path):
     plant, ctrl = json.loads(pstats.read_text()), json.loads(cstats.read_text())
     assert ctrl["end"] == "finished" and ctrl["answered"] == 90 and ctrl["n_errors"] == 0
     assert _untimed(plant["metrics"]) == _untimed(json.loads(json.dumps(ref.metrics)))
+
+
+def test_standalone_controller_without_setup_takes_the_run_from_the_link(tmp_path):
+    """``emt hil controller`` without ``--setup``, a strategy without calibration (rule): its
+    setup is the spec's configuration files, the run's length and stage time come in the
+    plant's PLANT_RunInfo. The cycle file is deleted before the controller process starts, and
+    it still answers every stage, bit for bit the ``dbc`` link's run (60 stages, about 10 s)."""
+    cycle = short_cycle(tmp_path, 60)
+    spec = RunSpec(cycle=str(cycle), strategy="rule")
+    ref = simulate(spec, make_link=make_dbc_link)
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(spec.to_json())
+    hub_file, pstats, cstats = tmp_path / "hub.url", tmp_path / "plant.json", tmp_path / "ctrl.json"
+    key = tmp_path / "run.key"
+    key.write_bytes(os.urandom(16))
+    key.chmod(0o600)
+    procs = [subprocess.Popen([*EMT, "hil", "plant", "--spec", str(spec_file), "--serve", "127.0.0.1:0",
+                               "--port-file", str(hub_file), "--stats", str(pstats),
+                               "--start-timeout-s", "120", "--key-file", str(key)],
+                              env=ENV, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)]
+    try:
+        deadline = time.monotonic() + 120
+        while not hub_file.exists():
+            assert procs[0].poll() is None, procs[0].stderr.read()[-2000:]
+            assert time.monotonic() < deadline, "the plant did not start"
+            time.sleep(0.05)
+        cycle.unlink()
+        procs.append(subprocess.Popen([*EMT, "hil", "controller", "--spec", str(spec_file), "-i", "remote",
+                                       "-c", hub_file.read_text().strip(), "--stats", str(cstats),
+                                       "--key-file", str(key)],
+                                      env=ENV, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                      text=True))
+        _wait(procs, 300)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    errs = [p.stderr.read()[-2000:] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], errs
+    plant, ctrl = json.loads(pstats.read_text()), json.loads(cstats.read_text())
+    assert ctrl["end"] == "finished" and ctrl["answered"] == 60 and ctrl["n_errors"] == 0
+    assert plant["plant"]["sent"]["PLANT_RunInfo"] >= 2        # before waiting and running
+    assert _untimed(plant["metrics"]) == _untimed(json.loads(json.dumps(ref.metrics)))
+
+
+def test_standalone_controller_without_setup_refuses_a_calibrated_strategy(tmp_path):
+    """The causal MPC needs its cost-to-go, fitted on whole cycles: without --setup the
+    controller refuses at once, one line naming ``emt hil setup``, exit 2, before any bus (the
+    channel named is not there) and without the cycle file."""
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(RunSpec(cycle=str(tmp_path / "gone.csv"), strategy="mpc").to_json())
+    r = subprocess.run([*EMT, "hil", "controller", "--spec", str(spec_file), "--auth", "off", "-i", "remote",
+                        "-c", "ws://127.0.0.1:9/"], capture_output=True, text=True, timeout=120, env=ENV,
+                       cwd=ROOT)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "emt hil setup" in lines[0] and "causal-costtogo" in lines[0], lines

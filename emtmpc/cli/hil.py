@@ -280,7 +280,8 @@ def controller_command(
     auth: str = _AUTH, key_file: Path | None = _KEYFILE,
     setup_file: Path | None = typer.Option(None, "--setup",
         help="The prepared controller setup (emt hil setup): the run's length and calibration, "
-             "so this process never opens the cycle file. Default: prepared here from the cycle."),
+             "so this process never opens the cycle file. Without it: a strategy that needs no "
+             "calibration (rule, rule-paper), with the run's length from the plant's PLANT_RunInfo."),
     as_json: bool = _JSON,
 ) -> None:
     """The controller node (EMS) on a CAN bus."""
