@@ -180,3 +180,35 @@ def test_default_output_folder_that_cannot_be_written(argv):
         pytest.skip("needs /proc")
     _one_line(argv, Path("/proc"), "default output folder results/", "cannot write in /proc",
               "--out", tree=False)          # nothing can be created in /proc: nothing was
+
+
+# ------------------------------------------------------------------ emt hil: choices before anything
+@pytest.mark.parametrize("argv,needles", [
+    (["hil", "run", "--clock", "realtim", "--log", "run.blf", "--junit", "j.xml"],
+     ("--clock 'realtim'", "lockstep, realtime", "did you mean 'realtime'")),
+    (["hil", "run", "--transport", "remot", "--log", "run.blf"], ("--transport 'remot'", "did you mean 'remote'")),
+    (["hil", "run", "--auth", "of", "--log", "run.blf"], ("--auth 'of'", "on, off")),
+    (["hil", "run", "--faults", "every-clas", "--log", "run.blf"], ("every-clas", "every-class")),
+    (["hil", "run", "--log", "run.txt"], ("--log run.txt", ".asc, .blf or .mf4")),
+    (["hil", "plant", "--spec", "SPEC", "--serve", "0", "--clock", "realtim", "--log", "p.blf"],
+     ("--clock 'realtim'",)),
+    (["hil", "plant", "--spec", "SPEC", "--interface", "virtul", "--auth", "off"],
+     ("--interface 'virtul'", "did you mean 'virtual'")),
+    (["hil", "plant", "--spec", "SPEC", "--serve", "0", "--auth", "yes"], ("--auth 'yes'",)),
+    (["hil", "controller", "--spec", "SPEC", "--interface", "remot", "--auth", "off"],
+     ("--interface 'remot'", "did you mean 'remote'")),
+    (["hil", "controller", "--spec", "SPEC", "--auth", "of"], ("--auth 'of'",)),
+    (["hil", "controller", "--spec", "SPEC", "--auth", "off", "--faults", "nope"], ("fault profile 'nope'",)),
+    (["hil", "replay", "run.blf", "--faults", "nope"], ("fault profile 'nope'",)),
+    (["hil", "bench", "--transport", "virtul", "--png", "h.png"], ("--transport 'virtul'",)),
+    (["hil", "bench", "--auth", "of", "--png", "h.png"], ("--auth 'of'",)),
+])
+def test_hil_choice_options_are_one_line_before_anything(tmp_path, argv, needles):
+    """Every choice-like option of ``emt hil ...`` (clock, transport, auth, interface, fault
+    profile, log format) is checked first: exit 2, one line, nothing on stdout (no banner), no
+    file written (log, JUnit, histogram), no node process or hub started."""
+    spec = tmp_path / "run.json"
+    from emtmpc.sim.spec import RunSpec
+
+    spec.write_text(RunSpec(strategy="rule").to_json())
+    _one_line([str(spec) if a == "SPEC" else a for a in argv], tmp_path, *needles)

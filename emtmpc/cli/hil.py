@@ -48,6 +48,49 @@ def _interrupted(exc, log: Path | None = None) -> None:
     raise typer.Exit(exc.exit_code)
 
 
+CLOCKS = ("lockstep", "realtime")
+AUTH_MODES = ("on", "off")
+#: --transport of emt hil run; emt hil bench runs its nodes as processes (no virtual)
+RUN_TRANSPORTS = ("remote", "socketcan", "virtual", "udp_multicast")
+BENCH_TRANSPORTS = ("remote", "socketcan", "udp_multicast")
+
+
+def _choice(option: str, value: str, allowed: tuple[str, ...]) -> str:
+    """``value`` if it is one of ``allowed``; else one ConfigError naming the option, the value,
+    the choices and the nearest one. Every command checks its choices first, before it prints
+    or starts anything."""
+    if value in allowed:
+        return value
+    import difflib
+
+    close = difflib.get_close_matches(value, allowed, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    raise ConfigError(f"{option} {value!r}: choose one of {', '.join(allowed)}{hint}")
+
+
+def _check_options(*, clock: str | None = None, auth: str | None = None,
+                   transport: tuple[str, tuple[str, ...]] | None = None,
+                   interface: str | None = None, faults: str | None = None,
+                   log: Path | None = None) -> None:
+    """The choice-like options of an ``emt hil`` command, all checked before any work."""
+    if clock is not None:
+        _choice("--clock", clock, CLOCKS)
+    if auth is not None:
+        _choice("--auth", auth, AUTH_MODES)
+    if transport is not None:
+        _choice("--transport", transport[0], transport[1])
+    if interface is not None:
+        from can.interfaces import VALID_INTERFACES
+
+        _choice("--interface", interface, tuple(sorted(VALID_INTERFACES)))
+    if faults:
+        _profile(faults)
+    if log is not None:
+        from hil.record import check_log_path
+
+        check_log_path(log)
+
+
 def _key(auth: str, key_file: Path | None) -> bytes | None:
     """The SecOC key of a standalone node: from --key-file, or None with --auth off."""
     from hil.secoc import load_key
@@ -149,8 +192,8 @@ def run_command(
     from hil.link import Interrupted
     from hil.process import ControllerLost, RunOptions, run_hil
 
-    if auth not in ("on", "off"):
-        raise ConfigError(f"--auth {auth!r}: choose on or off")
+    _check_options(clock=clock, auth=auth, transport=(transport, RUN_TRANSPORTS), faults=faults,
+                   log=log)
     if junit is not None and not junit.parent.exists():
         raise ConfigError(f"--junit {junit}: folder {junit.parent} does not exist")
 
@@ -225,6 +268,7 @@ def plant_command(
     from hil.link import Interrupted
     from hil.process import PlantOptions, plant_main
 
+    _check_options(clock=clock, auth=auth, interface=interface, faults=faults, log=log)
     spec = RunSpec.load(spec_file)
     key = _key(auth, key_file)
     bus = _bus(interface, channel, bus_kwargs)
@@ -289,6 +333,7 @@ def controller_command(
     from hil.link import Interrupted
     from hil.process import ControllerOptions, controller_main
 
+    _check_options(auth=auth, interface=interface, faults=faults)
     spec = RunSpec.load(spec_file)
     key = _key(auth, key_file)
     bus = _bus(interface, channel, bus_kwargs)
@@ -341,6 +386,7 @@ def replay_command(
     (the run did not finish: no PLANT_Run finished in it)."""
     from hil.replay import replay
 
+    _check_options(faults=faults)
     spec = _spec(spec_file, strategy=_strategy_default(spec_file, strategy), cycle=cycle,
                  estimator=estimator)
     doc = replay(log, spec, _profile(faults), key_file=key_file)
@@ -402,6 +448,7 @@ def bench_command(
     from hil.bench import run_bench
     from hil.link import Interrupted
 
+    _check_options(auth=auth, transport=(transport, BENCH_TRANSPORTS))
     try:
         ps = tuple(float(p) for p in periods.split(",") if p.strip())
     except ValueError:
@@ -410,8 +457,6 @@ def bench_command(
         raise ConfigError(f"--periods {periods!r}: periods must be positive")
     spec = _spec(spec_file, strategy=_strategy_default(spec_file, strategy), cycle=cycle)
     try:
-        if auth not in ("on", "off"):
-            raise ConfigError(f"--auth {auth!r}: choose on or off")
         doc = run_bench(spec, child=CHILD, stages=stages, periods_ms=ps, transport=transport,
                         png=png, note=_note, auth=auth == "on")
     except Interrupted as exc:
