@@ -290,6 +290,34 @@ def test_crossval_interrupted(tmp_path, cyc):
     assert not out.exists()
 
 
+def test_robustness_interrupted_after_the_first_run(tmp_path, cyc):
+    """Two cases, one strategy, one worker: SIGINT once the first run's record is written. The
+    folder then holds whole records only (each a JSON document of a finished run) and the table
+    written on the way out, every run in it finished or marked pending (its ``complete: false``):
+    no half-written file, no staging file."""
+    cases = tmp_path / "two.toml"
+    cases.write_text('name = "two"\n[[cases]]\nname = "nominal"\ntruth = {}\n'
+                     '[[cases]]\nname = "mass+10"\ntruth = { mass_scale = 1.1 }\n')
+    out = tmp_path / "res" / "rob.csv"
+    out.parent.mkdir()
+    code, err = _interrupt(["robustness", "--cycle", str(cyc), "--strategies", "rule", "--cases", str(cases),
+                            "--workers", "1", "--out", str(out)], "/2 runs")
+    _aborted(code, err)
+    runs = out.parent / "rob.runs"
+    names = sorted(p.name for p in out.parent.iterdir())
+    assert names == ["rob.csv", "rob.runs"], names
+    records = [json.loads(p.read_text()) for p in sorted(runs.iterdir())]
+    assert all(p.suffix == ".json" for p in runs.iterdir()), list(runs.iterdir())
+    assert 1 <= len(records) <= 2 and all(r["status"] == "ok" for r in records), records
+    import csv
+
+    with open(out, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 2                          # both cases, in the matrix's order
+    statuses = sorted(r["status"] for r in rows)
+    assert statuses == sorted(["ok"] * len(records) + ["pending"] * (2 - len(records))), statuses
+
+
 def test_bench_interrupted(tmp_path, cyc):
     code, err = _interrupt(["bench", "dp", "--cycle", str(cyc), "--repeats", "1"], "bench dp: 1001",
                            signal.SIGTERM, cwd=tmp_path)
