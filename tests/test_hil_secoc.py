@@ -298,7 +298,9 @@ def test_forged_frames_mid_run_leave_the_run_bit_identical(short, auth):
     if auth:
         # every forged frame, data or authenticator, was stopped and counted by SecOC: none
         # reached a node's session or receiver
-        assert sum(rep["unauthenticated"].values()) == made[0].sent == 4 + 13 + 4 + 2
+        kinds = sum(m.frame_id not in load_database().auth_ids for m in load_database().db.messages)
+        assert kinds == 14                                      # the DBC's protected messages
+        assert sum(rep["unauthenticated"].values()) == made[0].sent == 4 + kinds + 4 + 2
         assert rep["session_rejected"] == {}
     else:
         assert rep["session_rejected"] == {"spec_hash": 1, "finished": 1, "boot": 1, "aborted": 1}
