@@ -19,6 +19,7 @@ import numpy as np
 
 from emtmpc.errors import CANError
 from hil.dbc import EMS, PLANT, crc_ok, load_database
+from hil.record import crash_copy
 from hil.replay import read_log
 
 log = logging.getLogger(__name__)
@@ -40,6 +41,7 @@ def export_mf4(log_path: str | Path, out: str | Path, key: bytes | None = None) 
     if not out.parent.exists():
         raise CANError(f"--mf4 {out}: folder {out.parent} does not exist")
     asammdf = _asammdf()
+    log_path, note = crash_copy(log_path)     # an MF4 log killed before its close: its side BLF
     frames = read_log(log_path)
     db = load_database()
     if key is not None:
@@ -85,4 +87,4 @@ def export_mf4(log_path: str | Path, out: str | Path, key: bytes | None = None) 
     written = {db.by_id[fid].name: len(r) for fid, r in sorted(rows.items())}
     log.info("export %s -> %s: %d messages, %d signals", log_path, out, len(written), n_signals)
     return {"log": str(log_path), "mf4": str(out), "messages": written, "signals": n_signals,
-            "frames_left_out": skipped, "verified": key is not None}
+            "frames_left_out": skipped, "verified": key is not None, "note": note}

@@ -18,10 +18,15 @@ operating system had not yet been handed: nothing, as a killed process's written
 the page cache). :func:`log_summary` reads a log back to say truly what it holds.
 
 **MF4** (``--log run.mf4``, python-can's ``MF4Writer`` on asammdf) is ASAM MDF 4 with the raw
-frames (CAN_DataFrame); asammdf writes the file only when the writer stops, so an MF4 log is
-complete after every clean stop (the normal end, SIGINT, SIGTERM, the other side dying) but
-**lost on a SIGKILL** of the plant: where a crash must not lose the log, use BLF or ASC and
-convert afterwards (``emt hil export LOG --mf4 FILE`` writes the decoded signals).
+frames (CAN_DataFrame). asammdf writes an MF4 file only when its writer stops, so a SIGKILL would
+lose all of it. The recorder therefore writes the frames to a crash-safe BLF beside it,
+``run.mf4.blf`` (:func:`side_log`, flushed every 0.5 s like any BLF log), and on every orderly
+stop (the normal end, SIGINT, SIGTERM, the other side dying) converts it to ``run.mf4`` with
+python-can's own reader and writer (:func:`convert_log`: to a temporary name, then renamed) and
+removes it. After a SIGKILL the side file remains: it opens with ``can.LogReader`` and holds every
+frame up to at most 0.5 s before the kill; :func:`log_summary` (the run's message) and
+``emt hil export run.mf4`` say so and how to convert it (``python -m can.logconvert run.mf4.blf
+run.mf4``, the same conversion).
 """
 
 from __future__ import annotations
@@ -44,9 +49,97 @@ LOG_SUFFIXES = (".asc", ".blf", ".mf4")
 FLUSH_EVERY_S = 0.5
 
 
+def side_log(path: str | Path) -> Path | None:
+    """The crash-safe BLF an MF4 log is recorded into until its orderly close (``run.mf4`` ->
+    ``run.mf4.blf``); None for the other formats, which are written directly."""
+    p = Path(path)
+    return p.with_name(p.name + ".blf") if p.suffix.lower() == ".mf4" else None
+
+
+def crash_copy(path: str | Path) -> tuple[Path, str]:
+    """The file to read for the log ``path``: itself, or, for an MF4 log that its process never
+    converted (killed), the side BLF it left (:func:`side_log`), with a sentence saying so."""
+    p = Path(path)
+    side = side_log(p)
+    if side is not None and not p.exists() and side.is_file():
+        return side, (f"log {p} was not written (its process was killed before the orderly "
+                      f"close); read from its crash-safe copy {side}; convert that with "
+                      f"`python -m can.logconvert {side} {p}`")
+    return p, ""
+
+
+def convert_log(src: Path, dst: Path) -> int:
+    """``src`` (any log python-can reads) into ``dst`` (the format of its suffix), through a
+    temporary name so that ``dst`` is whole or absent; the number of frames.
+
+    python-can's reader reads; an MF4 of data frames is written in one piece (:func:`_write_mf4`:
+    python-can's ``MF4Writer`` appends frame by frame, about 0.4 ms each on these machines, 15 s
+    for a whole cycle: longer than the 10 s a stopping run waits for its processes); anything
+    else, and a log with error or remote frames, through python-can's writer frame by frame."""
+    tmp = dst.with_name(f".{dst.stem}.part{dst.suffix}")
+    try:
+        with can.LogReader(str(src)) as reader:
+            frames = list(reader)
+        if dst.suffix.lower() == ".mf4" and not any(m.is_error_frame or m.is_remote_frame for m in frames):
+            _write_mf4(frames, tmp)
+        else:
+            with can.Logger(str(tmp)) as writer:
+                for msg in frames:
+                    writer.on_message_received(msg)
+        tmp.replace(dst)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return len(frames)
+
+
+def _write_mf4(frames: list[can.Message], path: Path) -> None:
+    """Data frames as python-can's ``MF4Writer`` lays them out (ASAM MDF 4.10, a bus-event
+    channel group ``CAN_DataFrame`` of python-can's record type with its CAN source, and the
+    empty error and remote frame groups), appended at once; the measurement starts at the
+    first frame, so the timestamps read back are the recorded ones. ``can.LogReader`` reads it
+    (tests/test_hil_run.py)."""
+    from datetime import UTC, datetime
+
+    import numpy as np
+    from asammdf import MDF, Signal
+    from asammdf.blocks.v4_blocks import SourceInformation
+    from asammdf.blocks.v4_constants import BUS_TYPE_CAN, SOURCE_BUS
+    from can.io.mf4 import ERR_DTYPE, RTR_DTYPE, STD_DTYPE
+
+    start = min((m.timestamp for m in frames), default=time.time())
+    rec = np.zeros(len(frames), dtype=STD_DTYPE)
+    columns = {"BusChannel": [m.channel if isinstance(m.channel, int) else 0 for m in frames],
+               "ID": [m.arbitration_id for m in frames], "IDE": [m.is_extended_id for m in frames],
+               "Dir": [0 if m.is_rx else 1 for m in frames], "DataLength": [len(m.data) for m in frames],
+               "DLC": [m.dlc for m in frames], "EDL": [m.is_fd for m in frames],
+               "BRS": [m.bitrate_switch for m in frames], "ESI": [m.error_state_indicator for m in frames]}
+    for name, values in columns.items():
+        rec[f"CAN_DataFrame.{name}"] = values
+    payload = rec["CAN_DataFrame.DataBytes"]
+    for i, m in enumerate(frames):
+        payload[i, :len(m.data)] = np.frombuffer(bytes(m.data), dtype=np.uint8)
+    ts = np.array([m.timestamp - start for m in frames], dtype="<f8")
+    mdf = MDF(version="4.10")
+    mdf.header.start_time = datetime.fromtimestamp(start, UTC)
+    source = SourceInformation(source_type=SOURCE_BUS, bus_type=BUS_TYPE_CAN)
+    for name, samples, stamps in (("CAN_DataFrame", rec, ts),
+                                  ("CAN_ErrorFrame", np.array([], dtype=ERR_DTYPE), ts[:0]),
+                                  ("CAN_RemoteFrame", np.array([], dtype=RTR_DTYPE), ts[:0])):
+        mdf.append(Signal(name=name, samples=samples, timestamps=stamps, source=source))
+    try:
+        mdf.save(path, overwrite=True, compression=2)
+    finally:
+        mdf.close()
+
+
 def log_summary(path: str | Path) -> str:
     """What the log at ``path`` holds, read back with ``can.LogReader`` (one line)."""
     p = Path(path)
+    side = side_log(p)
+    if not p.exists() and side is not None and side.exists():
+        return (f"log {p}: not converted (killed before its orderly close); "
+                f"{log_summary(side)[4:]}, its crash-safe copy: convert it with "
+                f"`python -m can.logconvert {side} {p}`")
     if not p.exists():
         return f"log {p}: not written"
     try:
@@ -76,9 +169,11 @@ class BusRecorder:
 
     def __init__(self, config: BusConfig, path: str | Path) -> None:
         self.path = check_log_path(path)
+        #: what the frames go to while recording: the path itself, or an MF4's side BLF
+        self.recording = side_log(self.path) or self.path
         self.port: BusPort = open_bus(config, node=None)
         try:
-            self.writer = can.Logger(str(self.path))
+            self.writer = can.Logger(str(self.recording))
         except Exception as exc:  # noqa: BLE001
             self.port.close()
             raise CANError(f"--log {self.path}: cannot write: {exc}") from None
@@ -112,7 +207,8 @@ class BusRecorder:
 
     def mark(self, text: str) -> None:
         """A marker in the log (BLF global marker, ASC comment line): where a fault was
-        injected or a frame rejected. MF4 has no markers: nothing is written."""
+        injected or a frame rejected. MF4 has no markers: they stay in its side BLF, which the
+        orderly close converts without them."""
         with self._lock:
             if self._closed or not hasattr(self.writer, "log_event"):
                 return
@@ -156,10 +252,20 @@ class BusRecorder:
                 self.writer.stop()
             self._flusher.join(2.0)
             self.port.close()
-        log.info("log %s: %d frames", self.path, self.frames)
+        log.info("log %s: %d frames", self.recording, self.frames)
         if self.write_errors:
             raise CANError(f"--log {self.path}: {self.write_errors} of {self.frames} frames could "
                            f"not be written ({self.first_error})")
+        if self.recording != self.path:
+            try:
+                n = convert_log(self.recording, self.path)
+            except Exception as exc:  # noqa: BLE001 -- asammdf and python-can raise many types
+                raise CANError(f"--log {self.path}: the conversion to MF4 failed ({type(exc).__name__}: "
+                               f"{exc}); every frame is in {self.recording}") from None
+            if n != self.frames:
+                raise CANError(f"--log {self.path}: {n} of {self.frames} frames converted; every "
+                               f"frame is in {self.recording}")
+            self.recording.unlink()
 
     def __enter__(self) -> BusRecorder:
         return self

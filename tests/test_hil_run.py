@@ -359,19 +359,42 @@ def test_children_stop_when_the_parent_is_killed(tmp_path):
     _assert_log_holds(log, heard, killed_at - 1.0)
 
 
-@pytest.mark.parametrize("suffix", [".blf", ".asc"])
+@pytest.mark.parametrize("suffix", [".blf", ".asc", ".mf4"])
 def test_log_survives_sigkill_of_the_plant(tmp_path, suffix):
     """SIGKILL runs no clean-up: the recorder's timer flush must have put every frame up to
     at most 1 s before the kill in the file, readable by can.LogReader; an outside listener on
-    the hub gives the frames that were on the bus."""
+    the hub gives the frames that were on the bus. An MF4 log (written by asammdf only on its
+    close) is recorded into a crash-safe BLF beside it: that side file is what survives, the
+    run's message says so and how to convert it, the conversion it names gives the MF4, and
+    ``emt hil export`` of the MF4's name reads the side file, saying so."""
+    if suffix == ".mf4":
+        pytest.importorskip("asammdf", reason="MF4 needs asammdf (pip install 'emtmpc[mf4]')")
     log = tmp_path / f"run{suffix}"
     proc, plant, ctrl = _start_long_run(tmp_path, log)
     heard, killed_at = _kill_mid_run(proc, plant, 60)
     err = _stderr(proc)
     assert proc.returncode == 2 and "the plant process ended with signal 9" in err, err[-2000:]
     _wait_gone(ctrl)
-    n = _assert_log_holds(log, heard, killed_at - 1.0)
-    assert f"log {log}: {n} frames (read back)" in err
+    if suffix != ".mf4":
+        n = _assert_log_holds(log, heard, killed_at - 1.0)
+        assert f"log {log}: {n} frames (read back)" in err
+        return
+    side = tmp_path / "run.mf4.blf"
+    assert not log.exists()
+    n = _assert_log_holds(side, heard, killed_at - 1.0)
+    convert = f"python -m can.logconvert {side} {log}"
+    assert f"log {log}: not converted (killed before its orderly close); {side}: {n} frames (read back)" in err
+    assert convert in err, err[-2000:]
+    r = subprocess.run([sys.executable, "-m", "can.logconvert", str(side), str(log)], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    with can.LogReader(str(log)) as a, can.LogReader(str(side)) as b:
+        assert [(m.arbitration_id, bytes(m.data)) for m in a] == [(m.arbitration_id, bytes(m.data)) for m in b]
+    log.unlink()                                   # as the crash left it: the next export says so
+    r = emt("hil", "export", str(log), "--mf4", str(tmp_path / "signals.mf4"), "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert f"read from its crash-safe copy {side}" in r.stderr and convert in r.stderr
+    assert json.loads(r.stdout)["log"] == str(side) and (tmp_path / "signals.mf4").is_file()
 
 
 def _hub_url(proc: subprocess.Popen) -> str:

@@ -422,9 +422,14 @@ def export_command(
     from hil.export import export_mf4
     from hil.secoc import load_key
 
-    if key_file is None and Path(str(log) + ".key").is_file():
-        key_file = Path(str(log) + ".key")
+    beside = [Path(str(log) + ".key")]
+    if log.name.endswith(".mf4.blf"):          # an MF4 log's crash-safe copy: the run's key
+        beside.append(log.with_name(log.name[:-len(".blf")] + ".key"))
+    if key_file is None:
+        key_file = next((k for k in beside if k.is_file()), None)
     doc = export_mf4(log, mf4, load_key(key_file) if key_file is not None else None)
+    if doc["note"]:
+        _note(f"emt: {doc['note']}")
     if as_json:
         typer.echo(dumps(doc))
         return
