@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from emtmpc.errors import AHPError, ConfigError, EmtError
+
+if TYPE_CHECKING:
+    from emtmpc.config import Objective
+    from emtmpc.model.emt import OperatingPoint
+    from emtmpc.units import Floats
 
 # --------------------------------------------------------------------------------------------
 # Weights of V = a1*J1 + a2*J2 + a3*J3 as a function of vehicle speed (paper §3.3, eq 15)
@@ -77,12 +84,14 @@ def blended_weights(speed_kmh: object, weights: dict[str, object], low_max_kmh: 
 # --------------------------------------------------------------------------------------------
 
 
-def j1_max(obj) -> float:
+def j1_max(obj: Objective) -> float:
     """Denominator of eq (12): fuel_max + gamma1 dSOC_max + gamma2 (SOC - SOC_0)^2_max."""
     return obj.fuel_max_g_s + obj.gamma1_g * obj.dsoc_max + obj.gamma2_g * obj.soc_dev_max ** 2
 
 
-def objectives(fuel_rate, dsoc, soc, p_emax, p_smax, p_d, p_amax, p_bmax, p_c, obj, soc0, dt=1.0):
+def objectives(fuel_rate: Floats, dsoc: Floats, soc: Floats, p_emax: Floats, p_smax: Floats, p_d: Floats,
+               p_amax: Floats, p_bmax: Floats, p_c: Floats, obj: Objective, soc0: float, dt: float = 1.0,
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Raw objectives (J1 in g/s-equivalent, J2 and J3 in W) of eq (3)-(5), vectorised.
 
     ``dsoc`` is the SOC change over the stage of length ``dt``; eq (3) is written for 1 s
@@ -97,7 +106,9 @@ def objectives(fuel_rate, dsoc, soc, p_emax, p_smax, p_d, p_amax, p_bmax, p_c, o
     return j1, j2, j3
 
 
-def normalised(fuel_rate, dsoc, soc, p_emax, p_smax, p_d, p_amax, p_bmax, p_c, obj, soc0, dt=1.0):
+def normalised(fuel_rate: Floats, dsoc: Floats, soc: Floats, p_emax: Floats, p_smax: Floats, p_d: Floats,
+               p_amax: Floats, p_bmax: Floats, p_c: Floats, obj: Objective, soc0: float, dt: float = 1.0,
+               ) -> np.ndarray:
     """Normalised objectives J1bar, J2bar, J3bar of eq (12)-(14), stacked on the last axis."""
     j1, j2, j3 = objectives(fuel_rate, dsoc, soc, p_emax, p_smax, p_d, p_amax, p_bmax, p_c, obj, soc0, dt)
     j1n = j1 / j1_max(obj)
@@ -106,12 +117,13 @@ def normalised(fuel_rate, dsoc, soc, p_emax, p_smax, p_d, p_amax, p_bmax, p_c, o
     return np.stack(np.broadcast_arrays(j1n, j2n, j3n), axis=-1)
 
 
-def normalised_from_point(op, soc, obj, soc0, dt=1.0):
+def normalised_from_point(op: OperatingPoint, soc: Floats, obj: Objective, soc0: float,
+                          dt: float = 1.0) -> np.ndarray:
     """Normalised objectives of an :class:`~emtmpc.model.emt.OperatingPoint` (demand P_d)."""
     return normalised(op.fuel_rate, op.dsoc, soc, op.p_emax, op.p_smax, op.p_d_demand,
                       op.p_amax, op.p_bmax, op.p_c, obj, soc0, dt)
 
 
-def comprehensive(jn, weights):
+def comprehensive(jn: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """V = alpha . Jbar (eq 15/16); ``weights`` broadcast against ``jn`` on the last axis."""
     return np.sum(np.asarray(jn) * np.asarray(weights), axis=-1)

@@ -24,11 +24,15 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from emtmpc.config import PatternConfig
 from emtmpc.errors import ConfigError, CycleError
+
+if TYPE_CHECKING:
+    from emtmpc.units import Floats
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +40,7 @@ PATTERN_NAMES: tuple[str, str, str] = ("low", "medium", "high")
 LOW, MEDIUM, HIGH = 0, 1, 2
 
 
-def classify_offline(speed_kmh, cfg: PatternConfig) -> np.ndarray:
+def classify_offline(speed_kmh: Floats, cfg: PatternConfig) -> np.ndarray:
     """Pattern (int8: 0 low, 1 medium, 2 high) of each speed [km/h]; boundaries are medium."""
     s = np.asarray(speed_kmh, dtype=float)
     out = np.full(s.shape, MEDIUM, dtype=np.int8)
@@ -131,7 +135,8 @@ class CausalClassifier:
         return self._pattern
 
 
-def classify_causal(speed_kmh, cfg: PatternConfig, dt: float, initial_kmh: float | None = None) -> np.ndarray:
+def classify_causal(speed_kmh: Floats, cfg: PatternConfig, dt: float, initial_kmh: float | None = None,
+                    ) -> np.ndarray:
     """Array in, array out: run a :class:`CausalClassifier` over a speed trace [km/h].
 
     The classifier is reset to ``initial_kmh`` (default: the first sample) before the first

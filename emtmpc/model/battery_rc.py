@@ -24,11 +24,15 @@ from __future__ import annotations
 
 import logging
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from emtmpc.errors import EstimationError
 from emtmpc.model.components import Battery
+
+if TYPE_CHECKING:
+    from emtmpc.units import Floats
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +68,7 @@ class RCBattery:
         return self._u1
 
     # -- algebra -----------------------------------------------------------------------------
-    def current_for_power(self, p_s, soc, u1):
+    def current_for_power(self, p_s: Floats, soc: Floats, u1: Floats) -> np.ndarray:
         """Current [A] (charging positive) that gives terminal power ``p_s`` [W].
 
         Solves ``(V_oc(SOC) + U1 + R0 I) I = P_s``, i.e. ``R0 I^2 + E I - P_s = 0`` with
@@ -82,7 +86,7 @@ class RCBattery:
             i = 2.0 * p / (e + np.sqrt(np.where(ok, disc, 0.0)))
         return np.where(ok, i, np.nan)
 
-    def terminal_voltage(self, i, soc, u1):
+    def terminal_voltage(self, i: Floats, soc: Floats, u1: Floats) -> np.ndarray:
         """``V_oc(SOC) + U1 + R0(SOC) I`` [V]. Broadcasts."""
         return self.battery.v_oc(soc) + np.asarray(u1, dtype=float) + self.battery.r0(soc) * np.asarray(i, dtype=float)
 

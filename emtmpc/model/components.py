@@ -1,11 +1,14 @@
 """Powertrain components of the EMT (paper §2), vectorised with numpy broadcasting.
 
-SI units everywhere: W, N*m, rad/s, V, A, Ohm, s. Every method takes scalars or arrays.
+SI units everywhere: W, N*m, rad/s, V, A, Ohm, s. Every method takes scalars or arrays
+(:data:`Floats`) and returns an array, annotated ``np.ndarray`` as numpy's own stubs type
+arithmetic on arrays (a 0-d result comes back as a numpy scalar).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -14,6 +17,9 @@ from emtmpc.config import Engine as EngineCfg
 from emtmpc.config import Machine as MachineCfg
 from emtmpc.config import Planetary as PlanetaryCfg
 from emtmpc.units import KW, rpm_to_rad_s
+
+if TYPE_CHECKING:
+    from emtmpc.units import Floats
 
 
 @dataclass(frozen=True)
@@ -46,28 +52,28 @@ class Engine:
                    c1=c.friction_c1_w_per_rad_s, c2=c.friction_c2_w_per_rad_s2,
                    tau_speed=c.speed_time_constant_s)
 
-    def t_max(self, w):
+    def t_max(self, w: Floats) -> np.ndarray:
         """Full-load (external characteristic) torque [N*m] at speed w [rad/s]."""
         return np.interp(w, self.curve_w, self.curve_t)
 
-    def p_max(self, w):
+    def p_max(self, w: Floats) -> np.ndarray:
         """P_emax(n_e): maximum power [W] at the present speed."""
         return self.t_max(w) * np.asarray(w, dtype=float)
 
-    def efficiency_indicated(self, w):
+    def efficiency_indicated(self, w: Floats) -> np.ndarray:
         x = (np.asarray(w, dtype=float) - self.w_opt) / self.w_opt
         return self.e_max - self.e_quad * x * x
 
-    def friction_power(self, w):
+    def friction_power(self, w: Floats) -> np.ndarray:
         w = np.asarray(w, dtype=float)
         return self.c1 * w + self.c2 * w * w
 
-    def fuel_power(self, w, t):
+    def fuel_power(self, w: Floats, t: Floats) -> np.ndarray:
         """Chemical fuel power [W] at speed w [rad/s] and brake torque t [N*m] (t >= 0)."""
         w = np.asarray(w, dtype=float)
         return (np.asarray(t, dtype=float) * w + self.friction_power(w)) / self.efficiency_indicated(w)
 
-    def fuel_rate(self, w, t):
+    def fuel_rate(self, w: Floats, t: Floats) -> np.ndarray:
         """Fuel mass rate [g/s]."""
         return self.fuel_power(w, t) / self.lhv_j_per_g
 
@@ -96,26 +102,26 @@ class Machine:
                    gear=c.gear_ratio, kc=c.loss_copper_w_per_nm2, ki=c.loss_iron_w_per_rad_s,
                    kw=c.loss_windage_w_per_rad_s3, c0=c.loss_const_w)
 
-    def t_envelope(self, w):
+    def t_envelope(self, w: Floats) -> np.ndarray:
         """Maximum torque magnitude [N*m] at speed w (constant torque, then constant power)."""
         aw = np.abs(np.asarray(w, dtype=float))
         with np.errstate(divide="ignore"):
             return np.minimum(self.t_max, np.where(aw > 0, self.p_max / np.maximum(aw, 1e-300), np.inf))
 
-    def p_gen_max(self, w):
+    def p_gen_max(self, w: Floats) -> np.ndarray:
         """Generating capability [W] at the present speed (P_Amax, P_Bmax of eq 5/14)."""
         return self.t_envelope(w) * np.abs(np.asarray(w, dtype=float))
 
-    def loss(self, w, t):
+    def loss(self, w: Floats, t: Floats) -> np.ndarray:
         aw = np.abs(np.asarray(w, dtype=float))
         t = np.asarray(t, dtype=float)
         return self.kc * t * t + self.ki * aw + self.kw * aw ** 3 + self.c0
 
-    def p_elec(self, w, t):
+    def p_elec(self, w: Floats, t: Floats) -> np.ndarray:
         """Electric power drawn from the bus [W] (negative when generating)."""
         return np.asarray(t, dtype=float) * np.asarray(w, dtype=float) + self.loss(w, t)
 
-    def efficiency(self, w, t):
+    def efficiency(self, w: Floats, t: Floats) -> np.ndarray:
         """eta of eq (1): P_el = P_mech * eta^(-sgn P_mech). Undefined (nan) at P_mech = 0."""
         p = np.asarray(t, dtype=float) * np.asarray(w, dtype=float)
         ap = np.abs(p)
@@ -123,7 +129,7 @@ class Machine:
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.where(p > 0, ap / (ap + loss), np.where(p < 0, (ap - loss) / ap, np.nan))
 
-    def torque_for_p_elec(self, w, p_el):
+    def torque_for_p_elec(self, w: Floats, p_el: Floats) -> np.ndarray:
         """Torque whose electric power at speed w is p_el (root of smallest magnitude).
 
         Solves ``kc T^2 + w T + (ki|w| + kw|w|^3 + C - p_el) = 0``; nan where no real root.
@@ -179,30 +185,30 @@ class Battery:
         """Capacity in ampere-seconds."""
         return self.capacity_ah * 3600.0
 
-    def v_oc(self, soc):
+    def v_oc(self, soc: Floats) -> np.ndarray:
         return np.interp(soc, self.ocv_soc, self.ocv_v)
 
-    def dv_oc_dsoc(self, soc):
+    def dv_oc_dsoc(self, soc: Floats) -> np.ndarray:
         """Slope of V_oc(SOC) [V per unit SOC] (piecewise constant)."""
         soc = np.asarray(soc, dtype=float)
         i = np.clip(np.searchsorted(self.ocv_soc, soc, side="right") - 1, 0, len(self.ocv_soc) - 2)
         return (self.ocv_v[i + 1] - self.ocv_v[i]) / (self.ocv_soc[i + 1] - self.ocv_soc[i])
 
-    def r(self, soc):
+    def r(self, soc: Floats) -> np.ndarray:
         return np.interp(soc, self.r_soc, self.r_ohm)
 
-    def r0(self, soc):
+    def r0(self, soc: Floats) -> np.ndarray:
         return (1.0 - self.r1_fraction) * self.r(soc)
 
-    def r1(self, soc):
+    def r1(self, soc: Floats) -> np.ndarray:
         return self.r1_fraction * self.r(soc)
 
-    def p_dis_max(self, soc):
+    def p_dis_max(self, soc: Floats) -> np.ndarray:
         """P_Smax(SOC): maximum discharge power [W] (rated, derated by the current limit)."""
         v = self.v_oc(soc)
         return np.minimum(self.p_dis_rated, self.i_max * v - self.r(soc) * self.i_max ** 2)
 
-    def current(self, p_s, soc):
+    def current(self, p_s: Floats, soc: Floats) -> np.ndarray:
         """Current [A] (positive charging) for terminal power p_s; nan beyond V_oc^2/(4R)."""
         v = self.v_oc(soc)
         r = self.r(soc)
@@ -210,11 +216,11 @@ class Battery:
         with np.errstate(invalid="ignore"):
             return np.where(disc >= 0, (np.sqrt(np.maximum(disc, 0.0)) - v) / (2.0 * r), np.nan)
 
-    def dsoc(self, p_s, soc, dt=1.0):
+    def dsoc(self, p_s: Floats, soc: Floats, dt: float = 1.0) -> np.ndarray:
         """SOC change over dt for terminal power p_s: eq (11) scaled by dt."""
         return self.current(p_s, soc) * dt / self.capacity_as
 
-    def terminal_voltage(self, p_s, soc):
+    def terminal_voltage(self, p_s: Floats, soc: Floats) -> np.ndarray:
         return self.v_oc(soc) + self.r(soc) * self.current(p_s, soc)
 
 
@@ -234,17 +240,17 @@ class Planetary:
     def from_config(cls, c: PlanetaryCfg) -> Planetary:
         return cls(k=c.ring_sun_ratio, i_e=c.engine_carrier_ratio)
 
-    def carrier_speed(self, w_e):
+    def carrier_speed(self, w_e: Floats) -> np.ndarray:
         return np.asarray(w_e, dtype=float) / self.i_e
 
-    def sun_speed(self, w_c, w_r):
+    def sun_speed(self, w_c: Floats, w_r: Floats) -> np.ndarray:
         return (1.0 + self.k) * np.asarray(w_c, dtype=float) - self.k * np.asarray(w_r, dtype=float)
 
-    def carrier_torque(self, t_e):
+    def carrier_torque(self, t_e: Floats) -> np.ndarray:
         return self.i_e * np.asarray(t_e, dtype=float)
 
-    def sun_torque(self, t_c):
+    def sun_torque(self, t_c: Floats) -> np.ndarray:
         return -np.asarray(t_c, dtype=float) / (1.0 + self.k)
 
-    def ring_torque(self, t_c):
+    def ring_torque(self, t_c: Floats) -> np.ndarray:
         return self.k * np.asarray(t_c, dtype=float) / (1.0 + self.k)

@@ -19,6 +19,7 @@ SOC to ``soc_max`` at the end of the stage -- goes to the friction brake
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -26,6 +27,9 @@ from emtmpc.config import VehicleConfig
 from emtmpc.model.components import Battery, Engine, Machine, Planetary
 from emtmpc.model.longitudinal import Longitudinal
 from emtmpc.units import KW
+
+if TYPE_CHECKING:
+    from emtmpc.units import Floats
 
 # Feasibility reason bits (0 = feasible). ``reasons(mask)`` turns them into text.
 ENGINE_SPEED = 1 << 0
@@ -133,7 +137,7 @@ class EMTModel:
                    deliverable_reserve=cfg.objective.engine_reserve == "deliverable")
 
     # ----------------------------------------------------------------- demand side
-    def output_demand(self, v, force):
+    def output_demand(self, v: Floats, force: Floats) -> tuple[np.ndarray, np.ndarray]:
         """Output-shaft speed [rad/s] and torque demand [N*m] for sprocket speed/force."""
         v = np.asarray(v, dtype=float)
         force = np.asarray(force, dtype=float)
@@ -144,16 +148,16 @@ class EMTModel:
                          t_spr * self.eta_final / self.i_final)
         return w_out, t_out
 
-    def electric_loss(self, p_c):
+    def electric_loss(self, p_c: Floats) -> np.ndarray:
         """P_l of eq (1) [W]."""
         return self.p_l0 + self.p_l_frac * np.asarray(p_c, dtype=float)
 
-    def machine_speeds(self, w_e, w_out):
+    def machine_speeds(self, w_e: Floats, w_out: Floats) -> tuple[np.ndarray, np.ndarray]:
         w_a = self.planetary.sun_speed(self.planetary.carrier_speed(w_e), w_out) * self.machine_a.gear
         w_b = np.asarray(w_out, dtype=float) * self.machine_b.gear
         return w_a, w_b
 
-    def regen_limit(self, soc, dt: float = 1.0):
+    def regen_limit(self, soc: Floats, dt: float = 1.0) -> np.ndarray:
         """Most terminal power [W] the battery may take while braking over a stage of ``dt``:
         the charge-power limit, or the power whose current brings SOC exactly to ``soc_max`` at
         the end of the stage, whichever is smaller (negative above ``soc_max``: nothing may be
@@ -165,7 +169,7 @@ class EMTModel:
         p_cap = bat.v_oc(soc) * i_cap + bat.r(soc) * i_cap * i_cap
         return np.minimum(bat.p_ch_max, p_cap)
 
-    def engine_power_reserve(self, w_e, w_a):
+    def engine_power_reserve(self, w_e: Floats, w_a: Floats) -> np.ndarray:
         """P_emax of J2 [W] at engine speed ``w_e`` and machine A speed ``w_a``: the full-load
         power, or (``deliverable_reserve``) the full-load torque capped by the torque machine A
         can react, ``|T_A| = i_e T_e / ((1+k) g_A) <= T_A,env(w_A)``, times ``w_e``."""
@@ -177,7 +181,8 @@ class EMTModel:
         return np.minimum(eng.t_max(w_e), t_react) * np.asarray(w_e, dtype=float)
 
     # ----------------------------------------------------------------- evaluation
-    def evaluate(self, v, force, p_c, soc, w_e, t_e, dt: float = 1.0, *,
+    def evaluate(self, v: Floats, force: Floats, p_c: Floats, soc: Floats, w_e: Floats, t_e: Floats,
+                 dt: float = 1.0, *,
                  limit_discharge: bool = True) -> OperatingPoint:
         """Evaluate the powertrain for sprocket speed ``v`` [m/s] and force ``force`` [N],
         electric demand ``p_c`` [W], state ``soc`` and decision (``w_e`` [rad/s], ``t_e`` [N*m]).
@@ -287,7 +292,7 @@ class EMTModel:
             p_bmax=mb.p_gen_max(w_b), p_smax=p_smax, mask=mask)
 
 
-def decision_grid(model: EMTModel, n_speed: int, n_torque: int):
+def decision_grid(model: EMTModel, n_speed: int, n_torque: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The grid of the two free decisions (docs/model.md §2) used by the DP and the MPC:
     ``n_speed`` engine speeds from idle to maximum x ``n_torque`` fractions 0..1 of the
     full-load torque at that speed (every point on or inside the external characteristic).

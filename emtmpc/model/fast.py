@@ -29,7 +29,7 @@ rather than frozen into the numba on-disk cache, so a change of the bits in
 from __future__ import annotations
 
 import logging
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 from numba import njit
@@ -46,6 +46,9 @@ from emtmpc.model.emt import (
     SOC_WINDOW,
     EMTModel,
 )
+
+if TYPE_CHECKING:
+    from emtmpc.units import Floats
 
 logger = logging.getLogger(__name__)
 
@@ -233,7 +236,8 @@ N_COL = 9
 
 
 @njit(cache=True, error_model="numpy")
-def grid_columns(params, bits, w_e, t_e):
+def grid_columns(params: np.ndarray, bits: np.ndarray, w_e: np.ndarray, t_e: np.ndarray,
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """Everything that depends on the decision (w_e, t_e)[d] only: ``(cols (N_COL, D), col_mask
     (D,) int32)`` with the engine bits, fuel rate, full-load power, ``(1 + k) w_c``, ``t_a``,
     ``|t_a|``, ``kc_A t_a^2``, the ring torque, the full-load torque and ``w_e``."""
@@ -286,7 +290,9 @@ def grid_columns(params, bits, w_e, t_e):
 
 
 @njit(cache=True, error_model="numpy")
-def grid_rows_into(params, bits, cols, col_mask, v, force, p_c, soc, dt, out, mask):
+def grid_rows_into(params: np.ndarray, bits: np.ndarray, cols: np.ndarray, col_mask: np.ndarray,
+                   v: np.ndarray, force: np.ndarray, p_c: np.ndarray, soc: float, dt: float,
+                   out: np.ndarray, mask: np.ndarray) -> float:
     """The grid for precomputed decision columns (:func:`grid_columns`), written into ``out``
     (N_OUT, H, D) float64 (planes OUT_DSOC, ...) and ``mask`` (H, D) int32. Returns ``p_smax``.
 
@@ -483,7 +489,9 @@ def grid_rows_into(params, bits, cols, col_mask, v, force, p_c, soc, dt, out, ma
 
 
 @njit(cache=True, error_model="numpy")
-def evaluate_grid_into(params, bits, v, force, p_c, soc, w_e, t_e, dt, out, mask):
+def evaluate_grid_into(params: np.ndarray, bits: np.ndarray, v: np.ndarray, force: np.ndarray,
+                       p_c: np.ndarray, soc: float, w_e: np.ndarray, t_e: np.ndarray, dt: float,
+                       out: np.ndarray, mask: np.ndarray) -> float:
     """:func:`evaluate_grid` written into ``out`` (N_OUT, H, D) and ``mask`` (H, D) int32;
     returns ``p_smax``."""
     cols, col_mask = grid_columns(params, bits, w_e, t_e)
@@ -491,7 +499,10 @@ def evaluate_grid_into(params, bits, v, force, p_c, soc, w_e, t_e, dt, out, mask
 
 
 @njit(cache=True, error_model="numpy")
-def evaluate_grid(params, bits, v, force, p_c, soc, w_e, t_e, dt):
+def evaluate_grid(params: np.ndarray, bits: np.ndarray, v: np.ndarray, force: np.ndarray,
+                  p_c: np.ndarray, soc: float, w_e: np.ndarray, t_e: np.ndarray, dt: float,
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float,
+                             np.ndarray, np.ndarray, np.ndarray]:
     """EMTModel.evaluate on the grid rows (v, force, p_c)[h] x columns (w_e, t_e)[d] at one SOC,
     with ``limit_discharge=True`` (``params, bits = pack(model)``). Equals
     ``model.evaluate(v[:, None], force[:, None], p_c[:, None], soc, w_e[None, :], t_e[None, :], dt)``.
@@ -549,7 +560,7 @@ class FastGrid:
     Every call returns fresh arrays (views into one new block).
     """
 
-    def __init__(self, model: EMTModel, w_e, t_e) -> None:
+    def __init__(self, model: EMTModel, w_e: Floats, t_e: Floats) -> None:
         self.model = model
         self.packed = pack(model)
         # private read-only copies: the precomputed decision columns must stay in step with them

@@ -13,10 +13,14 @@ change ``delta m (v1^2 - v0^2)/2`` exactly: energy is conserved stage by stage.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from emtmpc.config import VehicleBody
+
+if TYPE_CHECKING:
+    from emtmpc.units import Floats
 
 
 @dataclass(frozen=True)
@@ -34,7 +38,7 @@ class Longitudinal:
                    cd_a=body.drag_coeff * body.frontal_area_m2, rho=body.air_density_kg_m3,
                    g=body.gravity_m_s2)
 
-    def force(self, v, a, f, grade_pct=0.0):
+    def force(self, v: Floats, a: Floats, f: Floats, grade_pct: Floats = 0.0) -> np.ndarray:
         """Tractive force [N] at speed v [m/s], acceleration a [m/s^2], resistance coeff f."""
         v = np.asarray(v, dtype=float)
         theta = np.arctan(np.asarray(grade_pct, dtype=float) / 100.0)
@@ -46,11 +50,12 @@ class Longitudinal:
         inertia = self.delta * self.mass * np.asarray(a, dtype=float)
         return rolling + aero + inertia
 
-    def power(self, v, a, f, grade_pct=0.0):
+    def power(self, v: Floats, a: Floats, f: Floats, grade_pct: Floats = 0.0) -> np.ndarray:
         """Demanded driving power P_d [W] (positive: traction, negative: braking)."""
         return self.force(v, a, f, grade_pct) * np.asarray(v, dtype=float)
 
-    def stage(self, v0, v1, dt, f, grade_pct=0.0):
+    def stage(self, v0: Floats, v1: Floats, dt: float, f: Floats, grade_pct: Floats = 0.0,
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Mean speed, acceleration, force and power of the stage from v0 to v1 over dt."""
         v0 = np.asarray(v0, dtype=float)
         v1 = np.asarray(v1, dtype=float)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -28,7 +27,7 @@ import numpy as np
 from emtmpc.context import StrategyContext
 from emtmpc.control.base import Controller
 from emtmpc.messages import ControllerDiag, PlantStatus
-from emtmpc.objectives import comprehensive, normalised_from_point
+from emtmpc.objectives import comprehensive, normalised
 from emtmpc.sim.build import build_context, build_controller_node, build_plant_node
 from emtmpc.sim.link import InProcessLink, Link
 from emtmpc.sim.metrics import compute_metrics
@@ -91,9 +90,10 @@ def assemble(spec: RunSpec, ctx: StrategyContext, plant: PlantNode,
             soc_est[k], pattern[k], step_time[k] = d.soc_est, d.pattern, d.step_time_s
     arrays = dict(rec.plant)
     arrays["mask"] = arrays["mask"].astype(np.int32)
-    op = SimpleNamespace(**arrays)
     obj = ctx.vehicle_cfg.objective
-    jn = normalised_from_point(op, arrays["soc"], obj, plant.soc0, dt)
+    a = arrays   # the plant's record: the fields of an OperatingPoint (normalised_from_point's)
+    jn = normalised(a["fuel_rate"], a["dsoc"], a["soc"], a["p_emax"], a["p_smax"], a["p_d_demand"],
+                    a["p_amax"], a["p_bmax"], a["p_c"], obj, plant.soc0, dt)
     v_cost = comprehensive(jn, ctx.weights)
     stages = ctx.stages
     trace = Trace(t=np.asarray(ctx.cycle.t_s[:n], dtype=float), v=np.asarray(stages.v, dtype=float),
