@@ -2,16 +2,23 @@
 against and the source of the MPC's SOC cost-to-go."""
 
 # emtmpc first: it points NUMBA_CACHE_DIR at the user's cache folder before numba is imported
+from typing import TYPE_CHECKING
+
 import emtmpc  # noqa: F401
 from dp_offline.solver import DPProblem, DPSettings, DPSolution, build_problem, solve
+from emtmpc.progress import Update
+
+if TYPE_CHECKING:
+    from emtmpc.context import StrategyContext
 
 __all__ = ["DPProblem", "DPSettings", "DPSolution", "build_problem", "run", "solve"]
 
 
-_MEMO: dict = {}
+_MEMO: dict[tuple[str, str, str | None, DPSettings], DPSolution] = {}
 
 
-def run(ctx, settings: DPSettings | None = None, progress=None):
+def run(ctx: StrategyContext, settings: DPSettings | None = None, progress: Update | None = None,
+        ) -> DPSolution:
     """Build and solve the DP for a :class:`~emtmpc.context.StrategyContext`.
 
     Solutions are memoised per process by (vehicle, cycle, weights) hashes and settings, so a

@@ -11,11 +11,18 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from emtmpc.errors import ArtifactError
 from emtmpc.io import atomic_open
+
+if TYPE_CHECKING:
+    from dp_offline.solver import DPSolution
+    from emtmpc.config import VehicleConfig
+    from emtmpc.context import StrategyContext
+    from emtmpc.cycles import Cycle
 
 FORMAT = "emtmpc-dp-value/1"
 
@@ -24,22 +31,22 @@ def _sha(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def vehicle_hash(vehicle_cfg) -> str:
+def vehicle_hash(vehicle_cfg: VehicleConfig) -> str:
     """Hash of the validated vehicle configuration (insensitive to comments and layout)."""
     return _sha(vehicle_cfg.model_dump_json().encode())
 
 
-def cycle_hash(cycle) -> str:
+def cycle_hash(cycle: Cycle) -> str:
     parts = [np.ascontiguousarray(getattr(cycle, n), dtype=float).tobytes()
              for n in ("t_s", "speed_m_s", "resistance_coeff", "grade_pct", "p_elec_w")]
     return _sha(b"".join(parts))
 
 
-def weights_hash(weights) -> str:
+def weights_hash(weights: np.ndarray) -> str:
     return _sha(np.ascontiguousarray(weights, dtype=float).tobytes())
 
 
-def metadata(solution, ctx) -> dict:
+def metadata(solution: DPSolution, ctx: StrategyContext) -> dict[str, Any]:
     p = solution.problem
     return {
         "format": FORMAT,
@@ -57,7 +64,7 @@ def metadata(solution, ctx) -> dict:
     }
 
 
-def save(path: str | Path, solution, ctx) -> Path:
+def save(path: str | Path, solution: DPSolution, ctx: StrategyContext) -> Path:
     """Write the artifact atomically (temp file + rename); returns the path."""
     meta = metadata(solution, ctx)
     with atomic_open(path, "wb") as fh:
@@ -91,7 +98,7 @@ def load(path: str | Path, *, expect: dict | None = None) -> tuple[np.ndarray, n
     return value, soc_grid, meta
 
 
-def expectations(ctx, weights) -> dict:
+def expectations(ctx: StrategyContext, weights: np.ndarray) -> dict[str, str]:
     """What an artifact used with ``ctx`` and ``weights`` must have been made from."""
     return {"vehicle_hash": vehicle_hash(ctx.vehicle_cfg), "cycle_hash": cycle_hash(ctx.cycle),
             "weights_hash": weights_hash(weights)}

@@ -26,7 +26,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 from pydantic import Field, ValidationError
@@ -36,6 +36,11 @@ from emtmpc.config import _Frozen, format_validation
 from emtmpc.errors import ConfigError
 from emtmpc.model.emt import BATT_DISCHARGE, SOC_WINDOW, EMTModel, decision_grid
 from emtmpc.objectives import j1_max
+from emtmpc.progress import Update
+
+if TYPE_CHECKING:
+    from emtmpc.config import Objective
+    from emtmpc.cycles import Stages
 
 log = logging.getLogger(__name__)
 
@@ -74,7 +79,7 @@ class DPProblem:
 
     settings: DPSettings
     model: EMTModel
-    stages: Any                  # emtmpc.cycles.Stages (not imported: the kernel layer)
+    stages: Stages
     weights: np.ndarray          # (N, 3) per-stage weights actually used
     w_e: np.ndarray              # (D,) decision engine speed
     u: np.ndarray                # (D,) decision torque fraction
@@ -99,16 +104,16 @@ class DPProblem:
     def n(self) -> int:
         return int(self.p_s.shape[0])
 
-    def stage_args(self, k: int):
+    def stage_args(self, k: int) -> tuple[np.ndarray, dict[str, np.ndarray | float]]:
         """Compressed per-stage arrays for the kernel (feasible decisions only), cached."""
         cache = self.__dict__.setdefault("_args_cache", {})
         if k not in cache:
             cache[k] = self._stage_args(k)
         return cache[k]
 
-    def _stage_args(self, k: int):
+    def _stage_args(self, k: int) -> tuple[np.ndarray, dict[str, np.ndarray | float]]:
         st, s, a = self.stages, self.settings, self.weights[k]
-        dt = float(st.dt[k]) if np.ndim(st.dt) else float(st.dt)
+        dt = float(st.dt)                      # Stages.dt: one step for the whole cycle
         idx = np.flatnonzero(self.feasible[k])
         if idx.size == 0:                      # nothing feasible at all: keep every decision
             idx = np.arange(self.p_s.shape[1])
@@ -130,7 +135,7 @@ class DPProblem:
             "soc_regen": float(obj.battery.soc_max) - SOC_REGEN_MARGIN}
 
 
-def build_problem(model: EMTModel, stages, weights: np.ndarray, objective_cfg,
+def build_problem(model: EMTModel, stages: Stages, weights: np.ndarray, objective_cfg: Objective,
                   settings: DPSettings = DPSettings()) -> DPProblem:
     """Precompute the SOC-independent part of every (stage, decision) pair."""
     n = stages.n
@@ -209,7 +214,7 @@ def terminal_cost(problem: DPProblem) -> np.ndarray:
     return s.terminal_penalty_per_soc * np.maximum(dev, 0.0)
 
 
-def solve(problem: DPProblem, progress=None) -> DPSolution:
+def solve(problem: DPProblem, progress: Update | None = None) -> DPSolution:
     """Backward recursion over all stages. ``progress(k_done, n)`` is called now and then."""
     n = problem.n
     g = problem.soc_grid
