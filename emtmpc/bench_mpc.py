@@ -43,12 +43,23 @@ import platform
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import scipy.sparse as sp
 
 from emtmpc.timing import gc_off
+
+if TYPE_CHECKING:
+    from emtmpc.context import StrategyContext
+    from emtmpc.control.base import Command, Observation, Preview
+    from emtmpc.control.mpc import MPCController
+    from emtmpc.control.mpc.controller import QPSolve, Terminal
+    from emtmpc.control.mpc.convexify import Objective, QPData
+    from emtmpc.control.mpc.qp import QPLayout
+    from emtmpc.control.mpc.qpsolve import QPOutcome
+    from emtmpc.control.rule import RuleController
+    from emtmpc.sim.result import SimResult
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +70,7 @@ TARGET_CVXPY_RATIO_P99 = 10.0
 SOLVERS = ("chain", "osqp", "daqp", "piqp", "clarabel")
 
 
-def _rule_fallback(ctx):
+def _rule_fallback(ctx: StrategyContext) -> RuleController:
     from emtmpc.control.rule import RuleController, load_rule_config
 
     return RuleController(ctx.model, load_rule_config(), source="fallback-rule")
@@ -90,17 +101,17 @@ class _Recorder:
     the thread CPU time of each controller step; the copying's own time is taken off the
     step's. The controller itself has no benchmark hooks."""
 
-    def __init__(self, mpc) -> None:
+    def __init__(self, mpc: MPCController) -> None:
         self.mpc = mpc
-        self.inner = mpc.qp
-        self.qps: list = []
+        self.inner: QPSolve = mpc.qp
+        self.qps: list[tuple[QPData, np.ndarray | None]] = []
         self.cpu_ms: list[float] = []
         self.copy_s: list[float] = []       # the copying's own wall time, taken off the step's
         self.copy_cpu_ms: list[float] = []
         self.step_copy_ms: list[float] = []
         mpc.qp = self
 
-    def solve(self, d):
+    def solve(self, d: QPData) -> QPOutcome:
         out = self.inner.solve(d)
         c0, t0 = time.thread_time_ns(), time.perf_counter()
         self.qps.append((d.copy(), None if out.x is None else np.array(out.x)))
@@ -108,14 +119,28 @@ class _Recorder:
         self.copy_cpu_ms.append((time.thread_time_ns() - c0) / 1e6)
         return out
 
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
+    # the rest of what the controller uses of its QP stage, forwarded
+    @property
+    def realtime(self) -> bool:
+        return self.inner.realtime
+
+    @realtime.setter
+    def realtime(self, on: bool) -> None:
+        self.inner.realtime = on
+
+    @property
+    def solver(self) -> str:
+        return self.inner.solver
+
+    @property
+    def refactorisations(self) -> int:
+        return self.inner.refactorisations
 
 
 class _CpuTimed:
     """The controller seen by the loop, with the thread CPU time of each step recorded."""
 
-    def __init__(self, mpc, rec: _Recorder) -> None:
+    def __init__(self, mpc: MPCController, rec: _Recorder) -> None:
         self._mpc = mpc
         self._rec = rec
         self.name = mpc.name
@@ -123,7 +148,7 @@ class _CpuTimed:
     def reset(self, soc0: float) -> None:
         self._mpc.reset(soc0)
 
-    def step(self, obs, preview):
+    def step(self, obs: Observation, preview: Preview) -> Command:
         n = len(self._rec.copy_s)
         t0 = time.thread_time_ns()
         cmd = self._mpc.step(obs, preview)
@@ -136,14 +161,18 @@ class _CpuTimed:
         return self._mpc.report()
 
 
-def _closed_loop(ctx, H: int, preview: str, terminal, objective: str, solver: str | None = None):
+def _closed_loop(ctx: StrategyContext, H: int, preview: str, terminal: Terminal, objective: Objective,
+                 solver: str | None = None) -> tuple[MPCController, _Recorder, SimResult]:
     """One whole-cycle closed-loop run; returns (controller, recorder, SimResult)."""
+    from emtmpc.calibration import setup_from_context
     from emtmpc.control.mpc import MPCController, load_mpc_config
+    from emtmpc.control.rule import load_rule_config
     from emtmpc.sim.loop import run_on_context
 
     over: dict[str, Any] = {"horizon": int(H)} | ({"solver": solver} if solver else {})
-    mpc = MPCController(ctx, load_mpc_config(**over), terminal, name=f"mpc-H{H}",
-                        objective=objective, fallback=_rule_fallback(ctx))  # type: ignore[arg-type]
+    setup = setup_from_context(ctx, load_rule_config(), objective=objective)
+    mpc = MPCController(setup, load_mpc_config(**over), terminal, name=f"mpc-H{H}",
+                        objective=objective, fallback=_rule_fallback(ctx))
     rec = _Recorder(mpc)
     gc.collect()
     with gc_off():
@@ -151,7 +180,7 @@ def _closed_loop(ctx, H: int, preview: str, terminal, objective: str, solver: st
     return mpc, rec, res
 
 
-def terminal_for(ctx, kind: str, progress: Callable[[str], None] | None = None):
+def terminal_for(ctx: StrategyContext, kind: str, progress: Callable[[str], None] | None = None) -> Terminal:
     """The terminal cost of the benchmark runs (built before any timing)."""
     if kind == "none":
         from emtmpc.control.mpc import ZeroTerminal
@@ -213,7 +242,7 @@ class _QPMatrices:
     """The QP of a layout in the forms the solvers take: sparse A with l, u (OSQP), the rows
     split into equalities and inequalities (Clarabel, PIQP), dense (DAQP)."""
 
-    def __init__(self, L) -> None:
+    def __init__(self, L: QPLayout) -> None:
         from emtmpc.control.mpc.qp import build_matrices, row_groups
 
         self.L = L
@@ -227,7 +256,7 @@ class _QPMatrices:
         self.G = sp.vstack([-Acsr[self.ineq_lo], Acsr[self.ineq_hi]]).tocsc()   # G x <= h
         self.A_dense = self.A.toarray()
 
-    def h(self, lo, hi):
+    def h(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         return np.concatenate([-lo[self.ineq_lo], hi[self.ineq_hi]])
 
 
@@ -407,7 +436,7 @@ def plot_latency(runs: list[dict], step_ms: dict[int, np.ndarray], cpu_ms: dict[
 
 
 # ----------------------------------------------------------------------------- the benchmark
-def bench_mpc(cycle: str = "reference", horizons=(20, 50), preview: str = "predicted",
+def bench_mpc(cycle: str = "reference", horizons: Sequence[int] = (20, 50), preview: str = "predicted",
               terminal: str = "causal", repeats: int = 1, solvers: Sequence[str] = (),
               other_cycle: str = "us06_tracked", plot: Path | None = None,
               progress: Callable[[str], None] | None = None) -> dict:
@@ -492,6 +521,7 @@ def bench_mpc(cycle: str = "reference", horizons=(20, 50), preview: str = "predi
         for cyc in dict.fromkeys((cycle, other_cycle)):
             c = ctx if cyc == cycle else make_context(cyc)
             t = term if cyc == cycle else terminal_for(c, terminal, progress=progress)
+            objective: Objective
             for objective in ("paper", "fuel"):
                 note(f"solvers: capturing the QPs of {cyc} ({objective}, H=20)")
                 mpc, rec, _ = _closed_loop(c, 20, preview, t, objective)

@@ -33,7 +33,7 @@ from __future__ import annotations
 import logging
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -44,6 +44,9 @@ from emtmpc.messages import Command
 from emtmpc.model.emt import BATT_CHARGE, BATT_DISCHARGE, SOC_WINDOW, EMTModel, decision_grid
 from emtmpc.model.fast import FastGrid
 from emtmpc.resources import resolve
+
+if TYPE_CHECKING:
+    from emtmpc.control.base import Observation, Preview
 
 log = logging.getLogger(__name__)
 
@@ -142,7 +145,7 @@ class ECMSController:
                 ok = np.ones_like(ok)
         return int(np.argmin(np.where(ok, cost, np.inf))), r
 
-    def step(self, obs, preview) -> Command:
+    def step(self, obs: Observation, preview: Preview) -> Command:
         d, _ = self.decide(float(preview.v[0]), float(preview.force[0]), float(preview.p_c[0]),
                            float(obs.soc), float(preview.dt))
         return Command(w_e=float(self.grid.w_e[d]), t_e=float(self.grid.t_e[d]), source=self.source)

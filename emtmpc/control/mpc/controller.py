@@ -28,23 +28,45 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Protocol
 
 import numpy as np
 from pydantic import Field, model_validator
 
 from emtmpc.config import _Frozen, load_with_overrides
-from emtmpc.control.base import Command, Observation, Preview
+from emtmpc.control.base import Command, Controller, Observation, Preview
 from emtmpc.control.mpc.chainqp import ChainQP
 from emtmpc.control.mpc.command import CommandSelector
-from emtmpc.control.mpc.convexify import Convexifier, Objective, Stage0Points
+from emtmpc.control.mpc.convexify import Convexifier, Objective, QPData, Stage0Points
 from emtmpc.control.mpc.qp import QPLayout
-from emtmpc.control.mpc.qpsolve import ChainBackend, QPStage
+from emtmpc.control.mpc.qpsolve import ChainBackend, QPOutcome, QPStage
 from emtmpc.control.setup import ControllerSetup, CostToGoNeed, ECMSTuningNeed, Need, OracleDPNeed
 from emtmpc.interrupt import reraise_if_interrupted
 from emtmpc.resources import resolve
 
 log = logging.getLogger(__name__)
+
+
+class Terminal(Protocol):
+    """The SOC terminal cost the MPC convexifies (:mod:`~emtmpc.control.mpc.terminal`,
+    :class:`~emtmpc.control.mpc.price.PricedTerminal`): its values at the horizon's end."""
+
+    def values(self, k: int, horizon: int, pattern_end: int, socs: np.ndarray) -> np.ndarray: ...
+
+
+class QPSolve(Protocol):
+    """What the controller uses of its QP stage (:class:`~emtmpc.control.mpc.qpsolve.QPStage`;
+    a benchmark may put a recording wrapper in its place)."""
+
+    realtime: bool
+
+    @property
+    def solver(self) -> str: ...
+
+    @property
+    def refactorisations(self) -> int: ...
+
+    def solve(self, d: QPData) -> QPOutcome: ...
 
 
 class OSQPSettings(_Frozen):
@@ -128,12 +150,12 @@ class MPCController:
     (numpy model, :meth:`Convexifier.reference`) instead of the compiled pass.
     """
 
-    def __init__(self, ctx, cfg: MPCConfig, terminal, name: str = "mpc", *, fallback,
-                 objective: Objective = "paper", realtime: bool = False) -> None:
+    def __init__(self, setup: ControllerSetup, cfg: MPCConfig, terminal: Terminal, name: str = "mpc", *,
+                 fallback: Controller, objective: Objective = "paper", realtime: bool = False) -> None:
         self.name = name
         self.cfg = cfg
         self.objective = objective
-        self.model = ctx.model
+        self.model = setup.model
         self.terminal = terminal
         #: the controller node's one fallback policy (a RuleController), passed in, never loaded here
         self.fallback = fallback
@@ -141,13 +163,14 @@ class MPCController:
         ur = cfg.u_range_permille
         self.layout = QPLayout(H=H, M=M, MT=cfg.n_terminal_segments, b0=-ur, delta=2 * ur / M,
                                w_t=H * ur + 1.0, slack_lin=cfg.slack_penalty, reg=cfg.reg, reg_u=cfg.reg_u)
-        self.convexifier = Convexifier(ctx.model, ctx.vehicle_cfg.objective, ctx.pattern_cfg,
-                                       ctx.ahp_weights, cfg, self.layout, terminal, ctx.soc0, objective)
-        self.qp = QPStage(self.layout, cfg, cfg.solver, realtime=realtime)
+        self.convexifier = Convexifier(setup.model, setup.vehicle_cfg.objective, setup.pattern_cfg,
+                                       setup.ahp_weights, cfg, self.layout, terminal, setup.soc0, objective)
+        stage = QPStage(self.layout, cfg, cfg.solver, realtime=realtime)
+        self.qp: QPSolve = stage
         self.selector = CommandSelector(self.convexifier.w_cmd, self.convexifier.t_cmd)
         #: the chain solver whose W_0 the exact command uses (None: nearest vertex; OSQP has no
         #: W_0, so with solver = "osqp" the command is always the nearest vertex)
-        backend = self.qp.backend
+        backend = stage.backend
         self._chain: ChainQP | None = (backend.solver if cfg.command == "exact"
                                        and isinstance(backend, ChainBackend) else None)
         if cfg.command == "exact" and self._chain is None:
@@ -205,7 +228,7 @@ class MPCController:
     def _count(d: dict, key: str) -> None:
         d[key] = d.get(key, 0) + 1
 
-    def build_qp(self, k: int, soc: float, preview: Preview):
+    def build_qp(self, k: int, soc: float, preview: Preview) -> QPData:
         """The QP's data for step ``k`` at SOC ``soc``: the compiled pass, or with
         ``fast_model = false`` the reference path (then the stage-0 hull is taken by the
         reference path too)."""

@@ -18,7 +18,7 @@ from numba import njit
 
 
 @njit(cache=True)
-def lower_hull(x, y, x_tol=1e-9):
+def lower_hull(x: np.ndarray, y: np.ndarray, x_tol: float = 1e-9) -> np.ndarray:
     """Indices of the lower convex hull of points (x, y), by increasing x (monotone chain).
 
     Points whose x differ by at most ``x_tol`` count as one x and keep only the lowest y (two
@@ -50,7 +50,7 @@ def lower_hull(x, y, x_tol=1e-9):
     return hull[:m]
 
 
-def hull_at(xv, yv, b):
+def hull_at(xv: np.ndarray, yv: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Piecewise-linear hull through vertices (xv, yv) evaluated at breakpoints ``b``;
     extended linearly beyond the vertices with the end slopes (flat if one vertex)."""
     if xv.size == 1:
@@ -63,7 +63,7 @@ def hull_at(xv, yv, b):
     return out
 
 
-def clamp_slopes(slopes, breaks, u_lo, u_hi):
+def clamp_slopes(slopes: np.ndarray, breaks: np.ndarray, u_lo: np.ndarray, u_hi: np.ndarray) -> np.ndarray:
     """Replace the slopes of segments outside each row's feasible range [u_lo, u_hi] by the
     nearest in-range slope. Those segments are either always full or always empty, so their
     slope only shifts the objective by a constant; clamping keeps the slopes nondecreasing

@@ -29,10 +29,14 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Any
+from types import SimpleNamespace
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import scipy.sparse as sp
+
+if TYPE_CHECKING:
+    import cvxpy as cp
 
 log = logging.getLogger(__name__)
 
@@ -76,13 +80,13 @@ class QPLayout:
         return self.b0 + self.delta * np.arange(self.M + 1)
 
 
-def build_matrices(L: QPLayout):
+def build_matrices(L: QPLayout) -> sp.csc_matrix:
     """Constant A (CSC) and the sparsity pattern of P (upper-triangular diagonal)."""
     H, M, MT = L.H, L.M, L.MT
     rows, cols, vals = [], [], []
     r = 0
 
-    def add(row, col, val):
+    def add(row: int, col: int, val: float) -> None:
         rows.append(row)
         cols.append(col)
         vals.append(val)
@@ -102,10 +106,12 @@ def build_matrices(L: QPLayout):
         r += 1
     # Soft bounds: z_j + lo_j >= zmin ; z_j - hi_j <= zmax
     for j in range(H):
-        add(r, L.iz + j, 1.0), add(r, L.ilo + j, 1.0)
+        add(r, L.iz + j, 1.0)
+        add(r, L.ilo + j, 1.0)
         r += 1
     for j in range(H):
-        add(r, L.iz + j, 1.0), add(r, L.ihi + j, -1.0)
+        add(r, L.iz + j, 1.0)
+        add(r, L.ihi + j, -1.0)
         r += 1
     # Terminal: z_{H-1} - sum_m deltaT t_m = zT0
     add(r, L.iz + H - 1, 1.0)
@@ -131,7 +137,7 @@ def p_diagonal(L: QPLayout, c2: np.ndarray) -> np.ndarray:
 
 
 def vectors(L: QPLayout, slopes: np.ndarray, u_lo: np.ndarray, u_hi: np.ndarray, z_now: float,
-            z_min: float, z_max: float, t_slopes: np.ndarray):
+            z_min: float, z_max: float, t_slopes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """q, l, u of the QP for one step. ``slopes`` (H, M), ``t_slopes`` (MT,)."""
     H, M, MT = L.H, L.M, L.MT
     q = np.zeros(L.n)
@@ -163,14 +169,15 @@ class OSQPProblem:
         self.solver: Any = None
         self.refactorisations = 0
 
-    def _setup(self, d, q, lo, hi) -> None:
+    def _setup(self, d: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
         import osqp
 
         self.solver = osqp.OSQP()
         self.solver.setup(P=sp.diags(d, format="csc"), q=q, A=self.A, l=lo, u=hi, **self.settings)
         self._pdiag = d
 
-    def solve(self, c2, q, lo, hi):
+    def solve(self, c2: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> SimpleNamespace:
+        """One solve; OSQP's result (a SimpleNamespace: x, y, info)."""
         d = p_diagonal(self.L, c2)
         if self.solver is None:
             self._setup(d, q, lo, hi)
@@ -190,7 +197,7 @@ class OSQPProblem:
         self.solver.warm_start(x=np.zeros(self.L.n), y=np.zeros(self.A.shape[0]))
         self.solver.update_settings(rho=self.settings.get("rho", 0.1))
 
-    def warm_start(self, x, y=None) -> None:
+    def warm_start(self, x: np.ndarray, y: np.ndarray | None = None) -> None:
         if self.solver is None:
             return
         if y is None:
@@ -212,7 +219,7 @@ def row_groups(L: QPLayout) -> dict[str, np.ndarray]:
     return {"eq": eq, "ge": ge, "le": le, "box": box, "nonneg": nonneg}
 
 
-def cvxpy_problem(L: QPLayout):
+def cvxpy_problem(L: QPLayout) -> tuple[cp.Problem, dict[str, cp.Parameter], cp.Variable]:
     """The same QP in cvxpy with Parameters (DPP): (problem, params, x).
 
     Rows are grouped by kind so that no infinite bound appears (interior-point solvers such as
@@ -234,7 +241,8 @@ def cvxpy_problem(L: QPLayout):
     return cp.Problem(cp.Minimize(obj), cons), params, x
 
 
-def set_cvxpy_params(params, L: QPLayout, c2, q, lo, hi) -> None:
+def set_cvxpy_params(params: dict[str, cp.Parameter], L: QPLayout, c2: np.ndarray, q: np.ndarray,
+                     lo: np.ndarray, hi: np.ndarray) -> None:
     g = row_groups(L)
     params["pd"].value = p_diagonal(L, c2)
     params["q"].value = q
@@ -245,7 +253,7 @@ def set_cvxpy_params(params, L: QPLayout, c2, q, lo, hi) -> None:
     params["box_hi"].value = hi[g["box"]]
 
 
-def shift_solution(L: QPLayout, x: np.ndarray, y: np.ndarray):
+def shift_solution(L: QPLayout, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Primal/dual warm start for the next step: every per-step block moved one step earlier
     (the last step repeated); the terminal block kept."""
     xs = np.array(x, copy=True)

@@ -25,13 +25,16 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
 from emtmpc.control.mpc.chainqp import ChainQP
 from emtmpc.control.mpc.convexify import QPData
 from emtmpc.control.mpc.qp import OSQPProblem, QPLayout, shift_solution
+
+if TYPE_CHECKING:
+    from emtmpc.control.mpc.controller import MPCConfig
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +62,8 @@ class ChainBackend:
     def __init__(self, L: QPLayout) -> None:
         self.solver = ChainQP(L)
 
-    def solve(self, d: QPData):
+    def solve(self, d: QPData) -> tuple[np.ndarray | None, str | None, int, bool]:
+        """(x or None, failure kind or None, iterations, inexact)."""
         res = self.solver.solve(d.c2, d.q, d.l, d.u)
         return res.x, None if res.ok else res.status_name, 0, False
 
@@ -74,13 +78,14 @@ class OSQPBackend:
     name = "osqp"
     checks_finite = False
 
-    def __init__(self, L: QPLayout, settings: dict, policy) -> None:
+    def __init__(self, L: QPLayout, settings: dict[str, Any], policy: MPCConfig) -> None:
         self.L = L
         self.problem = OSQPProblem(L, settings)
         self.policy = policy
         self._y: np.ndarray | None = None
 
-    def solve(self, d: QPData):
+    def solve(self, d: QPData) -> tuple[np.ndarray | None, str | None, int, bool]:
+        """(x or None, failure kind or None, iterations, inexact)."""
         import osqp
 
         res = self.problem.solve(d.c2, d.q, d.l, d.u)
@@ -121,7 +126,7 @@ class QPStage:
     does ``time_budget_ms`` act, as a failure of a solve that took longer and as OSQP's
     ``time_limit``. ``clock`` is the wall clock the budget is measured with."""
 
-    def __init__(self, L: QPLayout, cfg, solver: Solver = "chain", realtime: bool = False,
+    def __init__(self, L: QPLayout, cfg: MPCConfig, solver: Solver = "chain", realtime: bool = False,
                  clock: Callable[[], float] = time.perf_counter) -> None:
         self.L = L
         self.cfg = cfg
@@ -164,7 +169,7 @@ class QPStage:
             bad = "nan"
         if bad is None and self.realtime and dt * 1e3 > self.cfg.time_budget_ms:
             bad = "time"
-        if bad is None:
+        if bad is None and x is not None:    # (x None has bad = "nan" above)
             self.backend.accepted(x)
             return QPOutcome(x, None, iters, dt, inexact)
         self.backend.failed()
