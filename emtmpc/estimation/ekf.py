@@ -44,8 +44,9 @@ from __future__ import annotations
 import bisect
 import logging
 import math
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
@@ -99,7 +100,7 @@ class _Table:
 
     __slots__ = ("fp", "n", "slopes", "xp")
 
-    def __init__(self, xp, fp, scale: float = 1.0) -> None:
+    def __init__(self, xp: np.ndarray, fp: np.ndarray, scale: float = 1.0) -> None:
         self.xp = [float(v) for v in xp]
         self.fp = [float(v) * scale for v in fp]
         self.slopes = [(self.fp[k + 1] - self.fp[k]) / (self.xp[k + 1] - self.xp[k])
@@ -333,11 +334,14 @@ class _ZohEKF(ExtendedKalmanFilter):
         self._dt = 1.0
         self.z = np.full((1, 1), np.nan)
 
-    def predict_x(self, u=0):
+    def predict_x(self, u: float = 0) -> None:
         x = self.x
         x[0, 0], x[1, 0], x[2, 0] = self._model.fx(x[0, 0], x[1, 0], x[2, 0], float(u), self._dt)
 
-    def update(self, z, HJacobian, Hx, R=None, args=(), hx_args=(), residual=np.subtract):
+    def update(self, z: np.ndarray | float | None, HJacobian: Callable[..., np.ndarray],
+               Hx: Callable[..., np.ndarray], R: np.ndarray | float | None = None,
+               args: Any = (), hx_args: Any = (),     # filterpy: a tuple of extra arguments, or one
+               residual: Callable[[np.ndarray, np.ndarray], np.ndarray] = np.subtract) -> None:
         """filterpy's ``update`` specialised to one scalar measurement.
 
         The same equations and the same side effects (``y``, ``S``, ``SI``, ``K``, ``z``,
