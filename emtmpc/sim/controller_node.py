@@ -22,7 +22,7 @@ import logging
 import math
 import time
 from dataclasses import replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -37,6 +37,9 @@ from emtmpc.messages import Command, ControllerDiag, PlantStatus
 from emtmpc.patterns import CausalClassifier, classify_offline
 from emtmpc.units import M_S_TO_KMH
 
+if TYPE_CHECKING:
+    from emtmpc.config import PatternConfig
+
 log = logging.getLogger(__name__)
 
 PREVIEWS = ("perfect", "predicted")
@@ -47,7 +50,7 @@ _FIELDS = ("v", "a", "f", "grade_pct", "p_c", "force", "p_d")
 class _History:
     """The demands received so far, as growing :class:`Stages` (views, no copy per step)."""
 
-    def __init__(self, dt: float, pattern_cfg) -> None:
+    def __init__(self, dt: float, pattern_cfg: PatternConfig) -> None:
         self.dt = dt
         self.pattern_cfg = pattern_cfg
         self.n = 0

@@ -93,11 +93,11 @@ def _convergence_time(t: np.ndarray, err: np.ndarray, err0: float, band: float) 
     return None if last == err.size - 1 else float(t[last + 1])
 
 
-def run_estimation(profile, battery: Battery, cfg: EstimatorConfig, *,
+def run_estimation(profile: np.ndarray, battery: Battery, cfg: EstimatorConfig, *,
                    quantity: Literal["power", "current"] = "power", kind: str = "ekf",
                    soc0_true: float | None = None, soc0_error: float = 0.1,
                    bias_a: float | None = None, dt: float = 1.0, seed: int = 0,
-                   settle_s: float = SETTLE_S, drop_mask=None) -> dict[str, Any]:
+                   settle_s: float = SETTLE_S, drop_mask: np.ndarray | None = None) -> dict[str, Any]:
     """Simulate the RC battery over ``profile``, measure it, filter it, and score the filter.
 
     ``soc0_error`` is the error of the filter's initial guess (guess = true + error);

@@ -10,9 +10,12 @@ links live in :mod:`hil`.
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 from emtmpc.messages import ControlReply, PlantStatus
+
+if TYPE_CHECKING:
+    from emtmpc.sim.controller_node import ControllerNode
 
 
 @runtime_checkable
@@ -31,7 +34,7 @@ class InProcessLink:
 
     name = "inproc"
 
-    def __init__(self, node) -> None:
+    def __init__(self, node: ControllerNode) -> None:
         self.node = node
 
     def exchange(self, status: PlantStatus) -> ControlReply:

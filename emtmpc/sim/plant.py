@@ -56,6 +56,7 @@ from emtmpc.model.emt import EMTModel, OperatingPoint, reasons
 
 if TYPE_CHECKING:              # the spec's type only: the plant side must not reach the spec's
     from emtmpc.sim.spec import PlantTruth  # strategy registry at run time
+    from emtmpc.units import Floats
 
 log = logging.getLogger(__name__)
 
@@ -175,7 +176,7 @@ class Plant:
             return eng.w_min, eng.w_max
         return lo, hi
 
-    def torque_cap(self, w_e, v):
+    def torque_cap(self, w_e: Floats, v: Floats) -> np.ndarray:
         """Largest engine torque [N*m] at ``w_e`` within full load and machine A's envelope."""
         m = self.model
         pg, ma = m.planetary, m.machine_a

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -29,6 +30,9 @@ from emtmpc.context import StrategyContext
 from emtmpc.messages import Command, DriverDemand, PlantStatus
 from emtmpc.sim.plant import NUMERIC_FIELDS, Plant, PlantOptions
 from emtmpc.units import rpm_to_rad_s
+
+if TYPE_CHECKING:
+    from emtmpc.estimation.sensors import BatterySensors
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +56,7 @@ class PlantNode:
     """``reset() -> status of stage 0``; ``apply(command) -> status of the next stage or None``."""
 
     def __init__(self, ctx: StrategyContext, options: PlantOptions, *, soc0: float | None = None,
-                 sensors=None, send_soc_true: bool = False, hold_stages: int = 2,
+                 sensors: BatterySensors | None = None, send_soc_true: bool = False, hold_stages: int = 2,
                  safe_speed_rpm: float = 3000.0, reported_p_c: np.ndarray | None = None,
                  soc_sensor_bias: float = 0.0) -> None:
         self.ctx = ctx
