@@ -29,7 +29,7 @@ import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 from pydantic import Field, ValidationError, model_validator
@@ -38,6 +38,9 @@ from emtmpc.config import _Frozen, format_validation, read_toml
 from emtmpc.errors import ConfigError
 from emtmpc.sim.spec import PlantTruth
 from emtmpc.sweep.spec import Sweep, expand
+
+if TYPE_CHECKING:
+    import plotly.graph_objects as go
 
 log = logging.getLogger(__name__)
 
@@ -348,7 +351,7 @@ def heatmap_png(doc: dict[str, Any], path: Path) -> Path:
     return out
 
 
-def heatmap_figure(doc: dict[str, Any]):
+def heatmap_figure(doc: dict[str, Any]) -> go.Figure:
     """The matrix as a plotly heatmap (the HTML report's figure): the number is the gap, the
     colour what the mismatch costs (:func:`_shade`); hover gives both."""
     import plotly.graph_objects as go

@@ -11,10 +11,14 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Literal, TextIO
+from typing import TYPE_CHECKING, Any, Literal, TextIO
 
 import numpy as np
 import typer
+
+if TYPE_CHECKING:
+    from rich.console import Console
+    from rich.table import Table
 
 
 def _default(o: Any) -> Any:
@@ -276,7 +280,7 @@ def _width_of(renderable) -> int:
 
 
 def choose_layout(title: str | None, headers: Sequence[str], rows: Sequence[Sequence[str]],
-                  width: int | None, right: Sequence[bool] | None = None):
+                  width: int | None, right: Sequence[bool] | None = None) -> tuple[Layout, Table, int]:
     """The first of :data:`LAYOUTS` whose natural width fits ``width`` (``None``: no limit),
     with its renderable and that width; the vertical layout when nothing fits."""
     right = list(right) if right is not None else [False] + [True] * (len(headers) - 1)
@@ -289,7 +293,8 @@ def choose_layout(title: str | None, headers: Sequence[str], rows: Sequence[Sequ
 
 
 def print_table(headers: Sequence[str], rows: Iterable[Sequence[str]], *, title: str | None = None,
-                right: Sequence[bool] | None = None, console=None, width: int | None = None) -> Layout:
+                right: Sequence[bool] | None = None, console: Console | None = None,
+                width: int | None = None) -> Layout:
     """Print a table of preformatted cells that fits the console: the wide layout when it fits,
     else wrapped headers and tight padding, else entities as columns (transposed), else one
     key/value block per row. Cells are never cut: no "…" in a number.

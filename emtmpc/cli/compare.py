@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 
@@ -20,6 +20,9 @@ from emtmpc.cli._common import OutputFolder, ProgressReporter, check_out_file, d
 from emtmpc.errors import ConfigError, EmtError
 from emtmpc.io import write_atomic
 from emtmpc.provenance import display_path, provenance
+
+if TYPE_CHECKING:
+    from emtmpc.sim.spec import RunSpec
 
 #: strategies run by default, in this order, when their modules are importable
 DEFAULT_STRATEGIES = ("dp", "mpc", "mpc-oracle", "ecms", "rule", "rule-paper")
@@ -86,7 +89,7 @@ def _check_choice(option: str, value: str, allowed: tuple[str, ...]) -> str:
 PLANT_KEYS = ("engine_lag", "rc_battery", "sensor_noise")
 
 
-def build_spec(spec_file: Path | None = None, **options: Any):
+def build_spec(spec_file: Path | None = None, **options: Any) -> RunSpec:
     """The RunSpec of the CLI options: the spec file's (if any), then every option the user
     gave (None: not given) on top. Errors name what the user wrote: the spec file and its
     dotted key (its overrides of the MPC, vehicle and DP files checked here, before any work),
@@ -402,9 +405,9 @@ def simulate_command(
         write_atomic(check_out_file("--write-spec", write_spec), spec.to_toml())
     with ProgressReporter() as bar:
         res = simulate(spec, make_link=make_link, progress=bar.task(f"{spec.label} [stages]", 0))
-    doc = {"cycle": res.cycle, "vehicle": res.vehicle, "strategy": spec.label, "link": link,
-           "spec": spec.to_dict(), "spec_hash": spec.spec_hash(),
-           "options": dict(res.options), "metrics": res.metrics}
+    doc: dict[str, Any] = {"cycle": res.cycle, "vehicle": res.vehicle, "strategy": spec.label, "link": link,
+                           "spec": spec.to_dict(), "spec_hash": spec.spec_hash(),
+                           "options": dict(res.options), "metrics": res.metrics}
     if as_json:
         typer.echo(dumps(doc))
         return

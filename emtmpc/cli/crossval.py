@@ -12,6 +12,7 @@ a terminal cost (``mpc-no-terminal``) and greedy (horizon 1, no terminal cost,
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -58,7 +59,7 @@ def training_set(test: str | Path, pool: list[str] | None = None) -> list[tuple[
             if (h := content_hash(n)) != test_hash and not overlaps(make_context(n).stages, test_stages)]
 
 
-def crossval(cycles: list[str], objective: str = "paper", progress=None,
+def crossval(cycles: list[str], objective: str = "paper", progress: Callable[[str], None] | None = None,
              soc0: float | None = None, strategies: tuple[str, ...] | None = None,
              pool: list[str] | None = None) -> dict[str, Any]:
     """The leave-one-out comparison on ``cycles``: every run at ``soc0`` (default the vehicle's);

@@ -29,12 +29,15 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from emtmpc.errors import EmtError
 from emtmpc.interrupt import reraise_if_interrupted
 from emtmpc.sweep.spec import Sweep, SweepRun, code_version, input_hashes
 from emtmpc.sweep.table import FORMAT, RunStore, build_rows, runs_dir, write_table
+
+if TYPE_CHECKING:
+    from distributed import Client
 
 log = logging.getLogger(__name__)
 
@@ -218,7 +221,7 @@ class DaskPool:
     kind = "dask"
     threads = 1
 
-    def __init__(self, address: str | None = None, *, client=None, connect_timeout_s: float = 30.0,
+    def __init__(self, address: str | None = None, *, client: Client | None = None, connect_timeout_s: float = 30.0,
                  wait_workers_s: float = 60.0) -> None:
         from distributed import Client
 
@@ -234,7 +237,9 @@ class DaskPool:
             client.wait_for_workers(1, timeout=wait_workers_s)
         except (TimeoutError, OSError):
             self.close()
-            raise EmtError(f"--scheduler {address or client.scheduler.address}: no worker joined "
+            sched = client.scheduler
+            where = address or (sched.address if sched is not None else "(the client's scheduler)")
+            raise EmtError(f"--scheduler {where}: no worker joined "
                            f"within {wait_workers_s:.0f} s (start one: dask worker ADDRESS)") from None
 
     @property
@@ -320,7 +325,7 @@ class SweepSummary:
         return d
 
 
-def run_sweep(sweep: Sweep, table: Path, executor, *, retry_failed: bool = False,
+def run_sweep(sweep: Sweep, table: Path, executor: LocalPool | DaskPool, *, retry_failed: bool = False,
               progress: Callable[[SweepProgress], None] | None = None,
               table_every_s: float = 30.0) -> SweepSummary:
     """Run every run of ``sweep`` without a record on ``executor``; write the table to ``table``.
