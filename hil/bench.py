@@ -19,17 +19,20 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from emtmpc.errors import CANError
 from hil.process import ControllerLost, RunOptions, run_hil
 
+if TYPE_CHECKING:
+    from emtmpc.sim.spec import RunSpec
+
 log = logging.getLogger(__name__)
 
 
-def truncated_cycle(spec, stages: int, folder: Path) -> Path:
+def truncated_cycle(spec: RunSpec, stages: int, folder: Path) -> Path:
     """The first ``stages`` stages of the spec's cycle, as a cycle CSV in ``folder``."""
     from emtmpc.resources import resolve
 
@@ -44,7 +47,7 @@ def truncated_cycle(spec, stages: int, folder: Path) -> Path:
     return out
 
 
-def run_bench(spec, *, child: list[str], stages: int = 1200,
+def run_bench(spec: RunSpec, *, child: list[str], stages: int = 1200,
               periods_ms: tuple[float, ...] = (100.0, 50.0, 20.0), transport: str = "remote",
               png: Path | None = None, note: Callable[[str], None] = log.info,
               auth: bool = True) -> dict[str, Any]:

@@ -114,7 +114,7 @@ def load_database(path: str | Path = "emt") -> Database:
 
 #: what every protected message must declare as a message attribute (tools read these):
 #: name -> the value it must have (None: any positive number)
-def required_attributes(m) -> dict[str, object]:
+def required_attributes(m: cantools.database.can.Message) -> dict[str, object]:
     sender = m.senders[0] if m.senders else "?"
     return {"GenMsgCycleTime": None, "GenMsgTimeoutTime": None, "E2EProfile": "P01",
             "E2EDataId": m.frame_id, "E2ECrcStartBit": 0, "E2ECounterStartBit": 8,

@@ -18,7 +18,9 @@ from __future__ import annotations
 import logging
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import can
 
@@ -28,6 +30,9 @@ from hil.codec import Codec
 from hil.dbc import EMS, PLANT
 from hil.endpoints import ControllerEndpoint, PlantEndpoint
 from hil.transport import BusPort
+
+if TYPE_CHECKING:
+    from emtmpc.sim.controller_node import ControllerNode
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +48,7 @@ class DbcLink:
 
     name = "dbc"
 
-    def __init__(self, node, *, spec_hash: int = 0) -> None:
+    def __init__(self, node: ControllerNode, *, spec_hash: int = 0) -> None:
         self.plant = PlantEndpoint(Codec(sender=PLANT), spec_hash)
         self.controller = ControllerEndpoint(node, Codec(sender=EMS), spec_hash,
                                              send_now=self.plant.on_frame)
@@ -68,7 +73,7 @@ class DbcLink:
         return None
 
 
-def make_dbc_link(controller_node) -> DbcLink:
+def make_dbc_link(controller_node: ControllerNode) -> DbcLink:
     """The ``dbc`` link around an in-process controller node (``emt simulate --link dbc``)."""
     return DbcLink(controller_node)
 
@@ -141,7 +146,7 @@ class CanLink:
         self.plant_stops = 0
 
     # ------------------------------------------------------------------ start and end
-    def start(self, *, timeout_s: float = 300.0, clients=None, min_clients: int = 0,
+    def start(self, *, timeout_s: float = 300.0, clients: Callable[[], int] | None = None, min_clients: int = 0,
               heartbeat_s: float = 0.1) -> None:
         """Wait for the controller's EMS_Alive (and, through ``clients()``, for ``min_clients``
         hub clients: late clients miss frames), then announce the run."""

@@ -13,7 +13,8 @@ from __future__ import annotations
 import logging
 import threading
 from collections import Counter
-from typing import Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
 from emtmpc.errors import CANError
 from emtmpc.messages import ControlReply, PlantStatus
@@ -26,13 +27,16 @@ from hil.secoc import SecOC
 from hil.serve import ServeStats, serve
 from hil.transport import BusConfig, Hub, new_virtual_channel, open_bus
 
+if TYPE_CHECKING:
+    from emtmpc.sim.controller_node import ControllerNode
+
 log = logging.getLogger(__name__)
 
 
 class LocalCanLink:
     """The CAN link with the controller node served from a thread of this process."""
 
-    def __init__(self, node, transport: str = "virtual", *, clock: Lockstep | Realtime | None = None,
+    def __init__(self, node: ControllerNode, transport: str = "virtual", *, clock: Lockstep | Realtime | None = None,
                  spec_hash: int = 0, channel: str | None = None, faults: FaultProfile | None = None,
                  n_stages: int | None = None, start_timeout_s: float = 30.0,
                  key: bytes | None = None) -> None:
@@ -87,9 +91,10 @@ class LocalCanLink:
             raise CANError(f"controller node failed: {self.error!r}") from self.error
         if not self._started:
             self._started = True
+            hub = self.hub
             self.link.start(timeout_s=self._start_timeout_s,
-                            clients=(lambda: self.hub.clients) if self.hub else None,
-                            min_clients=1 if self.hub else 0)
+                            clients=(lambda: hub.clients) if hub else None,
+                            min_clients=1 if hub else 0)
         return self.link.exchange(status)
 
     def close(self) -> None:
@@ -130,8 +135,8 @@ class LocalCanLink:
                 "session_rejected": dict(self.controller.session.counts + self.plant.session.counts)}
 
 
-def can_link_factory(transport: str = "virtual", **kwargs: Any):
+def can_link_factory(transport: str = "virtual", **kwargs: Any) -> Callable[[ControllerNode], LocalCanLink]:
     """``make_link`` for :func:`emtmpc.sim.loop.simulate`: a :class:`LocalCanLink`."""
-    def make(node) -> LocalCanLink:
+    def make(node: ControllerNode) -> LocalCanLink:
         return LocalCanLink(node, transport, **kwargs)
     return make

@@ -28,7 +28,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -43,6 +43,10 @@ from hil.record import BusRecorder, check_log_path, log_summary
 from hil.secoc import AUTH_OFF, SecOC, new_key, write_key
 from hil.serve import serve
 from hil.transport import BusConfig, Hub, new_virtual_channel, open_bus
+
+if TYPE_CHECKING:
+    from emtmpc.sim.controller_node import ControllerNode
+    from emtmpc.sim.spec import RunSpec
 
 log = logging.getLogger(__name__)
 
@@ -133,7 +137,7 @@ class ControllerLost(CANError):
     exit_code = 4
 
 
-def plant_main(spec, opts: PlantOptions, progress: Progress | None = None,
+def plant_main(spec: RunSpec, opts: PlantOptions, progress: Progress | None = None,
                on_hub: Callable[[Hub], None] | None = None) -> dict[str, Any]:
     """Run the plant node of ``spec`` on a bus; the plant's report (metrics and HIL figures)."""
     from emtmpc.sim.build import build_context, build_plant_node
@@ -235,7 +239,7 @@ class ControllerOptions:
     setup_file: Path | None = None
 
 
-def warm_up(node, steps: int = 3) -> float:
+def warm_up(node: ControllerNode, steps: int = 3) -> float:
     """A few steps on a made-up driving status, then reset; the wall time it took [s].
 
     The strategy's one-off costs (compiled code, the QP solver's set-up) are then paid before
@@ -257,7 +261,7 @@ def warm_up(node, steps: int = 3) -> float:
     return time.perf_counter() - t0
 
 
-def controller_main(spec, opts: ControllerOptions,
+def controller_main(spec: RunSpec, opts: ControllerOptions,
                     stop: threading.Event | None = None) -> dict[str, Any]:
     """Run the controller node of ``spec`` on a bus until the plant ends the run; its report."""
     from emtmpc.sim.build import build_context, build_setup, controller_node_from_setup, read_controller_setup
@@ -394,7 +398,7 @@ class RunOptions:
     auth: bool = True                   # SecOC with a key drawn for this run (hil.secoc)
 
 
-def run_hil(spec, opts: RunOptions, child: list[str], progress: Progress | None = None,
+def run_hil(spec: RunSpec, opts: RunOptions, child: list[str], progress: Progress | None = None,
             keep: Path | None = None) -> dict[str, Any]:
     """Run ``spec`` as HIL: bus and both nodes, then the merged document.
 

@@ -16,8 +16,9 @@ interrupted and the replay says so (``emt hil replay`` exits 3).
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import can
 
@@ -25,6 +26,9 @@ from emtmpc.errors import CANError
 from hil.codec import RUN_STATES, Codec, spec_hash28
 from hil.dbc import COMMAND, EMS, PLANT, RUN, crc_ok, load_database
 from hil.endpoints import ControllerEndpoint
+
+if TYPE_CHECKING:
+    from emtmpc.sim.spec import RunSpec
 from hil.faults import FaultProfile, TxFaults
 from hil.secoc import SecOC, load_key
 
@@ -54,8 +58,9 @@ def logged_spec_hash(frames: list[can.Message]) -> int | None:
     return None
 
 
-def replay(path: str | Path, spec, profile: FaultProfile | None = None,
-           progress=None, key_file: str | Path | None = None) -> dict[str, Any]:
+def replay(path: str | Path, spec: RunSpec, profile: FaultProfile | None = None,
+           progress: Callable[[int, int], None] | None = None, key_file: str | Path | None = None,
+           ) -> dict[str, Any]:
     """Feed the PLANT frames of the log at ``path`` to the controller node of ``spec``."""
     from emtmpc.sim.build import build_context, build_controller_node
 
