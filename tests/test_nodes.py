@@ -174,4 +174,4 @@ def test_node_step_contract_by_hand(short):
         assert isinstance(cmd, Command) and cmd.k == status.k
         assert math.isfinite(cmd.w_e) and math.isfinite(cmd.t_e)
         assert node.last_diag is not None and node.last_diag.k == status.k
-        status = plant.apply(cmd)
+        status = plant.step(cmd)

@@ -155,7 +155,7 @@ def test_the_status_reports_the_announced_electric_load_and_the_biased_soc_senso
     while status is not None:
         seen_p_c.append(status.demand.p_c)
         soc_err.append(status.soc_true - plant.plant.soc)
-        status = plant.apply(node.step(status))
+        status = plant.step(node.step(status))
     np.testing.assert_array_equal(seen_p_c, p_c_file)                    # the announced load
     # what the plant drew: 1.2 x the file's; 1e-12: one multiply's round-off
     np.testing.assert_allclose(plant.record.plant["p_c"], 1.2 * p_c_file, rtol=1e-12)

@@ -6,7 +6,7 @@
     status = plant.reset()
     while status is not None:
         reply  = link.exchange(status)        # controller node: estimator, classifier, preview,
-        status = plant.apply(reply.command)   # strategy, fallback -> command (+ diagnostics)
+        status = plant.step(reply.command)    # strategy, fallback -> command (+ diagnostics)
 
 :func:`simulate` runs one :class:`~emtmpc.sim.spec.RunSpec`: it builds both nodes, joins them
 with the in-process link (or the link ``make_link`` builds around the controller node: the
@@ -49,7 +49,7 @@ def run_loop(plant: PlantNode, link: Link, progress: Progress | None = None) -> 
     while status is not None:
         reply = link.exchange(status)
         diags.append(reply.diag)
-        status = plant.apply(reply.command)
+        status = plant.step(reply.command)
         if progress is not None:
             progress(len(diags), n)
     return diags

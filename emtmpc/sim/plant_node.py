@@ -5,7 +5,7 @@ sensors and driver interface give an ECU, and takes a :class:`~emtmpc.messages.C
 keeps the truth record (every plant quantity of every stage) for the metrics; nothing of it
 crosses the link.
 
-When no valid command arrives (``apply(None)``: a deadline miss or a lost frame under a CAN
+When no valid command arrives (``step(None)``: a deadline miss or a lost frame under a CAN
 link), the plant applies its own safe policy and counts it: the last command is held for
 ``hold_stages`` stages, then the engine runs at ``safe_speed_rpm`` with the largest torque the
 plant allows there (the plant's projection keeps the point feasible). The in-process link never
@@ -53,7 +53,8 @@ class TruthRecord:
 
 
 class PlantNode:
-    """``reset() -> status of stage 0``; ``apply(command) -> status of the next stage or None``."""
+    """``reset() -> status of stage 0``; ``step(command) -> status of the next stage or None``
+    (the controller node's shape the other way round: one message in, one out)."""
 
     def __init__(self, ctx: StrategyContext, options: PlantOptions, *, soc0: float | None = None,
                  sensors: BatterySensors | None = None, send_soc_true: bool = False, hold_stages: int = 2,
@@ -110,7 +111,7 @@ class PlantNode:
                            demand=demand,
                            soc_true=self.plant.soc + self.soc_sensor_bias if self.send_soc_true else None)
 
-    def apply(self, command: Command | None) -> PlantStatus | None:
+    def step(self, command: Command | None) -> PlantStatus | None:
         """Run the current stage with ``command`` (None: no valid command arrived in time)."""
         k, s, rec = self.k, self.stages, self.record
         if command is None:
