@@ -26,6 +26,18 @@ EXCLUDED = {
     "emtmpc/control/mpc/envelope_batch.py",
 }
 
+# Outside this branch's scope (another helper rewrites these files): annotated by the lead when
+# merging. An entry here that is annotated fails the test, so the list can only shrink.
+PENDING = {
+    "emtmpc/calibration/accounting.py:value_from_solution",
+    "emtmpc/calibration/accounting.py:charge_value",
+    "emtmpc/calibration/accounting.py:lossless_floor_g",
+    "emtmpc/calibration/accounting.py:best_bsfc_g_per_kwh",
+    "emtmpc/calibration/accounting.py:dp_rollout",
+    "emtmpc/calibration/accounting.py:dp_reference",
+    "emtmpc/control/mpc/price.py:__init__",
+}
+
 _Func = ast.FunctionDef | ast.AsyncFunctionDef
 
 
@@ -76,9 +88,17 @@ def unannotated(root: Path = ROOT) -> list[str]:
     return out
 
 
+def _file_function(line: str) -> str:
+    path, _, func, _ = line.split(":", 3)
+    return f"{path}:{func}"
+
+
 def test_every_public_function_is_annotated():
-    bad = unannotated()
+    found = unannotated()
+    bad = [line for line in found if _file_function(line) not in PENDING]
     assert not bad, f"{len(bad)} public functions lack annotations:\n" + "\n".join(bad)
+    stale = PENDING - {_file_function(line) for line in found}
+    assert not stale, f"annotated now, remove from PENDING: {sorted(stale)}"
 
 
 def test_the_check_finds_what_it_should(tmp_path):
