@@ -15,6 +15,7 @@ import logging
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import can
 
@@ -25,6 +26,9 @@ from hil.dbc import ALIVE, CLOCK, COMMAND, DIAG, EMS, PLANT, RUN
 from hil.faults import TxFaults
 from hil.ratelog import RateLimited
 from hil.receive import Receiver
+
+if TYPE_CHECKING:
+    from emtmpc.sim.controller_node import ControllerNode
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +47,7 @@ def _check_hash(what: str, theirs: int, ours: int) -> None:
 class ControllerEndpoint:
     """The EMS side: ``on_frame(msg) -> frames to send`` (see the module docstring)."""
 
-    node: object                       # the controller node: reset(), step(status), last_diag
+    node: ControllerNode               # reset(), step(status), last_diag
     codec: Codec
     spec_hash: int
     faults: TxFaults | None = None
@@ -209,8 +213,8 @@ class ControllerEndpoint:
         status = self.codec.status_from(self._parts, clock)
         if self.send_now is not None:    # "working on stage k": a lockstep plant waits longer
             self.send_now(self.alive_frame("running", k))
-        command = self.node.step(status)                    # type: ignore[attr-defined]
-        diag = self.node.last_diag                          # type: ignore[attr-defined]
+        command = self.node.step(status)
+        diag = self.node.last_diag
         self.closed = k
         self.answered += 1
         self._last_cmd, self._last_diag = command, diag
@@ -244,7 +248,7 @@ class ControllerEndpoint:
         self._down_until = None
         self.boot = (self.boot + 1) % 16
         self.restarts += 1
-        self.node.reset()                                   # type: ignore[attr-defined]
+        self.node.reset()
         self.codec.restart()
         self.rx.reset()
         if self.faults is not None:

@@ -111,6 +111,6 @@ def _answer(port: BusPort, ep: ControllerEndpoint, msg, stats: ServeStats, clock
             t_out = time.perf_counter()
     if msg.arbitration_id == clock_id and ep.answered > answered and t_out is not None:
         stats.stage.append(ep.closed)
-        diag = ep.node.last_diag          # type: ignore[attr-defined]
+        diag = ep.node.last_diag
         stats.step_time_s.append(float(diag.step_time_s) if diag else float("nan"))
         stats.processing_s.append(t_out - t_in)
