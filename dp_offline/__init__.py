@@ -1,15 +1,17 @@
 """dp_offline: the paper's dynamic programming (§5) — the benchmark every strategy is measured
 against and the source of the MPC's SOC cost-to-go."""
 
-# emtmpc first: it points NUMBA_CACHE_DIR at the user's cache folder before numba is imported
+from __future__ import annotations
+
 from typing import TYPE_CHECKING
 
+# emtmpc first: it points NUMBA_CACHE_DIR at the user's cache folder before numba is imported
 import emtmpc  # noqa: F401
 from dp_offline.solver import DPProblem, DPSettings, DPSolution, build_problem, solve
-from emtmpc.progress import Update
 
 if TYPE_CHECKING:
     from emtmpc.context import StrategyContext
+    from emtmpc.progress import Update
 
 __all__ = ["DPProblem", "DPSettings", "DPSolution", "build_problem", "run", "solve"]
 

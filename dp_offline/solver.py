@@ -36,11 +36,11 @@ from emtmpc.config import _Frozen, format_validation
 from emtmpc.errors import ConfigError
 from emtmpc.model.emt import BATT_DISCHARGE, SOC_WINDOW, EMTModel, decision_grid
 from emtmpc.objectives import j1_max
-from emtmpc.progress import Update
 
 if TYPE_CHECKING:
     from emtmpc.config import Objective
     from emtmpc.cycles import Stages
+    from emtmpc.progress import Update
 
 log = logging.getLogger(__name__)
 
