@@ -1,17 +1,26 @@
 """dp_offline: the paper's dynamic programming (§5) — the benchmark every strategy is measured
 against and the source of the MPC's SOC cost-to-go."""
 
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
 # emtmpc first: it points NUMBA_CACHE_DIR at the user's cache folder before numba is imported
 import emtmpc  # noqa: F401
 from dp_offline.solver import DPProblem, DPSettings, DPSolution, build_problem, solve
 
+if TYPE_CHECKING:
+    from emtmpc.context import StrategyContext
+    from emtmpc.progress import Update
+
 __all__ = ["DPProblem", "DPSettings", "DPSolution", "build_problem", "run", "solve"]
 
 
-_MEMO: dict = {}
+_MEMO: dict[tuple[str, str, str | None, DPSettings], DPSolution] = {}
 
 
-def run(ctx, settings: DPSettings | None = None, progress=None):
+def run(ctx: StrategyContext, settings: DPSettings | None = None, progress: Update | None = None,
+        ) -> DPSolution:
     """Build and solve the DP for a :class:`~emtmpc.context.StrategyContext`.
 
     Solutions are memoised per process by (vehicle, cycle, weights) hashes and settings, so a

@@ -28,7 +28,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -43,6 +43,10 @@ from hil.record import BusRecorder, check_log_path, log_summary
 from hil.secoc import AUTH_OFF, SecOC, new_key, write_key
 from hil.serve import await_run_info, serve
 from hil.transport import BusConfig, Hub, new_virtual_channel, open_bus
+
+if TYPE_CHECKING:
+    from emtmpc.sim.controller_node import ControllerNode
+    from emtmpc.sim.spec import RunSpec
 
 log = logging.getLogger(__name__)
 
@@ -133,7 +137,7 @@ class ControllerLost(CANError):
     exit_code = 4
 
 
-def plant_main(spec, opts: PlantOptions, progress: Progress | None = None,
+def plant_main(spec: RunSpec, opts: PlantOptions, progress: Progress | None = None,
                on_hub: Callable[[Hub], None] | None = None) -> dict[str, Any]:
     """Run the plant node of ``spec`` on a bus; the plant's report (metrics and HIL figures)."""
     from emtmpc.sim.build import build_context, build_plant_node
@@ -236,7 +240,7 @@ class ControllerOptions:
     setup_file: Path | None = None
 
 
-def warm_up(node, steps: int = 3) -> float:
+def warm_up(node: ControllerNode, steps: int = 3) -> float:
     """A few steps on a made-up driving status, then reset; the wall time it took [s].
 
     The strategy's one-off costs (compiled code, the QP solver's set-up) are then paid before
@@ -258,7 +262,7 @@ def warm_up(node, steps: int = 3) -> float:
     return time.perf_counter() - t0
 
 
-def check_setup_free(spec) -> None:
+def check_setup_free(spec: RunSpec) -> None:
     """A controller without a prepared setup (``emt hil controller`` without ``--setup``) builds
     its setup from the spec's configuration files and the run's length from PLANT_RunInfo: only
     for a strategy that declares no calibration and no oracle input. Otherwise one ConfigError
@@ -278,7 +282,7 @@ def check_setup_free(spec) -> None:
                           f"cycle file)")
 
 
-def controller_main(spec, opts: ControllerOptions,
+def controller_main(spec: RunSpec, opts: ControllerOptions,
                     stop: threading.Event | None = None) -> dict[str, Any]:
     """Run the controller node of ``spec`` on a bus until the plant ends the run; its report.
 
@@ -287,7 +291,6 @@ def controller_main(spec, opts: ControllerOptions,
     from the spec's configuration files with the run's length and stage time that the plant
     announces in PLANT_RunInfo (:func:`check_setup_free`)."""
     from emtmpc.sim.build import controller_node_from_setup, read_controller_setup, setup_from_spec
-    from emtmpc.sim.controller_node import ControllerNode
 
     node: ControllerNode | None = None
     n_stages: int | None = None
@@ -298,7 +301,9 @@ def controller_main(spec, opts: ControllerOptions,
     else:
         check_setup_free(spec)
     codec = Codec(sender=EMS)
-    ep = ControllerEndpoint(node, codec, spec_hash28(spec.spec_hash()))
+    # without --setup the node is built once PLANT_RunInfo has come (below); until then the
+    # endpoint handles only the run announcement, never a status
+    ep = ControllerEndpoint(cast("ControllerNode", node), codec, spec_hash28(spec.spec_hash()))
     ep.authenticated = opts.key is not None
     secoc = SecOC(opts.key, EMS) if opts.key is not None else None
     faults: TxFaults | None = None
@@ -437,7 +442,7 @@ class RunOptions:
     auth: bool = True                   # SecOC with a key drawn for this run (hil.secoc)
 
 
-def run_hil(spec, opts: RunOptions, child: list[str], progress: Progress | None = None,
+def run_hil(spec: RunSpec, opts: RunOptions, child: list[str], progress: Progress | None = None,
             keep: Path | None = None) -> dict[str, Any]:
     """Run ``spec`` as HIL: bus and both nodes, then the merged document.
 
