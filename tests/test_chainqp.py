@@ -81,6 +81,18 @@ def test_random_chain_qps_equal_clarabel(seed):
     _check_exact(L, c2, q, lo, hi)
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_linear_terms_on_the_states_equal_clarabel(seed):
+    """q's entries on the SOC states (the states' weight centred at the step's SOC puts
+    -reg z_now there; here arbitrary ones, O(the stage slopes)) are part of g_j: the chain
+    solution equals Clarabel's, which reads the whole q."""
+    rng = np.random.default_rng(100 + seed)
+    H = [1, 3, 8, 20][seed]
+    L, c2, q, lo, hi = _random_qp(rng, H)
+    q[L.iz:L.iz + H] = rng.normal(0.0, 50.0, H)
+    _check_exact(L, c2, q, lo, hi)
+
+
 def test_soc_outside_the_window_pays_the_soft_bound():
     """Starting above z_max the plan discharges as fast as its bounds allow when the slack
     price dominates, and the slacks equal the violation."""

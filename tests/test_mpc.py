@@ -318,3 +318,68 @@ def test_qpdata_copy_is_independent(short_ctx, oracle):
     kept = a.copy()
     mpc.convexifier.build(60, 0.4, _preview(short_ctx, mpc, 60))
     assert isinstance(kept, QPData) and not np.array_equal(kept.q, a.q)
+
+
+# ----------------------------------------------------------------------- exact to grid resolution
+class _LinearTerminal:
+    """V(SOC) = a + b SOC on the SOC window, held flat outside it as ``np.interp`` holds the
+    DP's V* (OracleTerminal): the closed form the edge continuation is checked against."""
+
+    name = "linear"
+
+    def __init__(self, lo, hi, a, b):
+        self.grid = np.linspace(lo, hi, 1001)
+        self.v = a + b * self.grid
+
+    def values(self, k, horizon, pattern_end, socs):
+        return np.interp(socs, self.grid, self.v)
+
+
+def test_terminal_continues_beyond_the_window_by_its_edge_tangent(short_ctx):
+    """Near SOC_min the horizon's terminal breakpoints reach below the window. There the
+    terminal continues as its tangent at the edge, so a terminal linear on the window stays the
+    same line beyond it (closed form), and every terminal slope the QP gets is its slope: the
+    flat hold of np.interp made the hull a chord through the window (slope 12 per mille of a
+    24-per-mille drop, not b)."""
+    bat = short_ctx.model.battery
+    a, b = 5.0, -3000.0                        # V-units, V-units per unit SOC (falling: charge is worth)
+    mpc = MPCController(short_ctx, load_mpc_config(), _LinearTerminal(bat.soc_min, bat.soc_max, a, b),
+                        objective="fuel", fallback=rule_fallback(short_ctx))
+    L, cx = mpc.layout, mpc.convexifier
+    for soc in (bat.soc_min + 0.002, bat.soc_max - 0.003):
+        socs = soc + cx.zrel / 1000.0
+        assert socs.min() < bat.soc_min or socs.max() > bat.soc_max     # the window is crossed
+        # the edge slope is a difference over 1e-6 SOC of values O(1e3): round-off ~1e-7 per
+        # unit SOC relative, times at most 0.03 SOC beyond the edge
+        np.testing.assert_allclose(cx.terminal_values(40, 0, socs), a + b * socs, rtol=0, atol=1e-6)
+        d = cx.build(40, soc, _preview(short_ctx, mpc, 40))
+        # q's terminal entries are scale * slope [per mille] * segment width; 1e-6 relative: the
+        # edge slope is a difference over 1e-6 SOC of values O(1e3)
+        np.testing.assert_allclose(d.q[L.it:L.it + L.MT], mpc.cfg.cost_scale * b / 1000.0 * L.delta_t,
+                                   rtol=1e-6)
+
+
+def test_plan_does_not_depend_on_where_soc0_is(short_ctx):
+    """Under the fuel objective nothing in the QP is a function of SOC_0 but its coordinate
+    origin: the same SOC, preview and terminal give the same plan for any SOC_0. The states'
+    strict-convexity weight is centred at the step's own SOC; centred at SOC_0 it pulled the plan
+    towards SOC_0 by reg per per-mille of distance and per step (reg = 0.01 here makes that pull
+    large enough to move the plan measurably)."""
+    bat = short_ctx.model.battery
+    term = _LinearTerminal(bat.soc_min, bat.soc_max, 0.0, -2500.0)
+    plans, commands = [], []
+    for soc0 in (0.5, 0.65):
+        ctx = make_context(short_ctx.cycle, vehicle_overrides={"battery.soc0": soc0})
+        mpc = MPCController(ctx, load_mpc_config(reg=0.01, reg_u=1e-4), term, objective="fuel",
+                            fallback=rule_fallback(ctx))
+        pv = _preview(ctx, mpc, 30)
+        out = mpc.qp.solve(mpc.convexifier.build(30, 0.42, pv))
+        assert out.failure is None
+        L = mpc.layout
+        plans.append(np.array(out.x[L.iu:L.iu + L.H]))
+        cmd = mpc.step(Observation(k=30, t=30.0, soc=0.42, w_e=100.0, v=float(ctx.stages.v[30]),
+                                   pattern=int(pv.pattern[0])), pv)
+        commands.append((cmd.w_e, cmd.t_e))
+    # the chain solver is exact up to round-off on sums of O(100) per-mille values
+    np.testing.assert_allclose(plans[0], plans[1], rtol=0, atol=1e-7)
+    assert commands[0] == commands[1]

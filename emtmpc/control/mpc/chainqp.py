@@ -11,7 +11,7 @@ with convex piecewise-quadratic scalar functions
 
 * ``f_j(u) = reg_u u^2 / 2 + F_j(u)`` on ``[u_lo_j, u_hi_j]``, ``F_j`` the cheapest fill of the
   stage-cost segments: ``min { sum_m q_jm s_m + reg s_m^2 / 2 : s in [0, 1]^M, b0 + Delta sum s = u }``;
-* ``g_j(z) = (2 c2_j + reg) z^2 / 2`` plus the soft-bound penalty ``slack_lin e + slack_quad e^2 / 2``
+* ``g_j(z) = (2 c2_j + reg) z^2 / 2 + qz_j z`` (``qz_j`` = q's entry on ``z_j``) plus the soft-bound penalty ``slack_lin e + slack_quad e^2 / 2``
   of the violation ``e`` of ``[z_min, z_max]`` (the optimal slack is the violation itself);
 * ``T`` the terminal fill cost, of the same form as ``F``, on ``[zT0, zT0 + MT DeltaT]``.
 
@@ -298,11 +298,11 @@ def _limits(T, Y, n, d, t):
 
 
 @njit(cache=True, error_model="numpy")
-def _restrict_line(T, Y, n, d, slope, lo, hi, To, Yo, do):
-    """The graph plus the line ``slope * t``, restricted to ``[lo, hi]`` (vertical ends), into
-    (To, Yo, do): a function plus ``slope t^2 / 2`` plus the indicator of the interval. One
-    pass, no merge (the line has no vertices). Returns n, -1 if the domains do not meet, -2 if
-    To is too short."""
+def _restrict_line(T, Y, n, d, slope, offset, lo, hi, To, Yo, do):
+    """The graph plus the line ``slope * t + offset``, restricted to ``[lo, hi]`` (vertical
+    ends), into (To, Yo, do): a function plus ``slope t^2 / 2 + offset t`` plus the indicator of
+    the interval. One pass, no merge (the line has no vertices). Returns n, -1 if the domains do
+    not meet, -2 if To is too short."""
     a = max(lo, T[0] if d[0] == 0.0 else -_INF)
     b = min(hi, T[n - 1] if d[2] == 0.0 else _INF)
     if a > b:
@@ -320,7 +320,7 @@ def _restrict_line(T, Y, n, d, slope, lo, hi, To, Yo, do):
         return 1
     lb, _ = _limits(T, Y, n, d, b)
     To[0] = a
-    Yo[0] = ra + slope * a
+    Yo[0] = ra + slope * a + offset
     k = 1
     for i in range(n):
         t = T[i]
@@ -329,10 +329,10 @@ def _restrict_line(T, Y, n, d, slope, lo, hi, To, Yo, do):
         if t >= b:
             break
         To[k] = t
-        Yo[k] = Y[i] + slope * t
+        Yo[k] = Y[i] + slope * t + offset
         k += 1
     To[k] = b
-    Yo[k] = lb + slope * b
+    Yo[k] = lb + slope * b + offset
     k += 1
     for i in range(1, k):
         Yo[i] = max(Yo[i], Yo[i - 1])
@@ -441,7 +441,7 @@ def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd
         dF[1] = 1.0
         dF[2] = 0.0
         dF[3] = 1.0
-        n1 = _restrict_line(FY[j], FT[j], nF, dF, reg_u, u_lo, u_hi, Ta, Ya, da)
+        n1 = _restrict_line(FY[j], FT[j], nF, dF, reg_u, 0.0, u_lo, u_hi, Ta, Ya, da)
         if n1 < 0:
             return EMPTY_DOMAIN if n1 == -1 else CAPACITY
         if n1 > fT.shape[1]:
@@ -538,7 +538,7 @@ def _backward_forward(H, M, MT, delta, delta_t, reg, sl, sq, c2, q, lo, hi, x, w
     Yp = np.empty(4)
     dp = np.empty(4)
 
-    # ---- backward: dW_j = (dT or dQ_{j+1}) + (2 c2_j + reg) z + soft-bound penalty, on the reach
+    # ---- backward: dW_j = (dT or dQ_{j+1}) + (2 c2_j + reg) z + qz_j + soft-bound penalty, on the reach
     nT = _fill_graph(q[it:it + MT], reg, zt0, delta_t, Tb, Yb, E, db)
     cur_T = Yb                        # dT (z -> p), vertical ends at zt0 and zt0 + MT delta_t
     cur_Y = Tb
@@ -551,7 +551,7 @@ def _backward_forward(H, M, MT, delta, delta_t, reg, sl, sq, c2, q, lo, hi, x, w
         a = 2.0 * c2[j] + reg
         zmin = lo[2 * H + j]
         zmax = hi[3 * H + j]
-        n1 = _restrict_line(cur_T, cur_Y, nw, dcur, a, r_lo[j], r_hi[j], Ta, Ya, da)
+        n1 = _restrict_line(cur_T, cur_Y, nw, dcur, a, q[iz + j], r_lo[j], r_hi[j], Ta, Ya, da)
         if n1 < 0:
             return EMPTY_DOMAIN if n1 == -1 else CAPACITY
         WT = Ta

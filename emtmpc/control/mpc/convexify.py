@@ -61,6 +61,9 @@ Objective = Literal["paper", "fuel"]
  C_W_T, C_SOC0) = range(11)
 N_CONST = 11
 HULL_X_TOL = 1e-6     # per-mille SOC: decisions closer than this count as one SOC increment
+#: SOC step of the terminal's edge slope (Convexifier.terminal_values): 1e-3 per mille, far
+#: inside the DP's and the causal fit's first grid cell (0.5 per mille)
+TERMINAL_EDGE_SOC = 1e-6
 
 
 @njit(cache=True, error_model="numpy")
@@ -207,6 +210,7 @@ class Convexifier:
         bat = model.battery
         self.z_min = 1000.0 * (bat.soc_min - self.soc0)
         self.z_max = 1000.0 * (bat.soc_max - self.soc0)
+        self.soc_lo, self.soc_hi = float(bat.soc_min), float(bat.soc_max)
         self.w_env, _, self.t_env = decision_grid(model, cfg.n_speed, cfg.n_torque)
         self.w_cmd, _, self.t_cmd = decision_grid(model, cfg.n_speed_cmd, cfg.n_torque_cmd)
         self.zrel = -L.w_t + L.delta_t * np.arange(L.MT + 1)
@@ -256,7 +260,7 @@ class Convexifier:
         L = self.layout
         hp = preview.horizon
         pattern_end = int(preview.pattern[min(L.H, hp) - 1])
-        tvals = np.asarray(self.terminal.values(k, L.H, pattern_end, soc + self._zrel_soc), dtype=float)
+        tvals = self.terminal_values(k, pattern_end, soc + self._zrel_soc)
         if self._blend:
             self._wblend[:] = self._weights(self._padded_v(preview))
         self.n_hull = linearise_step(
@@ -266,7 +270,55 @@ class Convexifier:
             tvals, self._rows, self._w, self._grid, self._mask, self._slopes, self._u_lo,
             self._u_hi, self._nv, self._c2, self._q, self._lo, self._hi, self._grid1, self._mask1,
             self._fs, self._isc, self._hull_d, self._hull_x, self._npts)
+        # the states' strict-convexity weight centred at this step's SOC (qp.vectors)
+        self._q[L.iz:L.iz + L.H] = -L.reg * (1000.0 * (float(soc) - self.soc0))
+        self.end_of_cycle(k, self.data)
         return self.data
+
+    def end_of_cycle(self, k: int, data: QPData) -> None:
+        """A terminal that is the cost-to-go of a finite cycle (the oracle's V*, whose ``n``
+        stages it declares) is V*(n) at the cycle's end, not after stages past it: steps
+        ``j >= n - k`` of the horizon are no stages (``u_j = 0`` at no cost), so ``z_H`` is the
+        SOC at the cycle's end and V*(n)'s final-SOC window acts on it. Held at the last row
+        (the perfect preview's rows past the end), those steps were planned as stages that
+        never come: the plan counted on charging in them, and the run ended below the final
+        window (the oracle MPC on the reference cycle: SOC_0 - 0.011). A terminal without ``n``
+        (causal, priced, none) knows no end, and nothing changes."""
+        n = getattr(self.terminal, "n", None)
+        L = self.layout
+        if n is None or k + L.H <= n:
+            return
+        rb = 4 * L.H + 1                  # the first u bound (qp.vectors)
+        for j in range(max(int(n) - k, 1), L.H):
+            data.q[L.i_s + j * L.M:L.i_s + (j + 1) * L.M] = 0.0
+            data.l[rb + j] = data.u[rb + j] = 0.0
+            data.c2[j] = 0.0
+
+    def terminal_values(self, k: int, pattern_end: int, socs: np.ndarray) -> np.ndarray:
+        """The terminal cost at ``socs``, continued beyond the SOC window by its tangent at the
+        window's edge.
+
+        Every terminal is a function on the window (the DP's V* is defined on its SOC grid,
+        which is the window; below it the DP has no state). ``np.interp`` would hold it flat
+        outside, and the lower hull of a flat piece joined to a falling V* is a chord: with the
+        horizon's breakpoints reaching past the edge, the slope of charge near the edge is then
+        the chord's, not V*'s (at SOC_min + 2 per mille, H = 1: half of it). The tangent is the
+        least convex continuation: the hull inside the window is the terminal's own, and beyond
+        it the soft SOC bound's penalty (docs/mpc.md) adds to a cost that keeps rising. The
+        edge slope is the terminal's one-sided difference over ``TERMINAL_EDGE_SOC`` (exact for
+        the piecewise-linear terminals, whose grid cells are wider)."""
+        socs = np.asarray(socs, dtype=float)
+        H = self.layout.H
+        lo, hi = self.soc_lo, self.soc_hi
+        below, above = socs < lo, socs > hi
+        if not (below.any() or above.any()):
+            return np.asarray(self.terminal.values(k, H, pattern_end, socs), dtype=float)
+        vals = np.asarray(self.terminal.values(k, H, pattern_end, np.clip(socs, lo, hi)), dtype=float)
+        h = TERMINAL_EDGE_SOC
+        e = np.asarray(self.terminal.values(k, H, pattern_end, np.array([lo, lo + h, hi - h, hi])),
+                       dtype=float)
+        return (vals + np.where(below, (e[1] - e[0]) / h * (socs - lo), 0.0)
+                + np.where(above, (e[3] - e[2]) / h * (socs - hi), 0.0))
 
     def stage0(self) -> Stage0Hull:
         """The stage-0 hull of the last :meth:`build` (views)."""
@@ -350,10 +402,12 @@ class Convexifier:
         slopes, u_lo, u_hi, _ = envelopes(dsoc, cost, feas, self.breaks, HULL_X_TOL, cfg.slope_cap)
         pattern_end = int(preview.pattern[min(L.H, preview.horizon) - 1])
         socs = soc + self.zrel / 1000.0
-        vals = self.terminal.values(k, L.H, pattern_end, socs)
+        vals = self.terminal_values(k, pattern_end, socs)
         t_slopes = convex_slopes(self.zrel, np.ascontiguousarray(vals, dtype=float))
         z_now = 1000.0 * (soc - self.soc0)
         c2 = preview.dt * w[:, 0] * self.gamma2 / self.j1max / 1e6
         s = cfg.cost_scale
         q, lo, hi = vectors(L, s * slopes, u_lo, u_hi, z_now, self.z_min, self.z_max, s * t_slopes)
-        return QPData(s * c2, q, lo, hi), slopes
+        data = QPData(s * c2, q, lo, hi)
+        self.end_of_cycle(k, data)
+        return data, slopes

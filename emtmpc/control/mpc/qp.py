@@ -12,6 +12,10 @@ for a horizon of H steps, M stage-cost segments and MT terminal segments::
 * SOC dynamics ``z_1 = z_0 + u_0``, ``z_{j+1} = z_j + u_j`` (the battery's eq 11 is in the
   envelope: ``u_j`` is the SOC increment itself, so the dynamics are exact and fixed);
 * the gamma2 term of J1 exactly: ``c2_j z_j^2`` on the diagonal of P;
+* the strict-convexity weight on the SOC states centred at the step's own SOC:
+  ``reg (z_j - z_now)^2 / 2``, i.e. ``reg`` on P's diagonal and ``-reg z_now`` in ``q``
+  (centred at ``z = 0``, i.e. SOC_0, it pulled every plan towards SOC_0 by ``reg`` per
+  per-mille of SOC_0 deviation and per step: docs/mpc.md, "Where the oracle's loss went");
 * soft SOC bounds ``z_min - sl_lo <= z_j <= z_max + sl_hi`` with linear + small quadratic
   penalty on the slacks (a hard bound could make the QP infeasible; with slacks every
   ``u`` inside its bounds is feasible, so it never is);
@@ -138,6 +142,7 @@ def vectors(L: QPLayout, slopes: np.ndarray, u_lo: np.ndarray, u_hi: np.ndarray,
     q[L.i_s:L.i_s + H * M] = (np.asarray(slopes) * L.delta).ravel()
     q[L.ilo:L.it] = L.slack_lin
     q[L.it:L.it + MT] = np.asarray(t_slopes) * L.delta_t
+    q[L.iz:L.iz + H] = -L.reg * z_now       # reg (z_j - z_now)^2 / 2: no pull towards SOC_0
     zt0 = z_now - L.w_t
     lo = np.concatenate([np.full(H, L.b0), [z_now], np.zeros(H - 1), np.full(H, z_min),
                          np.full(H, -INF), [zt0], u_lo, np.zeros(H * M), np.zeros(2 * H), np.zeros(MT)])
