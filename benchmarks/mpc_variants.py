@@ -24,7 +24,10 @@ if str(ROOT) not in sys.path:          # run from a checkout: the checkout's pac
 
 #: the formulation before issue 19: the QP weights sized for OSQP, the nearest hull vertex as the
 #: command, the stationary causal cost-to-go
-OLD = {"mpc.reg": 0.01, "mpc.reg_u": 1.0, "mpc.command": "nearest", "mpc.terminal": "causal"}
+#: before docs/mpc.md's "The last 0.1 %": the states' weight centred at SOC_0, the terminal held
+#: flat beyond the SOC window, the horizon held past a finite cycle's end
+EDGE_OLD = {"mpc.reg_centre": "soc0", "mpc.terminal_edge": "hold", "mpc.cycle_end": "hold"}
+OLD = {"mpc.reg": 0.01, "mpc.reg_u": 1.0, "mpc.command": "nearest", "mpc.terminal": "causal", **EDGE_OLD}
 SMALL = {"mpc.reg": 1e-4, "mpc.reg_u": 1e-4}
 ORACLE = {"strategy": "mpc-oracle"}
 VARIANTS: dict[str, dict] = {
@@ -39,6 +42,16 @@ VARIANTS: dict[str, dict] = {
     "oracle-segments-16": {**ORACLE, "mpc.n_segments": 16},
     "oracle-terminal-24": {**ORACLE, "mpc.n_terminal_segments": 24},
     "oracle-H1": {**ORACLE, "horizon": 1},
+    # "The last 0.1 %" (hhddt_cruise): the three changes one by one from the earlier form
+    "oracle-edge-old": {**ORACLE, **EDGE_OLD},
+    "oracle-edge-old-H1": {**ORACLE, **EDGE_OLD, "horizon": 1},
+    "oracle-edge-old-H5": {**ORACLE, **EDGE_OLD, "horizon": 5},
+    "oracle-edge-old-reg-1e-6": {**ORACLE, **EDGE_OLD, "mpc.reg": 1e-6, "mpc.reg_u": 1e-6},
+    "oracle-edge-old-terminal-100": {**ORACLE, **EDGE_OLD, "mpc.n_terminal_segments": 100},
+    "oracle-centred": {**ORACLE, **EDGE_OLD, "mpc.reg_centre": "soc"},
+    "oracle-centred-H1": {**ORACLE, **EDGE_OLD, "mpc.reg_centre": "soc", "horizon": 1},
+    "oracle-centred-tangent": {**ORACLE, "mpc.cycle_end": "hold"},
+    "oracle-centred-tangent-H1": {**ORACLE, "mpc.cycle_end": "hold", "horizon": 1},
     # the causal MPC (predicted preview, trained leave-one-out)
     "causal-old": dict(OLD),
     "causal-stationary": {"mpc.terminal": "causal"},              # small reg, exact, no price

@@ -11,7 +11,8 @@ with convex piecewise-quadratic scalar functions
 
 * ``f_j(u) = reg_u u^2 / 2 + F_j(u)`` on ``[u_lo_j, u_hi_j]``, ``F_j`` the cheapest fill of the
   stage-cost segments: ``min { sum_m q_jm s_m + reg s_m^2 / 2 : s in [0, 1]^M, b0 + Delta sum s = u }``;
-* ``g_j(z) = (2 c2_j + reg) z^2 / 2 + qz_j z`` (``qz_j`` = q's entry on ``z_j``) plus the soft-bound penalty ``slack_lin e + slack_quad e^2 / 2``
+* ``g_j(z) = (2 c2_j + reg) z^2 / 2 + qz_j z`` (``qz_j`` = q's entry on ``z_j``) plus the
+  soft-bound penalty ``slack_lin e + slack_quad e^2 / 2``
   of the violation ``e`` of ``[z_min, z_max]`` (the optimal slack is the violation itself);
 * ``T`` the terminal fill cost, of the same form as ``F``, on ``[zT0, zT0 + MT DeltaT]``.
 

@@ -91,6 +91,13 @@ class MPCConfig(_Frozen):
     reg_u: Annotated[float, Field(gt=0, le=1e3)] = 1.0
     solver: Literal["chain", "osqp"] = "chain"
     command: Literal["exact", "nearest"] = "exact"
+    #: docs/mpc.md, "The last 0.1 %": the states' strict-convexity weight centred at the step's
+    #: SOC ("soc") or at SOC_0 ("soc0", the earlier form); the terminal beyond the SOC window
+    #: continued by its edge tangent ("tangent") or held flat ("hold", np.interp's, earlier);
+    #: a finite cycle's end stops the horizon ("stop") or is held ("hold", earlier)
+    reg_centre: Literal["soc", "soc0"] = "soc"
+    terminal_edge: Literal["tangent", "hold"] = "tangent"
+    cycle_end: Literal["stop", "hold"] = "stop"
     accept_max_iter: bool = True
     accept_prim_res: Annotated[float, Field(ge=0, le=1e3)] = 1e-2
     accept_dual_res: Annotated[float, Field(ge=0, le=1e9)] = 1.0

@@ -271,7 +271,8 @@ class Convexifier:
             self._u_hi, self._nv, self._c2, self._q, self._lo, self._hi, self._grid1, self._mask1,
             self._fs, self._isc, self._hull_d, self._hull_x, self._npts)
         # the states' strict-convexity weight centred at this step's SOC (qp.vectors)
-        self._q[L.iz:L.iz + L.H] = -L.reg * (1000.0 * (float(soc) - self.soc0))
+        if self.cfg.reg_centre == "soc":
+            self._q[L.iz:L.iz + L.H] = -L.reg * (1000.0 * (float(soc) - self.soc0))
         self.end_of_cycle(k, self.data)
         return self.data
 
@@ -286,7 +287,7 @@ class Convexifier:
         (causal, priced, none) knows no end, and nothing changes."""
         n = getattr(self.terminal, "n", None)
         L = self.layout
-        if n is None or k + L.H <= n:
+        if n is None or k + L.H <= n or self.cfg.cycle_end == "hold":
             return
         rb = 4 * L.H + 1                  # the first u bound (qp.vectors)
         for j in range(max(int(n) - k, 1), L.H):
@@ -311,7 +312,7 @@ class Convexifier:
         H = self.layout.H
         lo, hi = self.soc_lo, self.soc_hi
         below, above = socs < lo, socs > hi
-        if not (below.any() or above.any()):
+        if not (below.any() or above.any()) or self.cfg.terminal_edge == "hold":
             return np.asarray(self.terminal.values(k, H, pattern_end, socs), dtype=float)
         vals = np.asarray(self.terminal.values(k, H, pattern_end, np.clip(socs, lo, hi)), dtype=float)
         h = TERMINAL_EDGE_SOC
@@ -408,6 +409,8 @@ class Convexifier:
         c2 = preview.dt * w[:, 0] * self.gamma2 / self.j1max / 1e6
         s = cfg.cost_scale
         q, lo, hi = vectors(L, s * slopes, u_lo, u_hi, z_now, self.z_min, self.z_max, s * t_slopes)
+        if cfg.reg_centre == "soc0":
+            q[L.iz:L.iz + L.H] = 0.0
         data = QPData(s * c2, q, lo, hi)
         self.end_of_cycle(k, data)
         return data, slopes
