@@ -383,3 +383,29 @@ def test_plan_does_not_depend_on_where_soc0_is(short_ctx):
     # the chain solver is exact up to round-off on sums of O(100) per-mille values
     np.testing.assert_allclose(plans[0], plans[1], rtol=0, atol=1e-7)
     assert commands[0] == commands[1]
+
+
+def test_horizon_stops_at_the_end_of_a_finite_cycle(short_ctx):
+    """Fuel objective, the fuel DP's V* (flat inside its final window SOC_0 +- 0.01, nothing else
+    values charge), five stages before the end of the 120-s cycle, 12.5 per mille below SOC_0,
+    H = 20: V*(n) acts on the SOC at the cycle's end, so the plan reaches the window within the
+    five real stages and plans nothing after them (u = 0). Held at the last row, the plan
+    spreads the charging over the 15 stages past the end that never come (convex stage costs),
+    and the SOC at the end stays below the window."""
+    sol = solve(build_problem(short_ctx.model, short_ctx.stages, short_ctx.weights,
+                              short_ctx.vehicle_cfg.objective, DPSettings(mode="fuel")))
+    n = short_ctx.n
+    k, soc = n - 5, short_ctx.soc0 - 0.0125
+    for cycle_end in ("stop", "hold"):
+        mpc = _mpc(short_ctx, sol, "fuel", horizon=20, cycle_end=cycle_end)
+        out = mpc.qp.solve(mpc.convexifier.build(k, soc, _preview(short_ctx, mpc, k)))
+        assert out.failure is None
+        L = mpc.layout
+        u, z = out.x[L.iu:L.iu + L.H], out.x[L.iz:L.iz + L.H]
+        at_end = float(z[n - k - 1])                  # per mille from SOC_0 after stage n - 1
+        if cycle_end == "stop":
+            # the window's edge is -10 per mille; the chain solver is exact to round-off
+            assert at_end >= -10.0 - 1e-6
+            np.testing.assert_array_equal(u[n - k:], 0.0)
+        else:
+            assert at_end < -10.0 - 1e-3
