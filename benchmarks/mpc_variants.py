@@ -62,7 +62,30 @@ VARIANTS: dict[str, dict] = {
 CYCLES = ("reference", "hwfet_tracked", "udds_tracked", "us06_tracked")
 
 
-def run(cycles, variants, progress=print, objective: str = "fuel") -> dict:
+def stage_account(ctx, trace, block_s: float = 120.0) -> dict:
+    """Where a run's excess over the fuel DP goes, stage by stage (docs/mpc.md, "The last 0.1 %"):
+    A_k = fuel_k dt + V*(k+1, SOC_{k+1}) - V*(k, SOC_k) in grams, V* of the fuel DP interpolated
+    as the DP's replay does. The sum telescopes to the run's fuel + V*(n, SOC_end) - V*(0, SOC_0):
+    the whole gap to the DP's optimum (V*(n) is the final window's penalty, 0 inside it).
+    Returned: the total, V*(n, SOC_end) and the sum per block of ``block_s`` seconds."""
+    import numpy as np
+
+    import dp_offline
+    from dp_offline import DPSettings
+
+    sol = dp_offline.run(ctx, DPSettings(mode="fuel"))
+    g, val, j1 = sol.problem.soc_grid, sol.value, sol.problem.j1max
+    dt = float(np.mean(ctx.stages.dt))
+    s0, s1, fuel = trace.soc, trace.soc_next, trace.fuel_rate * dt
+    n = s0.size
+    a = np.array([fuel[k] + j1 * (np.interp(s1[k], g, val[k + 1]) - np.interp(s0[k], g, val[k]))
+                  for k in range(n)])
+    step = max(round(block_s / dt), 1)
+    return {"total_g": float(a.sum()), "final_penalty_g": float(j1 * np.interp(s1[-1], g, val[n])),
+            "blocks_g": {f"{k * dt:.0f}": float(a[k:k + step].sum()) for k in range(0, n, step)}}
+
+
+def run(cycles, variants, progress=print, objective: str = "fuel", account: bool = False) -> dict:
     from emtmpc.sim.build import build_context
     from emtmpc.sim.loop import simulate
     from emtmpc.sim.spec import RunSpec
@@ -75,11 +98,14 @@ def run(cycles, variants, progress=print, objective: str = "fuel") -> dict:
         for label in variants:
             change = dict(VARIANTS[label])
             spec = base.replace(strategy=change.pop("strategy", "mpc"), name=label, **change)
-            m = simulate(spec, ctx=ctx).metrics
+            res = simulate(spec, ctx=ctx)
+            m = res.metrics
             row = {"vs_dp_pct": 100.0 * (m["fuel_equiv_g"] - dp["fuel_equiv_g"]) / dp["fuel_equiv_g"],
                    "cost_v_vs_dp_pct": 100.0 * (m["cost_v"] - dp["cost_v"]) / abs(dp["cost_v"]),
                    "delta_soc": m["delta_soc"], "charge_sustaining": m["charge_sustaining"],
-                   "fallbacks": m["fallbacks"]}
+                   "soc_min": m["soc_min"], "fallbacks": m["fallbacks"]}
+            if account:
+                row["account"] = stage_account(ctx, res.trace)
             out.setdefault(label, {})[cycle] = row
             progress(f"{cycle:15s} {label:24s} {row['vs_dp_pct']:7.3f} %  V {row['cost_v_vs_dp_pct']:+.4f} %  "
                      f"ΔSOC {row['delta_soc']:+.4f}")
@@ -94,6 +120,8 @@ def main() -> int:
     ap.add_argument("--metric", default="vs_dp_pct", choices=("vs_dp_pct", "cost_v_vs_dp_pct"),
                     help="the table's figure: SOC-corrected fuel or V-cost against the DP")
     ap.add_argument("--json", action="store_true", help="print the JSON instead of the table")
+    ap.add_argument("--account", action="store_true",
+                    help="add each run's stage-by-stage excess over the fuel DP (grams per 120 s; in the JSON)")
     a = ap.parse_args()
     cycles, variants = a.cycles.split(","), a.variants.split(",")
     unknown = [v for v in variants if v not in VARIANTS]
@@ -101,7 +129,7 @@ def main() -> int:
         print(f"unknown variant(s) {unknown}; known: {', '.join(VARIANTS)}", file=sys.stderr)
         return 2
     res = run(cycles, variants, progress=lambda msg: print(msg, file=sys.stderr, flush=True),
-              objective=a.objective)
+              objective=a.objective, account=a.account)
     if a.json:
         print(json.dumps(res, indent=1))
         return 0
