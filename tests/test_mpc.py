@@ -364,9 +364,11 @@ def test_plan_does_not_depend_on_where_soc0_is(short_ctx):
     origin: the same SOC, preview and terminal give the same plan for any SOC_0. The states'
     strict-convexity weight is centred at the step's own SOC; centred at SOC_0 it pulled the plan
     towards SOC_0 by reg per per-mille of distance and per step (reg = 0.01 here makes that pull
-    large enough to move the plan measurably)."""
+    large enough to move the plan measurably: with reg_centre = "soc0" the two plans differ by
+    0.29 per mille). The terminal's price of charge, 50 V-units per unit SOC (0.05 per mille),
+    is of the stage costs' order, so the plan is not pinned at its bounds."""
     bat = short_ctx.model.battery
-    term = _LinearTerminal(bat.soc_min, bat.soc_max, 0.0, -2500.0)
+    term = _LinearTerminal(bat.soc_min, bat.soc_max, 0.0, -50.0)
     plans, commands = [], []
     for soc0 in (0.5, 0.65):
         ctx = make_context(short_ctx.cycle, vehicle_overrides={"battery.soc0": soc0})
