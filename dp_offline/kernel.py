@@ -17,6 +17,7 @@ bound over that order evaluates ~27 % of the (state, decision) pairs (docs/dp.md
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit, prange
@@ -24,14 +25,71 @@ from numba import njit, prange
 BIG = 1.0e6   # cost of a state from which no decision is feasible ("MyInf" of ETH's DPM)
 
 
+class SocStates(NamedTuple):
+    """The SOC states a stage is minimised for, with the battery's values there (all (n,)):
+    ``socs`` SOC [-], ``v_oc`` open-circuit voltage [V], ``r_b`` internal resistance [Ohm],
+    ``p_smax`` discharge limit P_Smax(SOC) [W]. Built once per solve (the SOC grid) or per
+    off-grid decision."""
+
+    socs: np.ndarray
+    v_oc: np.ndarray
+    r_b: np.ndarray
+    p_smax: np.ndarray
+
+
+class ValueGrid(NamedTuple):
+    """The uniform SOC grid of the cost-to-go ``v_next``: first node ``lo`` [-], spacing
+    ``step`` [-], ``n`` nodes."""
+
+    lo: float
+    step: float
+    n: int
+
+
+class StageTerms(NamedTuple):
+    """One stage's feasible decisions (arrays (nd,)) and the stage's cost coefficients, SI:
+    ``p_s`` battery power before the discharge limit [W], ``p_floor`` the same with machine
+    B's recovery shed to the friction brake [W], ``c0`` the decision's SOC-independent cost
+    times dt [V-units], ``pemax`` P_Emax [W], ``pab`` P_Amax + P_Bmax [W]; ``a2pd`` =
+    dt w2 P_d [V-units W], ``a3pc`` = dt w3 P_c [V-units W], ``fuel_coef_dsoc`` gamma1's price
+    of SOC [V-units per unit SOC], ``gamma2_coef`` the SOC-holding weight times dt [V-units per
+    SOC^2], ``p_discharge_pen`` the shortfall penalty times dt [V-units per W], ``dt`` the
+    stage length [s]."""
+
+    p_s: np.ndarray
+    p_floor: np.ndarray
+    c0: np.ndarray
+    pemax: np.ndarray
+    pab: np.ndarray
+    a2pd: float
+    a3pc: float
+    fuel_coef_dsoc: float
+    gamma2_coef: float
+    p_discharge_pen: float
+    dt: float
+
+
+class BatteryWindow(NamedTuple):
+    """The battery's SOC window and charge limits, fixed per problem: ``soc_lo``, ``soc_hi``
+    the window [-], ``soc0`` the SOC gamma2 holds to [-], ``cap_as`` capacity [A s],
+    ``p_ch_max`` charge power limit [W], ``soc_regen`` the SOC the regeneration limit aims at
+    (``soc_max`` less a float32 margin) [-]."""
+
+    soc_lo: float
+    soc_hi: float
+    soc0: float
+    cap_as: float
+    p_ch_max: float
+    soc_regen: float
+
+
 @njit(cache=True, fastmath=True, parallel=True)
-def stage_min(socs, v_oc, r_b, p_smax, v_next, grid_lo, grid_step, n_grid,
-              p_s, p_floor, c0, fuel_coef_dsoc, a2pd, pemax, a3pc, pab, p_discharge_pen,
-              soc_lo, soc_hi, soc0, gamma2_coef, dt, cap_as, p_ch_max, soc_regen):
+def stage_min(states: SocStates, v_next: np.ndarray, grid: ValueGrid, stage: StageTerms,
+              battery: BatteryWindow) -> tuple[np.ndarray, np.ndarray, int]:
     """Minimise stage cost + interpolated cost-to-go over decisions for every SOC in ``socs``.
 
-    Per state i (SOC ``socs[i]`` with battery values ``v_oc[i]``, ``r_b[i]``, ``p_smax[i]``) and
-    decision d the stage cost is
+    Per state i of ``states`` (SOC ``socs[i]`` with battery values ``v_oc[i]``, ``r_b[i]``,
+    ``p_smax[i]``) and decision d of ``stage`` the stage cost is
     ``c0[d] + fuel_coef_dsoc*dsoc + gamma2_coef*(soc-soc0)^2 + a2pd/(pemax[d]+P_Smax)
     + a3pc/(pab[d]+P_Smax) + pen*max(0, -P_Smax - p_s[d])`` (rates already times dt), with dsoc
     from eq (11) written in its cancellation-free form ``2 P dt / ((sqrt(V^2+4RP) + V) C)``.
@@ -49,6 +107,13 @@ def stage_min(socs, v_oc, r_b, p_smax, v_next, grid_lo, grid_step, n_grid,
     minimum first, so values compared are O(1-100) and resolved to ~1e-6. Stage results are
     accumulated in float64.
     """
+    socs, v_oc, r_b, p_smax = states.socs, states.v_oc, states.r_b, states.p_smax
+    grid_lo, grid_step, n_grid = grid.lo, grid.step, grid.n
+    p_s, p_floor, c0, pemax, pab = stage.p_s, stage.p_floor, stage.c0, stage.pemax, stage.pab
+    a2pd, a3pc, fuel_coef_dsoc = stage.a2pd, stage.a3pc, stage.fuel_coef_dsoc
+    gamma2_coef, p_discharge_pen, dt = stage.gamma2_coef, stage.p_discharge_pen, stage.dt
+    soc_lo, soc_hi, soc0 = battery.soc_lo, battery.soc_hi, battery.soc0
+    cap_as, p_ch_max, soc_regen = battery.cap_as, battery.p_ch_max, battery.soc_regen
     n = socs.shape[0]
     nd = p_s.shape[0]
     best = np.empty(n)

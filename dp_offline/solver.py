@@ -31,7 +31,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import Field, ValidationError
 
-from dp_offline.kernel import BIG, stage_min
+from dp_offline.kernel import BIG, BatteryWindow, SocStates, StageTerms, ValueGrid, stage_min
 from emtmpc.config import _Frozen, format_validation
 from emtmpc.errors import ConfigError
 from emtmpc.model.emt import BATT_DISCHARGE, SOC_WINDOW, EMTModel, decision_grid
@@ -99,14 +99,15 @@ class DPProblem:
     def n(self) -> int:
         return int(self.p_s.shape[0])
 
-    def stage_args(self, k: int):
-        """Compressed per-stage arrays for the kernel (feasible decisions only), cached."""
+    def stage_args(self, k: int) -> tuple[np.ndarray, StageTerms]:
+        """Compressed per-stage arrays for the kernel (feasible decisions only), cached: the
+        decision indices and the stage's :class:`~dp_offline.kernel.StageTerms`."""
         cache = self.__dict__.setdefault("_args_cache", {})
         if k not in cache:
             cache[k] = self._stage_args(k)
         return cache[k]
 
-    def _stage_args(self, k: int):
+    def _stage_args(self, k: int) -> tuple[np.ndarray, StageTerms]:
         st, s, a = self.stages, self.settings, self.weights[k]
         dt = float(st.dt[k]) if np.ndim(st.dt) else float(st.dt)
         idx = np.flatnonzero(self.feasible[k])
@@ -115,19 +116,28 @@ class DPProblem:
         c0 = dt * (a[0] * self.fuel[k, idx] / self.j1max - a[1] - a[2]
                    + s.shortfall_penalty_per_kw * self.shortfall[k, idx] / 1e3)
         c0 = c0 + np.where(self.feasible[k, idx], 0.0, BIG)
-        obj = self.model
         soc_terms = 0.0 if s.mode == "fuel" else 1.0     # mode fuel: no gamma1, no gamma2 term
-        return idx, {
-            "p_s": np.ascontiguousarray(self.p_s[k, idx]),
-            "p_floor": np.ascontiguousarray(self.p_floor[k, idx]), "c0": np.ascontiguousarray(c0),
-            "fuel_coef_dsoc": float(soc_terms * a[0] * self.gamma1 / self.j1max),
-            "a2pd": float(dt * a[1] * st.p_d[k]), "pemax": np.ascontiguousarray(self.pemax[k, idx]),
-            "a3pc": float(dt * a[2] * st.p_c[k]), "pab": np.ascontiguousarray(self.pab[k, idx]),
-            "p_discharge_pen": float(dt * s.shortfall_penalty_per_kw / 1e3),
-            "soc_lo": float(obj.battery.soc_min), "soc_hi": float(obj.battery.soc_max),
-            "soc0": float(self.soc0), "gamma2_coef": float(soc_terms * dt * a[0] * self.gamma2 / self.j1max),
-            "dt": dt, "cap_as": float(obj.battery.capacity_as), "p_ch_max": float(obj.battery.p_ch_max),
-            "soc_regen": float(obj.battery.soc_max) - SOC_REGEN_MARGIN}
+        return idx, StageTerms(
+            p_s=np.ascontiguousarray(self.p_s[k, idx]),
+            p_floor=np.ascontiguousarray(self.p_floor[k, idx]), c0=np.ascontiguousarray(c0),
+            pemax=np.ascontiguousarray(self.pemax[k, idx]), pab=np.ascontiguousarray(self.pab[k, idx]),
+            a2pd=float(dt * a[1] * st.p_d[k]), a3pc=float(dt * a[2] * st.p_c[k]),
+            fuel_coef_dsoc=float(soc_terms * a[0] * self.gamma1 / self.j1max),
+            gamma2_coef=float(soc_terms * dt * a[0] * self.gamma2 / self.j1max),
+            p_discharge_pen=float(dt * s.shortfall_penalty_per_kw / 1e3), dt=dt)
+
+    def battery_window(self) -> BatteryWindow:
+        """The kernel's battery bundle (the same for every stage)."""
+        bat = self.model.battery
+        return BatteryWindow(soc_lo=float(bat.soc_min), soc_hi=float(bat.soc_max),
+                             soc0=float(self.soc0), cap_as=float(bat.capacity_as),
+                             p_ch_max=float(bat.p_ch_max),
+                             soc_regen=float(bat.soc_max) - SOC_REGEN_MARGIN)
+
+    def value_grid(self) -> ValueGrid:
+        """The uniform SOC grid of the cost-to-go, as the kernel takes it."""
+        g = self.soc_grid
+        return ValueGrid(lo=float(g[0]), step=float(g[1] - g[0]), n=int(g.size))
 
 
 def build_problem(model: EMTModel, stages, weights: np.ndarray, objective_cfg,
@@ -175,12 +185,12 @@ class DPSolution:
     def decide(self, k: int, soc: float) -> tuple[int, float]:
         """Optimal decision index and its expected cost at an arbitrary (off-grid) SOC."""
         p = self.problem
-        idx, args = p.stage_args(k)
+        idx, terms = p.stage_args(k)
         bat = p.model.battery
         socs = np.array([soc], dtype=float)
-        g = p.soc_grid
-        best, arg, _ = stage_min(socs, bat.v_oc(socs), bat.r(socs), bat.p_dis_max(socs),
-                              self.value[k + 1], float(g[0]), float(g[1] - g[0]), g.size, **args)
+        states = SocStates(socs, bat.v_oc(socs), bat.r(socs), bat.p_dis_max(socs))
+        best, arg, _ = stage_min(states, self.value[k + 1], p.value_grid(), terms,
+                                 p.battery_window())
         if arg[0] < 0:
             # Nothing keeps SOC in the window: choose the decision whose SOC lands nearest to it.
             return self._nearest_window(k, soc), float(best[0])
@@ -217,14 +227,15 @@ def solve(problem: DPProblem, progress=None) -> DPSolution:
     value = np.empty((n + 1, S))
     policy = np.empty((n, S), dtype=np.int32)
     value[n] = terminal_cost(problem)
-    grid_lo, grid_step = float(g[0]), float(g[1] - g[0])
+    states = SocStates(g, problem.v_oc, problem.r_b, problem.p_smax)
+    grid = problem.value_grid()
+    battery = problem.battery_window()
     pairs = 0
     evals = 0
     t0 = time.perf_counter()
     for k in range(n - 1, -1, -1):
-        idx, args = problem.stage_args(k)
-        best, arg, nev = stage_min(g, problem.v_oc, problem.r_b, problem.p_smax, value[k + 1],
-                              grid_lo, grid_step, S, **args)
+        idx, terms = problem.stage_args(k)
+        best, arg, nev = stage_min(states, value[k + 1], grid, terms, battery)
         value[k] = best
         policy[k] = np.where(arg >= 0, idx[np.maximum(arg, 0)], -1)
         pairs += S * idx.size

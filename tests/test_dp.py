@@ -134,11 +134,11 @@ def test_fuel_mode_stage_cost_carries_no_soc_terms(reference_dp):
                          DPSettings(mode="fuel"))
     for k in (0, 400, 900):
         idx, a = prob.stage_args(k)
-        assert a["fuel_coef_dsoc"] == 0.0 and a["gamma2_coef"] == 0.0
-        assert a["a2pd"] == 0.0 and a["a3pc"] == 0.0
+        assert a.fuel_coef_dsoc == 0.0 and a.gamma2_coef == 0.0
+        assert a.a2pd == 0.0 and a.a3pc == 0.0
         ok = prob.feasible[k, idx] & (prob.shortfall[k, idx] == 0)
         # exact: the same two float64 operations
-        np.testing.assert_array_equal(a["c0"][ok], (1.0 * (prob.fuel[k, idx] / prob.j1max))[ok])
+        np.testing.assert_array_equal(a.c0[ok], (1.0 * (prob.fuel[k, idx] / prob.j1max))[ok])
 
 
 def test_no_nan_or_inf_and_infeasible_states_are_finite():
@@ -194,24 +194,25 @@ def _numpy_full_scan(prob, k, v_next):
     numpy, eq (11) from the battery model: the reference for the kernel's float32 branch and
     bound."""
     _idx, a = prob.stage_args(k)
+    b = prob.battery_window()
     bat = prob.model.battery
     g = prob.soc_grid
     soc = g[:, None]
     pm = prob.p_smax[:, None]
-    ps = a["p_s"][None, :]
+    ps = a.p_s[None, :]
     # regeneration limit: the current that ends the stage at the kernel's target SOC (soc_max
     # less its float32 margin) written out, I = (target - SOC) C / dt, P = V_oc I + R I^2; a
     # braking decision above it charges that much, but not less than with B's recovery shed
-    i_cap = (a["soc_regen"] - soc) * a["cap_as"] / a["dt"]
-    cap = np.minimum(a["p_ch_max"], bat.v_oc(soc) * i_cap + bat.r(soc) * i_cap ** 2)
-    ps = np.where(ps > cap, np.maximum(cap, a["p_floor"][None, :]), ps)
+    i_cap = (b.soc_regen - soc) * b.cap_as / a.dt
+    cap = np.minimum(b.p_ch_max, bat.v_oc(soc) * i_cap + bat.r(soc) * i_cap ** 2)
+    ps = np.where(ps > cap, np.maximum(cap, a.p_floor[None, :]), ps)
     over = np.maximum(-pm - ps, 0.0)
-    dsoc = bat.dsoc(ps + over, soc, a["dt"])
+    dsoc = bat.dsoc(ps + over, soc, a.dt)
     s1 = soc + dsoc
-    cost = (a["c0"][None, :] + a["a2pd"] / (a["pemax"][None, :] + pm) + a["a3pc"] / (a["pab"][None, :] + pm)
-            + a["p_discharge_pen"] * over + a["fuel_coef_dsoc"] * dsoc + np.interp(s1, g, v_next)
-            + a["gamma2_coef"] * (soc - a["soc0"]) ** 2)
-    cost = np.where((s1 >= a["soc_lo"]) & (s1 <= a["soc_hi"]), cost, np.inf)
+    cost = (a.c0[None, :] + a.a2pd / (a.pemax[None, :] + pm) + a.a3pc / (a.pab[None, :] + pm)
+            + a.p_discharge_pen * over + a.fuel_coef_dsoc * dsoc + np.interp(s1, g, v_next)
+            + a.gamma2_coef * (soc - b.soc0) ** 2)
+    cost = np.where((s1 >= b.soc_lo) & (s1 <= b.soc_hi), cost, np.inf)
     return cost.min(axis=1), cost
 
 
@@ -219,15 +220,16 @@ def test_branch_and_bound_kernel_equals_float64_full_scan(reference_dp):
     """The kernel prunes decisions by a lower bound; at stages across the reference cycle
     (including the last ones, where V* is steep from the final-SOC penalty) its minimum equals
     a float64 full scan, and the decision it picks costs the same to float32 accuracy."""
-    from dp_offline.kernel import stage_min
+    from dp_offline.kernel import SocStates, stage_min
     _ctx, sol = reference_dp
     prob = sol.problem
     g = prob.soc_grid
     for k in (0, 300, 700, 1100, 1400, prob.n - 5, prob.n - 1):
         ref, cost = _numpy_full_scan(prob, k, sol.value[k + 1])
-        idx, args = prob.stage_args(k)
-        best, arg, nev = stage_min(g, prob.v_oc, prob.r_b, prob.p_smax, sol.value[k + 1],
-                                   float(g[0]), float(g[1] - g[0]), g.size, **args)
+        idx, terms = prob.stage_args(k)
+        best, arg, nev = stage_min(SocStates(g, prob.v_oc, prob.r_b, prob.p_smax),
+                                   sol.value[k + 1], prob.value_grid(), terms,
+                                   prob.battery_window())
         ok = np.isfinite(ref) & (ref < 1e5)
         # float32 inner loop: values O(1e3) resolved to ~1e-4 (measured 1.5e-5 relative)
         np.testing.assert_allclose(best[ok], ref[ok], rtol=1e-4, atol=1e-3)

@@ -40,6 +40,8 @@ tolerance: the answer is the QP's optimum up to floating-point round-off
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
@@ -61,6 +63,55 @@ STATUS_NAMES = {OK: "solved", EMPTY_DOMAIN: "infeasible", CAPACITY: "capacity", 
 # is +inf beyond: a bounded domain), dy = 0 a flat one.
 
 _INF = np.inf
+
+
+class ChainLayout(NamedTuple):
+    """The QP's shape and fixed weights (:class:`~emtmpc.control.mpc.qp.QPLayout`): ``H``
+    steps, ``M`` stage segments, ``MT`` terminal segments; ``b0`` [per mille] and ``delta``
+    [per mille] the stage segments' start and width, ``delta_t`` the terminal segments' width
+    [per mille], ``reg``, ``reg_u`` the fills' and the increments' regularisation, ``slack_lin``,
+    ``slack_quad`` the soft SOC bounds' linear and quadratic price (QP cost units)."""
+
+    H: int
+    M: int
+    MT: int
+    b0: float
+    delta: float
+    delta_t: float
+    reg: float
+    reg_u: float
+    slack_lin: float
+    slack_quad: float
+
+
+class ChainScratch(NamedTuple):
+    """The solver's arrays, allocated once per :class:`ChainQP` (C the graphs' vertex
+    capacity): the primal solution ``x`` (n,) (output); scratch ``work`` (6, C), ``E``
+    (2 max(M, MT),) int; fill graphs ``FT, FY`` (H, 2M); reflected input graphs ``fT, fY``
+    (H, 2M + 4) with ``fn`` (H,) int and ``fd`` (H, 4); the cost-to-go graphs ``store``
+    (2, H, C), ``store_n`` (H,) int, ``store_d`` (H, 4); the warm start's previous plan
+    ``u_prev`` (H,) [per mille] and window half-widths ``half`` (H,) [per mille]; ``info`` (1,)
+    int the passes (output); ``W_0``'s derivative graph ``w0T, w0Y`` (C,) and ``w0d`` (5,)
+    (output)."""
+
+    x: np.ndarray
+    work: np.ndarray
+    E: np.ndarray
+    FT: np.ndarray
+    FY: np.ndarray
+    fT: np.ndarray
+    fY: np.ndarray
+    fn: np.ndarray
+    fd: np.ndarray
+    store: np.ndarray
+    store_n: np.ndarray
+    store_d: np.ndarray
+    u_prev: np.ndarray
+    half: np.ndarray
+    info: np.ndarray
+    w0T: np.ndarray
+    w0Y: np.ndarray
+    w0d: np.ndarray
 
 
 @njit(cache=True, error_model="numpy")
@@ -395,15 +446,13 @@ def _fills(q, reg, width, FT, FY, n, x, s_out):
 
 
 @njit(cache=True, error_model="numpy")
-def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd,
-                store, store_n, store_d, u_prev, half, use_prev, info, c_lo, c_hi, band, w0T,
-                w0Y, w0d):
+def chain_solve(lay_t: tuple, scr_t: tuple, c2: np.ndarray, q: np.ndarray, lo: np.ndarray,
+                hi: np.ndarray, use_prev: bool, c_lo: float, c_hi: float, band: float) -> int:
     """Solve the chain QP given by the vectors of :func:`emtmpc.control.mpc.qp.vectors` exactly;
-    the primal solution into ``x``. ``lay`` = (b0, delta, delta_t, reg, reg_u, slack_lin,
-    slack_quad). Scratch (see :class:`ChainQP`): ``work`` (6, C), ``E`` (2 max(M, MT),) int,
-    fill graphs ``FT, FY`` (H, 2M), reflected input graphs ``fT, fY`` (H, 2M + 4) with
-    ``fn`` (H,) and ``fd`` (H, 4), the cost-to-go graphs ``store`` (2, H, C), ``store_n``,
-    ``store_d``. With ``use_prev`` the DP is first tried on windows of half-width ``half`` (H,)
+    the primal solution into ``x``. ``lay_t``, ``scr_t`` are a :class:`ChainLayout` and a
+    :class:`ChainScratch` as plain tuples (numba types a plain tuple argument in its C
+    dispatcher but a named one in Python, ~0.4 us a field; see docs/architecture.md), the
+    scratch's arrays as listed there. With ``use_prev`` the DP is first tried on windows of half-width ``half`` (H,)
     around the previous plan ``u_prev`` (H,) shifted one step; its solution is used only if no
     window bound is active at it (then it is the unrestricted optimum, see :class:`ChainQP`),
     else the chain is solved again on the whole reach; ``info[0]`` is set to the number of
@@ -419,7 +468,13 @@ def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd
     1-Lipschitz, so W_0 is then exact at every decision too). ``W_0``'s derivative graph is
     written to ``w0T, w0Y`` with ``w0d`` = (n, its four end-ray entries).
     Returns a status code (OK, EMPTY_DOMAIN, CAPACITY, NOT_FINITE)."""
-    b0, delta, delta_t, reg, reg_u, sl, sq = lay[0], lay[1], lay[2], lay[3], lay[4], lay[5], lay[6]
+    lay = ChainLayout(*lay_t)
+    scr = ChainScratch(*scr_t)
+    H, M = lay.H, lay.M
+    b0, delta, reg, reg_u = lay.b0, lay.delta, lay.reg, lay.reg_u
+    x, work, E, FT, FY = scr.x, scr.work, scr.E, scr.FT, scr.FY
+    fT, fY, fn, fd = scr.fT, scr.fY, scr.fn, scr.fd
+    u_prev, half, info = scr.u_prev, scr.half, scr.info
     i_s = H
     iz = H + H * M
     rb = 4 * H + 1                    # first variable-bound row (the u bounds)
@@ -484,9 +539,7 @@ def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd
         for j in range(H):
             r_lo[j] = max(reach_lo[j], win_lo[j]) if use else reach_lo[j]
             r_hi[j] = min(reach_hi[j], win_hi[j]) if use else reach_hi[j]
-        st = _backward_forward(H, M, MT, delta, delta_t, reg, sl, sq, c2, q, lo, hi, x, work, E,
-                               FT, FY, fT, fY, fn, fd, store, store_n, store_d, r_lo, r_hi,
-                               w0T, w0Y, w0d)
+        st = _backward_forward(lay, scr, c2, q, lo, hi, r_lo, r_hi)
         if not use:
             break
         if st == OK:
@@ -510,11 +563,17 @@ def chain_solve(H, M, MT, lay, c2, q, lo, hi, x, work, E, FT, FY, fT, fY, fn, fd
 
 
 @njit(cache=True, error_model="numpy")
-def _backward_forward(H, M, MT, delta, delta_t, reg, sl, sq, c2, q, lo, hi, x, work, E,
-                      FT, FY, fT, fY, fn, fd, store, store_n, store_d, r_lo, r_hi, w0T, w0Y, w0d):
+def _backward_forward(lay: ChainLayout, scr: ChainScratch, c2: np.ndarray, q: np.ndarray,
+                      lo: np.ndarray, hi: np.ndarray, r_lo: np.ndarray, r_hi: np.ndarray) -> int:
     """The DP proper on the SOC intervals [r_lo_j, r_hi_j]: backward over the cost-to-go
-    graphs, forward over the plan, the full primal vector into ``x``; W_0's derivative graph
-    into ``w0T, w0Y, w0d``. Returns a status."""
+    graphs, forward over the plan, the full primal vector into ``scr.x``; W_0's derivative
+    graph into ``scr.w0T, scr.w0Y, scr.w0d``. Returns a status."""
+    H, M, MT = lay.H, lay.M, lay.MT
+    delta, delta_t, reg, sl, sq = lay.delta, lay.delta_t, lay.reg, lay.slack_lin, lay.slack_quad
+    x, work, E, FT, FY = scr.x, scr.work, scr.E, scr.FT, scr.FY
+    fT, fY, fn, fd = scr.fT, scr.fY, scr.fn, scr.fd
+    store, store_n, store_d = scr.store, scr.store_n, scr.store_d
+    w0T, w0Y, w0d = scr.w0T, scr.w0Y, scr.w0d
     i_s = H
     iz = H + H * M
     ilo = iz + H
@@ -720,7 +779,11 @@ class ChainQP:
 
     def __init__(self, L: QPLayout, window: tuple[float, float] | None = WARM_WINDOW_PERMILLE) -> None:
         self.L = L
-        self.lay = np.array([L.b0, L.delta, L.delta_t, L.reg, L.reg_u, L.slack_lin, L.slack_quad])
+        self.lay = ChainLayout(H=int(L.H), M=int(L.M), MT=int(L.MT), b0=float(L.b0),
+                               delta=float(L.delta), delta_t=float(L.delta_t), reg=float(L.reg),
+                               reg_u=float(L.reg_u), slack_lin=float(L.slack_lin),
+                               slack_quad=float(L.slack_quad))
+        self._lay_t = tuple(self.lay)
         # vertex capacity of a cost-to-go graph: every step adds at most the vertices of its
         # input graph (2M + 2), of the soft-bound penalty (4) and the two reach ends, each
         # possibly doubled at a jump
@@ -748,6 +811,12 @@ class ChainQP:
         self.w0Y = np.empty(cap)
         self.w0d = np.zeros(5)
         self._C = np.empty(cap)
+        # the kernel's scratch bundle, built once (a plain tuple: see chain_solve)
+        self._scr_t = tuple(ChainScratch(
+            x=self.x, work=self.work, E=self.E, FT=self.FT, FY=self.FY, fT=self.fT, fY=self.fY,
+            fn=self.fn, fd=self.fd, store=self.store, store_n=self.store_n, store_d=self.store_d,
+            u_prev=self.u_prev, half=self.half, info=self._info, w0T=self.w0T, w0Y=self.w0Y,
+            w0d=self.w0d))
         #: the stage-0 decisions' increment range of the next solve (see :meth:`solve`)
         self.cmd_range: tuple[float, float] | None = None
 
@@ -773,11 +842,8 @@ class ChainQP:
             c_lo, c_hi = float(cmd_range[0]), float(cmd_range[1])
             rb = 4 * L.H + 1
             band = max(hi[rb], c_hi) - min(lo[rb], c_lo)
-        st = chain_solve(L.H, L.M, L.MT, self.lay, c2, q, lo, hi, self.x, self.work, self.E,
-                         self.FT, self.FY, self.fT, self.fY, self.fn, self.fd, self.store,
-                         self.store_n, self.store_d, self.u_prev, self.half,
-                         self.has_prev and self.window is not None, self._info, c_lo, c_hi,
-                         band, self.w0T, self.w0Y, self.w0d)
+        st = chain_solve(self._lay_t, self._scr_t, c2, q, lo, hi,
+                         self.has_prev and self.window is not None, c_lo, c_hi, band)
         if st == OK:
             self.u_prev[:] = self.x[:L.H]
         self.has_prev = st == OK

@@ -24,13 +24,19 @@ separate hull function, the terminal slopes and :func:`emtmpc.control.mpc.qp.vec
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 from numba import njit
 
 from emtmpc.control.base import Preview
 from emtmpc.control.mpc.envelope_batch import (
+    CostCoefs,
+    DecisionGrid,
+    Envelopes,
+    HullScratch,
+    Stage0Out,
+    StageRows,
     convex_slopes,
     envelope_rows_into,
     envelopes,
@@ -63,21 +69,93 @@ N_CONST = 11
 HULL_X_TOL = 1e-6     # per-mille SOC: decisions closer than this count as one SOC increment
 
 
+class ModelGrids(NamedTuple):
+    """The compiled model (:func:`emtmpc.model.fast.pack`) and its two decision grids
+    (:func:`emtmpc.model.fast.grid_columns`), fixed per controller: ``params`` the model's
+    float64 vector, ``bits`` its int vector, ``cols``, ``col_mask`` the hull grid's columns
+    and their mask, ``cols_cmd``, ``col_mask_cmd`` the command grid's."""
+
+    params: np.ndarray
+    bits: np.ndarray
+    cols: np.ndarray
+    col_mask: np.ndarray
+    cols_cmd: np.ndarray
+    col_mask_cmd: np.ndarray
+
+
+class StepSetup(NamedTuple):
+    """What prices every step, fixed per controller: ``wtable`` (3, 3) the patterns' weights
+    (low, medium, high by J1, J2, J3) [-], ``wblend`` (H, 3) the blended weights of the step
+    (written before each call when ``use_blend``) [-], ``cst`` the constants vector (layout
+    ``C_*``), ``ignore_bits`` mask bits that do not make a decision infeasible, ``breaks`` the
+    stage hulls' breakpoints [per mille], ``zrel`` the terminal cost's SOC offsets [per mille].
+    """
+
+    wtable: np.ndarray
+    wblend: np.ndarray
+    use_blend: bool
+    cst: np.ndarray
+    ignore_bits: int
+    breaks: np.ndarray
+    zrel: np.ndarray
+
+
+class StepBuffers(NamedTuple):
+    """The arrays one step writes, allocated once per controller (H horizon, M segments, D and
+    Dc decisions of the hull and command grids): ``rows`` (3, H) the padded preview
+    (speed [m/s], force [N], auxiliary power [W]), ``w`` (H, 3) the rows' weights, ``grid``
+    (N_OUT, H, D) and ``mask`` (H, D) the model's outputs, the hulls ``slopes`` (H, M),
+    ``u_lo``, ``u_hi``, ``nv`` (H,), the QP's ``c2`` (H,), ``q``, ``lo``, ``hi``; the command
+    grid's ``grid1``, ``mask1``; scratch ``fs`` (5, Dmax) float and ``isc`` (4, Dmax + 1) int;
+    the stage-0 hull ``hull_d``, ``hull_x`` (Dc,) and ``npts`` (1,)."""
+
+    rows: np.ndarray
+    w: np.ndarray
+    grid: np.ndarray
+    mask: np.ndarray
+    slopes: np.ndarray
+    u_lo: np.ndarray
+    u_hi: np.ndarray
+    nv: np.ndarray
+    c2: np.ndarray
+    q: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    grid1: np.ndarray
+    mask1: np.ndarray
+    fs: np.ndarray
+    isc: np.ndarray
+    hull_d: np.ndarray
+    hull_x: np.ndarray
+    npts: np.ndarray
+
+
 @njit(cache=True, error_model="numpy")
-def linearise_step(params, bits, cols, col_mask, cols_cmd, col_mask_cmd,
-                   pv, pf, ppc, ppat, wtable, wblend, use_blend, soc, dt, cst, ignore_bits,
-                   breaks, zrel, tvals,
-                   rows, w, grid, mask, slopes, u_lo, u_hi, nv, c2, q, lo, hi,
-                   grid1, mask1, fs, isc, hull_d, hull_x, npts):
+def linearise_step(model_t: tuple, setup_t: tuple, bufs_t: tuple, pv: np.ndarray,
+                   pf: np.ndarray, ppc: np.ndarray, ppat: np.ndarray, soc: float, dt: float,
+                   tvals: np.ndarray) -> int:
     """One step's linearisation into the preallocated arrays (see :class:`Convexifier`):
     preview rows (held at the last row beyond the preview), weights, model grid, stage costs
     and their hulls, terminal slopes, ``c2, q, l, u``; and the stage-0 hull on the command
-    grid. ``fs`` (5, Dmax) float and ``isc`` (4, Dmax + 1) int are scratch; after the call
-    ``fs[0], fs[1], isc[0]`` hold the stage-0 decisions' increments, costs and indices, their
-    number in ``npts[0]``. Returns the number of stage-0 hull vertices."""
+    grid. ``model_t``, ``setup_t``, ``bufs_t`` are a :class:`ModelGrids`, :class:`StepSetup`
+    and :class:`StepBuffers` as plain tuples (numba types a plain tuple argument in its C
+    dispatcher but a named one in Python, ~0.4 us a field; see docs/architecture.md); the
+    preview ``pv`` speed [m/s], ``pf`` force [N], ``ppc`` auxiliary power [W], ``ppat``
+    pattern index; ``soc`` [-], ``dt`` [s]; ``tvals`` the terminal cost at ``soc + zrel``.
+    After the call ``fs[0], fs[1], isc[0]`` hold the stage-0 decisions' increments, costs and
+    indices, their number in ``npts[0]``. Returns the number of stage-0 hull vertices."""
+    mg = ModelGrids(*model_t)
+    su = StepSetup(*setup_t)
+    b = StepBuffers(*bufs_t)
+    params, bits = mg.params, mg.bits
+    wtable, wblend, use_blend, cst = su.wtable, su.wblend, su.use_blend, su.cst
+    rows, w, grid, mask = b.rows, b.w, b.grid, b.mask
+    slopes, u_lo, u_hi = b.slopes, b.u_lo, b.u_hi
+    c2, q, lo, hi = b.c2, b.q, b.lo, b.hi
+    grid1, mask1, fs, isc = b.grid1, b.mask1, b.fs, b.isc
     H = rows.shape[1]
     M = slopes.shape[1]
-    MT = zrel.size - 1
+    MT = su.zrel.size - 1
     hp = pv.shape[0]
     for j in range(H):
         i = min(j, hp - 1)
@@ -94,18 +172,18 @@ def linearise_step(params, bits, cols, col_mask, cols_cmd, col_mask_cmd,
     delta = cst[C_DELTA]
     delta_t = cst[C_DELTA_T]
     w_t = cst[C_W_T]
-    px, py, xv, yv, vals = fs[0], fs[1], fs[2], fs[3], fs[4]
-    pidx, order, hull, counts = isc[0], isc[1], isc[2], isc[3]
+    sc = HullScratch(fs[0], fs[1], isc[0], isc[1], isc[3], isc[2], fs[2], fs[3], fs[4])
+    coefs = CostCoefs(dt, gamma1, j1max, sf_pen, su.ignore_bits)
 
     # stage costs and their hulls over the horizon
-    p_smax = grid_rows_into(params, bits, cols, col_mask, rows[0], rows[1], rows[2], soc, dt,
-                            grid, mask)
-    envelope_rows_into(grid[OUT_DSOC], grid[OUT_FUEL_RATE], grid[OUT_P_EMAX], grid[OUT_P_AMAX],
-                       grid[OUT_P_BMAX], p_smax, grid[OUT_SHORTFALL], mask, rows[0], rows[1],
-                       rows[2], w, dt, gamma1, j1max, sf_pen, ignore_bits, breaks, x_tol,
-                       cst[C_SLOPE_CAP], slopes, u_lo, u_hi, nv, px, py, pidx, order, counts, hull,
-                       xv, yv, vals)
-    t_slopes = convex_slopes(zrel, tvals)
+    p_smax = grid_rows_into(params, bits, mg.cols, mg.col_mask, rows[0], rows[1], rows[2], soc,
+                            dt, grid, mask)
+    envelope_rows_into(DecisionGrid(grid[OUT_DSOC], grid[OUT_FUEL_RATE], grid[OUT_P_EMAX],
+                                    grid[OUT_P_AMAX], grid[OUT_P_BMAX], grid[OUT_SHORTFALL],
+                                    mask, p_smax),
+                       StageRows(rows[0], rows[1], rows[2], w), coefs, su.breaks, x_tol,
+                       cst[C_SLOPE_CAP], Envelopes(slopes, u_lo, u_hi, b.nv), sc)
+    t_slopes = convex_slopes(su.zrel, tvals)
 
     # QP vectors (the fixed entries were written once at set-up)
     z_now = 1000.0 * (soc - cst[C_SOC0])
@@ -125,13 +203,13 @@ def linearise_step(params, bits, cols, col_mask, cols_cmd, col_mask_cmd,
     hi[4 * H] = z_now - w_t
 
     # the stage-0 hull on the command grid
-    p1 = grid_rows_into(params, bits, cols_cmd, col_mask_cmd, rows[0, :1], rows[1, :1],
+    p1 = grid_rows_into(params, bits, mg.cols_cmd, mg.col_mask_cmd, rows[0, :1], rows[1, :1],
                         rows[2, :1], soc, dt, grid1, mask1)
-    return stage0_hull_into(grid1[OUT_DSOC], grid1[OUT_FUEL_RATE], grid1[OUT_P_EMAX],
-                            grid1[OUT_P_AMAX], grid1[OUT_P_BMAX], p1, grid1[OUT_SHORTFALL], mask1,
-                            rows[0, :1], rows[1, :1], rows[2, :1], w[:1], dt, gamma1, j1max,
-                            sf_pen, ignore_bits, HULL_X_TOL, px, py, pidx, order, counts, hull,
-                            hull_d, hull_x, npts)
+    return stage0_hull_into(DecisionGrid(grid1[OUT_DSOC], grid1[OUT_FUEL_RATE], grid1[OUT_P_EMAX],
+                                         grid1[OUT_P_AMAX], grid1[OUT_P_BMAX],
+                                         grid1[OUT_SHORTFALL], mask1, p1),
+                            StageRows(rows[0, :1], rows[1, :1], rows[2, :1], w[:1]), coefs,
+                            HULL_X_TOL, sc, Stage0Out(b.hull_d, b.hull_x, b.npts))
 
 
 @dataclass(frozen=True)
@@ -248,6 +326,18 @@ class Convexifier:
         self._c2 = np.zeros(H)
         self._q, self._lo, self._hi = q, lo, hi
         self.data = QPData(self._c2, self._q, self._lo, self._hi)
+        # the compiled pass's bundles, built once (plain tuples: see linearise_step)
+        self._model_t = tuple(ModelGrids(
+            params=self._params, bits=self._bits, cols=self._cols, col_mask=self._col_mask,
+            cols_cmd=self._cols_cmd, col_mask_cmd=self._col_mask_cmd))
+        self._setup_t = tuple(StepSetup(
+            wtable=self.wtable, wblend=self._wblend, use_blend=self._blend, cst=self._cst,
+            ignore_bits=SOC_WINDOW, breaks=self.breaks, zrel=self.zrel))
+        self._bufs_t = tuple(StepBuffers(
+            rows=self._rows, w=self._w, grid=self._grid, mask=self._mask, slopes=self._slopes,
+            u_lo=self._u_lo, u_hi=self._u_hi, nv=self._nv, c2=self._c2, q=self._q, lo=self._lo,
+            hi=self._hi, grid1=self._grid1, mask1=self._mask1, fs=self._fs, isc=self._isc,
+            hull_d=self._hull_d, hull_x=self._hull_x, npts=self._npts))
 
     # ------------------------------------------------------------------ the compiled path
     def build(self, k: int, soc: float, preview: Preview) -> QPData:
@@ -260,12 +350,8 @@ class Convexifier:
         if self._blend:
             self._wblend[:] = self._weights(self._padded_v(preview))
         self.n_hull = linearise_step(
-            self._params, self._bits, self._cols, self._col_mask, self._cols_cmd, self._col_mask_cmd,
-            preview.v, preview.force, preview.p_c, preview.pattern, self.wtable, self._wblend,
-            self._blend, float(soc), float(preview.dt), self._cst, SOC_WINDOW, self.breaks, self.zrel,
-            tvals, self._rows, self._w, self._grid, self._mask, self._slopes, self._u_lo,
-            self._u_hi, self._nv, self._c2, self._q, self._lo, self._hi, self._grid1, self._mask1,
-            self._fs, self._isc, self._hull_d, self._hull_x, self._npts)
+            self._model_t, self._setup_t, self._bufs_t, preview.v, preview.force, preview.p_c,
+            preview.pattern, float(soc), float(preview.dt), tvals)
         return self.data
 
     def stage0(self) -> Stage0Hull:
@@ -316,13 +402,14 @@ class Convexifier:
             w = self.wtable[np.asarray(preview.pattern[:rows], dtype=int)]
         if not numpy_model:
             op = FastGrid(m, w_e, t_e)(preview.v[:rows], preview.force[:rows], preview.p_c[:rows], soc, dt)
-            x, cost, feas = stage_cost_grid(op.dsoc, op.fuel_rate, op.p_emax, op.p_amax, op.p_bmax,
-                                            float(op.p_smax), op.shortfall, op.mask,
-                                            np.ascontiguousarray(preview.v[:rows]),
-                                            np.ascontiguousarray(preview.force[:rows]),
-                                            np.ascontiguousarray(preview.p_c[:rows]),
-                                            np.ascontiguousarray(w), dt, self.gamma1, self.j1max,
-                                            self.cfg.shortfall_penalty_per_kw / 1e3, SOC_WINDOW)
+            x, cost, feas = stage_cost_grid(
+                DecisionGrid(op.dsoc, op.fuel_rate, op.p_emax, op.p_amax, op.p_bmax,
+                             op.shortfall, op.mask, float(op.p_smax)),
+                StageRows(np.ascontiguousarray(preview.v[:rows]),
+                          np.ascontiguousarray(preview.force[:rows]),
+                          np.ascontiguousarray(preview.p_c[:rows]), np.ascontiguousarray(w)),
+                CostCoefs(dt, self.gamma1, self.j1max, self.cfg.shortfall_penalty_per_kw / 1e3,
+                          SOC_WINDOW))
             return x, cost, feas, w
         v = preview.v[:rows, None]
         f = preview.force[:rows, None]

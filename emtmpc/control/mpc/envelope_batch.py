@@ -9,16 +9,99 @@ into preallocated arrays; the compiled step (:mod:`emtmpc.control.mpc.convexify`
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
 from emtmpc.control.mpc.envelope import lower_hull
 
 
+class DecisionGrid(NamedTuple):
+    """The compiled model's outputs on one decision grid, rows j (horizon steps) by columns d
+    (decisions), all (H, D) float unless said: ``dsoc`` SOC increment over the step [-],
+    ``fuel`` fuel rate [g/s], ``pemax``, ``pamax``, ``pbmax`` the engine's and machines A's and
+    B's power reserves [W], ``shortfall`` undelivered traction power [W], ``mask`` (H, D) int
+    the infeasibility bits; ``psmax`` the battery's discharge limit P_Smax [W] (one SOC)."""
+
+    dsoc: np.ndarray
+    fuel: np.ndarray
+    pemax: np.ndarray
+    pamax: np.ndarray
+    pbmax: np.ndarray
+    shortfall: np.ndarray
+    mask: np.ndarray
+    psmax: float
+
+
+class StageRows(NamedTuple):
+    """The preview rows the stage costs are priced for, (H,): ``v`` speed [m/s], ``force``
+    traction force [N], ``pc`` auxiliary power demand [W]; ``w`` (H, 3) the rows' weights of
+    J1, J2, J3 [-]."""
+
+    v: np.ndarray
+    force: np.ndarray
+    pc: np.ndarray
+    w: np.ndarray
+
+
+class CostCoefs(NamedTuple):
+    """The stage cost's coefficients: ``dt`` step length [s], ``gamma1`` the price of SOC
+    [g per unit SOC], ``j1max`` J1's normaliser [g/s], ``sf_pen_per_w`` shortfall penalty
+    [V-units per W s], ``ignore_bits`` mask bits that do not make a decision infeasible."""
+
+    dt: float
+    gamma1: float
+    j1max: float
+    sf_pen_per_w: float
+    ignore_bits: int
+
+
+class HullScratch(NamedTuple):
+    """Preallocated scratch of the hull passes: ``px, py, xv, yv`` (D,) float (points' SOC
+    increments [per mille] and costs [V-units s], hull vertices), ``pidx, order, hull`` (D,)
+    int, ``counts`` (D + 1,) int, ``vals`` (B,) float (hull values at the breakpoints)."""
+
+    px: np.ndarray
+    py: np.ndarray
+    pidx: np.ndarray
+    order: np.ndarray
+    counts: np.ndarray
+    hull: np.ndarray
+    xv: np.ndarray
+    yv: np.ndarray
+    vals: np.ndarray
+
+
+class Envelopes(NamedTuple):
+    """The horizon's hulls as the QP takes them (outputs): ``slopes`` (H, B - 1) segment
+    slopes [V-units s per mille], ``u_lo``, ``u_hi`` (H,) the feasible SOC-increment range
+    clipped to the breakpoints [per mille], ``nv`` (H,) int vertex counts."""
+
+    slopes: np.ndarray
+    u_lo: np.ndarray
+    u_hi: np.ndarray
+    nv: np.ndarray
+
+
+class Stage0Out(NamedTuple):
+    """The stage-0 hull on the command grid (outputs): vertices' decision indices ``hull_d``
+    and SOC increments ``hull_x`` [per mille] (Dc,), the number of candidate points in
+    ``npts[0]``."""
+
+    hull_d: np.ndarray
+    hull_x: np.ndarray
+    npts: np.ndarray
+
+
 @njit(cache=True)
-def stage_cost_into(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
-                    w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, x, cost, feas):
+def stage_cost_into(g: DecisionGrid, r: StageRows, k: CostCoefs, x: np.ndarray,
+                    cost: np.ndarray, feas: np.ndarray) -> None:
     """:func:`stage_cost_grid` written into preallocated ``x``, ``cost``, ``feas`` (H, D)."""
+    dsoc, fuel, pemax, pamax, pbmax = g.dsoc, g.fuel, g.pemax, g.pamax, g.pbmax
+    psmax, shortfall, mask = g.psmax, g.shortfall, g.mask
+    v, force, pc, w = r.v, r.force, r.pc, r.w
+    dt, gamma1, j1max, sf_pen_per_w, ignore_bits = k.dt, k.gamma1, k.j1max, k.sf_pen_per_w, k.ignore_bits
     H, D = dsoc.shape
     for j in range(H):
         p_d = v[j] * force[j]
@@ -41,17 +124,16 @@ def stage_cost_into(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, 
 
 
 @njit(cache=True)
-def stage_cost_grid(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
-                    w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits):
+def stage_cost_grid(g: DecisionGrid, r: StageRows,
+                    k: CostCoefs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Stage cost V (eq 16, without the SOC-only gamma2 term) + shortfall penalty, times dt,
     the SOC increment in per mille, and feasibility (decisions with shortfall count only in
     rows where every feasible decision has shortfall)."""
-    H, D = dsoc.shape
+    H, D = g.dsoc.shape
     cost = np.empty((H, D))
     x = np.empty((H, D))
     feas = np.empty((H, D), dtype=np.bool_)
-    stage_cost_into(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
-                    w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, x, cost, feas)
+    stage_cost_into(g, r, k, x, cost, feas)
     return x, cost, feas
 
 
@@ -243,12 +325,17 @@ def lower_hull_into(x, y, n, x_tol, order, counts, hull):
 
 
 @njit(cache=True, error_model="numpy")
-def row_points_into(j, dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
-                    w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, px, py, pidx):
+def row_points_into(j: int, g: DecisionGrid, r: StageRows, k: CostCoefs,
+                    sc: HullScratch) -> int:
     """The points of row ``j`` that enter its hull, as stage_cost_into selects and prices them
     (feasible decisions; of those only the ones with full traction if there are any; every
-    decision if none is feasible): SOC increment [per mille] into ``px``, cost into ``py``,
-    decision index into ``pidx``. Returns their number."""
+    decision if none is feasible): SOC increment [per mille] into ``sc.px``, cost into
+    ``sc.py``, decision index into ``sc.pidx``. Returns their number."""
+    dsoc, fuel, pemax, pamax, pbmax = g.dsoc, g.fuel, g.pemax, g.pamax, g.pbmax
+    psmax, shortfall, mask = g.psmax, g.shortfall, g.mask
+    v, force, pc, w = r.v, r.force, r.pc, r.w
+    dt, gamma1, j1max, sf_pen_per_w, ignore_bits = k.dt, k.gamma1, k.j1max, k.sf_pen_per_w, k.ignore_bits
+    px, py, pidx = sc.px, sc.py, sc.pidx
     D = dsoc.shape[1]
     any_ok = False
     any_full = False
@@ -276,16 +363,18 @@ def row_points_into(j, dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, 
 
 
 @njit(cache=True, error_model="numpy")
-def envelope_rows_into(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
-                       w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, breaks, x_tol, slope_cap,
-                       slopes, u_lo, u_hi, nv, px, py, pidx, order, counts, hull, xv, yv, vals):
+def envelope_rows_into(g: DecisionGrid, r: StageRows, k: CostCoefs, breaks: np.ndarray,
+                       x_tol: float, slope_cap: float, out: Envelopes, sc: HullScratch) -> None:
     """stage_cost_into + envelopes_into in one pass per row (the same numbers; see the note
-    above), with every array preallocated: ``px, py, xv, yv`` (D,) float, ``pidx, order, hull``
-    (D,) and ``counts`` (D + 1,) int, ``vals`` (B,)."""
-    H = dsoc.shape[0]
+    above), into the preallocated ``out``, with the preallocated scratch ``sc``; ``breaks``
+    (B,) the hull's breakpoints [per mille], ``x_tol`` [per mille] increments closer than this
+    count as one, ``slope_cap`` the slopes' bound [V-units s per mille]."""
+    slopes, u_lo, u_hi, nv = out.slopes, out.u_lo, out.u_hi, out.nv
+    px, py, order, counts, hull = sc.px, sc.py, sc.order, sc.counts, sc.hull
+    xv, yv, vals = sc.xv, sc.yv, sc.vals
+    H = g.dsoc.shape[0]
     for j in range(H):
-        n = row_points_into(j, dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force,
-                            pc, w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, px, py, pidx)
+        n = row_points_into(j, g, r, k, sc)
         m = lower_hull_into(px, py, n, x_tol, order, counts, hull)
         nv[j] = m
         for t in range(m):
@@ -295,16 +384,16 @@ def envelope_rows_into(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, 
 
 
 @njit(cache=True, error_model="numpy")
-def stage0_hull_into(dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc, w,
-                     dt, gamma1, j1max, sf_pen_per_w, ignore_bits, x_tol, px, py, pidx, order,
-                     counts, hull, hull_d, hull_x, npts):
-    """Row 0's hull vertices as decision indices (``hull_d``) and SOC increments (``hull_x``),
-    by increasing increment: the lower hull (envelope.lower_hull) of the points
-    stage_cost_into selects and prices. Returns their number; the points themselves stay in
-    ``px, py, pidx`` (in decision order), their number in ``npts[0]`` (the exact command's
-    candidates)."""
-    n = row_points_into(0, dsoc, fuel, pemax, pamax, pbmax, psmax, shortfall, mask, v, force, pc,
-                        w, dt, gamma1, j1max, sf_pen_per_w, ignore_bits, px, py, pidx)
+def stage0_hull_into(g: DecisionGrid, r: StageRows, k: CostCoefs, x_tol: float,
+                     sc: HullScratch, out: Stage0Out) -> int:
+    """Row 0's hull vertices as decision indices (``out.hull_d``) and SOC increments
+    (``out.hull_x``), by increasing increment: the lower hull (envelope.lower_hull) of the
+    points stage_cost_into selects and prices. Returns their number; the points themselves
+    stay in ``sc.px, sc.py, sc.pidx`` (in decision order), their number in ``out.npts[0]``
+    (the exact command's candidates)."""
+    px, py, pidx, order, counts, hull = sc.px, sc.py, sc.pidx, sc.order, sc.counts, sc.hull
+    hull_d, hull_x, npts = out.hull_d, out.hull_x, out.npts
+    n = row_points_into(0, g, r, k, sc)
     npts[0] = n
     m = lower_hull_into(px, py, n, x_tol, order, counts, hull)
     for t in range(m):
