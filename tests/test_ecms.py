@@ -204,3 +204,33 @@ def test_closed_loop_is_deterministic_sustains_charge_and_is_near_the_dp():
     fuel, soc_f = rollout(make_ecms(setup, opts), ctx.stages, ctx.soc0)
     assert fuel == pytest.approx(m["fuel_g"], rel=1e-9)
     assert soc_f == pytest.approx(m["soc_final"], abs=1e-9)
+
+
+def test_a_ecms_sustains_the_runs_soc0_with_an_estimator_started_off(tmp_path):
+    """Issue 20's ``ekf-start-10``: the EKF starts 0.1 below the true SOC_0. The reference of
+    A-ECMS's PI law is the run's SOC_0 (a setting the controller node receives), not the
+    estimate at reset: it must end near the true SOC_0. Before the fix its reference was the
+    guess (0.4) and it drove the battery there."""
+    from emtmpc.context import make_context
+    from emtmpc.sim.loop import run_on_context
+
+    from _util import short_cycle
+
+    ctx = make_context(short_cycle(tmp_path, 600))
+    runs = {}
+    for guess in (0.4, None):
+        # gains of the tuned parameters' order, fixed (no tuning in a unit test)
+        ctrl = ECMSController(ctx.model, load_ecms_config(), ECMSParams(s0=2.5, kp=50.0, ki=0.02))
+        fields = {"estimator": "ekf", "plant.rc_battery": True}
+        if guess is not None:
+            fields["soc0_guess"] = guess
+        runs[guess] = run_on_context(ctx, ctrl, **fields)
+        assert ctrl.soc_ref == pytest.approx(0.5, abs=0)     # the run's SOC_0, exactly
+    m = runs[0.4].metrics
+    assert m["controller_errors"] == 0
+    # the filter converges within the first minute (tests/test_estimation.py): after it the PI
+    # law holds SOC_0 as with an exact start; 0.015 is a quarter of the 0.1 offset's pull toward
+    # the guess plus the PI's residual on 600 s (both runs end within +-0.01 of SOC_0 here)
+    assert abs(m["soc_final"] - 0.5) < 0.015
+    assert abs(m["soc_final"] - runs[None].metrics["soc_final"]) < 0.015
+

@@ -64,9 +64,6 @@ def crossval(cycles: list[str], objective: str = "paper", progress=None,
     """The leave-one-out comparison on ``cycles``: every run at ``soc0`` (default the vehicle's);
     ``strategies`` restricts the runs (the DP always runs; no ablations then); ``pool`` is where
     the training cycles come from (default every shipped cycle)."""
-    import shutil
-    import tempfile
-
     from emtmpc.control import is_available
     from emtmpc.resources import shipped_names
 
@@ -74,13 +71,7 @@ def crossval(cycles: list[str], objective: str = "paper", progress=None,
     names = [s for s in STRATEGIES if is_available(s)[0] and (strategies is None or s in strategies
                                                              or s == "dp")]
     ablations = ABLATIONS if strategies is None else {}
-    rows = []
-    tmp = Path(tempfile.mkdtemp(prefix="emt-crossval-"))
-    try:
-        for name in cycles:
-            rows.append(_one_cycle(name, objective, soc0, shipped, names, ablations, tmp, progress))
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    rows = [_one_cycle(name, objective, soc0, shipped, names, ablations, progress) for name in cycles]
     return {"analysis": "leave-one-cycle-out: causal strategies trained or tuned on the other cycles "
                         "(excluded by content hash)",
             "objective": objective, "shipped_cycles": shipped_names("cycles"), "training_pool": shipped,
@@ -88,12 +79,13 @@ def crossval(cycles: list[str], objective: str = "paper", progress=None,
 
 
 def _one_cycle(name: str, objective: str, soc0: float | None, shipped: list[str], names: list[str],
-               ablations: dict[str, dict[str, Any]], tmp: Path, progress) -> dict[str, Any]:
-    """One test cycle: the causal MPC's cost-to-go and A-ECMS trained on ``training_set``, both
-    handed to the runs (a cost-to-go file, an ECMS object), so no default exclusion by name acts."""
+               ablations: dict[str, dict[str, Any]], progress: Any) -> dict[str, Any]:
+    """One test cycle: the causal MPC (its cost-to-go's shape and its price) and A-ECMS trained
+    on ``training_set``, both handed to the runs as built strategies, so no default training
+    set acts."""
     from emtmpc.calibration import prepare
-    from emtmpc.calibration.costtogo import causal_terminal_for
     from emtmpc.control import make_controller
+    from emtmpc.control import strategy as strategy_entry
     from emtmpc.control.ecms import load_ecms_config
     from emtmpc.control.setup import ECMSTuningNeed
     from emtmpc.sim.build import base_setup, build_context
@@ -107,10 +99,6 @@ def _one_cycle(name: str, objective: str, soc0: float | None, shipped: list[str]
     train_names = [n for n, _ in train]
     setup = base_setup(base, ctx)
     specs = {s: base.replace(strategy=s) for s in names}
-    if "mpc" in specs:
-        term = causal_terminal_for(setup, train=train_names, test_stages=ctx.stages)
-        term_file = term.save(tmp / f"causal-{len(list(tmp.iterdir()))}.npz")
-        specs["mpc"] = specs["mpc"].replace(causal=str(term_file))
     for label, change in ablations.items():
         specs[label] = base.replace(strategy="mpc", name=label, **change)
     res = {}
@@ -122,6 +110,12 @@ def _one_cycle(name: str, objective: str, soc0: float | None, shipped: list[str]
             need = ECMSTuningNeed(config=load_ecms_config("ecms"), train=tuple(train_names))
             strategy = make_controller("ecms", prepare(setup, [need], ctx, strategy="ecms"),
                                        {"train": train_names})
+        elif label == "mpc":
+            # the shape AND the price (A-ECMS's tuning) on the same training set
+            entry = strategy_entry("mpc")
+            opts = entry.options_from_spec(spec).model_copy(update={"train": tuple(train_names)})
+            strategy = make_controller("mpc", prepare(setup, entry.needs(setup, opts), ctx, strategy="mpc"),
+                                       opts)
         res[label] = simulate(spec, ctx=ctx, strategy=strategy).metrics
     dp = res["dp"]
     test_hash = content_hash(name)

@@ -53,7 +53,9 @@ class Controller(Protocol):
     name: str
 
     def reset(self, soc0: float) -> None:
-        """Forget all state; the next step is stage 0 with SOC ``soc0``."""
+        """Forget all state; the next step is stage 0 of a run whose initial (and, for a
+        charge-sustaining strategy, target) SOC is ``soc0``: a setting of the run, never the
+        estimate (that arrives in each step's observation, and an estimator may start off)."""
 
     def step(self, obs: Observation, preview: Preview) -> Command:
         """Return the command for stage ``obs.k``. Must not raise on numerical trouble."""

@@ -212,9 +212,17 @@ def build_controller_node(spec: RunSpec, ctx: StrategyContext | None = None, *,
                           oracle: bool | None = None, realtime: bool = False,
                           strategy: Controller | None = None) -> ControllerNode:
     """The controller node of ``spec`` (strategy, estimator, preview, the one fallback);
-    ``strategy`` replaces the spec's strategy by an object the caller built."""
+    ``strategy`` replaces the spec's strategy by an object the caller built (the spec's
+    calibration is then not prepared: only the oracle stages where the preview needs them)."""
     ctx = ctx or build_context(spec)
-    setup = build_setup(spec, ctx, oracle=oracle)
+    if strategy is None:
+        setup = build_setup(spec, ctx, oracle=oracle)
+    else:
+        # the caller built the strategy from its own calibration: preparing the spec's would
+        # tune or train what nobody uses (crossval's A-ECMS was tuned twice). The node itself
+        # needs only the oracle stages, for the perfect preview.
+        want = spec.preview_kind == "perfect" if oracle is None else oracle
+        setup = prepare(base_setup(spec, ctx), (), ctx, oracle=want, strategy=spec.strategy)
     return controller_node_from_setup(spec, setup, realtime=realtime, strategy=strategy, n_stages=ctx.n)
 
 
@@ -247,4 +255,4 @@ def controller_node_from_setup(spec: RunSpec, setup: ControllerSetup, *, realtim
         raise ConfigError(f"preview {spec.preview!r} unknown")
     return ControllerNode(strategy, setup, preview=spec.preview_kind, horizon=horizon,
                           estimator=estimator, soc0_guess=guess, fallback=fallback,
-                          name=spec.label, realtime=realtime)
+                          name=spec.label, realtime=realtime, soc0=soc0, n_stages=n_stages)

@@ -81,7 +81,8 @@ class ControllerNode:
     def __init__(self, strategy: Controller, setup: ControllerSetup, *, preview: str = "predicted",
                  horizon: int = 20, estimator: Any = None, soc0_guess: float | None = None,
                  fallback: RuleController | None = None, name: str | None = None,
-                 realtime: bool = False) -> None:
+                 realtime: bool = False, soc0: float | None = None,
+                 n_stages: int | None = None) -> None:
         if preview not in PREVIEWS:
             raise ConfigError(f"preview {preview!r} unknown; choose one of {', '.join(PREVIEWS)}")
         self.strategy = strategy
@@ -89,7 +90,14 @@ class ControllerNode:
         self.name = name or getattr(strategy, "name", type(strategy).__name__)
         self.dt = float(setup.dt)
         self.estimator = estimator            # None: the ideal SOC sensor (status.soc_true)
-        self.soc0_guess = float(setup.soc0 if soc0_guess is None else soc0_guess)
+        #: the run's target SOC_0, a setting of the run (the spec's soc0, else the vehicle's):
+        #: what a charge-sustaining strategy returns to. Never the estimate: an estimator
+        #: started off (``soc0_guess``) must not move the strategy's reference.
+        self.soc0 = float(setup.soc0 if soc0 is None else soc0)
+        self.soc0_guess = float(self.soc0 if soc0_guess is None else soc0_guess)
+        #: the run's length in stages where known (the plant's cycle; over CAN, the setup's
+        #: manifest): handed to a strategy that uses the time to go (``set_run_length``)
+        self.n_stages = None if n_stages is None else int(n_stages)
         self.fallback = fallback or RuleController(setup.model, setup.rule_cfg, source="fallback-rule")
         if preview == "perfect":
             oracle = setup.require_oracle(f"{self.name} with the perfect preview")
@@ -119,8 +127,12 @@ class ControllerNode:
         self._soc = self.soc0_guess
         if self.estimator is not None:
             self.estimator.reset(self.soc0_guess)
-        self.fallback.reset(self.soc0_guess)
-        self.strategy.reset(self.soc0_guess)
+        # the strategies' reference is the run's SOC_0; only the estimator starts from the guess
+        self.fallback.reset(self.soc0)
+        set_length = getattr(self.strategy, "set_run_length", None)
+        if callable(set_length):
+            set_length(self.n_stages)
+        self.strategy.reset(self.soc0)
         self.n_errors = 0
         self.errors: list[str] = []
         self.last_diag: ControllerDiag | None = None

@@ -280,6 +280,10 @@ class MPCOptions(_Frozen):
     config: str = "mpc"
     overrides: dict[str, float | int | bool | str] = {}  # noqa: RUF012 -- pydantic copies defaults
     causal_file: str = ""
+    #: the training cycles (names or paths) of the cost-to-go's shape AND of the price's A-ECMS
+    #: tuning; None: the shipped cycles that do not overlap the cycle under test, or, with a
+    #: ``causal_file``, the cycles that file was trained on
+    train: tuple[str, ...] | None = None
     name: str = ""
 
     @model_validator(mode="after")
@@ -299,17 +303,36 @@ class MPCOptions(_Frozen):
         ``causal_file`` if given), none, or the DP of the cycle under test (``oracle``)."""
         cfg = self.mpc_config()
         if cfg.terminal in ("causal", "priced"):
-            shape = CostToGoNeed(fit_exclude_end_s=cfg.fit_exclude_end_s,
-                                 file=self.causal_file or (str(cfg.causal_file) if cfg.causal_file else ""))
+            file = self.causal_file or (str(cfg.causal_file) if cfg.causal_file else "")
+            shape = CostToGoNeed(fit_exclude_end_s=cfg.fit_exclude_end_s, train=self.train, file=file)
             if cfg.terminal == "priced" and setup.objective == "fuel":
                 from emtmpc.control.ecms import load_ecms_config
 
-                # A-ECMS's own tuning (the same tuner, search, training set and cache as 'ecms')
-                return (shape, ECMSTuningNeed(config=load_ecms_config()))
+                # A-ECMS's own tuning (the same tuner, search and cache as 'ecms') on the
+                # shape's training set: the price never learns from a cycle the shape did not
+                return (shape, ECMSTuningNeed(config=load_ecms_config(),
+                                              train=self.train if file == "" else _file_train(file, self.train)))
             return (shape,)
         if cfg.terminal == "oracle":
             return (OracleDPNeed(mode=_dp_mode(setup)),)
         return ()
+
+
+def _file_train(path: str, train: tuple[str, ...] | None) -> tuple[str, ...] | None:
+    """The training set of the price when the shape comes from an exported cost-to-go: ``train``
+    if given, else the cycles the file names (``trained_on``; the calibration then checks them
+    against the cycle under test by content). A file that names none: None, the default set
+    (logged)."""
+    if train is not None:
+        return train
+    from emtmpc.control.mpc.terminal import CausalTerminal
+
+    names = tuple(n for n in CausalTerminal.load(path).meta.get("trained_on", []) if n)
+    if not names:
+        log.warning("causal cost-to-go %s names no training cycles: the price is tuned on the "
+                    "default training set", path)
+        return None
+    return names
 
 
 class MPCOracleOptions(MPCOptions):
