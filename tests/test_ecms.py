@@ -211,10 +211,10 @@ def test_a_ecms_sustains_the_runs_soc0_with_an_estimator_started_off(tmp_path):
     A-ECMS's PI law is the run's SOC_0 (a setting the controller node receives), not the
     estimate at reset: it must end near the true SOC_0. Before the fix its reference was the
     guess (0.4) and it drove the battery there."""
+    from _util import short_cycle
+
     from emtmpc.context import make_context
     from emtmpc.sim.loop import run_on_context
-
-    from _util import short_cycle
 
     ctx = make_context(short_cycle(tmp_path, 600))
     runs = {}

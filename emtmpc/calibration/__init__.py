@@ -1,6 +1,7 @@
 """Calibration: everything that looks at whole cycles to prepare a controller, offline.
 
 * :mod:`.ecms` — the A-ECMS tuning (s0, kp, ki on training cycles);
+* :mod:`.price` — the MPC's time-to-go price law (s0, gain, tau_min), by A-ECMS's tuner;
 * :mod:`.costtogo` — the causal cost-to-go of the MPC (fitted from the DPs of training cycles);
 * :mod:`.dp` — the DP of one cycle (the oracle strategies' input, the benchmark DP, the training
   DPs), cached per (cycle content, vehicle, DP settings, code version);
@@ -30,6 +31,7 @@ from emtmpc.control.setup import (
     Objective,
     OracleDPNeed,
     OracleInput,
+    PriceTuningNeed,
 )
 from emtmpc.errors import ConfigError
 
@@ -63,6 +65,12 @@ def prepare(setup: ControllerSetup, needs: Iterable[Need], ctx: Any, *, oracle: 
 
             ctxs = training_contexts(setup, ctx.stages, need.train, what=what)
             arts[need.kind] = tune_on(ctxs, need.config, progress=progress)
+        elif isinstance(need, PriceTuningNeed):
+            from emtmpc.calibration.price import tune_on as tune_price_on
+            from emtmpc.calibration.training import training_contexts
+
+            ctxs = training_contexts(setup, ctx.stages, need.train, what=what)
+            arts[need.kind] = tune_price_on(ctxs, need.config, need.gains, need.tau_mins, need.tau_default_s)
         elif isinstance(need, CostToGoNeed):
             arts[need.kind] = _costtogo(setup, need, ctx, what, progress)
         elif isinstance(need, OracleDPNeed):

@@ -117,6 +117,20 @@ class ECMSTuningNeed:
 
 
 @dataclass(frozen=True)
+class PriceTuningNeed:
+    """The time-to-go price law's (s0, gain, tau_min) for the MPC's priced terminal, tuned on
+    ``train`` (None: the shipped cycles that are not the cycle under test) by A-ECMS's tuner
+    and criterion (``config``, an ECMSConfig) over ``gains`` x ``tau_mins``."""
+
+    config: Any
+    gains: tuple[float, ...]
+    tau_mins: tuple[float, ...]
+    tau_default_s: float
+    train: tuple[str, ...] | None = None
+    kind: str = "price-tuning"
+
+
+@dataclass(frozen=True)
 class CostToGoNeed:
     """The causal per-pattern cost-to-go, fitted from the DPs of ``train`` (None: the shipped
     cycles that are not the cycle under test), or loaded from an exported ``file``."""
@@ -137,7 +151,7 @@ class OracleDPNeed:
     kind: str = "oracle-dp"
 
 
-Need = ECMSTuningNeed | CostToGoNeed | OracleDPNeed
+Need = ECMSTuningNeed | PriceTuningNeed | CostToGoNeed | OracleDPNeed
 
 
 # ---------------------------------------------------------------------- oracle, setup

@@ -40,7 +40,14 @@ from emtmpc.control.mpc.command import CommandSelector
 from emtmpc.control.mpc.convexify import Convexifier, Objective, Stage0Points
 from emtmpc.control.mpc.qp import QPLayout
 from emtmpc.control.mpc.qpsolve import ChainBackend, QPStage
-from emtmpc.control.setup import ControllerSetup, CostToGoNeed, ECMSTuningNeed, Need, OracleDPNeed
+from emtmpc.control.setup import (
+    ControllerSetup,
+    CostToGoNeed,
+    ECMSTuningNeed,
+    Need,
+    OracleDPNeed,
+    PriceTuningNeed,
+)
 from emtmpc.interrupt import reraise_if_interrupted
 from emtmpc.resources import resolve
 
@@ -87,6 +94,11 @@ class MPCConfig(_Frozen):
     causal_file: str = ""
     blend_weights: bool = False
     fit_exclude_end_s: Annotated[float, Field(ge=0, le=100_000)] = 300.0
+    #: the priced terminal's price law: A-ECMS's PI law, or the time-to-go law (price.py)
+    price_law: Literal["pi", "time-to-go"] = "pi"
+    price_gain_values: list[Annotated[float, Field(ge=0, le=1e9)]] = [1e3, 3e3, 1e4, 3e4, 1e5]  # noqa: RUF012 -- pydantic copies defaults
+    price_tau_min_values: list[Annotated[float, Field(gt=0, le=1e6)]] = [60.0, 300.0]  # noqa: RUF012 -- pydantic copies defaults
+    price_tau_default_s: Annotated[float, Field(gt=0, le=1e6)] = 1500.0
     reg: Annotated[float, Field(gt=0, le=1e3)] = 0.01
     reg_u: Annotated[float, Field(gt=0, le=1e3)] = 1.0
     solver: Literal["chain", "osqp"] = "chain"
@@ -166,6 +178,11 @@ class MPCController:
         self.qp.realtime = on
 
     # ------------------------------------------------------------------ protocol
+    def set_run_length(self, n_stages: int | None) -> None:
+        """The run's length in stages (the controller node's): the time-to-go price law's tau."""
+        if hasattr(self.terminal, "set_run_length"):
+            self.terminal.set_run_length(n_stages)
+
     def reset(self, soc0: float) -> None:
         self._plan = None
         self.stats = MPCStats()
@@ -308,10 +325,16 @@ class MPCOptions(_Frozen):
             if cfg.terminal == "priced" and setup.objective == "fuel":
                 from emtmpc.control.ecms import load_ecms_config
 
-                # A-ECMS's own tuning (the same tuner, search and cache as 'ecms') on the
-                # shape's training set: the price never learns from a cycle the shape did not
-                return (shape, ECMSTuningNeed(config=load_ecms_config(),
-                                              train=self.train if file == "" else _file_train(file, self.train)))
+                # A-ECMS's own tuning (the same tuner, search and cache as 'ecms'), or the
+                # time-to-go law's by the same tuner, on the shape's training set: the price
+                # never learns from a cycle the shape did not
+                train = self.train if file == "" else _file_train(file, self.train)
+                if cfg.price_law == "time-to-go":
+                    return (shape, PriceTuningNeed(config=load_ecms_config(),
+                                                   gains=tuple(cfg.price_gain_values),
+                                                   tau_mins=tuple(cfg.price_tau_min_values),
+                                                   tau_default_s=cfg.price_tau_default_s, train=train))
+                return (shape, ECMSTuningNeed(config=load_ecms_config(), train=train))
             return (shape,)
         if cfg.terminal == "oracle":
             return (OracleDPNeed(mode=_dp_mode(setup)),)
@@ -364,11 +387,22 @@ def make_causal_mpc(setup: ControllerSetup, options: MPCOptions) -> MPCControlle
             from emtmpc.control.mpc.price import PricedTerminal
             from emtmpc.objectives import j1_max
 
-            art = setup.artifact("ecms-tuning", name)
-            params = ECMSParams(**{k: float(art.data[k]) for k in ("s0", "kp", "ki")})
-            terminal = PricedTerminal(terminal, params, setup.model, j1_max(setup.vehicle_cfg.objective),
-                                      level="ecms")
-            terminal.meta["price"] = {"s0": params.s0, "kp": params.kp, "ki": params.ki}
+            if cfg.price_law == "time-to-go":
+                from emtmpc.control.mpc.price import TimeToGoParams
+
+                art = setup.artifact("price-tuning", name)
+                law = TimeToGoParams(float(art.data["s0"]), float(art.data["gain"]),
+                                     float(art.data["tau_min_s"]), float(art.data["tau_default_s"]))
+                terminal = PricedTerminal(terminal, ECMSParams(law.s0, 0.0, 0.0), setup.model,
+                                          j1_max(setup.vehicle_cfg.objective), level="ecms", law=law)
+                terminal.meta["price"] = {"law": "time-to-go", "s0": law.s0, "gain": law.gain,
+                                          "tau_min_s": law.tau_min_s}
+            else:
+                art = setup.artifact("ecms-tuning", name)
+                params = ECMSParams(**{k: float(art.data[k]) for k in ("s0", "kp", "ki")})
+                terminal = PricedTerminal(terminal, params, setup.model, j1_max(setup.vehicle_cfg.objective),
+                                          level="ecms")
+                terminal.meta["price"] = {"law": "pi", "s0": params.s0, "kp": params.kp, "ki": params.ki}
     elif cfg.terminal == "none":
         terminal = ZeroTerminal()
     else:

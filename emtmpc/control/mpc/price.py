@@ -33,12 +33,75 @@ tuned with the MPC — is the measured alternative, ``benchmarks/mpc_price_searc
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import numpy as np
 
-from emtmpc.control.ecms import ECMSConfig, ECMSParams, load_ecms_config
+from emtmpc.control.ecms import ECMSConfig, ECMSController, ECMSParams, load_ecms_config
+from emtmpc.model.emt import EMTModel
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TimeToGoParams:
+    """The time-to-go price law (docs/mpc.md, "A price that sustains charge by itself"):
+
+        s(t) = clip(s0 + gain (SOC_0 - SOC) / max(tau, tau_min), s_min, s_max)
+
+    with tau the time left in the run. The correction is the price change that would bring SOC
+    back to SOC_0 exactly at the end if spread evenly over the time left, ``gain = 1 / r`` with r
+    the SOC rate per unit of price; ``tau_min`` bounds the gain near the end. ``tau_default_s``
+    stands in for tau when the run's length is unknown (a plain P law, gain / tau_default)."""
+
+    s0: float                 # [-] the base equivalence factor
+    gain: float               # [s per unit SOC per unit s]: 1 / r
+    tau_min_s: float          # [s]
+    tau_default_s: float = 1500.0
+
+
+def time_to_go_s(k: int, n_stages: int | None, dt: float, tau_default_s: float) -> float:
+    """The time left [s] at step ``k`` (0-based) of a run of ``n_stages`` stages, this step
+    included; ``tau_default_s`` when the length is unknown."""
+    if n_stages is None:
+        return float(tau_default_s)
+    return max(float(n_stages - k), 1.0) * float(dt)
+
+
+def time_to_go_factor(p: TimeToGoParams, error: float, tau_s: float, s_min: float, s_max: float) -> float:
+    """s of the time-to-go law for the SOC error ``error = SOC_0 - SOC`` and time left ``tau_s``."""
+    s = p.s0 + p.gain * error / max(tau_s, p.tau_min_s)
+    return min(max(s, s_min), s_max)
+
+
+class TimeToGoECMS(ECMSController):
+    """A-ECMS's minimisation with the time-to-go price law instead of the PI law: the MPC with
+    the time-to-go priced terminal at H = 1 (no shape), and what the law is tuned with
+    (:mod:`emtmpc.calibration.price`, A-ECMS's tuner and criterion). The run's length comes from
+    :meth:`set_run_length` (the controller node's ``n_stages``) or ``n_stages``."""
+
+    name = "ecms-ttg"
+
+    def __init__(self, model: EMTModel, cfg: ECMSConfig, law: TimeToGoParams,
+                 n_stages: int | None = None) -> None:
+        self.law = law
+        self.n_stages = n_stages
+        self._k = 0
+        super().__init__(model, cfg, ECMSParams(law.s0, 0.0, 0.0), source="ecms")
+
+    def set_run_length(self, n_stages: int | None) -> None:
+        self.n_stages = None if n_stages is None else int(n_stages)
+
+    def reset(self, soc0: float) -> None:
+        super().reset(soc0)
+        self.s = self.law.s0
+        self._k = 0
+
+    def equivalence_factor(self, soc: float, dt: float) -> float:
+        tau = time_to_go_s(self._k, self.n_stages, dt, self.law.tau_default_s)
+        self._k += 1
+        self.s = time_to_go_factor(self.law, self.soc_ref - soc, tau, self.cfg.s_min, self.cfg.s_max)
+        return self.s
 
 
 class PricedTerminal:
@@ -58,7 +121,7 @@ class PricedTerminal:
 
     def __init__(self, shape, params: ECMSParams, model, j1max: float, *,
                  soc0_shape: float | None = None, ecms_cfg: ECMSConfig | None = None,
-                 level: str = "ecms") -> None:
+                 level: str = "ecms", law: TimeToGoParams | None = None) -> None:
         if level not in ("ecms", "shape"):
             from emtmpc.errors import ConfigError
 
@@ -73,13 +136,21 @@ class PricedTerminal:
         self.j1max = float(j1max)
         self.soc0_shape = float(model.battery.soc0 if soc0_shape is None else soc0_shape)
         self.meta = dict(getattr(shape, "meta", {}) or {})
+        #: the time-to-go law replacing the PI law (None: the PI law of ``params``)
+        self.law = law
+        self.n_stages: int | None = None
         self.reset(float(model.battery.soc0))
+
+    def set_run_length(self, n_stages: int | None) -> None:
+        """The run's length in stages (the time-to-go law's tau; the PI law ignores it)."""
+        self.n_stages = None if n_stages is None else int(n_stages)
 
     def reset(self, soc0: float) -> None:
         self.soc_ref = float(soc0)
         self.soc_now = float(soc0)
         self._integral = 0.0
-        self.s = self.params.s0
+        self._k = 0
+        self.s = self.params.s0 if self.law is None else self.law.s0
         self._slope = self.price_slope(self.s, self.soc_now)
 
     def _per_s(self, soc: float) -> float:
@@ -107,6 +178,13 @@ class PricedTerminal:
         added to s0: the integral is frozen while s is clipped (anti-windup)."""
         p = self.params
         e = self.soc_ref - soc
+        if self.law is not None:     # the time-to-go law (level "ecms": no shape level)
+            tau = time_to_go_s(self._k, self.n_stages, dt, self.law.tau_default_s)
+            self._k += 1
+            self.s = time_to_go_factor(self.law, e, tau, self.s_min, self.s_max)
+            self.soc_now = float(soc)
+            self._slope = self.price_slope(self.s, self.soc_now)
+            return self.s
         s = self.level(pattern_end, soc) + p.s0 + p.kp * e + p.ki * self._integral
         if self.s_min < s < self.s_max:
             self._integral += e * dt

@@ -1,0 +1,97 @@
+"""Price laws of charge, leave-one-out, on A-ECMS's own rollout (docs/mpc.md, "A price that
+sustains charge by itself").
+
+    python benchmarks/price_law_study.py                          # every shipped cycle
+    python benchmarks/price_law_study.py --cycles hwfet_tracked,udds_tracked --json
+
+For every test cycle each law is tuned on the shipped cycles that do not overlap it (by content,
+the calibration's rule) by A-ECMS's tuner and criterion, then rolled out on the test cycle with
+A-ECMS's minimisation (:func:`emtmpc.calibration.ecms.rollout`: the quasi-static model, the true
+SOC; that is the MPC with the priced terminal at H = 1 without the shape):
+
+* ``pi``: A-ECMS's PI law, tuned as A-ECMS is (:func:`emtmpc.calibration.ecms.tune_on`, its cache);
+* ``ttg``: the time-to-go law s = s0 + gain (SOC_0 - SOC) / max(tau, tau_min)
+  (:func:`emtmpc.calibration.price.search`, the MPC config's gain grids).
+
+The figure is the SOC-corrected fuel above the fuel DP's (the DP replayed in closed loop, as
+``emt crossval`` does), in %, with ΔSOC. The rollouts of a cycle are shared by the folds (one
+process). Minutes on a quiet 2-core machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:          # run from a checkout: the checkout's package first
+    sys.path.insert(0, str(ROOT))
+
+
+def run(cycles: list[str], progress=print) -> dict:
+    from emtmpc.calibration import accounting
+    from emtmpc.calibration import ecms as ecms_cal
+    from emtmpc.calibration import price as price_cal
+    from emtmpc.calibration.artifact import overlaps
+    from emtmpc.context import make_context
+    from emtmpc.control.ecms import ECMSController, ECMSParams, load_ecms_config
+    from emtmpc.control.mpc import load_mpc_config
+    from emtmpc.control.mpc.price import TimeToGoECMS
+    from emtmpc.resources import shipped_names
+    from emtmpc.sim.loop import simulate
+    from emtmpc.sim.spec import RunSpec
+
+    ecfg, mcfg = load_ecms_config(), load_mpc_config()
+    pool = {n: make_context(n) for n in shipped_names("cycles")}
+    memo: price_cal.Memo = {}
+    out: dict = {}
+    for name in cycles:
+        ctx = pool[name] if name in pool else make_context(name)
+        train = [c for n, c in pool.items() if not overlaps(c.stages, ctx.stages)]
+        dp = simulate(RunSpec(cycle=name, objective="fuel", strategy="dp"), ctx=ctx).metrics["fuel_equiv_g"]
+        lam = accounting.charge_value(ctx).g_per_soc
+        soc0 = float(ctx.model.battery.soc0)
+        pi = ecms_cal.params_of(ecms_cal.tune_on(train, ecfg))
+        ttg = price_cal.params_of(price_cal.tune_on(train, ecfg, mcfg.price_gain_values,
+                                                    mcfg.price_tau_min_values, mcfg.price_tau_default_s,
+                                                    memo=memo))
+        row: dict = {"dp_fuel_equiv_g": dp, "trained_on": [c.cycle.name for c in train]}
+        for label, ctrl in (("pi", ECMSController(ctx.model, ecfg, ECMSParams(pi.s0, pi.kp, pi.ki))),
+                            ("ttg", TimeToGoECMS(ctx.model, ecfg, ttg, n_stages=ctx.stages.n))):
+            fuel, soc_f = ecms_cal.rollout(ctrl, ctx.stages, soc0)
+            fe = accounting.fuel_equiv_g(fuel, soc0, soc_f, lam)
+            row[label] = {"vs_dp_pct": 100.0 * (fe - dp) / dp, "delta_soc": soc_f - soc0,
+                          "params": (ctrl.params.__dict__ if label == "pi" else ttg.__dict__)}
+        out[name] = row
+        progress(f"{name:24s} pi {row['pi']['vs_dp_pct']:.3f} % ({row['pi']['delta_soc']:+.4f})  "
+                 f"ttg {row['ttg']['vs_dp_pct']:.3f} % ({row['ttg']['delta_soc']:+.4f})  {ttg}")
+    return out
+
+
+def main() -> int:
+    from emtmpc.resources import shipped_names
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cycles", default="")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args()
+    cycles = a.cycles.split(",") if a.cycles else shipped_names("cycles")
+    res = run(cycles, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    if a.json:
+        print(json.dumps(res, indent=1))
+        return 0
+    print("| cycle | A-ECMS (PI) | ΔSOC | time-to-go law | ΔSOC |")
+    print("|---|---:|---:|---:|---:|")
+    for c, r in res.items():
+        print(f"| {c} | {r['pi']['vs_dp_pct']:.3f} | {r['pi']['delta_soc']:+.4f} | "
+              f"{r['ttg']['vs_dp_pct']:.3f} | {r['ttg']['delta_soc']:+.4f} |")
+    for k in ("pi", "ttg"):
+        v = [r[k]["vs_dp_pct"] for r in res.values()]
+        print(f"{k}: mean {sum(v) / len(v):.3f} %, worst {max(v):.3f} %")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,112 @@
+"""The time-to-go price law's tuning (s0, gain, tau_min) from training cycles (kind ``price-tuning``).
+
+The law (:class:`emtmpc.control.mpc.price.TimeToGoParams`) is tuned exactly as A-ECMS's PI law
+is (:mod:`emtmpc.calibration.ecms`): the same criterion — the mean over the training cycles of
+``fuel_equiv_g / lossless_floor_g`` + ``sustain_penalty_per_soc * max(|dSOC| - sustain_window,
+0)`` — on the same rollout (:func:`emtmpc.calibration.ecms.rollout`: A-ECMS's minimisation on the
+quasi-static model with the true SOC, i.e. the MPC with the priced terminal at H = 1 without the
+shape), and the same search: s0 on the ECMS config's coarse grid for every pair of the gain
+grid, then refined around the best. Only the gain grid differs: ``gain x tau_min`` (the MPC
+config's ``price_gain_values`` and ``price_tau_min_values``) in place of ``kp x ki``.
+Deterministic. The artifact is keyed by the training cycles' content, the vehicle, both configs'
+search fields and the code.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import asdict
+from typing import Any
+
+import numpy as np
+
+from emtmpc.cache import source_digest
+from emtmpc.calibration.artifact import cached, stages_hash, vehicle_hash
+from emtmpc.calibration.ecms import SOURCES as ECMS_SOURCES
+from emtmpc.calibration.ecms import rollout
+from emtmpc.control.ecms import ECMSConfig
+from emtmpc.control.mpc.price import TimeToGoECMS, TimeToGoParams
+from emtmpc.control.setup import CalibrationArtifact
+from emtmpc.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+KIND = "price-tuning"
+FORMAT = "emtmpc-price-tuning/1"
+SOURCES = (*ECMS_SOURCES, "emtmpc.control.mpc.price", "emtmpc.calibration.price")
+
+#: (cycle content hash, s0, gain, tau_min) -> criterion term of that cycle: shared by the folds of
+#: a leave-one-out study in one process (a cycle's rollout does not depend on the fold)
+Memo = dict[tuple[str, float, float, float], float]
+
+
+def tune_on(ctxs: Sequence[Any], ecms_cfg: ECMSConfig, gains: Sequence[float], tau_mins: Sequence[float],
+            tau_default_s: float, *, use_cache: bool = True, memo: Memo | None = None) -> CalibrationArtifact:
+    """The tuning artifact of the training contexts ``ctxs`` (already free of the test cycle)."""
+    if not ctxs:
+        raise ConfigError("price tuning needs at least one training cycle")
+    if not gains or not tau_mins:
+        raise ConfigError("price tuning: price_gain_values and price_tau_min_values need a value each")
+    inputs = {"vehicle": vehicle_hash(ctxs[0].vehicle_cfg), "train": [stages_hash(c.stages) for c in ctxs],
+              "ecms": ecms_cfg.model_dump(), "gains": [float(g) for g in gains],
+              "tau_mins": [float(t) for t in tau_mins], "tau_default_s": float(tau_default_s)}
+
+    def compute() -> dict[str, Any]:
+        best = search(ctxs, ecms_cfg, gains, tau_mins, tau_default_s, memo=memo)
+        return {**asdict(best), "trained_on": ",".join(c.cycle.name for c in ctxs)}
+
+    art = cached(KIND, FORMAT, inputs, source_digest(SOURCES), compute, use_cache=use_cache)
+    log.info("time-to-go price tuned on %s: s0 %.3f, gain %.0f, tau_min %.0f s", art.data["trained_on"],
+             art.data["s0"], art.data["gain"], art.data["tau_min_s"])
+    return art
+
+
+def params_of(art: CalibrationArtifact) -> TimeToGoParams:
+    return TimeToGoParams(float(art.data["s0"]), float(art.data["gain"]), float(art.data["tau_min_s"]),
+                          float(art.data["tau_default_s"]))
+
+
+def search(ctxs: Sequence[Any], cfg: ECMSConfig, gains: Sequence[float], tau_mins: Sequence[float],
+           tau_default_s: float, *, memo: Memo | None = None) -> TimeToGoParams:
+    """A-ECMS's search (:func:`emtmpc.calibration.ecms._search`) over s0 x gain x tau_min."""
+    from emtmpc.calibration import accounting
+
+    items = []
+    for c in ctxs:
+        items.append((c, stages_hash(c.stages), accounting.charge_value(c).g_per_soc,
+                      accounting.lossless_floor_g(c)))
+    ctrl = TimeToGoECMS(ctxs[0].model, cfg, TimeToGoParams(2.5, 0.0, 1.0, tau_default_s))
+    memo = {} if memo is None else memo
+    n_eval = 0
+
+    def term(c: Any, h: str, lam: float, floor: float, law: TimeToGoParams) -> float:
+        k = (h, law.s0, law.gain, law.tau_min_s)
+        if k not in memo:
+            ctrl.law = law
+            ctrl.set_run_length(c.stages.n)
+            soc0 = float(c.model.battery.soc0)
+            fuel, soc_f = rollout(ctrl, c.stages, soc0)
+            excess = max(abs(soc_f - soc0) - cfg.sustain_window, 0.0)
+            memo[k] = (accounting.fuel_equiv_g(fuel, soc0, soc_f, lam) / floor
+                       + cfg.sustain_penalty_per_soc * excess)
+        return memo[k]
+
+    def score(s0: float, gain: float, tau_min: float) -> float:
+        nonlocal n_eval
+        n_eval += 1
+        law = TimeToGoParams(round(float(s0), 9), float(gain), float(tau_min), float(tau_default_s))
+        return sum(term(c, h, lam, floor, law) for c, h, lam, floor in items) / len(items)
+
+    n_coarse = round((cfg.s0_hi - cfg.s0_lo) / cfg.s0_coarse_step) + 1
+    n_fine = round(cfg.s0_coarse_step / cfg.s0_fine_step)
+    coarse = np.linspace(cfg.s0_lo, cfg.s0_lo + (n_coarse - 1) * cfg.s0_coarse_step, n_coarse)
+    best = min((score(float(s0), g, t), float(s0), float(g), float(t))
+               for g in gains for t in tau_mins for s0 in coarse)
+    _, s0_best, g, t = best
+    fine = s0_best + cfg.s0_fine_step * np.arange(-n_fine, n_fine + 1)
+    fine = fine[(fine >= cfg.s_min) & (fine <= cfg.s_max)]
+    best = min([best] + [(score(float(s0), g, t), float(s0), g, t) for s0 in fine])
+    _, s0, g, t = best
+    log.info("price search: %d candidates, best score %.5f", n_eval, best[0])
+    return TimeToGoParams(round(float(s0), 9), float(g), float(t), float(tau_default_s))
