@@ -18,7 +18,7 @@ from emtmpc.context import make_context
 from emtmpc.control.base import Observation
 from emtmpc.control.ecms import ECMSController, ECMSParams, load_ecms_config
 from emtmpc.control.mpc import MPCController, OracleTerminal, load_mpc_config
-from emtmpc.control.mpc.price import PricedTerminal
+from emtmpc.control.mpc.price import PricedTerminal, TimeToGoECMS, TimeToGoParams
 from emtmpc.control.mpc.qp import cvxpy_problem, set_cvxpy_params
 from emtmpc.control.preview import PerfectPreview
 from emtmpc.cycles import Cycle
@@ -99,17 +99,23 @@ def _ecms_cost(ctrl: ECMSController, r, d: int, soc: float, dt: float) -> float:
                  + ctrl.cfg.shortfall_penalty_g_per_kj / 1e3 * r.shortfall[0, d])
 
 
-def test_a_ecms_is_the_mpc_with_one_step_and_a_priced_linear_terminal(ctx300):
+@pytest.mark.parametrize("law", ["pi", "time-to-go"])
+def test_a_ecms_is_the_mpc_with_one_step_and_a_priced_linear_terminal(ctx300, law):
     """Closed loop, both controllers fed the same SOC (the one A-ECMS's decisions lead to),
-    300 stages of the reference cycle with SOC feedback active (kp, ki nonzero): the MPC's
-    command equals A-ECMS's at every stage, or is an exact tie of A-ECMS's cost (to 1e-9
-    relative: the two compute the same sums in a different order and scale), and the price
-    s(t) is the same number."""
+    300 stages of the reference cycle with SOC feedback active (kp, ki nonzero; or the
+    time-to-go law with the run's length): the MPC's command equals A-ECMS's at every stage,
+    or is an exact tie of A-ECMS's cost (to 1e-9 relative: the two compute the same sums in a
+    different order and scale), and the price s(t) is the same number."""
     ecfg = load_ecms_config()
     params = ECMSParams(s0=2.4, kp=80.0, ki=0.02)
-    ecms = ECMSController(ctx300.model, ecfg, params)
     jm = j1_max(ctx300.vehicle_cfg.objective)
-    term = PricedTerminal(None, params, ctx300.model, jm, ecms_cfg=ecfg)
+    if law == "pi":
+        ecms = ECMSController(ctx300.model, ecfg, params)
+        term = PricedTerminal(None, params, ctx300.model, jm, ecms_cfg=ecfg)
+    else:
+        ttg = TimeToGoParams(s0=2.4, gain=3e4, tau_min_s=60.0)
+        ecms = TimeToGoECMS(ctx300.model, ecfg, ttg, n_stages=ctx300.stages.n)
+        term = PricedTerminal(None, ECMSParams(2.4, 0.0, 0.0), ctx300.model, jm, ecms_cfg=ecfg, law=ttg)
     # A-ECMS's grid and shortfall price (100 g/kJ = 100/J1max V-units per kJ); reg tiny so the
     # QP's strict-convexity terms (reg z^2 / 2 on the SOC, reg on the fills) cannot break a
     # near-tie the other way
@@ -119,17 +125,20 @@ def test_a_ecms_is_the_mpc_with_one_step_and_a_priced_linear_terminal(ctx300):
     mpc = MPCController(ctx300, cfg, term, fallback=rule_fallback(ctx300), objective="fuel")
     st = ctx300.stages
     soc0 = 0.55
+    mpc.set_run_length(st.n)          # what the controller node does before reset
     mpc.reset(soc0)
     ecms.reset(soc0)
     prev = PerfectPreview(st, 1)
     soc, dt = soc0, float(st.dt)
     same = ties = 0
+    prices: list[float] = []
     for k in range(st.n):
         obs = Observation(k=k, t=float(k), soc=soc, w_e=200.0, v=float(st.v[k]), pattern=int(st.pattern[k]))
         cmd = mpc.step(obs, prev.get(k))
         d, r = ecms.decide(float(st.v[k]), float(st.force[k]), float(st.p_c[k]), soc, dt)
         assert cmd.source == "qp"
-        assert term.s == ecms.s                     # the same PI law, the same arithmetic
+        assert term.s == ecms.s                     # the same price law, the same arithmetic
+        prices.append(term.s)
         dm = int(np.flatnonzero((ecms.grid.w_e == cmd.w_e) & (ecms.grid.t_e == cmd.t_e))[0])
         if dm == d:
             same += 1
@@ -140,7 +149,7 @@ def test_a_ecms_is_the_mpc_with_one_step_and_a_priced_linear_terminal(ctx300):
         soc += float(r.dsoc[0, d])
     assert same + ties == st.n
     assert same >= st.n - 3          # a tie is the exception: the test is not vacuous
-    assert abs(soc - soc0) > 1e-4    # and the SOC moved, so the price did adapt
+    assert np.ptp(prices) > 0.01     # and the price did adapt (the SOC moved)
 
 
 def test_priced_terminal_keeps_the_shape_and_prices_the_present_soc(ctx300):
@@ -174,3 +183,35 @@ def test_priced_terminal_keeps_the_shape_and_prices_the_present_soc(ctx300):
     v2 = term.values(0, 20, 1, 0.40 + np.array([-H2, 0.0, H2]))
     # at the shifted SOC 0.40 + (0.5 - 0.42) = 0.48: 900 - 240 = 660 (unshifted it would be -300)
     assert (v2[2] - 2 * v2[1] + v2[0]) / H2 ** 2 == pytest.approx(curv[1] + 12000.0 * (0.48 - 0.5), rel=1e-3)
+
+
+def test_time_to_go_law_is_its_closed_form():
+    """s_k = clip(s0 + gain (SOC_0 - SOC_k) / max((n - k) dt, tau_min), s_min, s_max), written out,
+    for A-ECMS with the law and for the priced terminal, stage for stage; the run's length
+    unknown: tau_default in place of the time to go. Exact arithmetic on both sides (the same
+    operations), so equality to 1e-12 relative."""
+    from emtmpc.config import load_vehicle
+    from emtmpc.model import EMTModel
+
+    m = EMTModel.from_config(load_vehicle())
+    ecfg = load_ecms_config()
+    law = TimeToGoParams(s0=2.3, gain=2e4, tau_min_s=50.0, tau_default_s=900.0)
+    n, dt, soc0 = 120, 2.0, 0.5
+    ecms = TimeToGoECMS(m, ecfg, law, n_stages=n)
+    term = PricedTerminal(None, ECMSParams(2.3, 0.0, 0.0), m, 1.0, ecms_cfg=ecfg, law=law)
+    term.set_run_length(n)
+    ecms.reset(soc0)
+    term.reset(soc0)
+    rng = np.random.default_rng(3)
+    clipped = 0
+    for k in range(n):
+        soc = soc0 + float(rng.uniform(-0.03, 0.03))
+        want = 2.3 + 2e4 * (soc0 - soc) / max((n - k) * dt, 50.0)
+        clipped += not ecfg.s_min < want < ecfg.s_max
+        want = min(max(want, ecfg.s_min), ecfg.s_max)
+        assert ecms.equivalence_factor(soc, dt) == pytest.approx(want, rel=1e-12)
+        assert term.advance(soc, dt) == pytest.approx(want, rel=1e-12)
+    assert clipped > 0          # the end's large gain reaches the clip: the clip is exercised
+    term.set_run_length(None)
+    term.reset(soc0)
+    assert term.advance(0.49, dt) == pytest.approx(2.3 + 2e4 * 0.01 / 900.0, rel=1e-12)
