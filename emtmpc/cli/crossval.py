@@ -60,10 +60,11 @@ def training_set(test: str | Path, pool: list[str] | None = None) -> list[tuple[
 
 def crossval(cycles: list[str], objective: str = "paper", progress=None,
              soc0: float | None = None, strategies: tuple[str, ...] | None = None,
-             pool: list[str] | None = None) -> dict[str, Any]:
+             pool: list[str] | None = None, mpc: dict[str, Any] | None = None) -> dict[str, Any]:
     """The leave-one-out comparison on ``cycles``: every run at ``soc0`` (default the vehicle's);
     ``strategies`` restricts the runs (the DP always runs; no ablations then); ``pool`` is where
-    the training cycles come from (default every shipped cycle)."""
+    the training cycles come from (default every shipped cycle); ``mpc``: MPC config overrides
+    of every run (RunSpec's ``mpc``, e.g. ``{"price_law": "time-to-go"}``)."""
     from emtmpc.control import is_available
     from emtmpc.resources import shipped_names
 
@@ -71,15 +72,18 @@ def crossval(cycles: list[str], objective: str = "paper", progress=None,
     names = [s for s in STRATEGIES if is_available(s)[0] and (strategies is None or s in strategies
                                                              or s == "dp")]
     ablations = ABLATIONS if strategies is None else {}
-    rows = [_one_cycle(name, objective, soc0, shipped, names, ablations, progress) for name in cycles]
+    rows = [_one_cycle(name, objective, soc0, shipped, names, ablations, progress, mpc or {})
+            for name in cycles]
     return {"analysis": "leave-one-cycle-out: causal strategies trained or tuned on the other cycles "
                         "(excluded by content hash)",
             "objective": objective, "shipped_cycles": shipped_names("cycles"), "training_pool": shipped,
-            "strategies": [*names, *ablations], "rows": rows, "targets": targets(rows)}
+            "strategies": [*names, *ablations], "mpc_overrides": dict(mpc or {}), "rows": rows,
+            "targets": targets(rows)}
 
 
 def _one_cycle(name: str, objective: str, soc0: float | None, shipped: list[str], names: list[str],
-               ablations: dict[str, dict[str, Any]], progress: Any) -> dict[str, Any]:
+               ablations: dict[str, dict[str, Any]], progress: Any,
+               mpc: dict[str, Any]) -> dict[str, Any]:
     """One test cycle: the causal MPC (its cost-to-go's shape and its price) and A-ECMS trained
     on ``training_set``, both handed to the runs as built strategies, so no default training
     set acts."""
@@ -92,7 +96,7 @@ def _one_cycle(name: str, objective: str, soc0: float | None, shipped: list[str]
     from emtmpc.sim.loop import simulate
     from emtmpc.sim.spec import RunSpec
 
-    base = RunSpec(cycle=name, objective=objective, soc0=soc0)      # type: ignore[arg-type]
+    base = RunSpec(cycle=name, objective=objective, soc0=soc0, mpc=mpc)      # type: ignore[arg-type]
     ctx = build_context(base)
     # trained on the shipped cycles whose content differs from this one's (by hash, not name)
     train = training_set(name, shipped)
