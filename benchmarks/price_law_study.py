@@ -15,7 +15,8 @@ SOC; that is the MPC with the priced terminal at H = 1 without the shape):
 
 The figure is the SOC-corrected fuel above the fuel DP's (the DP replayed in closed loop, as
 ``emt crossval`` does), in %, with ΔSOC. The rollouts of a cycle are shared by the folds (one
-process). Minutes on a quiet 2-core machine.
+process; ``--fill CYCLE`` computes one cycle's coarse terms, so that they can be computed in
+parallel and handed over with ``--memo-in``). Minutes on a quiet 2-core machine.
 """
 
 from __future__ import annotations
@@ -30,7 +31,28 @@ if str(ROOT) not in sys.path:          # run from a checkout: the checkout's pac
     sys.path.insert(0, str(ROOT))
 
 
-def run(cycles: list[str], progress=print) -> dict:
+def fill(cycle: str) -> list[list]:
+    """The coarse search's criterion terms of one cycle, for every (s0, gain, tau_min) of the
+    grid: what every fold that trains on the cycle needs first (run one process per cycle, in
+    parallel; ``--memo-in`` hands them to :func:`run`)."""
+    from emtmpc.calibration import price as price_cal
+    from emtmpc.context import make_context
+    from emtmpc.control.ecms import load_ecms_config
+    from emtmpc.control.mpc import load_mpc_config
+    from emtmpc.control.mpc.price import TimeToGoParams
+
+    ecfg, mcfg = load_ecms_config(), load_mpc_config()
+    item = price_cal.cycle_item(make_context(cycle))
+    memo: price_cal.Memo = {}
+    for g in mcfg.price_gain_values:
+        for t in mcfg.price_tau_min_values:
+            for s0 in price_cal.coarse_s0(ecfg):
+                law = TimeToGoParams(round(float(s0), 9), float(g), float(t), float(mcfg.price_tau_default_s))
+                price_cal.cycle_term(item, law, ecfg, memo)
+    return [[*k, v] for k, v in memo.items()]
+
+
+def run(cycles: list[str], progress=print, memo_in: list[Path] | None = None) -> dict:
     from emtmpc.calibration import accounting
     from emtmpc.calibration import ecms as ecms_cal
     from emtmpc.calibration import price as price_cal
@@ -46,6 +68,9 @@ def run(cycles: list[str], progress=print) -> dict:
     ecfg, mcfg = load_ecms_config(), load_mpc_config()
     pool = {n: make_context(n) for n in shipped_names("cycles")}
     memo: price_cal.Memo = {}
+    for f in memo_in or []:
+        for h, s0, g, t, v in json.loads(Path(f).read_text()):
+            memo[(h, s0, g, t)] = v
     out: dict = {}
     for name in cycles:
         ctx = pool[name] if name in pool else make_context(name)
@@ -76,9 +101,14 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", default="")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--fill", default="", help="only compute one cycle's coarse terms (JSON on stdout)")
+    ap.add_argument("--memo-in", nargs="*", type=Path, default=[], help="coarse terms from --fill runs")
     a = ap.parse_args()
+    if a.fill:
+        print(json.dumps(fill(a.fill)))
+        return 0
     cycles = a.cycles.split(",") if a.cycles else shipped_names("cycles")
-    res = run(cycles, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    res = run(cycles, progress=lambda m: print(m, file=sys.stderr, flush=True), memo_in=a.memo_in)
     if a.json:
         print(json.dumps(res, indent=1))
         return 0

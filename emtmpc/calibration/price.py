@@ -67,42 +67,57 @@ def params_of(art: CalibrationArtifact) -> TimeToGoParams:
                           float(art.data["tau_default_s"]))
 
 
+def coarse_s0(cfg: ECMSConfig) -> np.ndarray:
+    """A-ECMS's coarse s0 grid (:func:`emtmpc.calibration.ecms._search`)."""
+    n_coarse = round((cfg.s0_hi - cfg.s0_lo) / cfg.s0_coarse_step) + 1
+    return np.linspace(cfg.s0_lo, cfg.s0_lo + (n_coarse - 1) * cfg.s0_coarse_step, n_coarse)
+
+
+def cycle_item(c: Any) -> tuple[Any, str, float, float]:
+    """``(context, content hash, marginal value of charge [g/SOC], lossless floor [g])``."""
+    from emtmpc.calibration import accounting
+
+    return c, stages_hash(c.stages), accounting.charge_value(c).g_per_soc, accounting.lossless_floor_g(c)
+
+
+def cycle_term(item: tuple[Any, str, float, float], law: TimeToGoParams, cfg: ECMSConfig, memo: Memo,
+               ctrl: TimeToGoECMS | None = None) -> float:
+    """One training cycle's term of the criterion for ``law`` (``item`` from :func:`cycle_item`):
+    ``fuel_equiv_g / lossless_floor_g + sustain_penalty_per_soc * max(|dSOC| - sustain_window,
+    0)`` of the rollout, memoised in ``memo``."""
+    from emtmpc.calibration import accounting
+
+    c, h, lam, floor = item
+    k = (h, law.s0, law.gain, law.tau_min_s)
+    if k not in memo:
+        ctrl = ctrl or TimeToGoECMS(c.model, cfg, law)
+        ctrl.law = law
+        ctrl.set_run_length(c.stages.n)
+        soc0 = float(c.model.battery.soc0)
+        fuel, soc_f = rollout(ctrl, c.stages, soc0)
+        excess = max(abs(soc_f - soc0) - cfg.sustain_window, 0.0)
+        memo[k] = (accounting.fuel_equiv_g(fuel, soc0, soc_f, lam) / floor
+                   + cfg.sustain_penalty_per_soc * excess)
+    return memo[k]
+
+
 def search(ctxs: Sequence[Any], cfg: ECMSConfig, gains: Sequence[float], tau_mins: Sequence[float],
            tau_default_s: float, *, memo: Memo | None = None) -> TimeToGoParams:
     """A-ECMS's search (:func:`emtmpc.calibration.ecms._search`) over s0 x gain x tau_min."""
-    from emtmpc.calibration import accounting
-
-    items = []
-    for c in ctxs:
-        items.append((c, stages_hash(c.stages), accounting.charge_value(c).g_per_soc,
-                      accounting.lossless_floor_g(c)))
+    items = [cycle_item(c) for c in ctxs]
     ctrl = TimeToGoECMS(ctxs[0].model, cfg, TimeToGoParams(2.5, 0.0, 1.0, tau_default_s))
     memo = {} if memo is None else memo
     n_eval = 0
-
-    def term(c: Any, h: str, lam: float, floor: float, law: TimeToGoParams) -> float:
-        k = (h, law.s0, law.gain, law.tau_min_s)
-        if k not in memo:
-            ctrl.law = law
-            ctrl.set_run_length(c.stages.n)
-            soc0 = float(c.model.battery.soc0)
-            fuel, soc_f = rollout(ctrl, c.stages, soc0)
-            excess = max(abs(soc_f - soc0) - cfg.sustain_window, 0.0)
-            memo[k] = (accounting.fuel_equiv_g(fuel, soc0, soc_f, lam) / floor
-                       + cfg.sustain_penalty_per_soc * excess)
-        return memo[k]
 
     def score(s0: float, gain: float, tau_min: float) -> float:
         nonlocal n_eval
         n_eval += 1
         law = TimeToGoParams(round(float(s0), 9), float(gain), float(tau_min), float(tau_default_s))
-        return sum(term(c, h, lam, floor, law) for c, h, lam, floor in items) / len(items)
+        return sum(cycle_term(it, law, cfg, memo, ctrl) for it in items) / len(items)
 
-    n_coarse = round((cfg.s0_hi - cfg.s0_lo) / cfg.s0_coarse_step) + 1
-    n_fine = round(cfg.s0_coarse_step / cfg.s0_fine_step)
-    coarse = np.linspace(cfg.s0_lo, cfg.s0_lo + (n_coarse - 1) * cfg.s0_coarse_step, n_coarse)
     best = min((score(float(s0), g, t), float(s0), float(g), float(t))
-               for g in gains for t in tau_mins for s0 in coarse)
+               for g in gains for t in tau_mins for s0 in coarse_s0(cfg))
+    n_fine = round(cfg.s0_coarse_step / cfg.s0_fine_step)
     _, s0_best, g, t = best
     fine = s0_best + cfg.s0_fine_step * np.arange(-n_fine, n_fine + 1)
     fine = fine[(fine >= cfg.s_min) & (fine <= cfg.s_max)]
