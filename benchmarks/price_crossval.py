@@ -70,7 +70,16 @@ def main() -> int:
     ap.add_argument("--laws", default=",".join(LAWS))
     ap.add_argument("--soc0", type=float, default=None)
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    ap.add_argument("--memo-in", nargs="*", type=Path, default=[],
+                    help="the time-to-go tuning's coarse terms (benchmarks/price_law_study.py --fill)")
     a = ap.parse_args()
+    if a.memo_in:
+        from emtmpc.calibration.price import preload
+        from emtmpc.config import load_vehicle
+        from emtmpc.control.ecms import load_ecms_config
+
+        for f in a.memo_in:
+            preload(load_vehicle(), load_ecms_config(), json.loads(f.read_text()))
     cycles = a.cycles.split(",") if a.cycles else shipped_names("cycles")
     laws = a.laws.split(",")
     bad = [law for law in laws if law not in LAWS]

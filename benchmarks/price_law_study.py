@@ -27,6 +27,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+SOC0_OTHER = (0.4, 0.6)
 if str(ROOT) not in sys.path:          # run from a checkout: the checkout's package first
     sys.path.insert(0, str(ROOT))
 
@@ -89,6 +90,11 @@ def run(cycles: list[str], progress=print, memo_in: list[Path] | None = None) ->
             fe = accounting.fuel_equiv_g(fuel, soc0, soc_f, lam)
             row[label] = {"vs_dp_pct": 100.0 * (fe - dp) / dp, "delta_soc": soc_f - soc0,
                           "params": (ctrl.params.__dict__ if label == "pi" else ttg.__dict__)}
+            # charge sustaining from another SOC_0 (the same tuned law; ΔSOC only: the DP's
+            # gap there would need the DPs at that SOC_0)
+            for other in SOC0_OTHER:
+                _, soc_o = ecms_cal.rollout(ctrl, ctx.stages, other)
+                row[label][f"delta_soc_at_{other}"] = soc_o - other
         out[name] = row
         progress(f"{name:24s} pi {row['pi']['vs_dp_pct']:.3f} % ({row['pi']['delta_soc']:+.4f})  "
                  f"ttg {row['ttg']['vs_dp_pct']:.3f} % ({row['ttg']['delta_soc']:+.4f})  {ttg}")
@@ -112,11 +118,14 @@ def main() -> int:
     if a.json:
         print(json.dumps(res, indent=1))
         return 0
-    print("| cycle | A-ECMS (PI) | ΔSOC | time-to-go law | ΔSOC |")
-    print("|---|---:|---:|---:|---:|")
+    print("| cycle | A-ECMS (PI) | ΔSOC | ΔSOC from 0.4 / 0.6 | time-to-go law | ΔSOC | ΔSOC from 0.4 / 0.6 |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
     for c, r in res.items():
-        print(f"| {c} | {r['pi']['vs_dp_pct']:.3f} | {r['pi']['delta_soc']:+.4f} | "
-              f"{r['ttg']['vs_dp_pct']:.3f} | {r['ttg']['delta_soc']:+.4f} |")
+        cells = []
+        for k in ("pi", "ttg"):
+            o = " / ".join(f"{r[k][f'delta_soc_at_{x}']:+.4f}" for x in SOC0_OTHER)
+            cells.append(f"{r[k]['vs_dp_pct']:.3f} | {r[k]['delta_soc']:+.4f} | {o}")
+        print(f"| {c} | " + " | ".join(cells) + " |")
     for k in ("pi", "ttg"):
         v = [r[k]["vs_dp_pct"] for r in res.values()]
         print(f"{k}: mean {sum(v) / len(v):.3f} %, worst {max(v):.3f} %")

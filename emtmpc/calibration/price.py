@@ -39,6 +39,24 @@ SOURCES = (*ECMS_SOURCES, "emtmpc.control.mpc.price", "emtmpc.calibration.price"
 #: (cycle content hash, s0, gain, tau_min) -> criterion term of that cycle: shared by the folds of
 #: a leave-one-out study in one process (a cycle's rollout does not depend on the fold)
 Memo = dict[tuple[str, float, float, float], float]
+#: the process's memos, one per (vehicle, ECMS config): a leave-one-out study tunes ten folds on
+#: overlapping training sets; :func:`preload` hands it terms computed elsewhere
+_MEMOS: dict[str, Memo] = {}
+
+
+def _memo_for(vehicle_cfg: Any, cfg: ECMSConfig) -> Memo:
+    import json
+
+    key = vehicle_hash(vehicle_cfg) + json.dumps(cfg.model_dump(), sort_keys=True)
+    return _MEMOS.setdefault(key, {})
+
+
+def preload(vehicle_cfg: Any, cfg: ECMSConfig, entries: Sequence[Sequence[Any]]) -> None:
+    """Criterion terms ``[content hash, s0, gain, tau_min, value]`` computed by another process
+    (the same code: ``benchmarks/price_law_study.py --fill``) into this process's memo."""
+    memo = _memo_for(vehicle_cfg, cfg)
+    for h, s0, g, t, v in entries:
+        memo[(str(h), float(s0), float(g), float(t))] = float(v)
 
 
 def tune_on(ctxs: Sequence[Any], ecms_cfg: ECMSConfig, gains: Sequence[float], tau_mins: Sequence[float],
@@ -53,7 +71,8 @@ def tune_on(ctxs: Sequence[Any], ecms_cfg: ECMSConfig, gains: Sequence[float], t
               "tau_mins": [float(t) for t in tau_mins], "tau_default_s": float(tau_default_s)}
 
     def compute() -> dict[str, Any]:
-        best = search(ctxs, ecms_cfg, gains, tau_mins, tau_default_s, memo=memo)
+        best = search(ctxs, ecms_cfg, gains, tau_mins, tau_default_s,
+                      memo=_memo_for(ctxs[0].vehicle_cfg, ecms_cfg) if memo is None else memo)
         return {**asdict(best), "trained_on": ",".join(c.cycle.name for c in ctxs)}
 
     art = cached(KIND, FORMAT, inputs, source_digest(SOURCES), compute, use_cache=use_cache)
