@@ -215,3 +215,48 @@ def test_time_to_go_law_is_its_closed_form():
     term.set_run_length(None)
     term.reset(soc0)
     assert term.advance(0.49, dt) == pytest.approx(2.3 + 2e4 * 0.01 / 900.0, rel=1e-12)
+
+
+def test_the_price_is_tuned_on_the_shapes_training_set(tmp_path):
+    """Issue 19 step 1a: the priced MPC's A-ECMS tuning (or the time-to-go law's) is declared on
+    the same training cycles as the cost-to-go's shape: ``MPCOptions.train``, else the cycles an
+    exported ``causal_file`` was trained on. Declarations only (nothing is tuned here)."""
+    from emtmpc.calibration import setup_from_context
+    from emtmpc.control.mpc import CausalTerminal
+    from emtmpc.control.mpc.controller import MPCOptions
+    from emtmpc.control.rule import load_rule_config
+    from emtmpc.control.setup import CostToGoNeed, ECMSTuningNeed, PriceTuningNeed
+
+    setup = setup_from_context(make_context("reference"), load_rule_config(), objective="fuel")
+    train = ("hwfet_tracked", "us06_tracked")
+    shape, price = MPCOptions(train=train).needs(setup)
+    assert isinstance(shape, CostToGoNeed) and isinstance(price, ECMSTuningNeed)
+    assert shape.train == train and price.train == train
+    _, price = MPCOptions(train=train, overrides={"price_law": "time-to-go"}).needs(setup)
+    assert isinstance(price, PriceTuningNeed) and price.train == train
+    grid = np.linspace(0.3, 0.8, 11)
+    f = CausalTerminal(grid, np.zeros((3, 11)), {"trained_on": ["udds_tracked", "hwfet_tracked"]}).save(
+        tmp_path / "c.npz")
+    shape, price = MPCOptions(causal_file=str(f)).needs(setup)
+    assert shape.file == str(f) and price.train == ("udds_tracked", "hwfet_tracked")
+    assert MPCOptions().needs(setup)[1].train is None        # the default set, excluded by content
+
+
+def test_a_prebuilt_strategy_prepares_no_calibration(monkeypatch):
+    """Issue 19 step 1b: a strategy object handed to the controller node is run as built; the
+    spec's own calibration (here A-ECMS's tuning) is not computed for nothing."""
+    from emtmpc.calibration import ecms as ecms_cal
+    from emtmpc.sim.build import build_controller_node
+    from emtmpc.sim.spec import RunSpec
+
+    def boom(*a, **k):
+        raise AssertionError("tuned although the strategy was prebuilt")
+
+    monkeypatch.setattr(ecms_cal, "tune_on", boom)
+    ctx = make_context("reference")
+    ecms = ECMSController(ctx.model, load_ecms_config(), ECMSParams(2.4, 50.0, 0.0))
+    node = build_controller_node(RunSpec(cycle="reference", strategy="ecms", objective="fuel"), ctx,
+                                 strategy=ecms)
+    assert node.strategy is ecms
+    with pytest.raises(AssertionError):     # the monkeypatch acts on the spec's own path
+        build_controller_node(RunSpec(cycle="reference", strategy="ecms", objective="fuel"), ctx)

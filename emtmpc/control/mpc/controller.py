@@ -96,8 +96,8 @@ class MPCConfig(_Frozen):
     fit_exclude_end_s: Annotated[float, Field(ge=0, le=100_000)] = 300.0
     #: the priced terminal's price law: A-ECMS's PI law, or the time-to-go law (price.py)
     price_law: Literal["pi", "time-to-go"] = "pi"
-    price_gain_values: list[Annotated[float, Field(ge=0, le=1e9)]] = [3e3, 1e4, 3e4, 1e5]  # noqa: RUF012 -- pydantic copies defaults
-    price_tau_min_values: list[Annotated[float, Field(gt=0, le=1e6)]] = [60.0, 300.0]  # noqa: RUF012 -- pydantic copies defaults
+    price_gain_values: list[Annotated[float, Field(ge=0, le=1e9)]] = [1e4, 3e4]  # noqa: RUF012 -- pydantic copies defaults
+    price_tau_min_values: list[Annotated[float, Field(gt=0, le=1e6)]] = [120.0]  # noqa: RUF012 -- pydantic copies defaults
     price_tau_default_s: Annotated[float, Field(gt=0, le=1e6)] = 1500.0
     reg: Annotated[float, Field(gt=0, le=1e3)] = 0.01
     reg_u: Annotated[float, Field(gt=0, le=1e3)] = 1.0
