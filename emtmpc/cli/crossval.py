@@ -61,13 +61,11 @@ def training_set(test: str | Path, pool: list[str] | None = None) -> list[tuple[
 
 def crossval(cycles: list[str], objective: str = "paper", progress: Callable[[str], None] | None = None,
              soc0: float | None = None, strategies: tuple[str, ...] | None = None,
-             pool: list[str] | None = None) -> dict[str, Any]:
+             pool: list[str] | None = None, mpc: dict[str, Any] | None = None) -> dict[str, Any]:
     """The leave-one-out comparison on ``cycles``: every run at ``soc0`` (default the vehicle's);
     ``strategies`` restricts the runs (the DP always runs; no ablations then); ``pool`` is where
-    the training cycles come from (default every shipped cycle)."""
-    import shutil
-    import tempfile
-
+    the training cycles come from (default every shipped cycle); ``mpc``: MPC config overrides
+    of every run (RunSpec's ``mpc``, e.g. ``{"price_law": "time-to-go"}``)."""
     from emtmpc.control import is_available
     from emtmpc.resources import shipped_names
 
@@ -75,43 +73,37 @@ def crossval(cycles: list[str], objective: str = "paper", progress: Callable[[st
     names = [s for s in STRATEGIES if is_available(s)[0] and (strategies is None or s in strategies
                                                              or s == "dp")]
     ablations = ABLATIONS if strategies is None else {}
-    rows = []
-    tmp = Path(tempfile.mkdtemp(prefix="emt-crossval-"))
-    try:
-        for name in cycles:
-            rows.append(_one_cycle(name, objective, soc0, shipped, names, ablations, tmp, progress))
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    rows = [_one_cycle(name, objective, soc0, shipped, names, ablations, progress, mpc or {})
+            for name in cycles]
     return {"analysis": "leave-one-cycle-out: causal strategies trained or tuned on the other cycles "
                         "(excluded by content hash)",
             "objective": objective, "shipped_cycles": shipped_names("cycles"), "training_pool": shipped,
-            "strategies": [*names, *ablations], "rows": rows, "targets": targets(rows)}
+            "strategies": [*names, *ablations], "mpc_overrides": dict(mpc or {}), "rows": rows,
+            "targets": targets(rows)}
 
 
 def _one_cycle(name: str, objective: str, soc0: float | None, shipped: list[str], names: list[str],
-               ablations: dict[str, dict[str, Any]], tmp: Path, progress) -> dict[str, Any]:
-    """One test cycle: the causal MPC's cost-to-go and A-ECMS trained on ``training_set``, both
-    handed to the runs (a cost-to-go file, an ECMS object), so no default exclusion by name acts."""
+               ablations: dict[str, dict[str, Any]], progress: Any,
+               mpc: dict[str, Any]) -> dict[str, Any]:
+    """One test cycle: the causal MPC (its cost-to-go's shape and its price) and A-ECMS trained
+    on ``training_set``, both handed to the runs as built strategies, so no default training
+    set acts."""
     from emtmpc.calibration import prepare
-    from emtmpc.calibration.costtogo import causal_terminal_for
     from emtmpc.control import make_controller
+    from emtmpc.control import strategy as strategy_entry
     from emtmpc.control.ecms import load_ecms_config
     from emtmpc.control.setup import ECMSTuningNeed
     from emtmpc.sim.build import base_setup, build_context
     from emtmpc.sim.loop import simulate
     from emtmpc.sim.spec import RunSpec
 
-    base = RunSpec(cycle=name, objective=objective, soc0=soc0)      # type: ignore[arg-type]
+    base = RunSpec(cycle=name, objective=objective, soc0=soc0, mpc=mpc)      # type: ignore[arg-type]
     ctx = build_context(base)
     # trained on the shipped cycles whose content differs from this one's (by hash, not name)
     train = training_set(name, shipped)
     train_names = [n for n, _ in train]
     setup = base_setup(base, ctx)
     specs = {s: base.replace(strategy=s) for s in names}
-    if "mpc" in specs:
-        term = causal_terminal_for(setup, train=train_names, test_stages=ctx.stages)
-        term_file = term.save(tmp / f"causal-{len(list(tmp.iterdir()))}.npz")
-        specs["mpc"] = specs["mpc"].replace(causal=str(term_file))
     for label, change in ablations.items():
         specs[label] = base.replace(strategy="mpc", name=label, **change)
     res = {}
@@ -123,6 +115,12 @@ def _one_cycle(name: str, objective: str, soc0: float | None, shipped: list[str]
             need = ECMSTuningNeed(config=load_ecms_config("ecms"), train=tuple(train_names))
             strategy = make_controller("ecms", prepare(setup, [need], ctx, strategy="ecms"),
                                        {"train": train_names})
+        elif label == "mpc":
+            # the shape AND the price (A-ECMS's tuning) on the same training set
+            entry = strategy_entry("mpc")
+            opts = entry.options_from_spec(spec).model_copy(update={"train": tuple(train_names)})
+            strategy = make_controller("mpc", prepare(setup, entry.needs(setup, opts), ctx, strategy="mpc"),
+                                       opts)
         res[label] = simulate(spec, ctx=ctx, strategy=strategy).metrics
     dp = res["dp"]
     test_hash = content_hash(name)

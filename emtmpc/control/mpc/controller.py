@@ -40,7 +40,14 @@ from emtmpc.control.mpc.command import CommandSelector
 from emtmpc.control.mpc.convexify import Convexifier, Objective, QPData, Stage0Points
 from emtmpc.control.mpc.qp import QPLayout
 from emtmpc.control.mpc.qpsolve import ChainBackend, QPOutcome, QPStage
-from emtmpc.control.setup import ControllerSetup, CostToGoNeed, ECMSTuningNeed, Need, OracleDPNeed
+from emtmpc.control.setup import (
+    ControllerSetup,
+    CostToGoNeed,
+    ECMSTuningNeed,
+    Need,
+    OracleDPNeed,
+    PriceTuningNeed,
+)
 from emtmpc.interrupt import reraise_if_interrupted
 from emtmpc.resources import resolve
 
@@ -109,6 +116,11 @@ class MPCConfig(_Frozen):
     causal_file: str = ""
     blend_weights: bool = False
     fit_exclude_end_s: Annotated[float, Field(ge=0, le=100_000)] = 300.0
+    #: the priced terminal's price law: A-ECMS's PI law, or the time-to-go law (price.py)
+    price_law: Literal["pi", "time-to-go"] = "time-to-go"
+    price_gain_values: list[Annotated[float, Field(ge=0, le=1e9)]] = [1e4, 3e4]  # noqa: RUF012 -- pydantic copies defaults
+    price_tau_min_values: list[Annotated[float, Field(gt=0, le=1e6)]] = [120.0]  # noqa: RUF012 -- pydantic copies defaults
+    price_tau_default_s: Annotated[float, Field(gt=0, le=1e6)] = 1500.0
     reg: Annotated[float, Field(gt=0, le=1e3)] = 0.01
     reg_u: Annotated[float, Field(gt=0, le=1e3)] = 1.0
     solver: Literal["chain", "osqp"] = "chain"
@@ -196,6 +208,11 @@ class MPCController:
         self.qp.realtime = on
 
     # ------------------------------------------------------------------ protocol
+    def set_run_length(self, n_stages: int | None) -> None:
+        """The run's length in stages (the controller node's): the time-to-go price law's tau."""
+        if hasattr(self.terminal, "set_run_length"):
+            self.terminal.set_run_length(n_stages)
+
     def reset(self, soc0: float) -> None:
         self._plan = None
         self.stats = MPCStats()
@@ -310,6 +327,10 @@ class MPCOptions(_Frozen):
     config: str = "mpc"
     overrides: dict[str, float | int | bool | str] = {}  # noqa: RUF012 -- pydantic copies defaults
     causal_file: str = ""
+    #: the training cycles (names or paths) of the cost-to-go's shape AND of the price's A-ECMS
+    #: tuning; None: the shipped cycles that do not overlap the cycle under test, or, with a
+    #: ``causal_file``, the cycles that file was trained on
+    train: tuple[str, ...] | None = None
     name: str = ""
 
     @model_validator(mode="after")
@@ -329,17 +350,42 @@ class MPCOptions(_Frozen):
         ``causal_file`` if given), none, or the DP of the cycle under test (``oracle``)."""
         cfg = self.mpc_config()
         if cfg.terminal in ("causal", "priced"):
-            shape = CostToGoNeed(fit_exclude_end_s=cfg.fit_exclude_end_s,
-                                 file=self.causal_file or (str(cfg.causal_file) if cfg.causal_file else ""))
+            file = self.causal_file or (str(cfg.causal_file) if cfg.causal_file else "")
+            shape = CostToGoNeed(fit_exclude_end_s=cfg.fit_exclude_end_s, train=self.train, file=file)
             if cfg.terminal == "priced" and setup.objective == "fuel":
                 from emtmpc.control.ecms import load_ecms_config
 
-                # A-ECMS's own tuning (the same tuner, search, training set and cache as 'ecms')
-                return (shape, ECMSTuningNeed(config=load_ecms_config()))
+                # A-ECMS's own tuning (the same tuner, search and cache as 'ecms'), or the
+                # time-to-go law's by the same tuner, on the shape's training set: the price
+                # never learns from a cycle the shape did not
+                train = self.train if file == "" else _file_train(file, self.train)
+                if cfg.price_law == "time-to-go":
+                    return (shape, PriceTuningNeed(config=load_ecms_config(),
+                                                   gains=tuple(cfg.price_gain_values),
+                                                   tau_mins=tuple(cfg.price_tau_min_values),
+                                                   tau_default_s=cfg.price_tau_default_s, train=train))
+                return (shape, ECMSTuningNeed(config=load_ecms_config(), train=train))
             return (shape,)
         if cfg.terminal == "oracle":
             return (OracleDPNeed(mode=_dp_mode(setup)),)
         return ()
+
+
+def _file_train(path: str, train: tuple[str, ...] | None) -> tuple[str, ...] | None:
+    """The training set of the price when the shape comes from an exported cost-to-go: ``train``
+    if given, else the cycles the file names (``trained_on``; the calibration then checks them
+    against the cycle under test by content). A file that names none: None, the default set
+    (logged)."""
+    if train is not None:
+        return train
+    from emtmpc.control.mpc.terminal import CausalTerminal
+
+    names = tuple(n for n in CausalTerminal.load(path).meta.get("trained_on", []) if n)
+    if not names:
+        log.warning("causal cost-to-go %s names no training cycles: the price is tuned on the "
+                    "default training set", path)
+        return None
+    return names
 
 
 class MPCOracleOptions(MPCOptions):
@@ -371,11 +417,22 @@ def make_causal_mpc(setup: ControllerSetup, options: MPCOptions) -> MPCControlle
             from emtmpc.control.mpc.price import PricedTerminal
             from emtmpc.objectives import j1_max
 
-            art = setup.artifact("ecms-tuning", name)
-            params = ECMSParams(**{k: float(art.data[k]) for k in ("s0", "kp", "ki")})
-            terminal = PricedTerminal(terminal, params, setup.model, j1_max(setup.vehicle_cfg.objective),
-                                      level="ecms")
-            terminal.meta["price"] = {"s0": params.s0, "kp": params.kp, "ki": params.ki}
+            if cfg.price_law == "time-to-go":
+                from emtmpc.control.mpc.price import TimeToGoParams
+
+                art = setup.artifact("price-tuning", name)
+                law = TimeToGoParams(float(art.data["s0"]), float(art.data["gain"]),
+                                     float(art.data["tau_min_s"]), float(art.data["tau_default_s"]))
+                terminal = PricedTerminal(terminal, ECMSParams(law.s0, 0.0, 0.0), setup.model,
+                                          j1_max(setup.vehicle_cfg.objective), level="ecms", law=law)
+                terminal.meta["price"] = {"law": "time-to-go", "s0": law.s0, "gain": law.gain,
+                                          "tau_min_s": law.tau_min_s}
+            else:
+                art = setup.artifact("ecms-tuning", name)
+                params = ECMSParams(**{k: float(art.data[k]) for k in ("s0", "kp", "ki")})
+                terminal = PricedTerminal(terminal, params, setup.model, j1_max(setup.vehicle_cfg.objective),
+                                          level="ecms")
+                terminal.meta["price"] = {"law": "pi", "s0": params.s0, "kp": params.kp, "ki": params.ki}
     elif cfg.terminal == "none":
         terminal = ZeroTerminal()
     else:
