@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from typing import Any, cast
 
 import can
+import cantools
 
 from emtmpc.errors import CANError
 from emtmpc.messages import SOURCES, Command, ControllerDiag, DriverDemand, PlantStatus
@@ -73,6 +74,11 @@ class Decoded:
     values: dict[str, float]
 
 
+#: per message: the cantools message, its payload signals (name, minimum, maximum) and the names
+#: of its CRC, counter and stage signals
+_Layout = tuple[cantools.database.can.Message, list[tuple[str, float, float]], tuple[str, str, str]]
+
+
 class Codec:
     """Encode and decode frames of one node; keeps that node's E2E alive counters.
 
@@ -87,39 +93,55 @@ class Codec:
         self._counter: dict[str, int] = {}
         self.saturated: Counter[str] = Counter()
         self.sent: Counter[str] = Counter()
+        self._layouts: dict[str, _Layout] = {}
 
     def restart(self) -> None:
         self._counter.clear()
 
     # ------------------------------------------------------------------ raw frames
+    def _layout(self, name: str) -> _Layout:
+        """Per message, computed once: the cantools message, its payload signals with their
+        ranges, and the names of its three header signals (the hot path builds no strings)."""
+        lay = self._layouts.get(name)
+        if lay is None:
+            m = self.db.message(name)
+            head = (f"{name}_CRC", f"{name}_Counter", f"{name}_Stage")
+            sigs = [(s.name, -math.inf if s.minimum is None else float(s.minimum),
+                     math.inf if s.maximum is None else float(s.maximum))
+                    for s in m.signals if s.name not in head]
+            lay = self._layouts[name] = (m, sigs, head)
+        return lay
+
     def frame(self, name: str, stage: int, values: dict[str, float], *,
               counter: int | None = None) -> can.Message:
         """One protected frame of message ``name`` for ``stage`` (values in DBC units). The
-        alive counter advances unless ``counter`` is given."""
-        m = self.db.message(name)
+        alive counter advances unless ``counter`` is given.
+
+        Every value is checked here (finite, inside the signal's range, else saturated and
+        counted; the stage and counter inside their fields), so cantools encodes with
+        ``strict=False``: its own check of the same ranges cost two thirds of the encoding
+        (``benchmarks/hil_micro.py``), and the bytes are the same."""
+        m, sigs, (crc_name, counter_name, stage_name) = self._layout(name)
         if not 0 <= int(stage) <= 0xFFFF:
             raise CANError(f"{name}: stage {stage} outside the 16-bit stage counter (0..65535)")
         if counter is None:
             counter = self._counter.get(name, 0)
             self._counter[name] = (counter + 1) % COUNTER_MODULO
-        data: dict[str, float] = {f"{name}_CRC": 0, f"{name}_Counter": counter,
-                                  f"{name}_Stage": int(stage)}
-        for s in m.signals:
-            if s.name in data:
-                continue
-            v = float(values.get(s.name, 0))
+        elif not 0 <= int(counter) <= 0xF:
+            raise CANError(f"{name}: counter {counter} outside the 4-bit alive counter (0..15)")
+        data: dict[str, float] = {crc_name: 0, counter_name: counter, stage_name: int(stage)}
+        for sname, lo, hi in sigs:
+            v = float(values.get(sname, 0))
             if not math.isfinite(v):
-                raise CANError(f"{name}.{s.name} of stage {stage} is {v}: not encodable")
-            lo = -math.inf if s.minimum is None else float(s.minimum)
-            hi = math.inf if s.maximum is None else float(s.maximum)
+                raise CANError(f"{name}.{sname} of stage {stage} is {v}: not encodable")
             if v < lo or v > hi:
                 self.saturated[name] += 1
                 if sum(self.saturated.values()) <= 5:
                     log.warning("stage %d: %s.%s = %g outside %g..%g: sent saturated", stage, name,
-                                s.name, v, lo, hi)
+                                sname, v, lo, hi)
                 v = min(max(v, lo), hi)
-            data[s.name] = v
-        payload = bytearray(m.encode(data, strict=True))
+            data[sname] = v
+        payload = bytearray(m.encode(data, strict=False))
         protect(payload, m.frame_id)
         self.sent[name] += 1
         return can.Message(arbitration_id=m.frame_id, data=payload, is_extended_id=False)
@@ -132,9 +154,10 @@ class Codec:
         if len(msg.data) != m.length:
             raise CANError(f"{m.name}: {len(msg.data)} bytes, expected {m.length}")
         vals = cast("dict[str, Any]", m.decode(bytes(msg.data), decode_choices=False, scaling=True))
-        counter = int(vals.pop(f"{m.name}_Counter"))
-        stage = int(vals.pop(f"{m.name}_Stage"))
-        vals.pop(f"{m.name}_CRC")
+        crc_name, counter_name, stage_name = self._layout(m.name)[2]
+        counter = int(vals.pop(counter_name))
+        stage = int(vals.pop(stage_name))
+        vals.pop(crc_name)
         return Decoded(name=m.name, frame_id=m.frame_id, counter=counter, stage=stage, values=vals)
 
     # ------------------------------------------------------------------ plant status
