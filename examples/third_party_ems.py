@@ -48,52 +48,59 @@ def spec_hash28(spec_file: Path) -> int:
 
 
 class SecOC:
-    """PROTOCOL.md, "Authentication": an authenticator frame after every frame."""
+    """PROTOCOL.md, "Authentication": one authenticator after each group of frames sent at
+    once, covering them all."""
 
     def __init__(self, key: bytes, db) -> None:
         self.alg = algorithms.AES(key)
         self.tx_auth = db.get_message_by_name("EMS_Auth")
         self.rx_auth = db.get_message_by_name("PLANT_Auth")
-        self.tx_fv: dict[int, int] = {}
-        self.rx_fv: dict[int, int] = {}
-        self.pending: dict[int, deque] = {}
+        self.tx_fv = 0                      # authenticators sent
+        self.rx_fv = 0                      # freshness of the last group accepted
+        self.pending: deque = deque(maxlen=64)   # PLANT frames waiting for their authenticator
         self.rejected = 0
 
-    def mac(self, frame_id: int, data: bytes, fv: int) -> int:
+    def mac(self, fv: int, frames: list) -> int:
         c = cmac.CMAC(self.alg)
-        c.update(frame_id.to_bytes(2, "big") + bytes(data) + fv.to_bytes(8, "big"))
+        c.update(fv.to_bytes(8, "big") + len(frames).to_bytes(1, "big")
+                 + b"".join(m.arbitration_id.to_bytes(2, "big") + bytes(m.data) for m in frames))
         return int.from_bytes(c.finalize()[:4], "big")
 
-    def authenticator(self, msg: can.Message) -> can.Message:
-        fid = msg.arbitration_id
-        fv = self.tx_fv.get(fid, 0) + 1
-        self.tx_fv[fid] = fv
-        data = self.tx_auth.encode({"EMS_Auth_LinkId": fid, "EMS_Auth_Freshness": fv & 0x1FFFFF,
-                                    "EMS_Auth_Mac": self.mac(fid, msg.data, fv)})
+    def authenticator(self, frames: list) -> can.Message:
+        """The authenticator of ``frames`` (sent right before it, in this order)."""
+        self.tx_fv += 1
+        fv = self.tx_fv
+        data = self.tx_auth.encode({"EMS_Auth_LinkId": frames[-1].arbitration_id,
+                                    "EMS_Auth_Count": len(frames),
+                                    "EMS_Auth_Freshness": fv & 0xFFFF,
+                                    "EMS_Auth_Mac": self.mac(fv, frames)})
         return can.Message(arbitration_id=self.tx_auth.frame_id, data=data, is_extended_id=False)
 
-    def accept(self, msg: can.Message) -> can.Message | None:
-        """A PLANT frame once its authenticator verified it (None meanwhile)."""
+    def accept(self, msg: can.Message) -> list:
+        """The PLANT frames an authenticator verifies, in order (none meanwhile). This node
+        tries only the plain group: the Count frames right before the newest one with ID
+        LinkId (a frame another node slips in between costs it that group)."""
         if msg.arbitration_id != self.rx_auth.frame_id:
-            q = self.pending.setdefault(msg.arbitration_id, deque(maxlen=64))
-            q.append(msg)
-            return None
+            self.pending.append(msg)
+            return []
         v = self.rx_auth.decode(bytes(msg.data))
-        link, tv, mac = v["PLANT_Auth_LinkId"], v["PLANT_Auth_Freshness"], v["PLANT_Auth_Mac"]
-        last = self.rx_fv.get(link, 0)
-        fv = (last & ~0x1FFFFF) | tv
-        if fv <= last:
-            fv += 0x200000
-        q = self.pending.get(link, deque())
-        for i in range(len(q) - 1, -1, -1):
-            if self.mac(link, q[i].data, fv) == mac:
-                frame = q[i]
-                for _ in range(i + 1):
-                    q.popleft()
-                self.rx_fv[link] = fv
-                return frame
+        link, count = v["PLANT_Auth_LinkId"], v["PLANT_Auth_Count"]
+        tv, mac = v["PLANT_Auth_Freshness"], v["PLANT_Auth_Mac"]
+        fv = (self.rx_fv & ~0xFFFF) | tv
+        if fv <= self.rx_fv:
+            fv += 0x10000
+        q = list(self.pending)
+        ends = [i for i in range(len(q) - 1, -1, -1) if q[i].arbitration_id == link]
+        if ends and ends[0] + 1 >= count >= 1:
+            end = ends[0]
+            group = q[end + 1 - count:end + 1]
+            if self.mac(fv, group) == mac:
+                self.rejected += end + 1 - count          # older frames never authenticated
+                self.pending = deque(q[end + 1:], maxlen=64)
+                self.rx_fv = fv
+                return group
         self.rejected += 1
-        return None
+        return []
 
 
 class ThirdPartyEMS:
@@ -111,10 +118,18 @@ class ThirdPartyEMS:
         self.answered = self.held = self.skipped = 0
 
     # -------------------------------------------------------------- frames out
-    def send(self, name: str, stage: int, values: dict) -> None:
-        """cantools encodes every value, the alive counter included, with CRC 0; then the E2E
-        profile 1 CRC is written over it (increment_counter=False: the counter is already
-        encoded); then, with SecOC, the authenticator follows."""
+    def send(self, *frames: tuple[str, int, dict]) -> None:
+        """Each (message, stage, values): cantools encodes every value, the alive counter
+        included, with CRC 0; then the E2E profile 1 CRC is written over it
+        (increment_counter=False: the counter is already encoded). The frames go out in order;
+        with SecOC one authenticator follows, covering them all."""
+        msgs = [self.frame(*f) for f in frames]
+        for msg in msgs:
+            self.bus.send(msg)
+        if self.secoc is not None:
+            self.bus.send(self.secoc.authenticator(msgs))
+
+    def frame(self, name: str, stage: int, values: dict) -> can.Message:
         m = self.db.get_message_by_name(name)
         c = self.counter.get(name, 0)
         self.counter[name] = (c + 1) % 15
@@ -124,14 +139,11 @@ class ThirdPartyEMS:
         payload = bytearray(m.encode(data))
         e2e.p01.e2e_p01_protect(payload, m.frame_id, data_id_mode=e2e.p01.E2E_P01_DATAID_BOTH,
                                 increment_counter=False)
-        msg = can.Message(arbitration_id=m.frame_id, data=payload, is_extended_id=False)
-        self.bus.send(msg)
-        if self.secoc is not None:
-            self.bus.send(self.secoc.authenticator(msg))
+        return can.Message(arbitration_id=m.frame_id, data=payload, is_extended_id=False)
 
     def alive(self, state: str, stage: int) -> None:
-        self.send("EMS_Alive", stage, {"EmsState": EMS_STATES[state], "EmsBoot": 0,
-                                       "SendsDiag": 1, "EmsSpecHash": self.spec_hash})
+        self.send(("EMS_Alive", stage, {"EmsState": EMS_STATES[state], "EmsBoot": 0,
+                                        "SendsDiag": 1, "EmsSpecHash": self.spec_hash}))
 
     # -------------------------------------------------------------- frames in
     def checked(self, msg: can.Message) -> dict | None:
@@ -201,10 +213,10 @@ class ThirdPartyEMS:
 
     def reply(self, k: int, rpm: float, torque: float, source: int) -> None:
         self.last_cmd = (rpm, torque)
-        self.send("EMS_Command", k, {"EngSpeedReq_rpm": rpm, "EngTorqueReq_Nm": torque,
-                                     "CmdSource": source})
-        self.send("EMS_Diag", k, {"SocEst": 0.0, "Pattern": 0, "DiagSource": source,
-                                  "StepTime_ms": 0.0})
+        self.send(("EMS_Command", k, {"EngSpeedReq_rpm": rpm, "EngTorqueReq_Nm": torque,
+                                      "CmdSource": source}),
+                  ("EMS_Diag", k, {"SocEst": 0.0, "Pattern": 0, "DiagSource": source,
+                                   "StepTime_ms": 0.0}))
 
     # -------------------------------------------------------------- the loop
     def run(self, idle_timeout_s: float = 120.0) -> str:
@@ -217,11 +229,13 @@ class ThirdPartyEMS:
             batch = []
             msg = self.bus.recv(0.05)
             while msg is not None:
+                frames = [msg]
                 if self.secoc is not None:
-                    msg = self.secoc.accept(msg) if msg.arbitration_id in self.plant_ids else None
-                f = self.checked(msg) if msg is not None else None
-                if f is not None:
-                    batch.append(f)
+                    frames = self.secoc.accept(msg) if msg.arbitration_id in self.plant_ids else []
+                for m in frames:
+                    f = self.checked(m)
+                    if f is not None:
+                        batch.append(f)
                 msg = self.bus.recv(0.0)
             if batch:
                 last_heard = time.monotonic()

@@ -43,7 +43,8 @@ ALIVE = "EMS_Alive"
 #: the SecOC authenticator (cryptographic PDU) each node sends after each of its frames when
 #: authentication is on (hil.secoc); not E2E-protected itself: the MAC covers it
 AUTH = {EMS: "EMS_Auth", PLANT: "PLANT_Auth"}
-AUTH_LAYOUT = {"LinkId": (0, 11), "Freshness": (11, 21), "Mac": (32, 32)}
+#: the authenticator's signals, name -> (start bit, length): in this order in every authenticator
+AUTH_LAYOUT = {"LinkId": (0, 11), "Count": (11, 5), "Freshness": (16, 16), "Mac": (32, 32)}
 
 
 @dataclass(frozen=True)

@@ -292,10 +292,15 @@ class PlantEndpoint:
         return self.codec.run_frame(state, stage, boot=self.boot, realtime=self.realtime,
                                     spec_hash=self.spec_hash)
 
-    def begin(self, status: PlantStatus) -> list[can.Message]:
-        """Start stage ``status.k``: the frames to send."""
+    def begin(self, status: PlantStatus, frames: list[can.Message] | None = None) -> list[can.Message]:
+        """Start stage ``status.k``: the frames to send (``frames``: made beforehand by
+        :meth:`status_frames`, so that a real-time plant sends them at the slot's start)."""
         self.stage, self.command, self.diag, self.heard = status.k, None, None, False
         self.acked = False
+        return self.status_frames(status) if frames is None else frames
+
+    def status_frames(self, status: PlantStatus) -> list[can.Message]:
+        """The frames of stage ``status.k``'s status set, after the fault injector."""
         frames = self.codec.status_frames(status)
         return self.faults.apply(frames, status.k) if self.faults is not None else frames
 

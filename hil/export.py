@@ -49,9 +49,8 @@ def export_mf4(log_path: str | Path, out: str | Path, key: bytes | None = None) 
         verified = []
         for m in frames:
             side = sides.get(db.sender(m.arbitration_id) or "")
-            f = side.accept(m) if side is not None else None
-            if f is not None:
-                verified.append(f)
+            if side is not None:
+                verified += side.accept(m)
         frames = verified
     rows: dict[int, list] = defaultdict(list)
     skipped = 0

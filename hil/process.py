@@ -17,11 +17,13 @@ into the run's document: the metrics of ``emt simulate`` and the HIL figures.
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import logging
 import os
 import signal
 import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -106,6 +108,21 @@ def _stats(xs: list[float]) -> dict[str, float | None]:
             "max": float(a.max())}
 
 
+#: the plant process's thread switch interval under the real-time clock [s]
+REALTIME_SWITCH_S = 0.0005
+
+
+def quiet_gc() -> None:
+    """Collect once, then freeze what the node has built (models, tables, the solver, numba's
+    and cvxpy's objects): the collector's full passes then scan only what the run itself
+    creates. Measured after the MPC controller's set-up: 226,000 tracked objects, a full
+    collection 0.1-1.7 s (by load), after the freeze 4 us; unfrozen, such a pass inside a
+    10 ms stage is a deadline miss. It changes no result (a lockstep run stays bit-identical).
+    The node's ``finally`` unfreezes (an in-process run must not leave its objects frozen)."""
+    gc.collect()
+    gc.freeze()
+
+
 # ---------------------------------------------------------------------------------- plant
 @dataclass
 class PlantOptions:
@@ -153,6 +170,7 @@ def plant_main(spec, opts: PlantOptions, progress: Progress | None = None,
     secoc = SecOC(opts.key, PLANT) if opts.key is not None else None
     hub = recorder = port = link = None
     done = False
+    switch = sys.getswitchinterval()
     with stop_on_signals():
         try:
             if opts.serve is not None:
@@ -177,13 +195,22 @@ def plant_main(spec, opts: PlantOptions, progress: Progress | None = None,
                 if on_hub is not None:
                     on_hub(hub)
             link = CanLink(port, ep, clock, parent_pid=opts.parent_pid)
+            quiet_gc()
+            if clock.realtime:
+                # the hub's threads forward the frames: a thread waiting for the GIL gets it
+                # after at most this long (Python's default is 5 ms, half a 10 ms period)
+                sys.setswitchinterval(REALTIME_SWITCH_S)
             link.start(timeout_s=opts.start_timeout_s,
                        clients=(lambda: hub.clients) if hub is not None else None,
                        min_clients=opts.min_clients if hub is not None else 0)
+            cpu0 = time.process_time()
             diags = run_loop(plant, link, progress)
+            cpu_s = time.process_time() - cpu0
             link.finish("finished")
             done = True
         finally:
+            sys.setswitchinterval(switch)
+            gc.unfreeze()
             if link is not None and not done:
                 link.finish("aborted")
             if recorder is not None:
@@ -203,7 +230,9 @@ def plant_main(spec, opts: PlantOptions, progress: Progress | None = None,
             "clock": clock.name,
             "period_ms": opts.period_ms if clock.realtime else None,
             "timeout_ms": None if clock.realtime else opts.timeout_ms,
-            "wall_s": wall, "n_stages": plant.n_stages,
+            # the plant process's CPU time over the loop (every thread: the hub's too): a cost
+            # figure that other work on the machine moves far less than the wall time
+            "wall_s": wall, "cpu_s": cpu_s, "n_stages": plant.n_stages,
             "speed_x_realtime": plant.n_stages * plant.dt / wall if wall > 0 else None,
             "deadline_misses": dict(ep.misses), "sent": dict(port.sent),
             "saturated": dict(codec.saturated), "frames_in": ep.rx.frame_counts(),
@@ -280,12 +309,16 @@ def controller_main(spec, opts: ControllerOptions,
     secoc = SecOC(opts.key, EMS) if opts.key is not None else None
     warm_s = warm_up(node) if opts.warm_up else 0.0
     port = None
+    quiet_gc()
     with stop_on_signals():
         try:
             port = open_bus(opts.bus, EMS, secoc)
+            cpu0 = time.process_time()
             stats = serve(port, ep, idle_timeout_s=opts.idle_timeout_s,
                           parent_pid=opts.parent_pid, stop=stop)
+            cpu_s = time.process_time() - cpu0
         finally:
+            gc.unfreeze()
             if port is not None:
                 with contextlib.suppress(CANError):
                     port.send(ep.alive_frame("stopped"))
@@ -300,6 +333,7 @@ def controller_main(spec, opts: ControllerOptions,
         "auth": secoc.report() if secoc is not None else AUTH_OFF,
         "session_rejected": dict(ep.session.counts),
         "n_errors": node.n_errors, "errors": list(node.errors), "report": node.report(),
+        "cpu_s": cpu_s,
         "timing": {"stage": stats.stage, "step_time_s": stats.step_time_s,
                    "processing_s": stats.processing_s},
     }
@@ -339,6 +373,8 @@ def merge_reports(plant: dict[str, Any], ctrl: dict[str, Any], *, transport: str
         "transport": transport, "clock": p["clock"], "period_ms": p["period_ms"],
         "timeout_ms": p["timeout_ms"], "wall_s": p["wall_s"],
         "speed_x_realtime": p["speed_x_realtime"],
+        # CPU time of each node process over the run (less moved by other work than wall_s)
+        "cpu_s": {"plant": p.get("cpu_s"), "controller": ctrl.get("cpu_s")},
         "deadline_misses": sum(p["deadline_misses"].values()),
         "misses_by_reason": p["deadline_misses"],
         "messages": messages,
@@ -375,8 +411,16 @@ def _auth_summary(plant: dict[str, Any], ctrl: dict[str, Any]) -> dict[str, Any]
             "unauthenticated": {"plant": plant["unauthenticated"], "controller": ctrl["unauthenticated"]},
             "unauthenticated_total": sum(plant["unauthenticated"].values())
             + sum(ctrl["unauthenticated"].values()),
+            # per authenticator (one group of frames) ...
             "cost_us": {"plant_sign": plant["sign_us"], "plant_verify": plant["verify_us"],
-                        "controller_sign": ctrl["sign_us"], "controller_verify": ctrl["verify_us"]}}
+                        "controller_sign": ctrl["sign_us"], "controller_verify": ctrl["verify_us"]},
+            # ... and per frame it covers (the authenticator's cost over its frame count)
+            "cost_us_per_frame": {"plant_sign": plant.get("sign_us_per_frame"),
+                                  "plant_verify": plant.get("verify_us_per_frame"),
+                                  "controller_sign": ctrl.get("sign_us_per_frame"),
+                                  "controller_verify": ctrl.get("verify_us_per_frame")},
+            "authenticators": {"plant_sent": plant.get("authenticators_sent"),
+                               "controller_sent": ctrl.get("authenticators_sent")}}
 
 
 # ---------------------------------------------------------------------------------- run

@@ -69,8 +69,8 @@ def replay(path: str | Path, spec, profile: FaultProfile | None = None,
     if secured:
         auth = "verified" if key is not None else "paired, not verified (no key)"
         from_plant, from_ems = SecOC(key, EMS), SecOC(key, PLANT)
-        frames = [f for m in frames for f in [from_plant.accept(m) if db.sender(m.arbitration_id) == PLANT
-                                                else from_ems.accept(m)] if f is not None]
+        frames = [f for m in frames for f in (from_plant.accept(m) if db.sender(m.arbitration_id) == PLANT
+                                                else from_ems.accept(m))]
     logged = logged_spec_hash(frames)
     ours = spec_hash28(spec.spec_hash())
     if logged is None:
@@ -101,14 +101,19 @@ def replay(path: str | Path, spec, profile: FaultProfile | None = None,
         elif first is None:
             first = {"index": i, "recorded": bytes(a.data).hex(), "replayed": bytes(b.data).hex(),
                      "stage": codec.decode(a).stage}
-    identical = first is None and len(recorded) == len(produced)
     end = _run_end(frames)
+    # a log that stops mid-run (end None) may hold a status set whose recorded reply was cut off
+    # (the reply's group waits for its authenticator): commands replayed beyond the last
+    # recorded one are then not compared, only counted
+    beyond = len(produced) - len(recorded) if end is None and len(produced) > len(recorded) else 0
+    identical = first is None and len(recorded) == len(produced) - beyond
     unauth = (sum(from_plant.unauthenticated.values()) + sum(from_ems.unauthenticated.values())
               if secured else 0)
     return {"log": str(path), "frames": len(frames), "plant_frames": n_plant,
             "complete": end == "finished", "end": end, "auth": auth, "unauthenticated": unauth,
             "commands_recorded": len(recorded), "commands_replayed": len(produced),
             "commands_equal": equal, "identical": identical, "first_difference": first,
+            "commands_beyond_log": beyond,
             "spec_matches_log": logged == ours, "strategy": spec.label,
             "held": ep.held, "restarts": ep.restarts}
 

@@ -1,7 +1,8 @@
-"""Frame authentication in the manner of AUTOSAR SecOC: a truncated AES-128-CMAC per frame.
+"""Frame authentication in the manner of AUTOSAR SecOC: one truncated AES-128-CMAC per group
+of frames, in a separate authenticator frame.
 
-Why a separate authenticator frame (SecOC's "secured I-PDU collection": the authentic PDU and a
-cryptographic PDU that names it through a message linker) and not the other two ways:
+Why a separate authenticator frame (SecOC's "secured I-PDU collection": the authentic PDUs and a
+cryptographic PDU that names them through a message linker) and not the other two ways:
 
 * **no room in the classic frames:** the 8 bytes of every message are taken (E2E CRC, alive
   counter, stage, signals); a MAC of at least 24 bits would have to push signals out;
@@ -9,24 +10,41 @@ cryptographic PDU that names it through a message linker) and not the other two 
   today (``--auth off``, what third-party tools without SecOC speak) would need a second
   database, and classic-CAN hardware could no longer join;
 * **a separate frame** leaves every authentic frame exactly as it is (one DBC, both modes; a
-  node without SecOC ignores ``EMS_Auth`` / ``PLANT_Auth``), works on any classic CAN bus, and
-  is robust to frames interleaved by other nodes: the authenticator names the frame ID it
-  belongs to, and the receiver holds the last few unauthenticated frames of that ID until one
-  of them verifies. The price is twice the frames on the bus.
+  node without SecOC ignores ``EMS_Auth`` / ``PLANT_Auth``) and works on any classic CAN bus.
 
-The authenticator (``<NODE>_Auth``, 8 bytes) carries ``LinkId`` (the authentic frame's 11-bit
-ID), ``Freshness`` (the low 21 bits of the freshness value) and ``Mac``: the first 32 bits of
-AES-128-CMAC over ``LinkId`` (2 bytes big endian) || the authentic frame's 8 data bytes || the
-complete 64-bit freshness value (big endian). The freshness value is a counter per frame ID,
-1 for the first frame of that ID in a run, +1 for every frame sent; a receiver accepts only a
-value above the last one it accepted for that ID (the complete value is rebuilt from its low 21
-bits as the smallest value above the last one with those bits), so a frame recorded earlier in
-the run and sent again fails. The stage and the E2E counter could not serve as the freshness:
-they repeat within a run (the heartbeats of the start-up phase all carry stage 0 and wrap the
-4-bit counter every 15 frames; a restarted node's counters start over).
+**One authenticator per group, not per frame.** A node sends its frames in bursts: the plant the
+status set of a stage (eight or nine frames), the controller its acknowledgement, then its
+command and diagnostics. One authenticator follows each burst and covers every frame of it, in
+order: per stage 2 or 3 authenticators instead of 11 (lockstep over the hub: 24 frames per stage
+became 15, docs/hil.md "Measured"). A receiver acts on none of a group's frames before the
+authenticator that covers them has verified, so every frame that changes what a node does is
+still covered by a MAC checked before it acts.
 
-MAC length: 32 bits (AUTOSAR's minimum advice is 24): one forgery in 2^32 tries, and every try
-is counted (``unauthenticated``) and logged.
+The authenticator (``<NODE>_Auth``, 8 bytes) carries ``LinkId`` (the 11-bit ID of the group's
+last frame), ``Count`` (the frames in the group, 1..31), ``Freshness`` (the low 16 bits of the
+group's freshness value FV) and ``Mac``: the first 32 bits of AES-128-CMAC over FV (8 bytes, big
+endian) || Count (1 byte) || for each frame of the group in send order its ID (2 bytes, big
+endian) and its 8 data bytes. FV counts the sender's authenticators: 1 for the first of the run,
++1 for each one sent; it never repeats within a run. A receiver accepts a group only with an FV
+above the last one it accepted from that sender (the complete value is rebuilt from its low 16
+bits as the smallest value above the last one with those bits), so a group (or any part of it)
+recorded earlier in the run and sent again fails. The stage and the E2E counter could not serve
+as the freshness: they repeat within a run (the start-up heartbeats all carry stage 0; the 4-bit
+counter wraps every 15 frames; a restarted node's counters start over).
+
+**Frames slipped in by another node.** The receiver keeps the sender's frames that wait for an
+authenticator, in arrival order (at most ``PENDING``). It tries the ``Count`` frames right before
+the newest waiting frame with ID ``LinkId`` first (what a genuine group is); if that fails, the
+same with up to ``MAX_INTRUDERS`` frames between them left out, and the next older frame with
+that ID as the group's end, at most ``MAC_BUDGET`` MACs in all. So a forged or stray frame that
+another node slips into a group does not cost the genuine group; only a node that floods the bus
+can, which on a CAN bus it can in any case (by bus load). Frames older than a verified group, the
+ones left out of it, an authenticator that verifies nothing and a frame that no authenticator
+covers are **unauthenticated**: counted, logged (rate limited) and otherwise ignored.
+
+MAC length: 32 bits (AUTOSAR's minimum advice is 24): one forgery in 2^32 tries per candidate
+group, so with at most ``MAC_BUDGET`` (64) candidates per authenticator one in 2^26 per forged
+authenticator, and every try is counted (``unauthenticated``) and logged.
 
 Keys: 16 bytes (AES-128). ``emt hil run`` draws one per run and hands it to its children in a
 file readable by the user only; standalone nodes read ``--key-file`` (:func:`load_key`). The
@@ -42,6 +60,7 @@ import secrets
 import stat
 import time
 from collections import Counter, deque
+from itertools import combinations
 from pathlib import Path
 from typing import Any, cast
 
@@ -58,12 +77,18 @@ log = logging.getLogger(__name__)
 KEY_BYTES = 16
 MAC_BITS = AUTH_LAYOUT["Mac"][1]
 FRESHNESS_BITS = AUTH_LAYOUT["Freshness"][1]
+COUNT_BITS = AUTH_LAYOUT["Count"][1]
+#: the most frames one authenticator covers (the Count field)
+MAX_GROUP = (1 << COUNT_BITS) - 1
 _FV_MASK = (1 << FRESHNESS_BITS) - 1
-#: unauthenticated frames a receiver keeps per frame ID, waiting for their authenticator: the
-#: genuine frame must survive the frames another node slips in between it and its
-#: authenticator (on a CAN bus a few; on a software hub a flooding process could send many);
-#: an authenticator costs at most this many MACs (about 7 us each)
+#: frames a receiver keeps waiting for their authenticator: a genuine group (at most
+#: ``MAX_GROUP``) must survive the frames another node slips in around it
 PENDING = 64
+#: frames of another node inside a genuine group that the receiver still sees through
+MAX_INTRUDERS = 2
+#: MACs one authenticator may cost the receiver when the group is not the plain one (about 8 us
+#: each): what a flood can make a node spend per authenticator
+MAC_BUDGET = 64
 
 
 def new_key() -> bytes:
@@ -106,8 +131,8 @@ def load_key(path: str | Path) -> bytes:
 
 
 class SecOC:
-    """One node's SecOC layer: :meth:`secure` a frame to send (the frame and its
-    authenticator), :meth:`accept` each frame received (the authentic frame once verified)."""
+    """One node's SecOC layer: :meth:`secure` a group of frames to send (the frames and their
+    authenticator), :meth:`accept` each frame received (the authentic frames once verified)."""
 
     def __init__(self, key: bytes | None, node: str, db: Database | None = None, *,
                  peer: str | None = None) -> None:
@@ -121,61 +146,85 @@ class SecOC:
         self.node = node
         self._alg = algorithms.AES(key)
         self._auth = self.db.message(AUTH[node])
+        self._tx_names = tuple(f"{self._auth.name}_{k}" for k in AUTH_LAYOUT)
         peers = [n for n in AUTH if n != node]
         self.peer = peer or peers[0]
         peer_auth = self.db.message(AUTH[self.peer])
         self._peer_auth_id = peer_auth.frame_id
         self._peer_auth = peer_auth
+        self._rx_names = tuple(f"{peer_auth.name}_{k}" for k in AUTH_LAYOUT)
         #: the peer's authentic frame IDs (everything it sends but its authenticator)
         self._peer_ids = self.db.ids_of(self.peer) - {self._peer_auth_id}
-        self._tx_fv: dict[int, int] = {}
-        self._rx_fv: dict[int, int] = {}
-        self._pending: dict[int, deque[can.Message]] = {}
+        self._tx_fv = 0
+        self._rx_fv = 0
+        self._pending: deque[can.Message] = deque()
         self._rejects = RateLimited(log, "unauthenticated")
         self.unauthenticated: Counter[str] = self._rejects.counts
-        self.secured = 0
-        self.verified = 0
+        self.secured = 0                 # frames sent under an authenticator
+        self.verified = 0                # frames received that verified
+        self.groups_sent = 0
+        self.groups_verified = 0
+        #: per authenticator: its cost [s] and the frames it covers (cost per frame = ratio)
         self.sign_s: list[float] = []
+        self.sign_n: list[int] = []
         self.verify_s: list[float] = []
+        self.verify_n: list[int] = []
 
     # ------------------------------------------------------------------ the MAC
-    def mac(self, frame_id: int, data: bytes | bytearray, fv: int) -> int:
+    def mac(self, fv: int, frames: list[tuple[int, bytes]]) -> int:
+        """The truncated CMAC of a group: FV, the count, then each frame's ID and data."""
         c = cmac.CMAC(self._alg)
-        c.update(frame_id.to_bytes(2, "big") + bytes(data) + fv.to_bytes(8, "big"))
+        c.update(fv.to_bytes(8, "big") + len(frames).to_bytes(1, "big")
+                 + b"".join(fid.to_bytes(2, "big") + data for fid, data in frames))
         return int.from_bytes(c.finalize()[: MAC_BITS // 8], "big")
 
     # ------------------------------------------------------------------ sending
-    def secure(self, msg: can.Message) -> list[can.Message]:
-        """``msg`` and its authenticator, to be sent in this order."""
-        t0 = time.perf_counter()
-        fid = msg.arbitration_id
-        fv = self._tx_fv.get(fid, 0) + 1
-        self._tx_fv[fid] = fv
-        a = self._auth
-        data = a.encode({f"{a.name}_LinkId": fid, f"{a.name}_Freshness": fv & _FV_MASK,
-                         f"{a.name}_Mac": self.mac(fid, msg.data, fv)})
-        self.secured += 1
-        self.sign_s.append(time.perf_counter() - t0)
-        return [msg, can.Message(arbitration_id=a.frame_id, data=data, is_extended_id=False)]
+    def secure(self, msgs: list[can.Message]) -> list[can.Message]:
+        """``msgs`` and the authenticator(s) covering them, to be sent in this order (one
+        authenticator per ``MAX_GROUP`` frames)."""
+        out: list[can.Message] = []
+        for i in range(0, len(msgs), MAX_GROUP):
+            group = msgs[i:i + MAX_GROUP]
+            t0 = time.perf_counter()
+            self._tx_fv += 1
+            fv = self._tx_fv
+            a = self._auth
+            link_name, count_name, fresh_name, mac_name = self._tx_names
+            last = group[-1].arbitration_id
+            # every value fits its field by construction (an 11-bit ID, a count of at most
+            # MAX_GROUP, masked freshness, a 32-bit MAC): cantools' strict check would only
+            # cost time
+            data = a.encode({link_name: last, count_name: len(group),
+                             fresh_name: fv & _FV_MASK,
+                             mac_name: self.mac(fv, [(m.arbitration_id, bytes(m.data))
+                                                     for m in group])}, strict=False)
+            out += group
+            out.append(can.Message(arbitration_id=a.frame_id, data=data, is_extended_id=False))
+            self.secured += len(group)
+            self.groups_sent += 1
+            self.sign_s.append(time.perf_counter() - t0)
+            self.sign_n.append(len(group))
+        return out
 
     # ------------------------------------------------------------------ receiving
-    def accept(self, msg: can.Message) -> can.Message | None:
-        """The authentic frame this frame verifies, or None (held, rejected, or not the peer's).
-        Frames of neither node (unknown IDs) pass unchanged: they are the caller's to judge."""
+    def accept(self, msg: can.Message) -> list[can.Message]:
+        """The authentic frames this frame verifies, in order (an authenticator's group), or
+        none (held, rejected, or not the peer's). Frames of neither node (unknown IDs) pass
+        unchanged: they are the caller's to judge."""
         fid = msg.arbitration_id
         if fid == self._peer_auth_id:
             return self._verify(msg)
         if fid in self._peer_ids:
-            q = self._pending.setdefault(fid, deque())
+            q = self._pending
             if len(q) >= PENDING:
                 self._reject(q.popleft(), "no authenticator followed it")
             q.append(msg)
-            return None
+            return []
         if fid in self.db.by_id:          # our own frames, or the other authenticator
-            return None
-        return msg
+            return []
+        return [msg]
 
-    def _verify(self, auth: can.Message) -> can.Message | None:
+    def _verify(self, auth: can.Message) -> list[can.Message]:
         t0 = time.perf_counter()
         try:
             if len(auth.data) != self._peer_auth.length:
@@ -183,36 +232,59 @@ class SecOC:
             v = cast("dict[str, Any]", self._peer_auth.decode(bytes(auth.data), decode_choices=False))
         except Exception as exc:  # noqa: BLE001 -- cantools raises several types
             self._count(self._peer_auth.name, f"undecodable authenticator ({exc})")
-            return None
-        name = self._peer_auth.name
-        link = int(v[f"{name}_LinkId"])
-        tv = int(v[f"{name}_Freshness"])
-        mac = int(v[f"{name}_Mac"])
-        last = self._rx_fv.get(link, 0)
+            return []
+        link_name, count_name, fresh_name, mac_name = self._rx_names
+        link, count = int(v[link_name]), int(v[count_name])
+        tv, mac = int(v[fresh_name]), int(v[mac_name])
+        last = self._rx_fv
         fv = (last & ~_FV_MASK) | tv
         if fv <= last:
             fv += _FV_MASK + 1
-        q = self._pending.get(link)
-        found = -1
-        if q:
-            for i in range(len(q) - 1, -1, -1):      # the newest first: it came right before
-                if not self.checks_mac or self.mac(link, q[i].data, fv) == mac:
-                    found = i
-                    break
+        found = self._find(link, count, fv, mac) if count >= 1 else None
         self.verify_s.append(time.perf_counter() - t0)
-        if found < 0:
+        self.verify_n.append(max(count, 1))
+        if found is None:
             linked = self.db.by_id.get(link)
-            self._count(linked.name if linked is not None else name,
-                        f"authenticator for 0x{link:X} (freshness {tv}) verifies no frame "
-                        f"received (forged, replayed or its frame lost)")
-            return None
-        assert q is not None
-        for _ in range(found):                       # older ones never got an authenticator
-            self._reject(q.popleft(), "its authenticator never came")
-        out = q.popleft()
-        self._rx_fv[link] = fv
-        self.verified += 1
-        return out
+            self._count(linked.name if linked is not None else self._peer_auth.name,
+                        f"authenticator for {count} frame(s) ending with 0x{link:X} (freshness "
+                        f"{tv}) verifies no frames received (forged, replayed or a frame lost)")
+            return []
+        q = self._pending
+        first, chosen = found[0], set(found)
+        group = [q[i] for i in found]
+        kept = [q[i] for i in range(found[-1] + 1, len(q))]   # newer: not this group's
+        for i in range(found[-1] + 1):
+            if i not in chosen:           # older ones and the ones slipped in
+                self._reject(q[i], "its authenticator never came" if i < first
+                             else "slipped into another node's group")
+        q.clear()
+        q.extend(kept)
+        self._rx_fv = fv
+        self.verified += len(group)
+        self.groups_verified += 1
+        return group
+
+    def _find(self, link: int, count: int, fv: int, mac: int) -> list[int] | None:
+        """Indices (into the waiting frames) of the group the authenticator covers, or None."""
+        q = self._pending
+        ends = [i for i in range(len(q) - 1, -1, -1) if q[i].arbitration_id == link][:2]
+        budget = MAC_BUDGET
+        for skip in range(MAX_INTRUDERS + 1):
+            for end in ends:
+                lo = end - (count - 1) - skip
+                if lo < 0:
+                    continue
+                # the group's end is fixed; ``skip`` of the frames before it are left out
+                for left_out in combinations(range(lo, end), skip):
+                    idx = [i for i in range(lo, end) if i not in left_out] + [end]
+                    if not self.checks_mac:
+                        return idx
+                    budget -= 1
+                    if self.mac(fv, [(q[i].arbitration_id, bytes(q[i].data)) for i in idx]) == mac:
+                        return idx
+                    if budget <= 0:
+                        return None
+        return None
 
     def _reject(self, msg: can.Message, why: str) -> None:
         m = self.db.by_id.get(msg.arbitration_id)
@@ -223,16 +295,25 @@ class SecOC:
 
     def finish(self) -> None:
         """Count what still waits for an authenticator (at the end of the run)."""
-        for q in self._pending.values():
-            while q:
-                self._reject(q.popleft(), "no authenticator followed it")
+        q = self._pending
+        while q:
+            self._reject(q.popleft(), "no authenticator followed it")
 
     def report(self) -> dict:
         self.finish()
         return {"mode": "on", "mac_bits": MAC_BITS, "freshness_bits": FRESHNESS_BITS,
                 "secured": self.secured, "verified": self.verified,
+                "authenticators_sent": self.groups_sent,
+                "authenticators_verified": self.groups_verified,
                 "unauthenticated": dict(self.unauthenticated),
-                "sign_us": _us(self.sign_s), "verify_us": _us(self.verify_s)}
+                # per authenticator (one group) and per frame it covers
+                "sign_us": _us(self.sign_s), "verify_us": _us(self.verify_s),
+                "sign_us_per_frame": _us(_per_frame(self.sign_s, self.sign_n)),
+                "verify_us_per_frame": _us(_per_frame(self.verify_s, self.verify_n))}
+
+
+def _per_frame(costs: list[float], counts: list[int]) -> list[float]:
+    return [c / max(n, 1) for c, n in zip(costs, counts)]
 
 
 def _us(xs: list[float]) -> dict[str, float | None]:

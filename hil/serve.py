@@ -105,9 +105,10 @@ def _answer(port: BusPort, ep: ControllerEndpoint, msg, stats: ServeStats, clock
     t_in = time.perf_counter()
     answered = ep.answered
     t_out = None
-    for f in ep.on_frame(msg):
-        port.send(f)
-        if t_out is None and f.arbitration_id == command_id:
+    frames = ep.on_frame(msg)
+    if frames:
+        port.send_all(frames)             # one group: one authenticator
+        if any(f.arbitration_id == command_id for f in frames):
             t_out = time.perf_counter()
     if msg.arbitration_id == clock_id and ep.answered > answered and t_out is not None:
         stats.stage.append(ep.closed)

@@ -29,7 +29,7 @@ import logging
 import threading
 import time
 import uuid
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -103,11 +103,23 @@ class BusPort:
         #: frames put on the bus, by message (after any fault injection; authenticators apart)
         self.sent: Counter[str] = Counter()
         self._closed = False
+        #: frames of a verified group not yet handed out
+        self._ready: deque[can.Message] = deque()
 
     def send(self, msg: can.Message) -> None:
-        m = self._db.by_id.get(msg.arbitration_id)
-        self.sent[m.name if m is not None else f"0x{msg.arbitration_id:X}"] += 1
-        frames = [msg] if self.secoc is None else self.secoc.secure(msg)
+        """Send one frame (with SecOC: a group of one, followed by its authenticator)."""
+        self.send_all([msg])
+
+    def send_all(self, msgs: list[can.Message]) -> None:
+        """Send ``msgs`` in order; with SecOC followed by one authenticator covering them all
+        (what a node sends at once is one group: :mod:`hil.secoc`)."""
+        if not msgs:
+            return
+        by_id = self._db.by_id
+        for msg in msgs:
+            m = by_id.get(msg.arbitration_id)
+            self.sent[m.name if m is not None else f"0x{msg.arbitration_id:X}"] += 1
+        frames = msgs if self.secoc is None else self.secoc.secure(msgs)
         try:
             for f in frames:
                 self.bus.send(f)
@@ -116,7 +128,10 @@ class BusPort:
 
     def recv(self, timeout: float) -> can.Message | None:
         """The next frame for this node within ``timeout`` seconds (with SecOC: the next
-        authentic frame that verifies; the authenticator follows its frame at once)."""
+        authentic frame that verified; a group's frames come out one by one once its
+        authenticator, which follows the group at once, has verified them all)."""
+        if self._ready:
+            return self._ready.popleft()
         end = time.perf_counter() + max(timeout, 0.0)
         while True:
             try:
@@ -130,8 +145,9 @@ class BusPort:
             if self.secoc is None:
                 return msg
             out = self.secoc.accept(msg)
-            if out is not None:
-                return out
+            if out:
+                self._ready.extend(out[1:])
+                return out[0]
 
     def close(self) -> None:
         if self._closed:

@@ -125,7 +125,12 @@ def test_log_frames_decode_and_pass_e2e(lockstep):
         frames = list(reader)
     assert len(frames) == doc["hil"]["log_frames"]
     authentic = [m for m in frames if m.arbitration_id not in db.auth_ids]
-    assert len(authentic) * 2 == len(frames)           # each frame followed by its authenticator
+    auths = [db.by_id[m.arbitration_id].decode(bytes(m.data)) for m in frames
+             if m.arbitration_id in db.auth_ids]
+    # the authenticators' Count fields add up to the authentic frames: every frame is covered
+    # by exactly one; one authenticator per burst, far fewer than one per frame
+    assert sum(next(v for k, v in a.items() if k.endswith("_Count")) for a in auths) == len(authentic)
+    assert len(auths) < len(authentic) / 2
     for m in authentic:
         assert crc_ok(m.data, m.arbitration_id), m
         db.by_id[m.arbitration_id].decode(bytes(m.data))
@@ -133,7 +138,7 @@ def test_log_frames_decode_and_pass_e2e(lockstep):
     key_file = Path(str(log) + ".key")
     assert key_file.stat().st_mode & 0o777 == 0o600
     sides = {PLANT: SecOC(load_key(key_file), EMS), EMS: SecOC(load_key(key_file), PLANT)}
-    verified = [f for m in frames for f in [sides[db.sender(m.arbitration_id)].accept(m)] if f is not None]
+    verified = [f for m in frames for f in sides[db.sender(m.arbitration_id)].accept(m)]
     assert [bytes(m.data) for m in verified] == [bytes(m.data) for m in authentic]
     n = doc["metrics"]["n_stages"]
     assert sum(m.arbitration_id == db.frame_id(COMMAND) for m in frames) == n

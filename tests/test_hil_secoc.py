@@ -74,27 +74,49 @@ def _status(k: int) -> PlantStatus:
                        v_batt=660.0, batt_valid=True, speed_valid=True, demand=d, soc_true=0.5)
 
 
-def test_authenticator_carries_the_truncated_cmac_of_id_payload_and_freshness():
+def _group_mac(key: bytes, fv: int, frames: list[can.Message]) -> int:
+    """PROTOCOL.md's MAC of a group, from the RFC 4493 reference CMAC above."""
+    msg = fv.to_bytes(8, "big") + bytes([len(frames)]) + b"".join(
+        f.arbitration_id.to_bytes(2, "big") + bytes(f.data) for f in frames)
+    return int.from_bytes(cmac_rfc4493(key, msg)[:4], "big")
+
+
+def test_one_authenticator_carries_the_truncated_cmac_of_the_whole_group():
     key = new_key()
     tx = SecOC(key, PLANT)
     db = load_database()
     auth = db.message(AUTH[PLANT])
     codec = Codec(sender=PLANT)
     for k in range(3):
-        for f in codec.status_frames(_status(k)):
-            data, a = tx.secure(f)
-            assert data is f and a.arbitration_id == auth.frame_id and len(a.data) == 8
-            v = auth.decode(bytes(a.data))
-            fv = k + 1                            # one frame of each ID per stage: 1, 2, 3
-            want = cmac_rfc4493(key, f.arbitration_id.to_bytes(2, "big") + bytes(f.data)
-                                + fv.to_bytes(8, "big"))[:4]
-            assert v["PLANT_Auth_LinkId"] == f.arbitration_id
-            assert v["PLANT_Auth_Freshness"] == fv
-            assert v["PLANT_Auth_Mac"] == int.from_bytes(want, "big")
+        frames = codec.status_frames(_status(k))
+        wire = tx.secure(frames)
+        # the frames unchanged and in order, then one authenticator
+        assert wire[:-1] == frames and len(wire) == len(frames) + 1
+        a = wire[-1]
+        assert a.arbitration_id == auth.frame_id and len(a.data) == 8
+        v = auth.decode(bytes(a.data))
+        fv = k + 1                                # one authenticator per stage: 1, 2, 3
+        assert v["PLANT_Auth_LinkId"] == frames[-1].arbitration_id
+        assert v["PLANT_Auth_Count"] == len(frames) == 9   # 8 status frames (oracle on) + clock
+        assert v["PLANT_Auth_Freshness"] == fv
+        assert v["PLANT_Auth_Mac"] == _group_mac(key, fv, frames)
 
 
-def _pairs(tx: SecOC, frames: list[can.Message]) -> list[can.Message]:
-    return [g for f in frames for g in tx.secure(f)]
+def test_a_group_is_held_until_its_authenticator_and_then_given_whole():
+    key = new_key()
+    tx, rx = SecOC(key, PLANT), SecOC(key, EMS)
+    frames = Codec(sender=PLANT).status_frames(_status(0))
+    wire = tx.secure(frames)
+    assert all(rx.accept(w) == [] for w in wire[:-1])      # nothing acted on before the MAC
+    assert rx.accept(wire[-1]) == frames
+    # one frame of the group altered on the way: the whole group fails, none is given
+    wire = tx.secure(Codec(sender=PLANT).status_frames(_status(1)))
+    bad = can.Message(arbitration_id=wire[3].arbitration_id, data=bytes(8), is_extended_id=False)
+    assert [rx.accept(w) for w in [*wire[:3], bad, *wire[4:]]] == [[]] * len(wire)
+    rx.finish()
+    assert rx.verified == 9 and rx.groups_verified == 1
+    # counted: the authenticator that verified nothing, and the 9 frames never authenticated
+    assert sum(rx.unauthenticated.values()) == 1 + 9
 
 
 def test_verified_once_replay_forgery_and_other_key_rejected():
@@ -102,19 +124,19 @@ def test_verified_once_replay_forgery_and_other_key_rejected():
     tx, rx = SecOC(key, EMS), SecOC(key, PLANT)
     codec = Codec(sender=EMS)
     frames = [codec.reply_frames(Command(w_e=100.0 + k, t_e=10.0, k=k), None)[0] for k in range(5)]
-    wire = _pairs(tx, frames)
-    got = [m for m in (rx.accept(w) for w in wire[:6]) if m is not None]
+    wire = [w for f in frames for w in tx.secure([f])]      # groups of one frame
+    got = [m for w in wire[:6] for m in rx.accept(w)]
     assert [bytes(m.data) for m in got] == [bytes(f.data) for f in frames[:3]]
     # an outside node sends frames 0 and 1 again (data and authenticator): stale freshness
-    assert [rx.accept(w) for w in wire[:4]] == [None] * 4
+    assert [rx.accept(w) for w in wire[:4]] == [[]] * 4
     # a forged command right before the genuine one, and a stray authenticator
     forged = can.Message(arbitration_id=frames[3].arbitration_id, data=bytes(8), is_extended_id=False)
     stray_auth = can.Message(arbitration_id=wire[7].arbitration_id, data=bytes(8), is_extended_id=False)
     out = [rx.accept(w) for w in (forged, wire[6], stray_auth, wire[7])]
-    assert out[:3] == [None, None, None] and bytes(out[3].data) == bytes(frames[3].data)
+    assert out[:3] == [[], [], []] and [bytes(m.data) for m in out[3]] == [bytes(frames[3].data)]
     # another key: nothing verifies
     other = SecOC(new_key(), PLANT)
-    assert all(other.accept(w) is None for w in wire)
+    assert all(other.accept(w) == [] for w in wire)
     rx.finish()
     # counted: the 2 stale authenticators, the 2 stale data frames and the forged one (dropped
     # once frame 3 verified: their authenticators never came), the stray authenticator
@@ -122,30 +144,43 @@ def test_verified_once_replay_forgery_and_other_key_rejected():
     assert rx.unauthenticated["EMS_Command"] == 5 and rx.verified == 4
 
 
-def test_a_flood_between_a_frame_and_its_authenticator_does_not_push_it_out():
+def test_frames_slipped_into_a_group_or_a_flood_before_it_do_not_cost_the_genuine_group():
     key = new_key()
-    tx, rx = SecOC(key, EMS), SecOC(key, PLANT)
-    f = Codec(sender=EMS).reply_frames(Command(w_e=100.0, t_e=10.0, k=0), None)[0]
-    d, a = tx.secure(f)
-    forged = [can.Message(arbitration_id=f.arbitration_id, data=os.urandom(8), is_extended_id=False)
-              for _ in range(40)]
-    assert [rx.accept(m) for m in [d, *forged]] == [None] * 41
-    assert rx.accept(a) is d
+    tx, rx = SecOC(key, PLANT), SecOC(key, EMS)
+    codec = Codec(sender=PLANT)
+
+    def forged(fid: int) -> can.Message:
+        return can.Message(arbitration_id=fid, data=os.urandom(8), is_extended_id=False)
+
+    # two forged frames inside the group (one with the ID of the group's last frame, right
+    # after it): the receiver leaves them out and still finds the genuine group
+    frames = codec.status_frames(_status(0))
+    wire = tx.secure(frames)
+    sent = [*wire[:4], forged(wire[2].arbitration_id), *wire[4:-1],
+            forged(frames[-1].arbitration_id), wire[-1]]
+    out = [m for w in sent for m in rx.accept(w)]
+    assert out == frames
+    # a flood of 40 forged frames before a group does not push it out
+    frames = codec.status_frames(_status(1))
+    wire = tx.secure(frames)
+    flood = [forged(frames[0].arbitration_id) for _ in range(40)]
+    out = [m for w in [*flood, *wire] for m in rx.accept(w)]
+    assert out == frames
     rx.finish()
-    assert rx.unauthenticated["EMS_Command"] == 40
+    assert sum(rx.unauthenticated.values()) == 2 + 40 and rx.groups_verified == 2
 
 
 def test_freshness_rebuilt_across_the_truncation():
     key = new_key()
     tx, rx = SecOC(key, EMS), SecOC(key, PLANT)
     f = Codec(sender=EMS).reply_frames(Command(w_e=100.0, t_e=10.0, k=0), None)[0]
-    start = (1 << 21) - 3                         # the 21 transmitted bits wrap after 2 frames
-    tx._tx_fv[f.arbitration_id] = start
-    rx._rx_fv[f.arbitration_id] = start
+    start = (1 << 16) - 3                         # the 16 transmitted bits wrap after 2 groups
+    tx._tx_fv = start
+    rx._rx_fv = start
     for _ in range(6):
-        d, a = tx.secure(f)
-        assert rx.accept(d) is None and rx.accept(a) is d
-    assert rx._rx_fv[f.arbitration_id] == start + 6 and not rx.unauthenticated
+        d, a = tx.secure([f])
+        assert rx.accept(d) == [] and rx.accept(a) == [d]
+    assert rx._rx_fv == start + 6 and not rx.unauthenticated
 
 
 def test_key_file_rules(tmp_path):

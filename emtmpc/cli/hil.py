@@ -352,6 +352,8 @@ def replay_command(
                    + ("" if doc["spec_matches_log"] else "; the spec differs from the logged run's")
                    + ("" if doc["complete"] else f"; the log is INCOMPLETE (the run "
                       f"{'was aborted' if doc['end'] == 'aborted' else 'did not finish'})")
+                   + (f"; {doc['commands_beyond_log']} replayed after the log's last recorded "
+                      f"command, not compared" if doc.get("commands_beyond_log") else "")
                    + f"; authenticators {doc['auth']}")
     if not doc["identical"]:
         first = doc["first_difference"]
@@ -423,9 +425,10 @@ def bench_command(
                f"{lk['speed_x_realtime']:.1f}x real time ({lk['can_over_inprocess']:.2f}x the "
                f"in-process run's {lk['inprocess_wall_s']:.1f} s)")
     if lk["auth"]["mode"] == "on":
-        c = lk["auth"]["cost_us"]
-        typer.echo("SecOC per frame [us] p99: " + ", ".join(
-            f"{k.replace('_', ' ')} {v['p99']:.1f}" for k, v in c.items() if v["n"]))
+        for what, key in (("authenticator", "cost_us"), ("frame", "cost_us_per_frame")):
+            c = lk["auth"][key]
+            typer.echo(f"SecOC per {what} [us] p99: " + ", ".join(
+                f"{k.replace('_', ' ')} {v['p99']:.1f}" for k, v in c.items() if v and v["n"]))
     for r in doc["realtime"]:
         if "failed" in r:
             typer.echo(f"period {r['period_ms']:g} ms: {r['failed']}")
