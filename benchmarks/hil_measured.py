@@ -122,13 +122,24 @@ def render(doc: dict) -> str:
         + ("bit-identical (every metric but the wall-clock ones)" if doc["auth_on_equals_dbc_link"]
            else f"DIFFERENT: {', '.join(doc['auth_on_vs_dbc_link_differing_metrics'])}")
         + f"; fuel {doc['fuel_g']['auth_on_lockstep']:.3f} g against {doc['fuel_g']['dbc_link']:.3f} g |",
-        f"| SecOC per frame, p99 (median) | plant signs {_f(cost['plant_sign']['p99'], '.1f')} µs "
-        f"({_f(cost['plant_sign']['median'], '.1f')}), verifies {_f(cost['plant_verify']['p99'], '.1f')} µs "
-        f"({_f(cost['plant_verify']['median'], '.1f')}); controller signs "
-        f"{_f(cost['controller_sign']['p99'], '.1f')} µs "
-        f"({_f(cost['controller_sign']['median'], '.1f')}), verifies {_f(cost['controller_verify']['p99'], '.1f')} µs "
-        f"({_f(cost['controller_verify']['median'], '.1f')}) |",
     ]
+    per_frame = lk["auth"].get("cost_us_per_frame")
+    for what, c in (("authenticator", cost), ("frame", per_frame)):
+        if not c:
+            continue
+        rows.append(
+            f"| SecOC per {what}, p99 (median) | plant signs {_f(c['plant_sign']['p99'], '.1f')} µs "
+            f"({_f(c['plant_sign']['median'], '.1f')}), verifies {_f(c['plant_verify']['p99'], '.1f')} µs "
+            f"({_f(c['plant_verify']['median'], '.1f')}); controller signs "
+            f"{_f(c['controller_sign']['p99'], '.1f')} µs "
+            f"({_f(c['controller_sign']['median'], '.1f')}), verifies {_f(c['controller_verify']['p99'], '.1f')} µs "
+            f"({_f(c['controller_verify']['median'], '.1f')}) |")
+    cpu = lk.get("cpu_s")
+    if cpu and cpu.get("plant") is not None:
+        n = lk["n_stages"]
+        rows.append(f"| CPU time per lockstep stage | plant process {cpu['plant'] / n * 1e3:.2f} ms (its hub "
+                    f"threads included), controller process {cpu['controller'] / n * 1e3:.2f} ms (its MPC "
+                    f"included) |")
     for r in b["realtime"]:
         if "failed" in r:
             rows.append(f"| real time {r['period_ms']:g} ms, {r['n_stages']} stages | failed: {r['failed']} |")

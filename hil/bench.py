@@ -68,7 +68,7 @@ def run_bench(spec, *, child: list[str], stages: int = 1200,
         "can_over_inprocess": h["wall_s"] / inproc_s if inproc_s > 0 else None,
         "fuel_g": lock["metrics"]["fuel_g"], "inprocess_fuel_g": ref.metrics["fuel_g"],
         "deadline_misses": h["deadline_misses"], "timing_ms": h["timing_ms"],
-        "auth": h["auth"],
+        "auth": h["auth"], "cpu_s": h.get("cpu_s"),
     }
     runs: list[dict[str, Any]] = []
     samples: dict[str, np.ndarray] = {}
@@ -93,7 +93,7 @@ def run_bench(spec, *, child: list[str], stages: int = 1200,
                          "misses_by_reason": h["misses_by_reason"],
                          "timing_ms": h["timing_ms"], "wall_s": h["wall_s"],
                          # the plant's actual stage start against its schedule (slot start)
-                         "jitter_ms": h["jitter_ms"], "auth": h["auth"]})
+                         "jitter_ms": h["jitter_ms"], "auth": h["auth"], "cpu_s": h.get("cpu_s")})
             if not samples:
                 samples = _samples(keep)
     out["realtime"] = runs

@@ -145,6 +145,7 @@ class SecOC:
         self.db = db or load_database()
         self.node = node
         self._alg = algorithms.AES(key)
+        self._cmac = cmac.CMAC(self._alg)
         self._auth = self.db.message(AUTH[node])
         self._tx_names = tuple(f"{self._auth.name}_{k}" for k in AUTH_LAYOUT)
         peers = [n for n in AUTH if n != node]
@@ -173,7 +174,7 @@ class SecOC:
     # ------------------------------------------------------------------ the MAC
     def mac(self, fv: int, frames: list[tuple[int, bytes]]) -> int:
         """The truncated CMAC of a group: FV, the count, then each frame's ID and data."""
-        c = cmac.CMAC(self._alg)
+        c = self._cmac.copy()            # keyed once: a copy is half the cost of a new one
         c.update(fv.to_bytes(8, "big") + len(frames).to_bytes(1, "big")
                  + b"".join(fid.to_bytes(2, "big") + data for fid, data in frames))
         return int.from_bytes(c.finalize()[: MAC_BITS // 8], "big")
