@@ -8,7 +8,8 @@
    reply sent), the status-to-command time seen by the plant and the transport round trip
    (that minus the controller's processing), and the period jitter: the plant's actual stage
    start (status set sent) against its schedule (the slot's start), p50 / p99 / max.
-   With authentication on (the default), each run also reports the SecOC cost per frame.
+   With authentication on (the default), each run also reports the SecOC cost per
+   authenticator and per frame it covers, and each node process's CPU time.
 3. The smallest period tested with zero misses, and a latency histogram (PNG).
 """
 

@@ -36,10 +36,6 @@ log = logging.getLogger(__name__)
 LOST_AFTER = 5
 #: frames still taken from the queue once a stage's deadline has passed
 DRAIN_AFTER_DEADLINE = 256
-#: real time: the plant polls without sleeping for the last this long before a slot starts: a
-#: timed wait can wake a scheduler tick late, which is period jitter (measured: p99 3.4 ms at
-#: 10 ms before; docs/hil.md "Measured"); 1 ms of polling per stage costs 1 ms of CPU
-SPIN_S = 0.001
 
 
 class DbcLink:
@@ -204,7 +200,7 @@ class CanLink:
             # E2E and SecOC are not paid inside the slot (the period jitter measures the rest)
             ready = self.ep.status_frames(status)
             slot = self._t0 + k * clock.period_s
-            self._pump_until(slot, stop_when_ended=False, spin_s=SPIN_S)
+            self._pump_until(slot, stop_when_ended=False)
             deadline = slot + clock.period_s
             frames = self.ep.begin(status, ready)
             self.timing.jitter_s.append(time.perf_counter() - slot)
@@ -224,21 +220,18 @@ class CanLink:
         self._track_presence()
         return self.ep.finish(reason)
 
-    def _pump_until(self, deadline: float, *, stop_when_ended: bool,
-                    spin_s: float = 0.0) -> float | None:
+    def _pump_until(self, deadline: float, *, stop_when_ended: bool) -> float | None:
         """Receive until ``deadline`` (perf_counter) or, if asked, until the reply is complete;
         the time the valid command came, if it did. What is queued at the deadline is still
         taken, but at most ``DRAIN_AFTER_DEADLINE`` frames: a flood of frames (another node's)
-        must not hold the stage. In the last ``spin_s`` before the deadline the queue is
-        polled without sleeping (a timed wait may wake late by a scheduler tick)."""
+        must not hold the stage."""
         got = None
         over = 0
         while True:
             if stop_when_ended and self.ep.ended:
                 break
             remaining = deadline - time.perf_counter()
-            wait = remaining - spin_s if remaining > spin_s else 0.0
-            msg = self.port.recv(min(wait, 0.1))
+            msg = self.port.recv(max(min(remaining, 0.1), 0.0))
             self._watch()
             if msg is not None:
                 had = self.ep.command is not None
@@ -253,8 +246,6 @@ class CanLink:
                 break
             if remaining <= 0:
                 break
-            if wait <= 0.0:
-                time.sleep(0)             # polling: let the hub's threads have the GIL
         if got is None and self.ep.command is not None:
             got = time.perf_counter()
         return got

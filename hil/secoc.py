@@ -15,8 +15,8 @@ cryptographic PDU that names them through a message linker) and not the other tw
 **One authenticator per group, not per frame.** A node sends its frames in bursts: the plant the
 status set of a stage (eight or nine frames), the controller its acknowledgement, then its
 command and diagnostics. One authenticator follows each burst and covers every frame of it, in
-order: per stage 2 or 3 authenticators instead of 11 (lockstep over the hub: 24 frames per stage
-became 15, docs/hil.md "Measured"). A receiver acts on none of a group's frames before the
+order: per stage 3 authenticators instead of 11 or 12 (lockstep: 22 frames per stage became 14;
+with ``PLANT_Oracle`` 24 became 15). A receiver acts on none of a group's frames before the
 authenticator that covers them has verified, so every frame that changes what a node does is
 still covered by a MAC checked before it acts.
 
