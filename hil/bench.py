@@ -8,7 +8,8 @@
    reply sent), the status-to-command time seen by the plant and the transport round trip
    (that minus the controller's processing), and the period jitter: the plant's actual stage
    start (status set sent) against its schedule (the slot's start), p50 / p99 / max.
-   With authentication on (the default), each run also reports the SecOC cost per frame.
+   With authentication on (the default), each run also reports the SecOC cost per
+   authenticator and per frame it covers, and each node process's CPU time.
 3. The smallest period tested with zero misses, and a latency histogram (PNG).
 """
 
@@ -73,7 +74,7 @@ def run_bench(spec: RunSpec, *, child: list[str], stages: int = 1200,
         "can_over_inprocess": h["wall_s"] / inproc_s if inproc_s > 0 else None,
         "fuel_g": lock["metrics"]["fuel_g"], "inprocess_fuel_g": ref.metrics["fuel_g"],
         "deadline_misses": h["deadline_misses"], "timing_ms": h["timing_ms"],
-        "auth": h["auth"],
+        "auth": h["auth"], "cpu_s": h.get("cpu_s"),
     }
     runs: list[dict[str, Any]] = []
     samples: dict[str, np.ndarray] = {}
@@ -98,7 +99,7 @@ def run_bench(spec: RunSpec, *, child: list[str], stages: int = 1200,
                          "misses_by_reason": h["misses_by_reason"],
                          "timing_ms": h["timing_ms"], "wall_s": h["wall_s"],
                          # the plant's actual stage start against its schedule (slot start)
-                         "jitter_ms": h["jitter_ms"], "auth": h["auth"]})
+                         "jitter_ms": h["jitter_ms"], "auth": h["auth"], "cpu_s": h.get("cpu_s")})
             if not samples:
                 samples = _samples(keep)
     out["realtime"] = runs

@@ -203,14 +203,17 @@ class CanLink:
 
         clock = self.clock
         if isinstance(clock, Realtime):
+            # the set is made while the slot has not begun, and sent at its start: encoding,
+            # E2E and SecOC are not paid inside the slot (the period jitter measures the rest)
+            ready = self.ep.status_frames(status)
             slot = self._t0 + k * clock.period_s
             self._pump_until(slot, stop_when_ended=False)
             deadline = slot + clock.period_s
-        frames = self.ep.begin(status)
-        if isinstance(clock, Realtime):
+            frames = self.ep.begin(status, ready)
             self.timing.jitter_s.append(time.perf_counter() - slot)
-        for f in frames:
-            self.port.send(f)
+        else:
+            frames = self.ep.begin(status)
+        self.port.send_all(frames)         # one group: one authenticator
         sent = time.perf_counter()
         if isinstance(clock, Lockstep):
             deadline = sent + (0.0 if self._absent else clock.timeout_s)
