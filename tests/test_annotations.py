@@ -17,26 +17,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("emtmpc", "dp_offline", "hil")
 
-# Annotated on branch wt-k18 (their kernel signatures are rewritten there); the lead removes
-# this exclusion when merging that branch.
-EXCLUDED = {
-    "dp_offline/kernel.py",
-    "emtmpc/control/mpc/convexify.py",
-    "emtmpc/control/mpc/chainqp.py",
-    "emtmpc/control/mpc/envelope_batch.py",
-}
+EXCLUDED: set[str] = set()     # every module of the three packages is checked
 
-# Outside this branch's scope (another helper rewrites these files): annotated by the lead when
-# merging. An entry here that is annotated fails the test, so the list can only shrink.
-PENDING = {
-    "emtmpc/calibration/accounting.py:value_from_solution",
-    "emtmpc/calibration/accounting.py:charge_value",
-    "emtmpc/calibration/accounting.py:lossless_floor_g",
-    "emtmpc/calibration/accounting.py:best_bsfc_g_per_kwh",
-    "emtmpc/calibration/accounting.py:dp_rollout",
-    "emtmpc/calibration/accounting.py:dp_reference",
-    "emtmpc/control/mpc/price.py:__init__",
-}
+# Functions known to lack annotations (none): an entry here that is annotated fails the test.
+PENDING: set[str] = set()
 
 _Func = ast.FunctionDef | ast.AsyncFunctionDef
 

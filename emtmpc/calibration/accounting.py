@@ -49,12 +49,20 @@ import json
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from emtmpc.cache import cache_dir, source_digest
 from emtmpc.errors import ConfigError, EmtError
+
+if TYPE_CHECKING:
+    from dp_offline import DPSettings, DPSolution
+    from emtmpc.context import StrategyContext
+    from emtmpc.cycles import Stages
+    from emtmpc.model.components import Engine
+    from emtmpc.model.emt import EMTModel
+    from emtmpc.progress import Update
 from emtmpc.io import write_atomic
 
 log = logging.getLogger(__name__)
@@ -115,7 +123,7 @@ def corrected(fuel_g: float, soc0: float, soc_final: float, value: ChargeValue |
     return out
 
 
-def value_from_solution(solution, half_width: float = SLOPE_HALF_WIDTH) -> float:
+def value_from_solution(solution: DPSolution, half_width: float = SLOPE_HALF_WIDTH) -> float:
     """``-dV*/dSOC`` [g per unit SOC] of a fuel-mode DP solution at stage 0 around its SOC_0,
     as the central difference over ``SOC_0 ± half_width`` of the interpolated value."""
     p = solution.problem
@@ -134,7 +142,8 @@ def _g_per_kwh(battery, g_per_soc: float, soc0: float) -> float:
     return g_per_soc / (battery.capacity_as * float(battery.v_oc(soc0)) / J_PER_KWH)
 
 
-def charge_value(ctx, settings=None, *, use_cache: bool = True, progress=None) -> ChargeValue:
+def charge_value(ctx: StrategyContext, settings: DPSettings | None = None, *, use_cache: bool = True,
+                 progress: Update | None = None) -> ChargeValue:
     """The marginal value of charge of ``ctx``'s cycle (vehicle, cycle: a full context), from
     the fuel-mode DP with ``settings`` (default ``DPSettings(mode="fuel")``); disk-cached."""
     from dp_offline import DPSettings, artifact
@@ -160,7 +169,7 @@ def charge_value(ctx, settings=None, *, use_cache: bool = True, progress=None) -
                        cycle=ctx.cycle.name, soc0=float(bat.soc0))
 
 
-def lossless_floor_g(ctx) -> float:
+def lossless_floor_g(ctx: StrategyContext) -> float:
     """Fuel [g] no strategy can beat on ``ctx``'s cycle: the positive traction energy at the
     sprockets plus the electric load, at the engine's best brake-specific fuel consumption
     (every converter lossless, no regeneration credit, charge sustained)."""
@@ -171,7 +180,7 @@ def lossless_floor_g(ctx) -> float:
     return e_j / J_PER_KWH * best_bsfc_g_per_kwh(eng)
 
 
-def best_bsfc_g_per_kwh(engine, n_speed: int = 3601, n_torque: int = 201) -> float:
+def best_bsfc_g_per_kwh(engine: Engine, n_speed: int = 3601, n_torque: int = 201) -> float:
     """Minimum BSFC [g/kWh] over the engine's envelope (speed idle..max x torque 0..full load).
     Fuel is linear in torque at fixed speed, so the minimum is on the full-load curve; the
     torque axis is scanned anyway (cheap) so this does not rely on that property."""
@@ -228,7 +237,7 @@ class DPReference:
         return dict(self.__dict__)
 
 
-def dp_rollout(solution, model, stages, soc0: float) -> tuple[float, float]:
+def dp_rollout(solution: DPSolution, model: EMTModel, stages: Stages, soc0: float) -> tuple[float, float]:
     """Fuel [g] and final SOC of the DP's policy rolled forward on ``model`` from ``soc0``: the
     Bellman step at the off-grid SOC each stage (as the DP replay takes it), the model's own SOC
     update."""
@@ -243,7 +252,8 @@ def dp_rollout(solution, model, stages, soc0: float) -> tuple[float, float]:
     return fuel, soc
 
 
-def dp_reference(ctx, settings=None, *, use_cache: bool = True) -> DPReference:
+def dp_reference(ctx: StrategyContext, settings: DPSettings | None = None, *, use_cache: bool = True,
+                 ) -> DPReference:
     """The fuel-mode DP (``settings``, default ``DPSettings(mode="fuel")``) on ``ctx`` -- for a
     mismatched plant, the plant's TRUE context -- rolled out on the same model: its fuel, final
     SOC, corrected fuel, and the marginal value of charge of the same solution. Disk-cached by

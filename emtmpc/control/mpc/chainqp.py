@@ -689,7 +689,8 @@ def _backward_forward(lay: ChainLayout, scr: ChainScratch, c2: np.ndarray, q: np
 
 
 @njit(cache=True, error_model="numpy")
-def choose_exact(px, py, n, z_now, scale, w0T, w0Y, w0d, C):
+def choose_exact(px: np.ndarray, py: np.ndarray, n: int, z_now: float, scale: float,
+                 w0T: np.ndarray, w0Y: np.ndarray, w0d: np.ndarray, C: np.ndarray) -> int:
     """The exact command: the index t < n minimising ``scale * py[t] + W_0(z_now + px[t])``
     (the first one on an exact tie), W_0 integrated from its derivative graph (``w0T`` SOC,
     ``w0Y`` marginal cost, ``w0d`` as :func:`chain_solve` writes it; W_0 is continuous and
@@ -830,7 +831,8 @@ class ChainQP:
         """No warm start for the next solve."""
         self.has_prev = False
 
-    def solve(self, c2, q, lo, hi, cmd_range: tuple[float, float] | None = None) -> ChainResult:
+    def solve(self, c2: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+              cmd_range: tuple[float, float] | None = None) -> ChainResult:
         """Solve the QP. ``cmd_range`` = (lowest, highest) stage-0 increment of the real
         decisions [per mille] (default: the attribute ``cmd_range``, which the controller sets
         each step): then W_0 is made exact over it for :meth:`choose`."""

@@ -24,7 +24,7 @@ separate hull function, the terminal slopes and :func:`emtmpc.control.mpc.qp.vec
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal, NamedTuple
+from typing import TYPE_CHECKING, Literal, NamedTuple
 
 import numpy as np
 from numba import njit
@@ -59,6 +59,12 @@ from emtmpc.model.fast import (
     pack,
 )
 from emtmpc.objectives import blended_weights, j1_max, normalised
+
+if TYPE_CHECKING:
+    from emtmpc.config import Objective as ObjectiveWeights
+    from emtmpc.config import PatternConfig
+    from emtmpc.control.mpc.controller import MPCConfig, Terminal
+    from emtmpc.model.emt import EMTModel
 
 Objective = Literal["paper", "fuel"]
 
@@ -260,8 +266,9 @@ class Convexifier:
     in V-units and the configured scale and slope cap keep their meaning.
     """
 
-    def __init__(self, model, objective_cfg, pattern_cfg, ahp_weights, cfg, layout: QPLayout,
-                 terminal, soc0: float, objective: Objective = "paper") -> None:
+    def __init__(self, model: EMTModel, objective_cfg: ObjectiveWeights, pattern_cfg: PatternConfig,
+                 ahp_weights: dict[str, np.ndarray], cfg: MPCConfig, layout: QPLayout,
+                 terminal: Terminal, soc0: float, objective: Objective = "paper") -> None:
         if objective not in ("paper", "fuel"):
             from emtmpc.errors import ConfigError
 
@@ -442,7 +449,8 @@ class Convexifier:
                        dt=preview.dt, source=preview.source)
 
     def reference_stage_costs(self, preview: Preview, soc: float, grid: Literal["env", "cmd"],
-                              rows: int, numpy_model: bool = True):
+                              rows: int, numpy_model: bool = True,
+                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """SOC increment [per mille], stage cost and feasibility on a decision grid, and the
         weights, by the reference path: :meth:`EMTModel.evaluate` and :mod:`emtmpc.objectives`
         (``numpy_model``), or the compiled model and :func:`stage_cost_grid`."""
@@ -454,10 +462,10 @@ class Convexifier:
         else:
             w = self.wtable[np.asarray(preview.pattern[:rows], dtype=int)]
         if not numpy_model:
-            op = FastGrid(m, w_e, t_e)(preview.v[:rows], preview.force[:rows], preview.p_c[:rows], soc, dt)
+            fop = FastGrid(m, w_e, t_e)(preview.v[:rows], preview.force[:rows], preview.p_c[:rows], soc, dt)
             x, cost, feas = stage_cost_grid(
-                DecisionGrid(op.dsoc, op.fuel_rate, op.p_emax, op.p_amax, op.p_bmax,
-                             op.shortfall, op.mask, float(op.p_smax)),
+                DecisionGrid(fop.dsoc, fop.fuel_rate, fop.p_emax, fop.p_amax, fop.p_bmax,
+                             fop.shortfall, fop.mask, float(fop.p_smax)),
                 StageRows(np.ascontiguousarray(preview.v[:rows]),
                           np.ascontiguousarray(preview.force[:rows]),
                           np.ascontiguousarray(preview.p_c[:rows]), np.ascontiguousarray(w)),
@@ -482,7 +490,8 @@ class Convexifier:
         feas = np.where(np.any(full, axis=1, keepdims=True), full, feas)
         return 1000.0 * op.dsoc, cost, feas, w
 
-    def reference(self, k: int, soc: float, preview: Preview, numpy_model: bool = True):
+    def reference(self, k: int, soc: float, preview: Preview, numpy_model: bool = True,
+                  ) -> tuple[QPData, np.ndarray]:
         """The QP of step ``k`` by the reference path: ``(QPData, unscaled slopes)``."""
         L, cfg = self.layout, self.cfg
         preview = self.pad(preview)

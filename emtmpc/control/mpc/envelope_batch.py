@@ -189,7 +189,9 @@ def _row_slopes(j, xv, yv, m, breaks, slope_cap, slopes, u_lo, u_hi, vals):
 
 
 @njit(cache=True)
-def envelopes_into(dsoc, cost, feasible, breaks, x_tol, slope_cap, slopes, u_lo, u_hi, nv, xs, ys):
+def envelopes_into(dsoc: np.ndarray, cost: np.ndarray, feasible: np.ndarray, breaks: np.ndarray,
+                   x_tol: float, slope_cap: float, slopes: np.ndarray, u_lo: np.ndarray,
+                   u_hi: np.ndarray, nv: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> None:
     """:func:`envelopes` written into preallocated ``slopes`` (H, B-1), ``u_lo``, ``u_hi``,
     ``nv`` (H,), with ``xs``, ``ys`` (D,) as scratch."""
     H, D = dsoc.shape
@@ -219,7 +221,9 @@ def envelopes_into(dsoc, cost, feasible, breaks, x_tol, slope_cap, slopes, u_lo,
 
 
 @njit(cache=True)
-def envelopes(dsoc, cost, feasible, breaks, x_tol=1e-6, slope_cap=np.inf):
+def envelopes(dsoc: np.ndarray, cost: np.ndarray, feasible: np.ndarray, breaks: np.ndarray,
+              x_tol: float = 1e-6, slope_cap: float = np.inf,
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """For each row j: lower convex hull of the feasible (dsoc, cost) points, evaluated at
     ``breaks``; segment slopes; the feasible dsoc range clipped to the breakpoints; slopes of
     segments outside the range replaced by the nearest in-range slope (always-full or
@@ -248,7 +252,7 @@ def envelopes(dsoc, cost, feasible, breaks, x_tol=1e-6, slope_cap=np.inf):
 
 
 @njit(cache=True, error_model="numpy")
-def sort_by_x(x, n, order, counts):
+def sort_by_x(x: np.ndarray, n: int, order: np.ndarray, counts: np.ndarray) -> None:
     """Indices 0..n-1 of ``x[:n]`` by increasing x into ``order`` (ties in index order): a
     counting sort on n equal-width buckets, then an insertion pass. ``counts`` (>= n + 1) is
     scratch."""
@@ -299,7 +303,8 @@ def sort_by_x(x, n, order, counts):
 
 
 @njit(cache=True, error_model="numpy")
-def lower_hull_into(x, y, n, x_tol, order, counts, hull):
+def lower_hull_into(x: np.ndarray, y: np.ndarray, n: int, x_tol: float, order: np.ndarray,
+                    counts: np.ndarray, hull: np.ndarray) -> int:
     """:func:`emtmpc.control.mpc.envelope.lower_hull` of the first n points without allocating:
     vertex indices into ``hull``; returns their number."""
     sort_by_x(x, n, order, counts)
@@ -403,7 +408,7 @@ def stage0_hull_into(g: DecisionGrid, r: StageRows, k: CostCoefs, x_tol: float,
 
 
 @njit(cache=True)
-def convex_slopes(x, y):
+def convex_slopes(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Slopes of the lower convex hull of (x, y) (x increasing, equally spaced or not) on the
     segments between consecutive x."""
     h = lower_hull(x, y, 0.0)
@@ -418,7 +423,7 @@ def convex_slopes(x, y):
 
 
 @njit(cache=True)
-def nearest_of(hull_x, hull_d, n, u0):
+def nearest_of(hull_x: np.ndarray, hull_d: np.ndarray, n: int, u0: float) -> int:
     """The decision of the first vertex (in hull order) whose x is nearest to ``u0``."""
     best = hull_d[0]
     bd = np.inf

@@ -34,11 +34,15 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from emtmpc.control.ecms import ECMSConfig, ECMSController, ECMSParams, load_ecms_config
 from emtmpc.model.emt import EMTModel
+
+if TYPE_CHECKING:
+    from emtmpc.control.mpc.terminal import CausalTerminal
 
 log = logging.getLogger(__name__)
 
@@ -119,7 +123,7 @@ class PricedTerminal:
 
     name = "priced"
 
-    def __init__(self, shape, params: ECMSParams, model, j1max: float, *,
+    def __init__(self, shape: CausalTerminal | None, params: ECMSParams, model: EMTModel, j1max: float, *,
                  soc0_shape: float | None = None, ecms_cfg: ECMSConfig | None = None,
                  level: str = "ecms", law: TimeToGoParams | None = None) -> None:
         if level not in ("ecms", "shape"):
