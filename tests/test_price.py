@@ -229,10 +229,10 @@ def test_the_price_is_tuned_on_the_shapes_training_set(tmp_path):
 
     setup = setup_from_context(make_context("reference"), load_rule_config(), objective="fuel")
     train = ("hwfet_tracked", "us06_tracked")
-    shape, price = MPCOptions(train=train, overrides={"price_law": "pi"}).needs(setup)
+    shape, price = MPCOptions(train=train).needs(setup)         # the shipped PI law
     assert isinstance(shape, CostToGoNeed) and isinstance(price, ECMSTuningNeed)
     assert shape.train == train and price.train == train
-    _, price = MPCOptions(train=train).needs(setup)          # the shipped time-to-go law
+    _, price = MPCOptions(train=train, overrides={"price_law": "time-to-go"}).needs(setup)
     assert isinstance(price, PriceTuningNeed) and price.train == train
     grid = np.linspace(0.3, 0.8, 11)
     f = CausalTerminal(grid, np.zeros((3, 11)), {"trained_on": ["udds_tracked", "hwfet_tracked"]}).save(

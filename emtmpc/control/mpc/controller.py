@@ -117,7 +117,7 @@ class MPCConfig(_Frozen):
     blend_weights: bool = False
     fit_exclude_end_s: Annotated[float, Field(ge=0, le=100_000)] = 300.0
     #: the priced terminal's price law: A-ECMS's PI law, or the time-to-go law (price.py)
-    price_law: Literal["pi", "time-to-go"] = "time-to-go"
+    price_law: Literal["pi", "time-to-go"] = "pi"
     price_gain_values: list[Annotated[float, Field(ge=0, le=1e9)]] = [1e4, 3e4]  # noqa: RUF012 -- pydantic copies defaults
     price_tau_min_values: list[Annotated[float, Field(gt=0, le=1e6)]] = [120.0]  # noqa: RUF012 -- pydantic copies defaults
     price_tau_default_s: Annotated[float, Field(gt=0, le=1e6)] = 1500.0
