@@ -35,8 +35,14 @@ def _doc_layers() -> list[set[str]]:
     import re
 
     text = (ROOT / "docs" / "architecture.md").read_text()
-    section = text[text.index("## Layers"):]
-    rows = [line for line in section.splitlines() if line.startswith("|")][2:]   # skip header, rule
+    section = text[text.index("## Layers"):].splitlines()
+    start = next(i for i, line in enumerate(section) if line.startswith("|"))
+    table = []
+    for line in section[start:]:          # the section's first table only: it ends at a non-row
+        if not line.startswith("|"):
+            break
+        table.append(line)
+    rows = table[2:]                      # skip header, rule
     out = []
     for row in rows:
         cells = [c.strip() for c in row.strip("|").split("|")]
