@@ -37,6 +37,19 @@ class ServeStats:
     processing_s: list[float] = field(default_factory=list)     # clock frame in -> command sent
 
 
+def _check_stop(stop: threading.Event | None, parent_pid: int | None, now: float,
+                next_watch: float) -> float:
+    """Raise :class:`Interrupted` when ``stop`` is set or (checked every 0.5 s) the parent
+    process is gone; the next time the parent is to be checked."""
+    if stop is not None and stop.is_set():
+        raise Interrupted("stop requested", 15)
+    if parent_pid is not None and now >= next_watch:
+        if os.getppid() != parent_pid:
+            raise Interrupted("parent process gone", 15)
+        return now + 0.5
+    return next_watch
+
+
 def serve(port: BusPort, ep: ControllerEndpoint, *, heartbeat_s: float = 0.1,
           idle_timeout_s: float = 600.0, parent_pid: int | None = None,
           stop: threading.Event | None = None) -> ServeStats:
@@ -82,12 +95,7 @@ def serve(port: BusPort, ep: ControllerEndpoint, *, heartbeat_s: float = 0.1,
         if now - last_heard > idle_timeout_s:
             raise CANError(f"no frame from the plant for {idle_timeout_s:g} s on "
                            f"{port.config.describe()}")
-        if stop is not None and stop.is_set():
-            raise Interrupted("stop requested", 15)
-        if parent_pid is not None and now >= next_watch:
-            next_watch = now + 0.5
-            if os.getppid() != parent_pid:
-                raise Interrupted("parent process gone", 15)
+        next_watch = _check_stop(stop, parent_pid, now, next_watch)
     log.info("controller: run %s after %d answered, %d held, %d unanswered stage(s)",
              ep.finished, ep.answered, ep.held, ep.unanswered)
     return stats
@@ -114,12 +122,7 @@ def await_run_info(port: BusPort, ep: ControllerEndpoint, *, timeout_s: float = 
                            f"{port.config.describe()}: a controller without --setup learns the "
                            f"run's length from it (prepare a setup with emt hil setup for a plant "
                            f"that does not send it)")
-        if stop is not None and stop.is_set():
-            raise Interrupted("stop requested", 15)
-        if parent_pid is not None and now >= next_watch:
-            next_watch = now + 0.5
-            if os.getppid() != parent_pid:
-                raise Interrupted("parent process gone", 15)
+        next_watch = _check_stop(stop, parent_pid, now, next_watch)
     return ep.run_info
 
 

@@ -42,6 +42,14 @@ def _wait(procs: list[subprocess.Popen], timeout_s: float) -> None:
         p.wait(max(deadline - time.monotonic(), 1.0))
 
 
+def _reap(procs: list[subprocess.Popen]) -> None:
+    """Kill and wait for every process of the run still alive (a failed or timed-out run)."""
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
 def test_controller_process_runs_without_the_cycle_file(tmp_path):
     cycle = short_cycle(tmp_path, 90)
     spec = RunSpec(cycle=str(cycle), strategy="mpc-oracle")
@@ -78,10 +86,7 @@ def test_controller_process_runs_without_the_cycle_file(tmp_path):
                                       text=True))
         _wait(procs, 300)
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        _reap(procs)
     errs = [p.stderr.read()[-2000:] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], errs
     assert not cycle.exists()
@@ -122,10 +127,7 @@ def test_standalone_controller_without_setup_takes_the_run_from_the_link(tmp_pat
                                       text=True))
         _wait(procs, 300)
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        _reap(procs)
     errs = [p.stderr.read()[-2000:] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], errs
     plant, ctrl = json.loads(pstats.read_text()), json.loads(cstats.read_text())
