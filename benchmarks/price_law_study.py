@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -45,12 +46,16 @@ def fill(cycle: str) -> list[list]:
     ecfg, mcfg = load_ecms_config(), load_mpc_config()
     item = price_cal.cycle_item(make_context(cycle))
     memo: price_cal.Memo = {}
+    caps = [float(c) for c in mcfg.price_gain_cap_values] or [math.inf]
     for g in mcfg.price_gain_values:
         for t in mcfg.price_tau_min_values:
-            for s0 in price_cal.coarse_s0(ecfg):
-                law = TimeToGoParams(round(float(s0), 9), float(g), float(t), float(mcfg.price_tau_default_s))
-                price_cal.cycle_term(item, law, ecfg, memo)
-    return [[*k, v] for k, v in memo.items()]
+            for c in caps:
+                for s0 in price_cal.coarse_s0(ecfg):
+                    law = TimeToGoParams(round(float(s0), 9), float(g), float(t),
+                                         float(mcfg.price_tau_default_s), c)
+                    price_cal.cycle_term(item, law, ecfg, memo)
+    # JSON has no infinity: no cap is None (price_cal.preload reads it back)
+    return [[h, s0, g, t, None if math.isinf(c) else c, v] for (h, s0, g, t, c), v in memo.items()]
 
 
 def run(cycles: list[str], progress=print, memo_in: list[Path] | None = None) -> dict:
@@ -70,8 +75,8 @@ def run(cycles: list[str], progress=print, memo_in: list[Path] | None = None) ->
     pool = {n: make_context(n) for n in shipped_names("cycles")}
     memo: price_cal.Memo = {}
     for f in memo_in or []:
-        for h, s0, g, t, v in json.loads(Path(f).read_text()):
-            memo[(h, s0, g, t)] = v
+        for h, s0, g, t, c, v in json.loads(Path(f).read_text()):
+            memo[(h, s0, g, t, math.inf if c is None else c)] = v
     out: dict = {}
     for name in cycles:
         ctx = pool[name] if name in pool else make_context(name)
@@ -82,7 +87,7 @@ def run(cycles: list[str], progress=print, memo_in: list[Path] | None = None) ->
         pi = ecms_cal.params_of(ecms_cal.tune_on(train, ecfg))
         ttg = price_cal.params_of(price_cal.tune_on(train, ecfg, mcfg.price_gain_values,
                                                     mcfg.price_tau_min_values, mcfg.price_tau_default_s,
-                                                    memo=memo))
+                                                    caps=mcfg.price_gain_cap_values, memo=memo))
         row: dict = {"dp_fuel_equiv_g": dp, "trained_on": [c.cycle.name for c in train]}
         for label, ctrl in (("pi", ECMSController(ctx.model, ecfg, ECMSParams(pi.s0, pi.kp, pi.ki))),
                             ("ttg", TimeToGoECMS(ctx.model, ecfg, ttg, n_stages=ctx.stages.n))):

@@ -217,6 +217,35 @@ def test_time_to_go_law_is_its_closed_form():
     assert term.advance(0.49, dt) == pytest.approx(2.3 + 2e4 * 0.01 / 900.0, rel=1e-12)
 
 
+def test_time_to_go_gain_cap_is_its_closed_form():
+    """With a gain cap c the P gain is min(gain / max(tau, tau_min), c): written out, stage for
+    stage, for A-ECMS with the law and for the priced terminal. The cap binds once the time to go
+    is below gain / c (here 2e4 / 40 = 500 s, i.e. the last 250 of 400 stages at 2 s), so both
+    branches run. Same operations on both sides: equality to 1e-12 relative."""
+    from emtmpc.config import load_vehicle
+    from emtmpc.model import EMTModel
+
+    m = EMTModel.from_config(load_vehicle())
+    ecfg = load_ecms_config()
+    law = TimeToGoParams(s0=2.3, gain=2e4, tau_min_s=50.0, tau_default_s=900.0, gain_cap=40.0)
+    n, dt, soc0 = 400, 2.0, 0.5
+    ecms = TimeToGoECMS(m, ecfg, law, n_stages=n)
+    term = PricedTerminal(None, ECMSParams(2.3, 0.0, 0.0), m, 1.0, ecms_cfg=ecfg, law=law)
+    term.set_run_length(n)
+    ecms.reset(soc0)
+    term.reset(soc0)
+    rng = np.random.default_rng(5)
+    capped = 0
+    for k in range(n):
+        soc = soc0 + float(rng.uniform(-0.01, 0.01))
+        gain = 2e4 / max((n - k) * dt, 50.0)
+        capped += gain > 40.0
+        want = min(max(2.3 + min(gain, 40.0) * (soc0 - soc), ecfg.s_min), ecfg.s_max)
+        assert ecms.equivalence_factor(soc, dt) == pytest.approx(want, rel=1e-12)
+        assert term.advance(soc, dt) == pytest.approx(want, rel=1e-12)
+    assert 0 < capped < n       # both branches
+
+
 def test_the_price_is_tuned_on_the_shapes_training_set(tmp_path):
     """Issue 19 step 1a: the priced MPC's A-ECMS tuning (or the time-to-go law's) is declared on
     the same training cycles as the cost-to-go's shape: ``MPCOptions.train``, else the cycles an
@@ -229,11 +258,15 @@ def test_the_price_is_tuned_on_the_shapes_training_set(tmp_path):
 
     setup = setup_from_context(make_context("reference"), load_rule_config(), objective="fuel")
     train = ("hwfet_tracked", "us06_tracked")
-    shape, price = MPCOptions(train=train).needs(setup)         # the shipped PI law
-    assert isinstance(shape, CostToGoNeed) and isinstance(price, ECMSTuningNeed)
+    shape, price = MPCOptions(train=train).needs(setup)         # the shipped time-to-go law
+    assert isinstance(shape, CostToGoNeed) and isinstance(price, PriceTuningNeed)
     assert shape.train == train and price.train == train
-    _, price = MPCOptions(train=train, overrides={"price_law": "time-to-go"}).needs(setup)
-    assert isinstance(price, PriceTuningNeed) and price.train == train
+    from emtmpc.control.mpc import load_mpc_config
+
+    caps = tuple(load_mpc_config().price_gain_cap_values)
+    assert caps and price.caps == caps                        # the config's cap grid reaches the tuner
+    _, price = MPCOptions(train=train, overrides={"price_law": "pi"}).needs(setup)
+    assert isinstance(price, ECMSTuningNeed) and price.train == train
     grid = np.linspace(0.3, 0.8, 11)
     f = CausalTerminal(grid, np.zeros((3, 11)), {"trained_on": ["udds_tracked", "hwfet_tracked"]}).save(
         tmp_path / "c.npz")

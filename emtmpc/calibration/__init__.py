@@ -70,7 +70,8 @@ def prepare(setup: ControllerSetup, needs: Iterable[Need], ctx: Any, *, oracle: 
             from emtmpc.calibration.training import training_contexts
 
             ctxs = training_contexts(setup, ctx.stages, need.train, what=what)
-            arts[need.kind] = tune_price_on(ctxs, need.config, need.gains, need.tau_mins, need.tau_default_s)
+            arts[need.kind] = tune_price_on(ctxs, need.config, need.gains, need.tau_mins, need.tau_default_s,
+                                            caps=need.caps)
         elif isinstance(need, CostToGoNeed):
             arts[need.kind] = _costtogo(setup, need, ctx, what, progress)
         elif isinstance(need, OracleDPNeed):

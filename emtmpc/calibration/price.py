@@ -1,4 +1,4 @@
-"""The time-to-go price law's tuning (s0, gain, tau_min) from training cycles (kind ``price-tuning``).
+"""The time-to-go price law's tuning (s0, gain, tau_min, gain_cap) from training cycles (kind ``price-tuning``).
 
 The law (:class:`emtmpc.control.mpc.price.TimeToGoParams`) is tuned exactly as A-ECMS's PI law
 is (:mod:`emtmpc.calibration.ecms`): the same criterion — the mean over the training cycles of
@@ -6,8 +6,9 @@ is (:mod:`emtmpc.calibration.ecms`): the same criterion — the mean over the tr
 0)`` — on the same rollout (:func:`emtmpc.calibration.ecms.rollout`: A-ECMS's minimisation on the
 quasi-static model with the true SOC, i.e. the MPC with the priced terminal at H = 1 without the
 shape), and the same search: s0 on the ECMS config's coarse grid for every pair of the gain
-grid, then refined around the best. Only the gain grid differs: ``gain x tau_min`` (the MPC
-config's ``price_gain_values`` and ``price_tau_min_values``) in place of ``kp x ki``.
+grid, then refined around the best. Only the gain grid differs: ``gain x tau_min x gain_cap``
+(the MPC config's ``price_gain_values``, ``price_tau_min_values`` and ``price_gain_cap_values``;
+no cap values: no cap) in place of ``kp x ki``.
 Deterministic. The artifact is keyed by the training cycles' content, the vehicle, both configs'
 search fields and the code.
 """
@@ -15,6 +16,7 @@ search fields and the code.
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import asdict
 from typing import Any
@@ -36,9 +38,9 @@ KIND = "price-tuning"
 FORMAT = "emtmpc-price-tuning/1"
 SOURCES = (*ECMS_SOURCES, "emtmpc.control.mpc.price", "emtmpc.calibration.price")
 
-#: (cycle content hash, s0, gain, tau_min) -> criterion term of that cycle: shared by the folds of
-#: a leave-one-out study in one process (a cycle's rollout does not depend on the fold)
-Memo = dict[tuple[str, float, float, float], float]
+#: (cycle content hash, s0, gain, tau_min, gain_cap) -> criterion term of that cycle: shared by the
+#: folds of a leave-one-out study in one process (a cycle's rollout does not depend on the fold)
+Memo = dict[tuple[str, float, float, float, float], float]
 #: the process's memos, one per (vehicle, ECMS config): a leave-one-out study tunes ten folds on
 #: overlapping training sets; :func:`preload` hands it terms computed elsewhere
 _MEMOS: dict[str, Memo] = {}
@@ -52,16 +54,29 @@ def _memo_for(vehicle_cfg: Any, cfg: ECMSConfig) -> Memo:
 
 
 def preload(vehicle_cfg: Any, cfg: ECMSConfig, entries: Sequence[Sequence[Any]]) -> None:
-    """Criterion terms ``[content hash, s0, gain, tau_min, value]`` computed by another process
-    (the same code: ``benchmarks/price_law_study.py --fill``) into this process's memo."""
+    """Criterion terms ``[content hash, s0, gain, tau_min, gain_cap, value]`` computed by another
+    process (the same code: ``benchmarks/price_law_study.py --fill``) into this process's memo
+    (``gain_cap`` None: no cap)."""
     memo = _memo_for(vehicle_cfg, cfg)
-    for h, s0, g, t, v in entries:
-        memo[(str(h), float(s0), float(g), float(t))] = float(v)
+    for h, s0, g, t, c, v in entries:
+        memo[(str(h), float(s0), float(g), float(t), _cap(c))] = float(v)
+
+
+def _cap(c: float | None) -> float:
+    """A gain cap from its stored form (None: no cap)."""
+    return math.inf if c is None else float(c)
+
+
+def _stored_cap(c: float) -> float | None:
+    """A gain cap in its stored form (JSON has no infinity: no cap is None)."""
+    return None if math.isinf(c) else float(c)
 
 
 def tune_on(ctxs: Sequence[Any], ecms_cfg: ECMSConfig, gains: Sequence[float], tau_mins: Sequence[float],
-            tau_default_s: float, *, use_cache: bool = True, memo: Memo | None = None) -> CalibrationArtifact:
-    """The tuning artifact of the training contexts ``ctxs`` (already free of the test cycle)."""
+            tau_default_s: float, *, caps: Sequence[float] = (), use_cache: bool = True,
+            memo: Memo | None = None) -> CalibrationArtifact:
+    """The tuning artifact of the training contexts ``ctxs`` (already free of the test cycle);
+    ``caps``: the gain caps to search (empty: no cap)."""
     if not ctxs:
         raise ConfigError("price tuning needs at least one training cycle")
     if not gains or not tau_mins:
@@ -69,21 +84,25 @@ def tune_on(ctxs: Sequence[Any], ecms_cfg: ECMSConfig, gains: Sequence[float], t
     inputs = {"vehicle": vehicle_hash(ctxs[0].vehicle_cfg), "train": [stages_hash(c.stages) for c in ctxs],
               "ecms": ecms_cfg.model_dump(), "gains": [float(g) for g in gains],
               "tau_mins": [float(t) for t in tau_mins], "tau_default_s": float(tau_default_s)}
+    if caps:     # a key without caps is the uncapped law's, as before caps existed
+        inputs["caps"] = [float(c) for c in caps]
 
     def compute() -> dict[str, Any]:
-        best = search(ctxs, ecms_cfg, gains, tau_mins, tau_default_s,
+        best = search(ctxs, ecms_cfg, gains, tau_mins, tau_default_s, caps=caps,
                       memo=_memo_for(ctxs[0].vehicle_cfg, ecms_cfg) if memo is None else memo)
-        return {**asdict(best), "trained_on": ",".join(c.cycle.name for c in ctxs)}
+        return {**asdict(best), "gain_cap": _stored_cap(best.gain_cap),
+                "trained_on": ",".join(c.cycle.name for c in ctxs)}
 
     art = cached(KIND, FORMAT, inputs, source_digest(SOURCES), compute, use_cache=use_cache)
-    log.info("time-to-go price tuned on %s: s0 %.3f, gain %.0f, tau_min %.0f s", art.data["trained_on"],
-             art.data["s0"], art.data["gain"], art.data["tau_min_s"])
+    log.info("time-to-go price tuned on %s: s0 %.3f, gain %.0f, tau_min %.0f s, gain cap %s",
+             art.data["trained_on"], art.data["s0"], art.data["gain"], art.data["tau_min_s"],
+             art.data.get("gain_cap"))
     return art
 
 
 def params_of(art: CalibrationArtifact) -> TimeToGoParams:
     return TimeToGoParams(float(art.data["s0"]), float(art.data["gain"]), float(art.data["tau_min_s"]),
-                          float(art.data["tau_default_s"]))
+                          float(art.data["tau_default_s"]), _cap(art.data.get("gain_cap")))
 
 
 def coarse_s0(cfg: ECMSConfig) -> np.ndarray:
@@ -107,7 +126,7 @@ def cycle_term(item: tuple[Any, str, float, float], law: TimeToGoParams, cfg: EC
     from emtmpc.calibration import accounting
 
     c, h, lam, floor = item
-    k = (h, law.s0, law.gain, law.tau_min_s)
+    k = (h, law.s0, law.gain, law.tau_min_s, law.gain_cap)
     if k not in memo:
         ctrl = ctrl or TimeToGoECMS(c.model, cfg, law)
         ctrl.law = law
@@ -121,26 +140,28 @@ def cycle_term(item: tuple[Any, str, float, float], law: TimeToGoParams, cfg: EC
 
 
 def search(ctxs: Sequence[Any], cfg: ECMSConfig, gains: Sequence[float], tau_mins: Sequence[float],
-           tau_default_s: float, *, memo: Memo | None = None) -> TimeToGoParams:
-    """A-ECMS's search (:func:`emtmpc.calibration.ecms._search`) over s0 x gain x tau_min."""
+           tau_default_s: float, *, caps: Sequence[float] = (), memo: Memo | None = None) -> TimeToGoParams:
+    """A-ECMS's search (:func:`emtmpc.calibration.ecms._search`) over s0 x gain x tau_min x
+    gain_cap (``caps`` empty: no cap)."""
+    cap_grid = [float(c) for c in caps] or [math.inf]
     items = [cycle_item(c) for c in ctxs]
     ctrl = TimeToGoECMS(ctxs[0].model, cfg, TimeToGoParams(2.5, 0.0, 1.0, tau_default_s))
     memo = {} if memo is None else memo
     n_eval = 0
 
-    def score(s0: float, gain: float, tau_min: float) -> float:
+    def score(s0: float, gain: float, tau_min: float, cap: float) -> float:
         nonlocal n_eval
         n_eval += 1
-        law = TimeToGoParams(round(float(s0), 9), float(gain), float(tau_min), float(tau_default_s))
+        law = TimeToGoParams(round(float(s0), 9), float(gain), float(tau_min), float(tau_default_s), cap)
         return sum(cycle_term(it, law, cfg, memo, ctrl) for it in items) / len(items)
 
-    best = min((score(float(s0), g, t), float(s0), float(g), float(t))
-               for g in gains for t in tau_mins for s0 in coarse_s0(cfg))
+    best = min((score(float(s0), g, t, c), float(s0), float(g), float(t), c)
+               for g in gains for t in tau_mins for c in cap_grid for s0 in coarse_s0(cfg))
     n_fine = round(cfg.s0_coarse_step / cfg.s0_fine_step)
-    _, s0_best, g, t = best
+    _, s0_best, g, t, c = best
     fine = s0_best + cfg.s0_fine_step * np.arange(-n_fine, n_fine + 1)
     fine = fine[(fine >= cfg.s_min) & (fine <= cfg.s_max)]
-    best = min([best] + [(score(float(s0), g, t), float(s0), g, t) for s0 in fine])
-    _, s0, g, t = best
+    best = min([best] + [(score(float(s0), g, t, c), float(s0), g, t, c) for s0 in fine])
+    _, s0, g, t, c = best
     log.info("price search: %d candidates, best score %.5f", n_eval, best[0])
-    return TimeToGoParams(round(float(s0), 9), float(g), float(t), float(tau_default_s))
+    return TimeToGoParams(round(float(s0), 9), float(g), float(t), float(tau_default_s), c)

@@ -118,14 +118,15 @@ class ECMSTuningNeed:
 
 @dataclass(frozen=True)
 class PriceTuningNeed:
-    """The time-to-go price law's (s0, gain, tau_min) for the MPC's priced terminal, tuned on
-    ``train`` (None: the shipped cycles that are not the cycle under test) by A-ECMS's tuner
-    and criterion (``config``, an ECMSConfig) over ``gains`` x ``tau_mins``."""
+    """The time-to-go price law's (s0, gain, tau_min, gain_cap) for the MPC's priced terminal,
+    tuned on ``train`` (None: the shipped cycles that are not the cycle under test) by A-ECMS's
+    tuner and criterion (``config``, an ECMSConfig) over ``gains`` x ``tau_mins`` x ``caps``."""
 
     config: Any
     gains: tuple[float, ...]
     tau_mins: tuple[float, ...]
     tau_default_s: float
+    caps: tuple[float, ...] = ()
     train: tuple[str, ...] | None = None
     kind: str = "price-tuning"
 

@@ -25,6 +25,7 @@ logged; the controller never raises inside the loop.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -121,6 +122,8 @@ class MPCConfig(_Frozen):
     price_gain_values: list[Annotated[float, Field(ge=0, le=1e9)]] = [1e4, 3e4]  # noqa: RUF012 -- pydantic copies defaults
     price_tau_min_values: list[Annotated[float, Field(gt=0, le=1e6)]] = [120.0]  # noqa: RUF012 -- pydantic copies defaults
     price_tau_default_s: Annotated[float, Field(gt=0, le=1e6)] = 1500.0
+    #: the time-to-go law's gain caps to search (per unit SOC; empty: no cap)
+    price_gain_cap_values: list[Annotated[float, Field(gt=0, le=1e6)]] = []  # noqa: RUF012 -- pydantic copies defaults
     reg: Annotated[float, Field(gt=0, le=1e3)] = 0.01
     reg_u: Annotated[float, Field(gt=0, le=1e3)] = 1.0
     solver: Literal["chain", "osqp"] = "chain"
@@ -363,7 +366,8 @@ class MPCOptions(_Frozen):
                     return (shape, PriceTuningNeed(config=load_ecms_config(),
                                                    gains=tuple(cfg.price_gain_values),
                                                    tau_mins=tuple(cfg.price_tau_min_values),
-                                                   tau_default_s=cfg.price_tau_default_s, train=train))
+                                                   tau_default_s=cfg.price_tau_default_s,
+                                                   caps=tuple(cfg.price_gain_cap_values), train=train))
                 return (shape, ECMSTuningNeed(config=load_ecms_config(), train=train))
             return (shape,)
         if cfg.terminal == "oracle":
@@ -421,12 +425,15 @@ def make_causal_mpc(setup: ControllerSetup, options: MPCOptions) -> MPCControlle
                 from emtmpc.control.mpc.price import TimeToGoParams
 
                 art = setup.artifact("price-tuning", name)
+                cap = art.data.get("gain_cap")     # None: no cap (JSON has no infinity)
                 law = TimeToGoParams(float(art.data["s0"]), float(art.data["gain"]),
-                                     float(art.data["tau_min_s"]), float(art.data["tau_default_s"]))
+                                     float(art.data["tau_min_s"]), float(art.data["tau_default_s"]),
+                                     math.inf if cap is None else float(cap))
                 terminal = PricedTerminal(terminal, ECMSParams(law.s0, 0.0, 0.0), setup.model,
                                           j1_max(setup.vehicle_cfg.objective), level="ecms", law=law)
                 terminal.meta["price"] = {"law": "time-to-go", "s0": law.s0, "gain": law.gain,
-                                          "tau_min_s": law.tau_min_s}
+                                          "tau_min_s": law.tau_min_s,
+                                          "gain_cap": art.data.get("gain_cap")}
             else:
                 art = setup.artifact("ecms-tuning", name)
                 params = ECMSParams(**{k: float(art.data[k]) for k in ("s0", "kp", "ki")})

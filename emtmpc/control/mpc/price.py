@@ -33,6 +33,7 @@ tuned with the MPC — is the measured alternative, ``benchmarks/mpc_price_searc
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -51,17 +52,21 @@ log = logging.getLogger(__name__)
 class TimeToGoParams:
     """The time-to-go price law (docs/mpc.md, "A price that sustains charge by itself"):
 
-        s(t) = clip(s0 + gain (SOC_0 - SOC) / max(tau, tau_min), s_min, s_max)
+        s(t) = clip(s0 + min(gain / max(tau, tau_min), gain_cap) (SOC_0 - SOC), s_min, s_max)
 
     with tau the time left in the run. The correction is the price change that would bring SOC
     back to SOC_0 exactly at the end if spread evenly over the time left, ``gain = 1 / r`` with r
-    the SOC rate per unit of price; ``tau_min`` bounds the gain near the end. ``tau_default_s``
-    stands in for tau when the run's length is unknown (a plain P law, gain / tau_default)."""
+    the SOC rate per unit of price; ``tau_min`` bounds the gain near the end, ``gain_cap`` (a P
+    gain per unit SOC, A-ECMS's kp scale) bounds it wherever the time left is short: with the
+    cap, the law is A-ECMS's P law once tau < gain / gain_cap, and weaker before.
+    ``tau_default_s`` stands in for tau when the run's length is unknown (a plain P law,
+    min(gain / tau_default, gain_cap))."""
 
     s0: float                 # [-] the base equivalence factor
     gain: float               # [s per unit SOC per unit s]: 1 / r
     tau_min_s: float          # [s]
     tau_default_s: float = 1500.0
+    gain_cap: float = math.inf   # [per unit SOC]: the largest P gain the law reaches
 
 
 def time_to_go_s(k: int, n_stages: int | None, dt: float, tau_default_s: float) -> float:
@@ -74,7 +79,7 @@ def time_to_go_s(k: int, n_stages: int | None, dt: float, tau_default_s: float) 
 
 def time_to_go_factor(p: TimeToGoParams, error: float, tau_s: float, s_min: float, s_max: float) -> float:
     """s of the time-to-go law for the SOC error ``error = SOC_0 - SOC`` and time left ``tau_s``."""
-    s = p.s0 + p.gain * error / max(tau_s, p.tau_min_s)
+    s = p.s0 + min(p.gain / max(tau_s, p.tau_min_s), p.gain_cap) * error
     return min(max(s, s_min), s_max)
 
 
