@@ -15,6 +15,9 @@ estimator and its initial SOC guess::
     estimator = "ekf"
     soc0_guess = 0.4
 
+A case without an estimator runs with the command's ``--estimator`` (:func:`case_estimator`: a
+SOC-sensor bias keeps the ideal sensor under ``ekf``/``ukf``, which never read the SOC signal).
+
 :func:`build_sweep` turns (cases x strategies) on one cycle into a sweep of the sweep machinery
 (:mod:`emtmpc.sweep`: local process pool or Dask, one record per finished run, resumable); each
 run reports its own true-plant DP (``metrics.true_dp``, :func:`emtmpc.calibration.accounting.dp_reference`).
@@ -36,6 +39,7 @@ from pydantic import Field, ValidationError, model_validator
 
 from emtmpc.config import _Frozen, format_validation, read_toml
 from emtmpc.errors import ConfigError
+from emtmpc.estimation import READS_SOC_SENSOR
 from emtmpc.sim.spec import PlantTruth
 from emtmpc.sweep.spec import Sweep, expand
 
@@ -59,18 +63,31 @@ class Case(_Frozen):
     name: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.+\-]+$")]
     about: str = ""
     truth: PlantTruth = PlantTruth()
-    #: the estimator of this case (default: the command's --estimator); a SOC-sensor bias
-    #: needs "truth", the sensor it biases
-    estimator: Literal["truth", "ekf", "ukf"] | None = None
+    #: the estimator of this case (default: the command's --estimator, see :func:`case_estimator`);
+    #: a SOC-sensor bias needs an estimator that reads the SOC signal it biases: "truth" or "fused"
+    estimator: Literal["truth", "ekf", "ukf", "fused"] | None = None
     #: the estimator's initial SOC (default: the plant's SOC_0)
     soc0_guess: Annotated[float, Field(ge=0, le=1)] | None = None
 
     @model_validator(mode="after")
     def _check(self) -> Case:
-        if self.truth.soc_sensor_bias != 0 and self.estimator not in (None, "truth"):
-            raise ValueError(f"truth.soc_sensor_bias = {self.truth.soc_sensor_bias} biases the ideal SOC "
-                             f"sensor of estimator 'truth', but the case sets estimator = {self.estimator!r}")
+        if self.truth.soc_sensor_bias != 0 and self.estimator not in (None, *READS_SOC_SENSOR):
+            raise ValueError(f"truth.soc_sensor_bias = {self.truth.soc_sensor_bias} biases the SOC signal "
+                             f"that estimators 'truth' and 'fused' read, but the case sets estimator = "
+                             f"{self.estimator!r}")
         return self
+
+
+def case_estimator(case: Case, default: str) -> str:
+    """The estimator of ``case`` in a matrix run with ``--estimator default``: the case's own, else
+    the command's; a case with a SOC-sensor bias and no estimator of its own keeps the ideal
+    sensor (``truth``) when the command's estimator does not read the SOC signal (``ekf``,
+    ``ukf``: the bias would not reach it)."""
+    if case.estimator is not None:
+        return case.estimator
+    if case.truth.soc_sensor_bias != 0 and default not in READS_SOC_SENSOR:
+        return "truth"
+    return default
 
 
 class CaseFile(_Frozen):
@@ -159,7 +176,7 @@ def build_sweep(matrix: Matrix, cycle: str, strategies: list[str], *, estimator:
         for c in matrix.cases:
             point: dict[str, Any] = {"strategy": s, "name": run_name(c.name, s),
                                      "plant.truth": c.truth.model_dump(exclude_defaults=True),
-                                     "estimator": c.estimator or estimator}
+                                     "estimator": case_estimator(c, estimator)}
             if c.soc0_guess is not None:
                 point["soc0_guess"] = c.soc0_guess
             runs.append(point)

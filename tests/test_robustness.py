@@ -56,11 +56,13 @@ def test_an_unknown_truth_key_names_the_nearest_allowed_one():
     assert "did you mean 'battery_capacity_scale'?" in msg
 
 
-def test_a_soc_sensor_bias_needs_the_ideal_sensor_it_biases():
+def test_a_soc_sensor_bias_needs_an_estimator_that_reads_the_soc_signal():
     spec_from_dict({"plant": {"truth": {"soc_sensor_bias": 0.02}}})            # estimator truth: fine
-    with pytest.raises(ConfigError) as err:
-        spec_from_dict({"estimator": "ekf", "plant": {"truth": {"soc_sensor_bias": 0.02}}})
-    assert "soc_sensor_bias" in str(err.value) and "current_bias_a" in str(err.value)
+    spec_from_dict({"estimator": "fused", "plant": {"truth": {"soc_sensor_bias": 0.02}}})   # fused too
+    for kind in ("ekf", "ukf"):                                                  # current and voltage only
+        with pytest.raises(ConfigError) as err:
+            spec_from_dict({"estimator": kind, "plant": {"truth": {"soc_sensor_bias": 0.02}}})
+        assert "soc_sensor_bias" in str(err.value) and "current_bias_a" in str(err.value)
 
 
 def test_no_truth_leaves_the_spec_hash_of_older_specs_unchanged():
@@ -235,6 +237,25 @@ def test_the_shipped_matrix_has_the_issues_cases():
     assert by["ekf-start-10"].estimator == "ekf" and by["ekf-start-10"].soc0_guess == pytest.approx(0.4)
 
 
+def test_a_soc_bias_case_runs_the_commands_estimator_if_it_reads_the_soc_signal():
+    from emtmpc.resources import resolve
+    from emtmpc.robustness import build_sweep, case_estimator, load_cases
+
+    m = load_cases(resolve("robustness", "default"))
+    by = {c.name: c for c in m.cases}
+    # no case of the shipped file pins the ideal sensor: --estimator fused reaches the SOC biases
+    assert by["soc-bias+2"].estimator is None and by["soc-bias-2"].estimator is None
+    assert case_estimator(by["soc-bias+2"], "fused") == "fused"
+    assert case_estimator(by["soc-bias+2"], "ekf") == "truth"       # ekf never reads the SOC signal
+    assert case_estimator(by["nominal"], "ekf") == "ekf"
+    assert case_estimator(by["ekf-start-10"], "fused") == "ekf"    # a case's own estimator wins
+    for est, want in (("fused", "fused"), ("ekf", "truth"), ("truth", "truth")):
+        sweep = build_sweep(m, "reference", ["rule"], estimator=est)
+        got = {r.spec.name: r.spec.estimator for r in sweep.runs}
+        assert got["soc-bias-2:rule"] == want and got["ekf-start-10:rule"] == "ekf"
+        assert got["aged:rule"] == est
+
+
 def _rec(case, strategy, gap, cs=True, dp=1000.0, **kw):
     return {"case": case, "strategy": strategy, "status": "ok", "gap_to_true_dp": gap, "charge_sustaining": cs,
             "controller_errors": 0, "infeasible_stages": 0, "fallback_stages": 0, "dp_fuel_equiv_g": dp, **kw}
@@ -299,7 +320,8 @@ BAD = {
     "invalid-true-vehicle": ('[[cases]]\nname = "a"\ntruth = { fuel_rate_scale = 0.6 }\n',
                              "case 'a', strategy 'rule': plant.truth {'fuel_rate_scale': 0.6} gives a true vehicle"),
     "bias-with-ekf": ('[[cases]]\nname = "a"\ntruth = { soc_sensor_bias = 0.02 }\nestimator = "ekf"\n',
-                      "cases[0] ('a'): truth.soc_sensor_bias = 0.02 biases the ideal SOC sensor"),
+                      "cases[0] ('a'): truth.soc_sensor_bias = 0.02 biases the SOC signal that estimators "
+                      "'truth' and 'fused' read"),
 }
 
 

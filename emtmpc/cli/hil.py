@@ -150,7 +150,7 @@ def _profile(faults: str | None):
 _SPEC = typer.Option(None, "--spec", help="A run spec (TOML or JSON); the options override it.")
 _STRATEGY = typer.Option(None, "--strategy", help="Strategy (default mpc).")
 _CYCLE = typer.Option(None, "--cycle", help="Cycle: a shipped name or a CSV path (default reference).")
-_ESTIMATOR = typer.Option(None, "--estimator", help="truth (default), ekf or ukf.")
+_ESTIMATOR = typer.Option(None, "--estimator", help="truth (default), ekf, ukf or fused.")
 _IFACE = typer.Option(None, "--interface", "-i",
                       help="python-can interface (remote, socketcan, virtual, udp_multicast).")
 _CHANNEL = typer.Option(None, "--channel", "-c", help="python-can channel (ws://127.0.0.1:PORT/, vcan0, ...).")

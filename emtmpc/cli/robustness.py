@@ -54,7 +54,8 @@ def robustness_command(
                               help="Case file (TOML): a shipped name under configs/robustness or a path "
                                    "(default: the shipped matrix)."),
     estimator: str = typer.Option("truth", "--estimator", metavar="<str>", show_default=False,
-                                  help="SOC the controllers see where a case names none: truth (default), ekf or ukf."),
+                                  help="SOC the controllers see where a case names none: truth (default), ekf, ukf or "
+                                       "fused (the SOC signal's bias estimated from current and voltage)."),
     scheduler: str | None = typer.Option(None, "--scheduler", metavar="<address>",
                                             help="A running Dask scheduler (tcp://HOST:PORT); default: a local "
                                                  "process pool."),
@@ -71,11 +72,12 @@ def robustness_command(
     """Strategies on plants not their model: gaps to true-plant DPs.
 
     Each case's reference is the DP of its true plant."""
+    from emtmpc.estimation import ESTIMATORS
     from emtmpc.resources import resolve
     from emtmpc.robustness import build_sweep, load_cases, parse_strategies
 
-    if estimator not in ("truth", "ekf", "ukf"):
-        raise ConfigError(f"--estimator {estimator!r}: choose truth, ekf or ukf")
+    if estimator not in ESTIMATORS:
+        raise ConfigError(f"--estimator {estimator!r}: choose {', '.join(ESTIMATORS[:-1])} or {ESTIMATORS[-1]}")
     if scheduler is not None and workers is not None:
         raise ConfigError("--workers sizes the local pool; with --scheduler the cluster's workers run the matrix")
     names = parse_strategies(strategies)

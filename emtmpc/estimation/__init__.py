@@ -11,14 +11,21 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
+#: every estimator a run can name (RunSpec.estimator)
+ESTIMATORS = ("truth", "ekf", "ukf", "fused")
+#: the estimators that read the BMS's SOC signal (``PlantStatus.soc_true``, which carries the
+#: plant's ``soc_sensor_bias``): the ideal sensor itself and the fused filter
+READS_SOC_SENSOR = ("truth", "fused")
+
 _WHERE = {
     "EstimationError": "emtmpc.errors",
     "BatterySensors": "sensors", "SensorConfig": "sensors",
-    "EstimatorConfig": "ekf", "FilterConfig": "ekf", "SocEKF": "ekf", "SocUKF": "ekf",
+    "EstimatorConfig": "ekf", "FilterConfig": "ekf", "FusedConfig": "ekf", "SocEKF": "ekf", "SocUKF": "ekf",
     "TruthEstimator": "ekf", "load_estimator_config": "ekf", "make_estimator": "ekf",
+    "SocFusedEKF": "fused",
 }
 
-__all__ = sorted(_WHERE)
+__all__ = sorted([*_WHERE, "ESTIMATORS", "READS_SOC_SENSOR"])
 
 
 def __getattr__(name: str) -> Any:

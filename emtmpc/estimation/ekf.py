@@ -46,7 +46,7 @@ import logging
 import math
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Union
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
@@ -58,9 +58,12 @@ from emtmpc.estimation.sensors import SensorConfig
 from emtmpc.model.components import Battery
 from emtmpc.resources import resolve
 
+if TYPE_CHECKING:
+    from emtmpc.estimation.fused import SocFusedEKF
+
 log = logging.getLogger(__name__)
 
-KINDS = ("ekf", "ukf", "truth")
+KINDS = ("ekf", "ukf", "truth", "fused")
 
 
 # -- configuration -----------------------------------------------------------------------------
@@ -83,9 +86,27 @@ class FilterConfig(_Frozen):
     ukf_kappa: Annotated[float, Field(ge=-2.9, le=10)] = 0.0
 
 
+class FusedConfig(_Frozen):
+    """What the fused filter (:mod:`emtmpc.estimation.fused`) assumes beyond :class:`FilterConfig`:
+    the BMS's SOC signal and its bias, and the pack's resistance and capacity as scales of the
+    calibrated ones (reasons in configs/estimator/default.toml and docs/estimation.md). A scale's
+    ``sigma_*0 = 0`` (with its ``q_* = 0``) pins it at 1: the filter then does not learn it."""
+
+    sigma_soc_bias0: Annotated[float, Field(gt=0, le=0.5)] = 0.03
+    soc_bias0: Annotated[float, Field(ge=-0.5, le=0.5)] = 0.0
+    q_soc_bias_per_sqrt_s: NonNeg = 2e-5
+    soc_signal_std: Annotated[float, Field(gt=0, le=0.1)] = 0.002
+    sigma_resistance_scale0: Annotated[float, Field(ge=0, le=2)] = 0.3
+    q_resistance_scale_per_sqrt_s: NonNeg = 2e-3
+    sigma_charge_scale0: Annotated[float, Field(ge=0, le=2)] = 0.25
+    q_charge_scale_per_sqrt_s: NonNeg = 1e-5
+    voltage_model_rel_std: Annotated[float, Field(ge=0, le=2)] = 0.05
+
+
 class EstimatorConfig(_Frozen):
     filter: FilterConfig = FilterConfig()
     sensors: SensorConfig = SensorConfig()
+    fused: FusedConfig = FusedConfig()
 
 
 def load_estimator_config(name_or_path: str | Path = "default") -> EstimatorConfig:
@@ -472,13 +493,18 @@ class TruthEstimator:
         return np.zeros((3, 3))
 
 
-Estimator = SocEKF | SocUKF | TruthEstimator
+Estimator = Union[SocEKF, SocUKF, TruthEstimator, "SocFusedEKF"]     # a forward reference: no X | "Y"
 
 
-def make_estimator(kind: Literal["ekf", "ukf", "truth"], battery: Battery,
+def make_estimator(kind: Literal["ekf", "ukf", "truth", "fused"], battery: Battery,
                    cfg: EstimatorConfig | FilterConfig | None = None) -> Estimator:
-    """Build an estimator by name; ``cfg`` defaults to the built-in filter figures."""
+    """Build an estimator by name; ``cfg`` defaults to the built-in filter figures (the fused
+    filter takes its ``[fused]`` figures from an :class:`EstimatorConfig`, else the defaults)."""
     fcfg = cfg.filter if isinstance(cfg, EstimatorConfig) else (cfg or FilterConfig())
+    if kind == "fused":
+        from emtmpc.estimation.fused import SocFusedEKF
+
+        return SocFusedEKF(battery, fcfg, cfg.fused if isinstance(cfg, EstimatorConfig) else FusedConfig())
     if kind == "ekf":
         return SocEKF(battery, fcfg)
     if kind == "ukf":

@@ -21,6 +21,7 @@ from emtmpc.control.base import Controller
 from emtmpc.control.rule import RuleController, load_rule_config
 from emtmpc.control.setup import ControllerSetup, OracleDPNeed
 from emtmpc.errors import ConfigError
+from emtmpc.estimation import READS_SOC_SENSOR
 from emtmpc.sim.controller_node import ControllerNode
 from emtmpc.sim.plant import PlantOptions, true_context
 from emtmpc.sim.plant_node import PlantNode
@@ -191,7 +192,7 @@ def build_plant_node(spec: RunSpec, ctx: StrategyContext | None = None) -> Plant
 
         sensors = BatterySensors(load_estimator_config(spec.estimator_config).sensors, seed=spec.seed)
     return PlantNode(plant_ctx, options, soc0=spec.soc0, sensors=sensors,
-                     send_soc_true=spec.estimator == "truth", hold_stages=spec.plant.hold_stages,
+                     send_soc_true=spec.estimator in READS_SOC_SENSOR, hold_stages=spec.plant.hold_stages,
                      safe_speed_rpm=spec.plant.safe_speed_rpm,
                      reported_p_c=None if plant_ctx is ctx else ctx.stages.p_c,
                      soc_sensor_bias=0.0 if truth is None else truth.soc_sensor_bias)

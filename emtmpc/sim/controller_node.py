@@ -12,8 +12,9 @@ and sees the run only through the statuses it receives: it holds no cycle, no pl
 offline arrays. The oracle preview (``perfect``) reads the setup's declared oracle input.
 
 The estimator ``truth`` is the ideal SOC sensor: the node reads ``status.soc_true``, which the
-plant node sends only when the run declares it. Kalman filters get the measured current and
-voltage only.
+plant node sends only when the run declares it. The Kalman filters ``ekf`` and ``ukf`` get the
+measured current and voltage only; ``fused`` gets both and the SOC signal (the BMS's reported SOC,
+``soc_true`` with the plant's ``soc_sensor_bias``), whose bias it estimates.
 """
 
 from __future__ import annotations
@@ -183,6 +184,14 @@ class ControllerNode:
                 raise ConfigError("estimator 'truth' needs the ideal SOC sensor, but the status "
                                   f"of stage {status.k} carries no soc_true")
             self._soc = float(status.soc_true)
+        elif getattr(self.estimator, "reads_soc_sensor", False):
+            # the fused filter: the BMS's SOC signal (with its bias) besides current and voltage;
+            # stage 0 carries no battery sample yet, only the reading that initialises the filter
+            if status.k > 0:
+                self._soc = float(self.estimator.step(status.i_batt, status.v_batt, bool(status.batt_valid),
+                                                      self.dt, soc_reported=status.soc_true))
+            else:
+                self._soc = float(self.estimator.start(status.soc_true))
         elif status.k > 0:
             self._soc = float(self.estimator.step(status.i_batt, status.v_batt,
                                                   bool(status.batt_valid), self.dt))

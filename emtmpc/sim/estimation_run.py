@@ -34,6 +34,7 @@ from scipy.stats import chi2
 from emtmpc.config import load_model
 from emtmpc.errors import CycleError, EstimationError
 from emtmpc.estimation.ekf import EstimatorConfig, TruthEstimator, make_estimator
+from emtmpc.estimation.fused import SocFusedEKF
 from emtmpc.estimation.sensors import BatterySensors, SensorConfig
 from emtmpc.model.battery_rc import RCBattery
 from emtmpc.model.components import Battery
@@ -97,11 +98,14 @@ def run_estimation(profile: np.ndarray, battery: Battery, cfg: EstimatorConfig, 
                    quantity: Literal["power", "current"] = "power", kind: str = "ekf",
                    soc0_true: float | None = None, soc0_error: float = 0.1,
                    bias_a: float | None = None, dt: float = 1.0, seed: int = 0,
-                   settle_s: float = SETTLE_S, drop_mask: np.ndarray | None = None) -> dict[str, Any]:
+                   settle_s: float = SETTLE_S, drop_mask: np.ndarray | None = None,
+                   soc_bias: float = 0.0) -> dict[str, Any]:
     """Simulate the RC battery over ``profile``, measure it, filter it, and score the filter.
 
     ``soc0_error`` is the error of the filter's initial guess (guess = true + error);
-    ``bias_a`` overrides the sensors' current bias; ``seed`` the sensors' seed. ``drop_mask``
+    ``bias_a`` overrides the sensors' current bias; ``seed`` the sensors' seed; ``soc_bias`` is
+    the bias of the BMS's SOC signal the fused filter reads (it starts from the first reading,
+    so ``soc0_error`` does not reach it; the NEES is that of its first three states). ``drop_mask``
     (bool array, True = drop) forces extra missing samples on top of the random dropout.
     Returns the figures described in the module docstring and the traces.
     """
@@ -129,6 +133,9 @@ def run_estimation(profile: np.ndarray, battery: Battery, cfg: EstimatorConfig, 
     sensors = BatterySensors(scfg, seed=seed)
     est = make_estimator(kind, battery, cfg)  # type: ignore[arg-type]
     est.reset(guess)
+    fused = est if isinstance(est, SocFusedEKF) else None
+    if fused is not None:
+        fused.start(soc_true0 + soc_bias)
 
     n = prof.size
     keys = ("soc_true", "soc_est", "soc_std", "u1_true", "u1_est", "bias_est", "i_true", "v_true",
@@ -146,9 +153,11 @@ def run_estimation(profile: np.ndarray, battery: Battery, cfg: EstimatorConfig, 
         # the Kalman filters see the measurements only; 'truth' is the ideal SOC sensor
         if isinstance(est, TruthEstimator):
             soc_hat = est.step(i_m, v_m, ok, dt, soc_true=plant.soc)
+        elif fused is not None:
+            soc_hat = fused.step(i_m, v_m, ok, dt, soc_reported=plant.soc + soc_bias)
         else:
             soc_hat = est.step(i_m, v_m, ok, dt)
-        x, P = est.x, est.P
+        x, P = est.x, est.P[:3, :3]
         e = np.array([plant.soc - x[0], plant.u1 - x[1], bias_true - x[2]])
         if kind == "truth":
             nees = nees_soc = float("nan")

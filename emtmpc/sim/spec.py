@@ -46,7 +46,7 @@ class PlantTruth(_Frozen):
     mass_scale: Annotated[float, Field(gt=0, le=3)] = 1.0                # vehicle mass x (payload)
     #: the electric load the plant draws x; the status still reports the nominal demand
     electric_load_scale: Annotated[float, Field(gt=0, le=5)] = 1.0
-    #: added to the SOC the ideal SOC sensor (estimator "truth") reports
+    #: added to the SOC the BMS's SOC signal reports (read by estimators "truth" and "fused")
     soc_sensor_bias: Annotated[float, Field(ge=-0.2, le=0.2)] = 0.0
 
     @property
@@ -88,7 +88,7 @@ class RunSpec(_Frozen):
     patterns: str = "default"
     strategy: str = "rule"
     objective: Literal["paper", "fuel"] = "paper"
-    estimator: Literal["truth", "ekf", "ukf"] = "truth"
+    estimator: Literal["truth", "ekf", "ukf", "fused"] = "truth"
     estimator_config: str = "default"
     #: auto: the oracle strategies (dp, dp-fuel, mpc-oracle) get the perfect preview, every
     #: causal strategy the predicted one (built from the demands received so far)
@@ -165,11 +165,11 @@ class RunSpec(_Frozen):
         if h is not None and self.horizon is not None and int(h) != self.horizon:
             raise ValueError(f"horizon={self.horizon} and mpc.horizon={h} disagree; give one")
         truth = self.plant.truth
-        if truth is not None and truth.soc_sensor_bias != 0 and self.estimator != "truth":
-            raise ValueError(f"plant.truth.soc_sensor_bias = {truth.soc_sensor_bias} biases the ideal "
-                             f"SOC sensor of estimator 'truth', but the estimator is "
-                             f"{self.estimator!r} (its sensor errors are the estimator config's "
-                             f"[sensors], e.g. current_bias_a)")
+        if truth is not None and truth.soc_sensor_bias != 0 and self.estimator not in ("truth", "fused"):
+            raise ValueError(f"plant.truth.soc_sensor_bias = {truth.soc_sensor_bias} biases the SOC "
+                             f"signal that estimators 'truth' and 'fused' read, but the estimator is "
+                             f"{self.estimator!r}, which reads only current and voltage (its sensor "
+                             f"errors are the estimator config's [sensors], e.g. current_bias_a)")
         return self
 
     # ------------------------------------------------------------------ derived
