@@ -265,3 +265,18 @@ def test_in_the_loop_the_fused_filter_gives_the_controller_the_true_soc(tmp_path
     assert all(r is not None for r in fused_readings)
     assert np.max(np.abs(fused_err[60:])) < 0.002
     assert all(r is None for r in out["ekf"][1])              # the EKF's plant sends no SOC signal
+
+
+def test_the_open_loop_runner_scores_the_fused_filter(pack):
+    """`emt estimate`'s runner: the shipped noisy sensors, a 10 % wrong guess (the fused filter
+    starts from the reading instead), the SOC signal 0.02 high."""
+    from emtmpc.sim.estimation_run import run_estimation
+
+    n = 900
+    t = np.arange(n)
+    p = charge_pattern(n, 1.0, 4) - (25e3 + 5e3 * np.sin(t / 40.0))
+    res = run_estimation(p - p.mean(), pack, load_estimator_config(), kind="fused", soc0_error=0.1, soc_bias=0.02)
+    # issue 7's target (RMSE <= 0.5 % after 60 s) holds with the bias removed; NEES of the first
+    # three states below the chi-square 95 % bound on most steps (a conservative filter: < dof)
+    assert res["targets_met"] and res["rmse"] < 0.002
+    assert res["nees_in_bounds_fraction"] > 0.95

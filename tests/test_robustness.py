@@ -363,3 +363,25 @@ def test_emt_robustness_runs_the_matrix_and_resumes(tmp_path):
     again = _emt(*args, cwd=tmp_path)                     # resumed: nothing is run twice
     assert again.returncode == 0 and json.loads(again.stdout)["summary"]["executed"] == 0
     assert json.loads(again.stdout)["records"] == doc["records"]
+
+
+def test_emt_robustness_with_the_fused_estimator_sees_through_the_soc_bias(tmp_path):
+    cyc = short_cycle(tmp_path, 120)
+    cases = tmp_path / "cases.toml"
+    cases.write_text('[[cases]]\nname = "soc-bias+2"\ntruth = { soc_sensor_bias = 0.02 }\n')
+    docs = {}
+    for est in ("truth", "fused"):
+        p = _emt("robustness", "--cycle", str(cyc), "--strategies", "rule", "--cases", str(cases),
+                 "--estimator", est, "--out", str(tmp_path / f"{est}.csv"), "--workers", "1", "--json",
+                 cwd=tmp_path)
+        assert p.returncode == 0, p.stderr
+        (docs[est],) = json.loads(p.stdout)["records"]
+    assert docs["truth"]["estimator"] == "truth" and docs["fused"]["estimator"] == "fused"
+    # the ideal sensor shows the controller SOC + 0.02 at every stage (round-off); the fused
+    # filter starts from that reading and finds the bias from the voltage within the first
+    # minute: its RMS error over the 120 s is a fraction of the bias
+    assert docs["truth"]["soc_est_rms_error"] == pytest.approx(0.02, abs=1e-9)
+    assert docs["fused"]["soc_est_rms_error"] < 0.01
+    p = _emt("robustness", "--cycle", str(cyc), "--cases", str(cases), "--estimator", "kalman",
+             "--out", str(tmp_path / "x.csv"), cwd=tmp_path)
+    assert p.returncode == 2 and "choose truth, ekf, ukf or fused" in p.stderr
