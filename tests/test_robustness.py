@@ -369,14 +369,19 @@ def test_emt_robustness_with_the_fused_estimator_sees_through_the_soc_bias(tmp_p
     cyc = short_cycle(tmp_path, 120)
     cases = tmp_path / "cases.toml"
     cases.write_text('[[cases]]\nname = "soc-bias+2"\ntruth = { soc_sensor_bias = 0.02 }\n')
-    docs = {}
-    for est in ("truth", "fused"):
+    docs, labels = {}, {}
+    for est, extra in (("truth", ()), ("fused", ()), ("truth-rc", ("--rc-battery",))):
         p = _emt("robustness", "--cycle", str(cyc), "--strategies", "rule", "--cases", str(cases),
-                 "--estimator", est, "--out", str(tmp_path / f"{est}.csv"), "--workers", "1", "--json",
-                 cwd=tmp_path)
+                 "--estimator", est.removesuffix("-rc"), *extra, "--out", str(tmp_path / f"{est}.csv"),
+                 "--workers", "1", "--json", cwd=tmp_path)
         assert p.returncode == 0, p.stderr
-        (docs[est],) = json.loads(p.stdout)["records"]
+        doc = json.loads(p.stdout)
+        (docs[est],) = doc["records"]
+        labels[est] = doc["estimator"]
     assert docs["truth"]["estimator"] == "truth" and docs["fused"]["estimator"] == "fused"
+    # --rc-battery: the ideal sensor on the fused filter's plant (the baseline of docs/robustness.md)
+    assert labels["truth-rc"] == "truth (1-RC plant)" and docs["truth-rc"]["estimator"] == "truth"
+    assert docs["truth-rc"]["soc_final"] != docs["truth"]["soc_final"]          # another plant
     # the ideal sensor shows the controller SOC + 0.02 at every stage (round-off); the fused
     # filter starts from that reading and finds the bias from the voltage within the first
     # minute: its RMS error over the 120 s is a fraction of the bias

@@ -56,6 +56,9 @@ def robustness_command(
     estimator: str = typer.Option("truth", "--estimator", metavar="<str>", show_default=False,
                                   help="SOC the controllers see where a case names none: truth (default), ekf, ukf or "
                                        "fused (the SOC signal's bias estimated from current and voltage)."),
+    rc_battery: bool = typer.Option(False, "--rc-battery",
+                                    help="Run every case on the 1-RC battery plant (the plant every Kalman "
+                                         "filter runs on): the ideal sensor's baseline for --estimator ekf/fused."),
     scheduler: str | None = typer.Option(None, "--scheduler", metavar="<address>",
                                             help="A running Dask scheduler (tcp://HOST:PORT); default: a local "
                                                  "process pool."),
@@ -82,8 +85,9 @@ def robustness_command(
         raise ConfigError("--workers sizes the local pool; with --scheduler the cluster's workers run the matrix")
     names = parse_strategies(strategies)
     matrix = load_cases(resolve("robustness", cases))
-    sweep = build_sweep(matrix, cycle, names, estimator=estimator)     # every spec validated here
-    table = _table_path(out, f"robustness-{matrix.name}-{Path(cycle).stem}-{estimator}")
+    base = {"plant": {"rc_battery": True}} if rc_battery else None
+    sweep = build_sweep(matrix, cycle, names, estimator=estimator, base=base)     # every spec validated here
+    table = _table_path(out, f"robustness-{matrix.name}-{Path(cycle).stem}-{estimator}{'-rc' if rc_battery else ''}")
 
     from emtmpc.sweep.runner import DaskPool, LocalPool, run_sweep
     from emtmpc.sweep.table import RunStore, runs_dir
@@ -100,7 +104,8 @@ def robustness_command(
     finally:
         executor.close()
     records = RunStore(runs_dir(table)).load(r.key for r in sweep.runs)
-    doc = _document(sweep, records, matrix, names, cycle, estimator, table, summary)
+    doc = _document(sweep, records, matrix, names, cycle, estimator + (" (1-RC plant)" if rc_battery else ""),
+                    table, summary)
     if report:
         doc["files"] += _write_report(doc, table)
     if as_json:
