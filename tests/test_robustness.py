@@ -370,9 +370,10 @@ def test_emt_robustness_with_the_fused_estimator_sees_through_the_soc_bias(tmp_p
     cases = tmp_path / "cases.toml"
     cases.write_text('[[cases]]\nname = "soc-bias+2"\ntruth = { soc_sensor_bias = 0.02 }\n')
     docs, labels = {}, {}
-    for est, extra in (("truth", ()), ("fused", ()), ("truth-rc", ("--rc-battery",))):
+    for est, extra in (("truth", ()), ("fused", ()), ("truth-rc", ("--rc-battery",)),
+                       ("fused-noise", ("--sensor-noise",))):
         p = _emt("robustness", "--cycle", str(cyc), "--strategies", "rule", "--cases", str(cases),
-                 "--estimator", est.removesuffix("-rc"), *extra, "--out", str(tmp_path / f"{est}.csv"),
+                 "--estimator", est.split("-")[0], *extra, "--out", str(tmp_path / f"{est}.csv"),
                  "--workers", "1", "--json", cwd=tmp_path)
         assert p.returncode == 0, p.stderr
         doc = json.loads(p.stdout)
@@ -382,6 +383,9 @@ def test_emt_robustness_with_the_fused_estimator_sees_through_the_soc_bias(tmp_p
     # --rc-battery: the ideal sensor on the fused filter's plant (the baseline of docs/robustness.md)
     assert labels["truth-rc"] == "truth (1-RC plant)" and docs["truth-rc"]["estimator"] == "truth"
     assert docs["truth-rc"]["soc_final"] != docs["truth"]["soc_final"]          # another plant
+    # --sensor-noise: the shipped sensors (noise, 2 A bias, dropouts) between plant and filter
+    assert labels["fused-noise"] == "fused (sensor noise)"
+    assert docs["fused-noise"]["soc_est_rms_error"] != docs["fused"]["soc_est_rms_error"]
     # the ideal sensor shows the controller SOC + 0.02 at every stage (round-off); the fused
     # filter starts from that reading and finds the bias from the voltage within the first
     # minute: its RMS error over the 120 s is a fraction of the bias

@@ -59,6 +59,9 @@ def robustness_command(
     rc_battery: bool = typer.Option(False, "--rc-battery",
                                     help="Run every case on the 1-RC battery plant (the plant every Kalman "
                                          "filter runs on): the ideal sensor's baseline for --estimator ekf/fused."),
+    sensor_noise: bool = typer.Option(False, "--sensor-noise",
+                                      help="Battery sensor noise, bias, quantisation and dropouts (the estimator "
+                                           "config's [sensors]) for every case with a Kalman filter."),
     scheduler: str | None = typer.Option(None, "--scheduler", metavar="<address>",
                                             help="A running Dask scheduler (tcp://HOST:PORT); default: a local "
                                                  "process pool."),
@@ -85,9 +88,11 @@ def robustness_command(
         raise ConfigError("--workers sizes the local pool; with --scheduler the cluster's workers run the matrix")
     names = parse_strategies(strategies)
     matrix = load_cases(resolve("robustness", cases))
-    base = {"plant": {"rc_battery": True}} if rc_battery else None
-    sweep = build_sweep(matrix, cycle, names, estimator=estimator, base=base)     # every spec validated here
-    table = _table_path(out, f"robustness-{matrix.name}-{Path(cycle).stem}-{estimator}{'-rc' if rc_battery else ''}")
+    plant = {**({"rc_battery": True} if rc_battery else {}), **({"sensor_noise": True} if sensor_noise else {})}
+    sweep = build_sweep(matrix, cycle, names, estimator=estimator,       # every spec validated here
+                        base={"plant": plant} if plant else None)
+    tail = ("-rc" if rc_battery else "") + ("-noise" if sensor_noise else "")
+    table = _table_path(out, f"robustness-{matrix.name}-{Path(cycle).stem}-{estimator}{tail}")
 
     from emtmpc.sweep.runner import DaskPool, LocalPool, run_sweep
     from emtmpc.sweep.table import RunStore, runs_dir
@@ -104,7 +109,8 @@ def robustness_command(
     finally:
         executor.close()
     records = RunStore(runs_dir(table)).load(r.key for r in sweep.runs)
-    doc = _document(sweep, records, matrix, names, cycle, estimator + (" (1-RC plant)" if rc_battery else ""),
+    notes = [n for n, on in (("1-RC plant", rc_battery), ("sensor noise", sensor_noise)) if on]
+    doc = _document(sweep, records, matrix, names, cycle, estimator + (f" ({', '.join(notes)})" if notes else ""),
                     table, summary)
     if report:
         doc["files"] += _write_report(doc, table)
