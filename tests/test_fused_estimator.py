@@ -280,3 +280,34 @@ def test_the_open_loop_runner_scores_the_fused_filter(pack):
     # three states below the chi-square 95 % bound on most steps (a conservative filter: < dof)
     assert res["targets_met"] and res["rmse"] < 0.002
     assert res["nees_in_bounds_fraction"] > 0.95
+
+
+def test_over_can_the_fused_filter_gets_the_same_signals(tmp_path):
+    """`emt hil run` (plant and controller as processes on a virtual CAN bus): the SOC signal
+    reaches the fused filter in PLANT_Oracle, current and voltage in PLANT_Battery."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from emtmpc.sim.loop import simulate
+    from emtmpc.sim.spec import RunSpec
+
+    path = short_cycle(tmp_path, 150)
+    spec_file = tmp_path / "spec.toml"
+    spec_file.write_text(f'cycle = "{path}"\nstrategy = "rule"\nobjective = "fuel"\nestimator = "fused"\n'
+                         '[plant.truth]\nsoc_sensor_bias = 0.02\n')
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    p = subprocess.run([sys.executable, "-c", "from emtmpc.cli import main; main()", "hil", "run",
+                        "--spec", str(spec_file), "--json"], capture_output=True, text=True, timeout=300,
+                       env={**os.environ, "PYTHONPATH": root}, cwd=root)
+    assert p.returncode == 0, p.stderr[-2000:]
+    over_can = json.loads(p.stdout)["metrics"]
+    local = simulate(RunSpec(cycle=str(path), strategy="rule", objective="fuel", estimator="fused",
+                             plant={"truth": {"soc_sensor_bias": 0.02}})).metrics
+    # the CAN signals' resolution (0.01 A, 0.01 V, 1e-7 of SOC) is all that differs: +-0.005 V
+    # through the OCV slope is +-7e-5 of SOC per sample before the filter averages it (1e-6
+    # measured on both figures); the ideal sensor would end 0.0177 low and err by 0.02
+    assert over_can["delta_soc"] == pytest.approx(local["delta_soc"], abs=1e-4)
+    assert over_can["soc_est_rms_error"] == pytest.approx(local["soc_est_rms_error"], abs=1e-4)
+    assert over_can["soc_est_rms_error"] < 0.005 and over_can["controller_errors"] == 0
