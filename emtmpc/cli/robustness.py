@@ -54,7 +54,14 @@ def robustness_command(
                               help="Case file (TOML): a shipped name under configs/robustness or a path "
                                    "(default: the shipped matrix)."),
     estimator: str = typer.Option("truth", "--estimator", metavar="<str>", show_default=False,
-                                  help="SOC the controllers see where a case names none: truth (default), ekf or ukf."),
+                                  help="SOC the controllers see where a case names none: truth (default), ekf, ukf or "
+                                       "fused (the SOC signal's bias estimated from current and voltage)."),
+    rc_battery: bool = typer.Option(False, "--rc-battery",
+                                    help="Run every case on the 1-RC battery plant (the plant every Kalman "
+                                         "filter runs on): the ideal sensor's baseline for --estimator ekf/fused."),
+    sensor_noise: bool = typer.Option(False, "--sensor-noise",
+                                      help="Battery sensor noise, bias, quantisation and dropouts (the estimator "
+                                           "config's [sensors]) for every case with a Kalman filter."),
     scheduler: str | None = typer.Option(None, "--scheduler", metavar="<address>",
                                             help="A running Dask scheduler (tcp://HOST:PORT); default: a local "
                                                  "process pool."),
@@ -71,17 +78,21 @@ def robustness_command(
     """Strategies on plants not their model: gaps to true-plant DPs.
 
     Each case's reference is the DP of its true plant."""
+    from emtmpc.estimation import ESTIMATORS
     from emtmpc.resources import resolve
     from emtmpc.robustness import build_sweep, load_cases, parse_strategies
 
-    if estimator not in ("truth", "ekf", "ukf"):
-        raise ConfigError(f"--estimator {estimator!r}: choose truth, ekf or ukf")
+    if estimator not in ESTIMATORS:
+        raise ConfigError(f"--estimator {estimator!r}: choose {', '.join(ESTIMATORS[:-1])} or {ESTIMATORS[-1]}")
     if scheduler is not None and workers is not None:
         raise ConfigError("--workers sizes the local pool; with --scheduler the cluster's workers run the matrix")
     names = parse_strategies(strategies)
     matrix = load_cases(resolve("robustness", cases))
-    sweep = build_sweep(matrix, cycle, names, estimator=estimator)     # every spec validated here
-    table = _table_path(out, f"robustness-{matrix.name}-{Path(cycle).stem}-{estimator}")
+    plant = {**({"rc_battery": True} if rc_battery else {}), **({"sensor_noise": True} if sensor_noise else {})}
+    sweep = build_sweep(matrix, cycle, names, estimator=estimator,       # every spec validated here
+                        base={"plant": plant} if plant else None)
+    tail = ("-rc" if rc_battery else "") + ("-noise" if sensor_noise else "")
+    table = _table_path(out, f"robustness-{matrix.name}-{Path(cycle).stem}-{estimator}{tail}")
 
     from emtmpc.sweep.runner import DaskPool, LocalPool, run_sweep
     from emtmpc.sweep.table import RunStore, runs_dir
@@ -98,7 +109,9 @@ def robustness_command(
     finally:
         executor.close()
     records = RunStore(runs_dir(table)).load(r.key for r in sweep.runs)
-    doc = _document(sweep, records, matrix, names, cycle, estimator, table, summary)
+    notes = [n for n, on in (("1-RC plant", rc_battery), ("sensor noise", sensor_noise)) if on]
+    doc = _document(sweep, records, matrix, names, cycle, estimator + (f" ({', '.join(notes)})" if notes else ""),
+                    table, summary)
     if report:
         doc["files"] += _write_report(doc, table)
     if as_json:
