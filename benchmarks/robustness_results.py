@@ -5,12 +5,13 @@
     python benchmarks/robustness_results.py --render    # print the block
 
 The matrices: the shipped case matrix (``configs/robustness/default.toml``), objective ``fuel``,
-strategies ``mpc,ecms,rule``, on the reference cycle and two others with the ideal SOC sensor
-(``truth``), and on the reference cycle with each filter (``ekf``, and ``fused`` where the
-estimator exists). Each is one ``emt robustness --cycle C --estimator E --json --report`` run
-(a local pool of 2 processes); its records and heatmap are committed as
-``docs/robustness/<cycle>-<estimator>.json`` and ``.png``. The block sits between
-``<!-- robustness:begin -->`` and ``<!-- robustness:end -->``.
+strategies ``mpc,ecms,rule``, on the reference cycle and two others, each with the ideal SOC
+sensor (``truth``), the ideal sensor on the 1-RC battery plant every Kalman filter runs on
+(``truth --rc-battery``: the like-for-like baseline of the filters) and the fused estimator;
+on the reference cycle also the EKF, and both filters with sensor noise (``--sensor-noise``).
+Each is one ``emt robustness --cycle C --estimator E [flags] --json --report`` run (a local pool
+of 2 processes); its records and heatmap are committed as ``docs/robustness/<cycle>-<tag>.json``
+and ``.png``. The block sits between ``<!-- robustness:begin -->`` and ``<!-- robustness:end -->``.
 """
 
 from __future__ import annotations
@@ -32,9 +33,24 @@ if str(ROOT) not in sys.path:          # run from a checkout: the checkout's pac
 DOC = ROOT / "docs" / "robustness.md"
 DATA = ROOT / "docs" / "robustness"
 BEGIN, END = "<!-- robustness:begin -->", "<!-- robustness:end -->"
-#: (cycle, estimator) of every matrix, in the block's order
-MATRICES = (("reference", "truth"), ("us06_tracked", "truth"), ("udds_tracked", "truth"),
-            ("reference", "ekf"), ("reference", "fused"))
+#: (cycle, estimator, extra flags) of every matrix, in the block's order; the file's tag is the
+#: estimator with the flags' short names
+MATRICES: tuple[tuple[str, str, tuple[str, ...]], ...] = tuple(
+    (c, e, f) for c in ("reference", "us06_tracked", "udds_tracked")
+    for e, f in (("truth", ()), ("truth", ("--rc-battery",)), ("fused", ()))) + (
+    ("reference", "ekf", ()), ("reference", "ekf", ("--sensor-noise",)),
+    ("reference", "fused", ("--sensor-noise",)))
+SHORT = {"--rc-battery": "rc", "--sensor-noise": "noise"}
+
+
+def tag(est: str, flags: tuple[str, ...]) -> str:
+    """The file tag: the estimator (its bare name: the records may say "truth (1-RC plant)") and
+    the flags' short names."""
+    return "-".join([est.split(" (")[0], *(SHORT[f] for f in flags)])
+
+
+def _label(doc: dict) -> str:
+    return " ".join([f"`{doc['estimator'].split(' (')[0]}`", *(f"`{f}`" for f in doc.get("flags", ()))])
 
 
 def _available(estimator: str) -> bool:
@@ -46,25 +62,27 @@ def _available(estimator: str) -> bool:
     return estimator in get_args(RunSpec.model_fields["estimator"].annotation)
 
 
-def run(matrices: tuple[tuple[str, str], ...] = MATRICES) -> None:
+def run(matrices: tuple[tuple[str, str, tuple[str, ...]], ...] = MATRICES) -> None:
     DATA.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    for cycle, est in matrices:
+    for cycle, est, flags in matrices:
+        name = f"{cycle}-{tag(est, flags)}"
         if not _available(est):
             print(f"robustness_results: estimator {est!r} not in this tree, skipped", file=sys.stderr)
             continue
         with tempfile.TemporaryDirectory() as tmp:
-            out = Path(tmp) / f"{cycle}-{est}.parquet"
+            out = Path(tmp) / f"{name}.parquet"
             t0 = time.perf_counter()
             load0 = os.getloadavg()
             cmd = [sys.executable, "-c", "from emtmpc.entry import main; main()", "robustness",
                    "--cycle", cycle, "--estimator", est, "--workers", "2", "--out", str(out),
-                   "--json", "--report"]
-            print(f"robustness_results: {cycle} / {est}", file=sys.stderr, flush=True)
+                   *flags, "--json", "--report"]
+            print(f"robustness_results: {name}", file=sys.stderr, flush=True)
             res = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, text=True, check=False)
             if res.returncode != 0:
                 raise SystemExit(f"robustness_results: {' '.join(cmd[3:])} exited {res.returncode}")
             doc = json.loads(res.stdout)
+            doc["flags"] = list(flags)
             doc["measured"] = {"date_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
                                "wall_s": round(time.perf_counter() - t0, 1),
                                "loadavg_before": [round(x, 2) for x in load0],
@@ -72,8 +90,8 @@ def run(matrices: tuple[tuple[str, str], ...] = MATRICES) -> None:
                                "python": platform.python_version()}
             for key in ("cases_file", "summary", "files"):     # machine-local paths
                 doc.pop(key, None)
-            (DATA / f"{cycle}-{est}.json").write_text(json.dumps(doc, indent=1) + "\n")
-            shutil.copyfile(out.with_suffix(".png"), DATA / f"{cycle}-{est}.png")
+            (DATA / f"{name}.json").write_text(json.dumps(doc, indent=1) + "\n")
+            shutil.copyfile(out.with_suffix(".png"), DATA / f"{name}.png")
 
 
 def _cell(r: dict) -> str:
@@ -85,14 +103,16 @@ def _cell(r: dict) -> str:
 
 
 def render_one(doc: dict) -> str:
+    name = f"{doc['cycle']}-{tag(doc['estimator'], tuple(doc.get('flags', ())))}"
+    label = _label(doc)
     strategies = list(dict.fromkeys(r["strategy"] for r in doc["records"]))
     cases = list(dict.fromkeys(r["case"] for r in doc["records"]))
     by = {(r["case"], r["strategy"]): r for r in doc["records"]}
-    lines = [f"**{doc['cycle']}** (estimator {doc['estimator']}; measured {doc['measured']['date_utc']} UTC, "
+    lines = [f"**{doc['cycle']}** ({label}; measured {doc['measured']['date_utc']} UTC, "
              f"{doc['measured']['wall_s']:.0f} s, load average {doc['measured']['loadavg_before'][0]:.1f} before): "
              "gap to the case's true-plant DP [%], ΔSOC in brackets; `*` not charge-sustaining",
              "",
-             f"![{doc['cycle']}, {doc['estimator']}](robustness/{doc['cycle']}-{doc['estimator']}.png)",
+             f"![{doc['cycle']}, {label}](robustness/{name}.png)",
              "",
              "| case | " + " | ".join(strategies) + " | true-plant DP, corrected g |",
              "|---|" + "---:|" * (len(strategies) + 1)]
@@ -108,22 +128,31 @@ def render_one(doc: dict) -> str:
 
 
 def render() -> str:
-    docs = [json.loads(p.read_text()) for c, e in MATRICES if (p := DATA / f"{c}-{e}.json").exists()]
+    docs = [json.loads(p.read_text()) for c, e, f in MATRICES
+            if (p := DATA / f"{c}-{tag(e, f)}.json").exists()]
     docs = [d for d in docs if "measured" in d]
     out = ["Written by `python benchmarks/robustness_results.py --run` then `--update` (the shipped matrix, "
            "objective `fuel`, strategies `mpc` (causal, H = 20, the shipped price), `ecms` (A-ECMS), `rule`; "
            "one `emt robustness --cycle C --estimator E --json --report` per table, a local pool of 2 "
            "processes on a 2-core machine). The heatmaps' number is the gap, the colour each strategy's gap "
            "minus its own nominal gap.", ""]
-    summary = ["| target | " + " | ".join(f"{d['cycle']} ({d['estimator']})" for d in docs) + " |",
-               "|---|" + "---|" * len(docs)]
-    names = list(dict.fromkeys(t["target"] for d in docs for t in d["targets"]))
-    for n in names:
+    cols = (("runs to the end", "all clean"), ("charge-sustaining", "MPC charge-sustaining"),
+            ("nominal gap", "MPC ≤ own nominal + 1.0 pt"), ("gap + 0.05", "MPC ≤ A-ECMS + 0.05 pt"),
+            ("on the mean", "MPC below A-ECMS on the mean (MPC vs A-ECMS)"),
+            ("aged case", "aged DP ≠ nominal DP"))
+    summary = ["| matrix | " + " | ".join(c[1] for c in cols) + " |", "|---|" + "---|" * len(cols)]
+    for d in docs:
         cells = []
-        for d in docs:
-            t = next((t for t in d["targets"] if t["target"] == n), None)
-            cells.append("—" if t is None else ("holds" if t["holds"] else "**FAILS**"))
-        summary.append(f"| {n} | " + " | ".join(cells) + " |")
+        for key, _ in cols:
+            t = next((t for t in d["targets"] if key in t["target"]), None)
+            word = "—" if t is None else ("holds" if t["holds"] else "**FAILS**")
+            if t is not None and key == "on the mean":
+                word += " (" + t["detail"].replace("mean gap ", "").replace("mpc ", "").replace("ecms ", "") \
+                    .replace(",", " vs") + ")"
+            if t is not None and key == "charge-sustaining" and not t["holds"]:
+                word += " (" + t["detail"].replace("not in: ", "") + ")"
+            cells.append(word)
+        summary.append(f"| {d['cycle']}, {_label(d)} | " + " | ".join(cells) + " |")
     out += ["**The targets, per matrix:**", "", *summary, ""]
     for d in docs:
         out += [render_one(d), ""]
