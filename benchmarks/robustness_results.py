@@ -35,9 +35,9 @@ DATA = ROOT / "docs" / "robustness"
 BEGIN, END = "<!-- robustness:begin -->", "<!-- robustness:end -->"
 #: (cycle, estimator, extra flags) of every matrix, in the block's order; the file's tag is the
 #: estimator with the flags' short names
-MATRICES: tuple[tuple[str, str, tuple[str, ...]], ...] = tuple(
-    (c, e, f) for c in ("reference", "us06_tracked", "udds_tracked")
-    for e, f in (("truth", ()), ("truth", ("--rc-battery",)), ("fused", ()))) + (
+MATRICES: tuple[tuple[str, str, tuple[str, ...]], ...] = (
+    *((c, e, f) for c in ("reference", "us06_tracked", "udds_tracked")
+      for e, f in (("truth", ()), ("truth", ("--rc-battery",)), ("fused", ()))),
     ("reference", "ekf", ()), ("reference", "ekf", ("--sensor-noise",)),
     ("reference", "fused", ("--sensor-noise",)))
 SHORT = {"--rc-battery": "rc", "--sensor-noise": "noise"}
