@@ -26,10 +26,12 @@ import errno
 import ipaddress
 import json
 import logging
+import socket
 import threading
 import time
 import uuid
 from collections import Counter, deque
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -105,6 +107,8 @@ class BusPort:
         self._closed = False
         #: frames of a verified group not yet handed out
         self._ready: deque[can.Message] = deque()
+        #: remote: the websocket's TCP socket, corked while a group is written (one segment)
+        self._tcp = tcp_socket(bus)
 
     def send(self, msg: can.Message) -> None:
         """Send one frame (with SecOC: a group of one, followed by its authenticator)."""
@@ -121,8 +125,9 @@ class BusPort:
             self.sent[m.name if m is not None else f"0x{msg.arbitration_id:X}"] += 1
         frames = msgs if self.secoc is None else self.secoc.secure(msgs)
         try:
-            for f in frames:
-                self.bus.send(f)
+            with corked(self._tcp if len(frames) > 1 else None):
+                for f in frames:
+                    self.bus.send(f)
         except Exception as exc:  # noqa: BLE001 -- each transport raises its own types
             raise _bus_error(self.config, "send failed", exc) from None
 
@@ -163,6 +168,41 @@ class BusPort:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def tcp_socket(owner: object) -> socket.socket | None:
+    """The TCP socket of a python-can-remote bus or websocket (its ``socket``), else None (any
+    other transport, or no TCP_CORK on this system)."""
+    sock = getattr(owner, "socket", None)
+    if (_CORK is None or not isinstance(sock, socket.socket) or sock.type != socket.SOCK_STREAM
+            or sock.family not in (socket.AF_INET, socket.AF_INET6)):
+        return None
+    return sock
+
+
+_CORK = getattr(socket, "TCP_CORK", None)      # Linux
+#: frames the hub writes or reads as one group at most
+GROUP_MAX = 64
+
+
+@contextlib.contextmanager
+def corked(sock: socket.socket | None) -> Iterator[None]:
+    """Hold back what is written to ``sock`` meanwhile and send it at the end, in as few TCP
+    segments as it fills (TCP_CORK): the websocket messages are the same, byte for byte."""
+    cork = _CORK
+    if sock is None or cork is None:
+        yield
+        return
+    try:
+        sock.setsockopt(socket.IPPROTO_TCP, cork, 1)
+    except OSError:
+        yield
+        return
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError):      # a closed socket: nothing left to send
+            sock.setsockopt(socket.IPPROTO_TCP, cork, 0)
 
 
 def open_bus(config: BusConfig, node: str | None, secoc: SecOC | None = None) -> BusPort:
@@ -239,7 +279,17 @@ def _bus_error(config: BusConfig, what: str, exc: BaseException) -> CANError:
 
 class Hub:
     """The embedded python-can-remote server: a ``virtual`` channel bridged to websocket clients
-    on ``host`` (127.0.0.1 unless ``allow_non_loopback``), ``port`` 0 = any free port."""
+    on ``host`` (127.0.0.1 unless ``allow_non_loopback``), ``port`` 0 = any free port.
+
+    Per client, python-can-remote runs two threads: one takes the channel's frames and writes
+    each to the websocket, one reads the websocket and puts each frame on the channel. Ours
+    (:func:`_handler_class`) keep that protocol to the byte and change only how much each wake-up
+    does: the writer takes every frame already queued and writes them under one TCP cork (one
+    segment, so the client wakes once per group, not per frame); the reader reads every frame
+    already received before it puts any on the channel (so the plant's thread wakes once per
+    group, and the threads hand the interpreter lock back and forth once, not per frame).
+    Clients see the same websocket messages in the same order; a third-party client needs
+    nothing new. :class:`BusPort` corks a client's group the same way on its own socket."""
 
     def __init__(self, channel: str | None = None, host: str = "127.0.0.1", port: int = 0, *,
                  allow_non_loopback: bool = False) -> None:
@@ -254,6 +304,7 @@ class Hub:
             self.server = RemoteServer(host, port, interface="virtual", channel=self.channel)
         except OSError as exc:
             raise CANError(f"hub: cannot listen on {host}:{port}: {exc.strerror}") from None
+        self.server.RequestHandlerClass = _handler_class()
         self.host, self.port = self.server.server_address[:2]
         self._thread = threading.Thread(target=self.server.serve_forever, name="emt-hub",
                                         kwargs={"poll_interval": 0.1}, daemon=True)
@@ -297,3 +348,86 @@ class Hub:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _handler_class() -> type:
+    """python-can-remote's client handler with both of its threads writing and reading a group
+    at once (see :class:`Hub`)."""
+    from can_remote.server import ClientRequestHandler, RemoteServerProtocol
+    from can_remote.websocket import WebSocket, WebsocketClosed, get_accept_key
+
+    class GroupingProtocol(RemoteServerProtocol):
+        def _send_to_client(self) -> None:
+            """Upstream's loop, but what is queued for the client goes out at once under one
+            TCP cork: the same websocket messages, in as few segments as they fill."""
+            sock = tcp_socket(self._ws)
+            while self.running:
+                batch: list[can.Message] = []
+                try:
+                    msg = self.bus.recv(0.5)
+                    while msg is not None:
+                        batch.append(msg)
+                        msg = self.bus.recv(0.0) if len(batch) < GROUP_MAX else None
+                except Exception as exc:  # as upstream: logged and reported to the client
+                    log.exception(exc)
+                    self.send_error(exc)
+                with corked(sock if len(batch) > 1 else None):
+                    for m in batch:
+                        self.send_msg(m)
+            self.bus.shutdown()
+
+        def _receive_from_client(self) -> None:
+            """Upstream's loop, but the frames already received are read before any goes on the
+            bus, so the plant's thread takes a group at one wake-up (not one per frame)."""
+            while self.running:
+                closed = False
+                try:
+                    event = self.recv()
+                except WebsocketClosed as exc:
+                    log.info("websocket closed: %s", exc)
+                    break
+                batch: list[can.Message] = []
+                while isinstance(event, can.Message):
+                    batch.append(event)
+                    if len(batch) >= GROUP_MAX:
+                        event = None
+                        break
+                    try:
+                        event = self.recv(0.0)
+                    except WebsocketClosed as exc:
+                        log.info("websocket closed: %s", exc)
+                        closed, event = True, None
+                for m in batch:
+                    self.bus.send(m)
+                if closed:
+                    break
+                if event is None:
+                    continue
+                if event["type"] == "periodic_start":      # upstream's handling, unchanged
+                    msg = can.Message(**event["payload"]["msg"])
+                    if msg.arbitration_id in self._send_tasks:
+                        self._send_tasks[msg.arbitration_id].modify_data(msg)
+                    else:
+                        self._send_tasks[msg.arbitration_id] = self.bus.send_periodic(
+                            msg, event["payload"]["period"], event["payload"].get("duration"))
+                elif event["type"] == "periodic_stop":
+                    self._send_tasks.pop(event["payload"]).stop()
+
+    class GroupingHandler(ClientRequestHandler):
+        def start_websocket(self) -> None:
+            """Upstream's, with :class:`GroupingProtocol`."""
+            self.send_response(101)
+            self.send_header("Upgrade", "WebSocket")
+            self.send_header("Connection", "Upgrade")
+            self.send_header("Sec-WebSocket-Accept", get_accept_key(self.headers["Sec-WebSocket-Key"]))
+            offered = self.headers.get("Sec-WebSocket-Protocol", "can.json.v1")
+            protocols = [p.strip() for p in offered.split(",")]
+            protocol = "can.binary+json.v1" if "can.binary+json.v1" in protocols else "can.json.v1"
+            self.send_header("Sec-WebSocket-Protocol", protocol)
+            self.end_headers()
+            proto = GroupingProtocol(self.server.config, WebSocket(None, protocol, sock=self.request))
+            self.server.clients.append(proto)
+            proto.run()
+            self.server.clients.remove(proto)
+
+    return GroupingHandler
