@@ -106,6 +106,8 @@ class Codec:
         self.saturated: Counter[str] = Counter()
         self.sent: Counter[str] = Counter()
         self._layouts: dict[str, _Layout] = {}
+        #: per frame ID: the cantools message and the names of its CRC, counter and stage
+        self._decoders: dict[int, tuple[cantools.database.can.Message, str, str, str]] = {}
 
     def restart(self) -> None:
         self._counter.clear()
@@ -160,17 +162,21 @@ class Codec:
 
     def decode(self, msg: can.Message) -> Decoded:
         """Decode ``msg`` (known ID, 8 bytes; checks nothing else: see :mod:`hil.receive`)."""
-        m = self.db.by_id.get(msg.arbitration_id)
-        if m is None:
-            raise CANError(f"frame 0x{msg.arbitration_id:X} is not in {self.db.path.name}")
+        fid = msg.arbitration_id
+        known = self._decoders.get(fid)
+        if known is None:
+            m = self.db.by_id.get(fid)
+            if m is None:
+                raise CANError(f"frame 0x{fid:X} is not in {self.db.path.name}")
+            known = self._decoders[fid] = (m, *self._layout(m.name)[2])
+        m, crc_name, counter_name, stage_name = known
         if len(msg.data) != m.length:
             raise CANError(f"{m.name}: {len(msg.data)} bytes, expected {m.length}")
-        vals = cast("dict[str, Any]", m.decode(bytes(msg.data), decode_choices=False, scaling=True))
-        crc_name, counter_name, stage_name = self._layout(m.name)[2]
+        vals = cast("dict[str, Any]", m.decode_simple(bytes(msg.data), False, True))
         counter = int(vals.pop(counter_name))
         stage = int(vals.pop(stage_name))
-        vals.pop(crc_name)
-        return Decoded(name=m.name, frame_id=m.frame_id, counter=counter, stage=stage, values=vals)
+        del vals[crc_name]
+        return Decoded(name=m.name, frame_id=fid, counter=counter, stage=stage, values=vals)
 
     # ------------------------------------------------------------------ plant status
     def status_frames(self, status: PlantStatus) -> list[can.Message]:

@@ -16,6 +16,7 @@ on decode).
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -150,17 +151,36 @@ def crc_ok(data: bytes | bytearray, frame_id: int) -> bool:
     return bool(e2e.p01.e2e_p01_check(bytearray(data), frame_id, data_id_mode=DATA_ID_MODE))
 
 
-def out_of_range(message: cantools.database.can.Message, values: dict[str, float]) -> list[str]:
-    """Signals of ``values`` outside the DBC's [minimum, maximum], as 'name=value (min..max)'."""
-    bad = []
+#: one signal's range check: name, the bounds with half a quantum of slack, the DBC's bounds
+Bound = tuple[str, float, float, float | None, float | None]
+
+
+def range_bounds(message: cantools.database.can.Message) -> list[Bound]:
+    """The range check of every bounded signal of ``message`` (what :func:`out_of_range`
+    tests), computed once per message by its callers: a receiver checks every frame."""
+    out = []
     for s in message.signals:
-        v = values.get(s.name)
-        if v is None:
-            continue
         lo, hi = s.minimum, s.maximum
+        if lo is None and hi is None:
+            continue
         # half a quantum of slack: a value sent saturated at the bound decodes as raw * scale,
         # which floating point may put a hair beyond it (1638.3 ms as 16383 * 0.1 = 1638.30..02)
         tol = abs(float(s.scale)) / 2
-        if (lo is not None and v < lo - tol) or (hi is not None and v > hi + tol):
-            bad.append(f"{s.name}={v:g} ({lo:g}..{hi:g})")
+        out.append((s.name, -math.inf if lo is None else lo - tol,
+                    math.inf if hi is None else hi + tol, lo, hi))
+    return out
+
+
+def outside(bounds: list[Bound], values: dict[str, float]) -> list[str]:
+    """Signals of ``values`` outside ``bounds`` (:func:`range_bounds`), as 'name=value (min..max)'."""
+    bad = []
+    for name, lo_t, hi_t, lo, hi in bounds:
+        v = values.get(name)
+        if v is not None and (v < lo_t or v > hi_t):
+            bad.append(f"{name}={v:g} ({lo:g}..{hi:g})")
     return bad
+
+
+def out_of_range(message: cantools.database.can.Message, values: dict[str, float]) -> list[str]:
+    """Signals of ``values`` outside the DBC's [minimum, maximum], as 'name=value (min..max)'."""
+    return outside(range_bounds(message), values)

@@ -92,6 +92,9 @@ class ControllerEndpoint:
     def __post_init__(self) -> None:
         self.rx = Receiver(self.codec, PLANT)
         self.session = RateLimited(log, "PLANT life-cycle frame (session)")
+        db = self.codec.db
+        self._run_id, self._info_id = db.frame_id(RUN), db.frame_id(RUN_INFO)
+        self._plant_ids = frozenset(i for i in db.by_id if db.sender(i) == PLANT)
 
     def alive_frame(self, state: str = "ready", stage: int | None = None) -> can.Message:
         return self.codec.alive_frame(state, max(self.closed, 0) if stage is None else stage,
@@ -104,18 +107,17 @@ class ControllerEndpoint:
 
     # ------------------------------------------------------------------ frames in
     def on_frame(self, msg: can.Message) -> list[can.Message]:
-        db = self.codec.db
         mid = msg.arbitration_id
-        if mid == db.frame_id(RUN):
+        if mid == self._run_id:
             self._on_run(msg)
             return []
-        if mid == db.frame_id(RUN_INFO):
+        if mid == self._info_id:
             dec = self.rx.lifecycle(msg)
             if dec is not None:
                 self._info_heard = (dec.stage, int(dec.values["RunStages"]),
                                     float(dec.values["StageTime_ms"]) / 1e3)
             return []
-        if db.sender(mid) != PLANT:
+        if mid not in self._plant_ids:
             return []
         out: list[can.Message] = []
         if self._down_until is not None:
@@ -308,6 +310,7 @@ class PlantEndpoint:
     def __post_init__(self) -> None:
         self.rx = Receiver(self.codec, EMS)
         self.session = RateLimited(log, "EMS life-cycle frame (session)")
+        self._alive_id = self.codec.db.frame_id(ALIVE)
 
     def run_frame(self, state: str, stage: int) -> can.Message:
         return self.codec.run_frame(state, stage, boot=self.boot, realtime=self.realtime,
@@ -339,9 +342,7 @@ class PlantEndpoint:
         return self.diag is not None or (self.command is not None and not self.sends_diag)
 
     def on_frame(self, msg: can.Message) -> None:
-        db = self.codec.db
-        mid = msg.arbitration_id
-        if mid == db.frame_id(ALIVE):
+        if msg.arbitration_id == self._alive_id:
             self._on_alive(msg)
             return
         v = self.rx.check(msg, self.closed)

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import can
 
 from hil.codec import Codec, Decoded
-from hil.dbc import COUNTER_MODULO, crc_ok, out_of_range
+from hil.dbc import COUNTER_MODULO, Bound, crc_ok, outside, range_bounds
 from hil.ratelog import RateLimited
 
 log = logging.getLogger(__name__)
@@ -72,6 +72,9 @@ class Receiver:
     lost: Counter[str] = field(default_factory=Counter)
     detected: Counter[str] = field(default_factory=Counter)   # fault class -> count
     _seq: dict[int, _Seq] = field(default_factory=dict)
+    #: per frame ID, looked up once: the sender's message (name, length, range check), or None
+    #: for a frame this receiver does not take (another sender's, an authenticator, unknown)
+    _msgs: dict[int, tuple[str, int, list[Bound]] | None] = field(default_factory=dict)
     _log: RateLimited = field(init=False, repr=False)
     #: told of every rejected frame (one line of text): the bus log's markers
     on_event: Callable[[str], None] | None = None
@@ -93,17 +96,27 @@ class Receiver:
         self.accepted[m.name] += 1
         return self.codec.decode(msg)
 
+    def _message(self, frame_id: int) -> tuple[str, int, list[Bound]] | None:
+        db = self.codec.db
+        m = db.by_id.get(frame_id)
+        info = None
+        if m is not None and self.sender in m.senders and m.frame_id not in db.auth_ids:
+            info = (m.name, m.length, range_bounds(m))
+        self._msgs[frame_id] = info
+        return info
+
     def check(self, msg: can.Message, closed_stage: int) -> Verdict:
         """Classify ``msg``; ``closed_stage`` is the last stage this receiver has finished."""
-        db = self.codec.db
-        m = db.by_id.get(msg.arbitration_id)
-        if (m is None or self.sender not in m.senders or msg.is_error_frame or msg.is_remote_frame
-                or m.frame_id in db.auth_ids):
+        fid = msg.arbitration_id
+        info = self._msgs[fid] if fid in self._msgs else self._message(fid)
+        if info is None or msg.is_error_frame or msg.is_remote_frame:
             return Verdict("foreign", "", None)
-        name = m.name
+        name, length, bounds = info
         self.received[name] += 1
-        seq = self._seq.setdefault(m.frame_id, _Seq())
-        if len(msg.data) != m.length or not crc_ok(msg.data, m.frame_id):
+        seq = self._seq.get(fid)
+        if seq is None:
+            seq = self._seq[fid] = _Seq()
+        if len(msg.data) != length or not crc_ok(msg.data, fid):
             seq.crc_rejects += 1
             return self._reject("corrupted", name, None, "E2E CRC check failed")
         dec = self.codec.decode(msg)
@@ -124,7 +137,7 @@ class Receiver:
         seq.counter, seq.stage, seq.crc_rejects = dec.counter, dec.stage, 0
         if dec.stage <= closed_stage:
             return self._reject("late", name, dec, f"stage {dec.stage} already closed")
-        bad = out_of_range(m, dec.values)
+        bad = outside(bounds, dec.values)
         if bad:
             return self._reject("out_of_range", name, dec, ", ".join(bad))
         self.accepted[name] += 1
