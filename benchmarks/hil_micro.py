@@ -13,7 +13,11 @@ that the ratios hold even on a loaded machine; the absolute figures do not):
   (:meth:`hil.secoc.SecOC.secure`) against one authenticator per frame (the earlier protocol);
   the receiver's verification of a status set;
 * ``copy.deepcopy`` of a ``can.Message`` (what python-can's ``virtual`` bus does per receiver
-  and frame).
+  and frame);
+* one whole lockstep stage through both endpoints with SecOC and no bus (the plant's status set
+  signed, verified and taken by the controller endpoint, whose node is a stub answering at once;
+  its acknowledgement and its command with diagnostics signed, verified and taken by the plant
+  endpoint): the CAN layer's own CPU per stage, without the transport.
 """
 
 from __future__ import annotations
@@ -89,10 +93,69 @@ def main() -> None:
             rx.accept(w)
 
     rows["SecOC: receiving and verifying a status set"] = per_call_us(verify, n)
+    rows["one lockstep stage through both endpoints and SecOC, no bus"] = endpoints_stage_us(key, n)
     width = max(map(len, rows))
     print(f"load average {os.getloadavg()[0]:.1f}; microseconds per call, {n} calls each")
     for k, v in rows.items():
         print(f"{k:<{width}}  {v:8.1f}")
+
+
+def endpoints_stage_us(key: bytes, n: int) -> float:
+    """Microseconds of one lockstep stage through both endpoints with SecOC and no bus."""
+    from emtmpc.messages import Command, ControllerDiag, DriverDemand, PlantStatus
+    from hil.codec import Codec
+    from hil.dbc import EMS, PLANT
+    from hil.endpoints import ControllerEndpoint, PlantEndpoint
+    from hil.secoc import SecOC
+
+    class StubNode:                      # answers at once: only the CAN layer is timed
+        last_diag: ControllerDiag | None = None
+        realtime = False
+
+        def reset(self) -> None:
+            return None
+
+        def step(self, st: PlantStatus) -> Command:
+            self.last_diag = ControllerDiag(k=st.k, soc_est=0.6, pattern=1, step_time_s=1e-4,
+                                            source="qp")
+            return Command(w_e=200.0, t_e=300.0, source="qp", k=st.k)
+
+    plant = PlantEndpoint(Codec(sender=PLANT), 123, authenticated=True)
+    acks: list = []
+    ctrl = ControllerEndpoint(StubNode(), Codec(sender=EMS), 123,  # type: ignore[arg-type]
+                              send_now=acks.append, authenticated=True)
+    tx_p, tx_c = SecOC(key, PLANT), SecOC(key, EMS)
+
+    def to_plant(frames: list) -> None:
+        for wire in tx_c.secure(frames):
+            for f in tx_p.accept(wire):
+                plant.on_frame(f)
+
+    def to_controller(frames: list) -> None:
+        for wire in tx_p.secure(frames):
+            for f in tx_c.accept(wire):
+                reply = ctrl.on_frame(f)
+                if acks:
+                    to_plant(list(acks))
+                    acks.clear()
+                if reply:
+                    to_plant(reply)
+
+    to_plant([ctrl.alive_frame("ready")])
+    to_controller([plant.run_frame("running", 0)])
+    demand = DriverDemand(v=8.0, a=0.3, force=30e3, p_d=240e3, p_c=40e3, grade_pct=0.5,
+                          resistance_coeff=0.05)
+    k = iter(range(10**9))
+
+    def stage() -> None:
+        i = next(k)
+        to_controller(plant.begin(PlantStatus(k=i, t=float(i), v=8.0, w_e=200.0, w_a=100.0,
+                                              w_b=50.0, i_batt=10.0, v_batt=650.0,
+                                              batt_valid=True, speed_valid=True, demand=demand,
+                                              soc_true=None)))
+        assert plant.finish("none").command is not None
+
+    return per_call_us(stage, n)
 
 
 if __name__ == "__main__":
