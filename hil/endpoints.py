@@ -226,14 +226,21 @@ class ControllerEndpoint:
             self._down_until = k + stop
             return self._give_up(k, hold=False)
         status = self.codec.status_from(self._parts, clock)
-        if self.send_now is not None:    # "working on stage k": a lockstep plant waits longer
-            self.send_now(self.alive_frame("running", k))
+        # the acknowledgement, "working on stage k": a lockstep plant waits longer on it, so it
+        # goes out at once; under the real-time clock it lengthens no wait, so it goes first in
+        # the reply's group (one group, one authenticator and one hand-over less before the step)
+        send_now = self.send_now
+        ack = self.alive_frame("running", k) if send_now is not None else None
+        if send_now is not None and ack is not None and not self.realtime:
+            send_now(ack)
+            ack = None
         command = self.node.step(status)
         diag = self.node.last_diag
         self.closed = k
         self.answered += 1
         self._last_cmd, self._last_diag = command, diag
-        return self._send(self.codec.reply_frames(command, diag if self.sends_diag else None), k)
+        reply = self._send(self.codec.reply_frames(command, diag if self.sends_diag else None), k)
+        return reply if ack is None else [ack, *reply]
 
     def _give_up(self, k: int, *, hold: bool) -> list[can.Message]:
         self.closed = max(self.closed, k)
