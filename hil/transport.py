@@ -387,18 +387,20 @@ def _handler_class() -> type:
                     log.info("websocket closed: %s", exc)
                     break
                 batch: list[can.Message] = []
-                while isinstance(event, can.Message):
-                    batch.append(event)
-                    if len(batch) >= GROUP_MAX:
-                        event = None
-                        break
-                    try:
-                        event = self.recv(0.0)
-                    except WebsocketClosed as exc:
-                        log.info("websocket closed: %s", exc)
-                        closed, event = True, None
-                for m in batch:
-                    self.bus.send(m)
+                try:
+                    while isinstance(event, can.Message):
+                        batch.append(event)
+                        if len(batch) >= GROUP_MAX:
+                            event = None
+                            break
+                        try:
+                            event = self.recv(0.0)
+                        except WebsocketClosed as exc:
+                            log.info("websocket closed: %s", exc)
+                            closed, event = True, None
+                finally:                    # what was received goes on the bus, whatever follows
+                    for m in batch:
+                        self.bus.send(m)
                 if closed:
                     break
                 if event is None:
