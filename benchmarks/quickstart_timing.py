@@ -81,6 +81,17 @@ def _mmss(s: float) -> str:
     return f"{int(s // 60)} min {round(s % 60)} s"
 
 
+def passed_count(text: str) -> int | None:
+    """Tests passed, from pytest's summary line or, where there is none (the project's ``-q``
+    addopts with ``-q`` again prints no summary when all pass), from its progress lines."""
+    m = re.findall(r"(\d+) passed", text)
+    if m:
+        return int(m[-1])
+    marks = "".join(re.sub(r"\s+\[\s*\d+%\]$", "", ln) for ln in text.splitlines()
+                    if re.fullmatch(r"[.sFExX]+\s+\[\s*\d+%\]", ln))
+    return marks.count(".") if marks else None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--source", default=str(ROOT), help="what to clone (default: this checkout)")
@@ -109,8 +120,7 @@ def main(argv: list[str] | None = None) -> int:
                       step("tests", "python -m pytest -q -p no:cacheprovider", clone, env, log)]
         tests = None
         if not args.skip_tests:
-            m = re.findall(r"(\d+) passed", log.read_text())
-            tests = int(m[-1]) if m else None
+            tests = passed_count(log.read_text())
         doc = {"commit": commit, "machine": machine(), "steps": steps, "tests_passed": tests,
                "pip_cache": "the user's (not emptied)",
                "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
