@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -41,21 +40,19 @@ def fill(cycle: str) -> list[list]:
     from emtmpc.context import make_context
     from emtmpc.control.ecms import load_ecms_config
     from emtmpc.control.mpc import load_mpc_config
-    from emtmpc.control.mpc.price import TimeToGoParams
+    from emtmpc.control.mpc.price import TimeToGoParams, cap_grid, stored_cap
 
     ecfg, mcfg = load_ecms_config(), load_mpc_config()
     item = price_cal.cycle_item(make_context(cycle))
     memo: price_cal.Memo = {}
-    caps = [float(c) for c in mcfg.price_gain_cap_values] or [math.inf]
     for g in mcfg.price_gain_values:
         for t in mcfg.price_tau_min_values:
-            for c in caps:
+            for c in cap_grid(mcfg.price_gain_cap_values):
                 for s0 in price_cal.coarse_s0(ecfg):
                     law = TimeToGoParams(round(float(s0), 9), float(g), float(t),
                                          float(mcfg.price_tau_default_s), c)
                     price_cal.cycle_term(item, law, ecfg, memo)
-    # JSON has no infinity: no cap is None (price_cal.preload reads it back)
-    return [[h, s0, g, t, None if math.isinf(c) else c, v] for (h, s0, g, t, c), v in memo.items()]
+    return [[h, s0, g, t, stored_cap(c), v] for (h, s0, g, t, c), v in memo.items()]
 
 
 def run(cycles: list[str], progress=print, memo_in: list[Path] | None = None) -> dict:
@@ -66,7 +63,7 @@ def run(cycles: list[str], progress=print, memo_in: list[Path] | None = None) ->
     from emtmpc.context import make_context
     from emtmpc.control.ecms import ECMSController, ECMSParams, load_ecms_config
     from emtmpc.control.mpc import load_mpc_config
-    from emtmpc.control.mpc.price import TimeToGoECMS
+    from emtmpc.control.mpc.price import TimeToGoECMS, cap_of
     from emtmpc.resources import shipped_names
     from emtmpc.sim.loop import simulate
     from emtmpc.sim.spec import RunSpec
@@ -76,7 +73,7 @@ def run(cycles: list[str], progress=print, memo_in: list[Path] | None = None) ->
     memo: price_cal.Memo = {}
     for f in memo_in or []:
         for h, s0, g, t, c, v in json.loads(Path(f).read_text()):
-            memo[(h, s0, g, t, math.inf if c is None else c)] = v
+            memo[(h, s0, g, t, cap_of(c))] = v
     out: dict = {}
     for name in cycles:
         ctx = pool[name] if name in pool else make_context(name)

@@ -185,23 +185,30 @@ def test_priced_terminal_keeps_the_shape_and_prices_the_present_soc(ctx300):
     assert (v2[2] - 2 * v2[1] + v2[0]) / H2 ** 2 == pytest.approx(curv[1] + 12000.0 * (0.48 - 0.5), rel=1e-3)
 
 
-def test_time_to_go_law_is_its_closed_form():
-    """s_k = clip(s0 + gain (SOC_0 - SOC_k) / max((n - k) dt, tau_min), s_min, s_max), written out,
-    for A-ECMS with the law and for the priced terminal, stage for stage; the run's length
-    unknown: tau_default in place of the time to go. Exact arithmetic on both sides (the same
-    operations), so equality to 1e-12 relative."""
+def _law_pair(law, n, soc0):
+    """A-ECMS with the time-to-go ``law`` and the priced linear terminal with it, both told the
+    run's length ``n`` and reset at ``soc0``; with the ECMS config whose clip both apply."""
     from emtmpc.config import load_vehicle
     from emtmpc.model import EMTModel
 
     m = EMTModel.from_config(load_vehicle())
     ecfg = load_ecms_config()
-    law = TimeToGoParams(s0=2.3, gain=2e4, tau_min_s=50.0, tau_default_s=900.0)
-    n, dt, soc0 = 120, 2.0, 0.5
     ecms = TimeToGoECMS(m, ecfg, law, n_stages=n)
-    term = PricedTerminal(None, ECMSParams(2.3, 0.0, 0.0), m, 1.0, ecms_cfg=ecfg, law=law)
+    term = PricedTerminal(None, ECMSParams(law.s0, 0.0, 0.0), m, 1.0, ecms_cfg=ecfg, law=law)
     term.set_run_length(n)
     ecms.reset(soc0)
     term.reset(soc0)
+    return ecfg, ecms, term
+
+
+def test_time_to_go_law_is_its_closed_form():
+    """s_k = clip(s0 + gain (SOC_0 - SOC_k) / max((n - k) dt, tau_min), s_min, s_max), written out,
+    for A-ECMS with the law and for the priced terminal, stage for stage; the run's length
+    unknown: tau_default in place of the time to go. Exact arithmetic on both sides (the same
+    operations), so equality to 1e-12 relative."""
+    law = TimeToGoParams(s0=2.3, gain=2e4, tau_min_s=50.0, tau_default_s=900.0)
+    n, dt, soc0 = 120, 2.0, 0.5
+    ecfg, ecms, term = _law_pair(law, n, soc0)
     rng = np.random.default_rng(3)
     clipped = 0
     for k in range(n):
@@ -222,18 +229,9 @@ def test_time_to_go_gain_cap_is_its_closed_form():
     stage, for A-ECMS with the law and for the priced terminal. The cap binds once the time to go
     is below gain / c (here 2e4 / 40 = 500 s, i.e. the last 250 of 400 stages at 2 s), so both
     branches run. Same operations on both sides: equality to 1e-12 relative."""
-    from emtmpc.config import load_vehicle
-    from emtmpc.model import EMTModel
-
-    m = EMTModel.from_config(load_vehicle())
-    ecfg = load_ecms_config()
     law = TimeToGoParams(s0=2.3, gain=2e4, tau_min_s=50.0, tau_default_s=900.0, gain_cap=40.0)
     n, dt, soc0 = 400, 2.0, 0.5
-    ecms = TimeToGoECMS(m, ecfg, law, n_stages=n)
-    term = PricedTerminal(None, ECMSParams(2.3, 0.0, 0.0), m, 1.0, ecms_cfg=ecfg, law=law)
-    term.set_run_length(n)
-    ecms.reset(soc0)
-    term.reset(soc0)
+    ecfg, ecms, term = _law_pair(law, n, soc0)
     rng = np.random.default_rng(5)
     capped = 0
     for k in range(n):

@@ -16,7 +16,6 @@ search fields and the code.
 from __future__ import annotations
 
 import logging
-import math
 from collections.abc import Sequence
 from dataclasses import asdict
 from typing import Any
@@ -28,7 +27,7 @@ from emtmpc.calibration.artifact import cached, stages_hash, vehicle_hash
 from emtmpc.calibration.ecms import SOURCES as ECMS_SOURCES
 from emtmpc.calibration.ecms import rollout
 from emtmpc.control.ecms import ECMSConfig
-from emtmpc.control.mpc.price import TimeToGoECMS, TimeToGoParams
+from emtmpc.control.mpc.price import TimeToGoECMS, TimeToGoParams, cap_grid, cap_of, stored_cap
 from emtmpc.control.setup import CalibrationArtifact
 from emtmpc.errors import ConfigError
 
@@ -59,17 +58,7 @@ def preload(vehicle_cfg: Any, cfg: ECMSConfig, entries: Sequence[Sequence[Any]])
     (``gain_cap`` None: no cap)."""
     memo = _memo_for(vehicle_cfg, cfg)
     for h, s0, g, t, c, v in entries:
-        memo[(str(h), float(s0), float(g), float(t), _cap(c))] = float(v)
-
-
-def _cap(c: float | None) -> float:
-    """A gain cap from its stored form (None: no cap)."""
-    return math.inf if c is None else float(c)
-
-
-def _stored_cap(c: float) -> float | None:
-    """A gain cap in its stored form (JSON has no infinity: no cap is None)."""
-    return None if math.isinf(c) else float(c)
+        memo[(str(h), float(s0), float(g), float(t), cap_of(c))] = float(v)
 
 
 def tune_on(ctxs: Sequence[Any], ecms_cfg: ECMSConfig, gains: Sequence[float], tau_mins: Sequence[float],
@@ -90,7 +79,7 @@ def tune_on(ctxs: Sequence[Any], ecms_cfg: ECMSConfig, gains: Sequence[float], t
     def compute() -> dict[str, Any]:
         best = search(ctxs, ecms_cfg, gains, tau_mins, tau_default_s, caps=caps,
                       memo=_memo_for(ctxs[0].vehicle_cfg, ecms_cfg) if memo is None else memo)
-        return {**asdict(best), "gain_cap": _stored_cap(best.gain_cap),
+        return {**asdict(best), "gain_cap": stored_cap(best.gain_cap),
                 "trained_on": ",".join(c.cycle.name for c in ctxs)}
 
     art = cached(KIND, FORMAT, inputs, source_digest(SOURCES), compute, use_cache=use_cache)
@@ -101,8 +90,7 @@ def tune_on(ctxs: Sequence[Any], ecms_cfg: ECMSConfig, gains: Sequence[float], t
 
 
 def params_of(art: CalibrationArtifact) -> TimeToGoParams:
-    return TimeToGoParams(float(art.data["s0"]), float(art.data["gain"]), float(art.data["tau_min_s"]),
-                          float(art.data["tau_default_s"]), _cap(art.data.get("gain_cap")))
+    return TimeToGoParams.from_data(art.data)
 
 
 def coarse_s0(cfg: ECMSConfig) -> np.ndarray:
@@ -143,7 +131,6 @@ def search(ctxs: Sequence[Any], cfg: ECMSConfig, gains: Sequence[float], tau_min
            tau_default_s: float, *, caps: Sequence[float] = (), memo: Memo | None = None) -> TimeToGoParams:
     """A-ECMS's search (:func:`emtmpc.calibration.ecms._search`) over s0 x gain x tau_min x
     gain_cap (``caps`` empty: no cap)."""
-    cap_grid = [float(c) for c in caps] or [math.inf]
     items = [cycle_item(c) for c in ctxs]
     ctrl = TimeToGoECMS(ctxs[0].model, cfg, TimeToGoParams(2.5, 0.0, 1.0, tau_default_s))
     memo = {} if memo is None else memo
@@ -156,7 +143,7 @@ def search(ctxs: Sequence[Any], cfg: ECMSConfig, gains: Sequence[float], tau_min
         return sum(cycle_term(it, law, cfg, memo, ctrl) for it in items) / len(items)
 
     best = min((score(float(s0), g, t, c), float(s0), float(g), float(t), c)
-               for g in gains for t in tau_mins for c in cap_grid for s0 in coarse_s0(cfg))
+               for g in gains for t in tau_mins for c in cap_grid(caps) for s0 in coarse_s0(cfg))
     n_fine = round(cfg.s0_coarse_step / cfg.s0_fine_step)
     _, s0_best, g, t, c = best
     fine = s0_best + cfg.s0_fine_step * np.arange(-n_fine, n_fine + 1)

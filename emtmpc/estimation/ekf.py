@@ -242,6 +242,7 @@ class _KalmanBase:
     """Input handling shared by the EKF and the UKF: hold a missing current, count gaps."""
 
     name = "base"
+    kf: Any          # the filterpy filter each subclass builds in reset()
 
     def __init__(self, battery: Battery, cfg: FilterConfig) -> None:
         self.cfg = cfg
@@ -257,7 +258,8 @@ class _KalmanBase:
 
     @property
     def P(self) -> np.ndarray:
-        raise NotImplementedError
+        """The state covariance (a copy): every filter keeps filterpy's in ``kf.P``."""
+        return self.kf.P.copy()
 
     def _reset_counters(self) -> None:
         self._last_i = 0.0
@@ -333,10 +335,6 @@ class SocEKF(_KalmanBase):
     @property
     def x(self) -> np.ndarray:
         return self.kf.x[:, 0].copy()
-
-    @property
-    def P(self) -> np.ndarray:
-        return self.kf.P.copy()
 
     @property
     def P_prior(self) -> np.ndarray:
@@ -445,10 +443,6 @@ class SocUKF(_KalmanBase):
     @property
     def x(self) -> np.ndarray:
         return np.asarray(self.kf.x, dtype=float).copy()
-
-    @property
-    def P(self) -> np.ndarray:
-        return self.kf.P.copy()
 
     @property
     def P_prior(self) -> np.ndarray:

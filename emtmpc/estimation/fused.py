@@ -186,10 +186,6 @@ class SocFusedEKF(_KalmanBase):
         return self.kf.x[:, 0].copy()
 
     @property
-    def P(self) -> np.ndarray:
-        return self.kf.P.copy()
-
-    @property
     def soc_bias(self) -> float:
         """The estimated bias of the BMS's SOC signal (reading minus true SOC)."""
         return float(self.kf.x[B_SOC, 0])

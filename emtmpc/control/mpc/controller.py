@@ -25,7 +25,6 @@ logged; the controller never raises inside the loop.
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -425,10 +424,7 @@ def make_causal_mpc(setup: ControllerSetup, options: MPCOptions) -> MPCControlle
                 from emtmpc.control.mpc.price import TimeToGoParams
 
                 art = setup.artifact("price-tuning", name)
-                cap = art.data.get("gain_cap")     # None: no cap (JSON has no infinity)
-                law = TimeToGoParams(float(art.data["s0"]), float(art.data["gain"]),
-                                     float(art.data["tau_min_s"]), float(art.data["tau_default_s"]),
-                                     math.inf if cap is None else float(cap))
+                law = TimeToGoParams.from_data(art.data)
                 terminal = PricedTerminal(terminal, ECMSParams(law.s0, 0.0, 0.0), setup.model,
                                           j1_max(setup.vehicle_cfg.objective), level="ecms", law=law)
                 terminal.meta["price"] = {"law": "time-to-go", "s0": law.s0, "gain": law.gain,

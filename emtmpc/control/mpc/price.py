@@ -34,8 +34,9 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -67,6 +68,27 @@ class TimeToGoParams:
     tau_min_s: float          # [s]
     tau_default_s: float = 1500.0
     gain_cap: float = math.inf   # [per unit SOC]: the largest P gain the law reaches
+
+    @classmethod
+    def from_data(cls, data: Mapping[str, Any]) -> TimeToGoParams:
+        """The law of a ``price-tuning`` artifact's data (its ``gain_cap`` in stored form)."""
+        return cls(float(data["s0"]), float(data["gain"]), float(data["tau_min_s"]),
+                   float(data["tau_default_s"]), cap_of(data.get("gain_cap")))
+
+
+def cap_of(stored: float | None) -> float:
+    """A gain cap from its stored form: JSON has no infinity, so no cap is stored as None."""
+    return math.inf if stored is None else float(stored)
+
+
+def stored_cap(cap: float) -> float | None:
+    """A gain cap in its stored form (None: no cap; :func:`cap_of` reads it back)."""
+    return None if math.isinf(cap) else float(cap)
+
+
+def cap_grid(caps: Sequence[float]) -> list[float]:
+    """The gain caps a tuning searches: ``caps``, or no cap where none are given."""
+    return [float(c) for c in caps] or [math.inf]
 
 
 def time_to_go_s(k: int, n_stages: int | None, dt: float, tau_default_s: float) -> float:
