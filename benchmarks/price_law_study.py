@@ -11,7 +11,9 @@ SOC; that is the MPC with the priced terminal at H = 1 without the shape):
 
 * ``pi``: A-ECMS's PI law, tuned as A-ECMS is (:func:`emtmpc.calibration.ecms.tune_on`, its cache);
 * ``ttg``: the time-to-go law s = s0 + gain (SOC_0 - SOC) / max(tau, tau_min)
-  (:func:`emtmpc.calibration.price.search`, the MPC config's gain grids).
+  (:func:`emtmpc.calibration.price.search`, the MPC config's gain grids);
+* ``balance``: the shipped charge-balance law (:func:`emtmpc.calibration.price.tune_balance_on`,
+  its cache: the artifacts the MPC's leave-one-out tuned).
 
 The figure is the SOC-corrected fuel above the fuel DP's (the DP replayed in closed loop, as
 ``emt crossval`` does), in %, with ΔSOC. The rollouts of a cycle are shared by the folds (one
@@ -63,7 +65,7 @@ def run(cycles: list[str], progress=print, memo_in: list[Path] | None = None) ->
     from emtmpc.context import make_context
     from emtmpc.control.ecms import ECMSController, ECMSParams, load_ecms_config
     from emtmpc.control.mpc import load_mpc_config
-    from emtmpc.control.mpc.price import TimeToGoECMS, cap_of
+    from emtmpc.control.mpc.price import BalanceECMS, BalanceParams, TimeToGoECMS, cap_of
     from emtmpc.resources import shipped_names
     from emtmpc.sim.loop import simulate
     from emtmpc.sim.spec import RunSpec
@@ -85,13 +87,18 @@ def run(cycles: list[str], progress=print, memo_in: list[Path] | None = None) ->
         ttg = price_cal.params_of(price_cal.tune_on(train, ecfg, mcfg.price_gain_values,
                                                     mcfg.price_tau_min_values, mcfg.price_tau_default_s,
                                                     caps=mcfg.price_gain_cap_values, memo=memo))
+        bal = BalanceParams.from_data(price_cal.tune_balance_on(
+            train, ecfg, mcfg.price_balance_gain_values, mcfg.price_tau_min_values, mcfg.price_tau_default_s,
+            caps=mcfg.price_balance_cap_values, offset_max=mcfg.price_offset_max).data)
+        bal_params = {"offset": bal.offset, "gain": bal.gain, "tau_min_s": bal.tau_min_s, "gain_cap": bal.gain_cap}
         row: dict = {"dp_fuel_equiv_g": dp, "trained_on": [c.cycle.name for c in train]}
         for label, ctrl in (("pi", ECMSController(ctx.model, ecfg, ECMSParams(pi.s0, pi.kp, pi.ki))),
-                            ("ttg", TimeToGoECMS(ctx.model, ecfg, ttg, n_stages=ctx.stages.n))):
+                            ("ttg", TimeToGoECMS(ctx.model, ecfg, ttg, n_stages=ctx.stages.n)),
+                            ("balance", BalanceECMS(ctx.model, ecfg, bal, n_stages=ctx.stages.n))):
             fuel, soc_f = ecms_cal.rollout(ctrl, ctx.stages, soc0)
             fe = accounting.fuel_equiv_g(fuel, soc0, soc_f, lam)
             row[label] = {"vs_dp_pct": 100.0 * (fe - dp) / dp, "delta_soc": soc_f - soc0,
-                          "params": (ctrl.params.__dict__ if label == "pi" else ttg.__dict__)}
+                          "params": {"pi": ctrl.params.__dict__, "ttg": ttg.__dict__, "balance": bal_params}[label]}
             # charge sustaining from another SOC_0 (the same tuned law; ΔSOC only: the DP's
             # gap there would need the DPs at that SOC_0)
             for other in SOC0_OTHER:
@@ -99,7 +106,8 @@ def run(cycles: list[str], progress=print, memo_in: list[Path] | None = None) ->
                 row[label][f"delta_soc_at_{other}"] = soc_o - other
         out[name] = row
         progress(f"{name:24s} pi {row['pi']['vs_dp_pct']:.3f} % ({row['pi']['delta_soc']:+.4f})  "
-                 f"ttg {row['ttg']['vs_dp_pct']:.3f} % ({row['ttg']['delta_soc']:+.4f})  {ttg}")
+                 f"ttg {row['ttg']['vs_dp_pct']:.3f} % ({row['ttg']['delta_soc']:+.4f})  "
+                 f"balance {row['balance']['vs_dp_pct']:.3f} % ({row['balance']['delta_soc']:+.4f}) {bal_params}")
     return out
 
 
@@ -120,15 +128,16 @@ def main() -> int:
     if a.json:
         print(json.dumps(res, indent=1))
         return 0
-    print("| cycle | A-ECMS (PI) | ΔSOC | ΔSOC from 0.4 / 0.6 | time-to-go law | ΔSOC | ΔSOC from 0.4 / 0.6 |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
+    print("| cycle | A-ECMS (PI) | ΔSOC | ΔSOC from 0.4 / 0.6 | time-to-go law | ΔSOC | ΔSOC from 0.4 / 0.6 "
+          "| charge-balance law | ΔSOC | ΔSOC from 0.4 / 0.6 |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for c, r in res.items():
         cells = []
-        for k in ("pi", "ttg"):
+        for k in ("pi", "ttg", "balance"):
             o = " / ".join(f"{r[k][f'delta_soc_at_{x}']:+.4f}" for x in SOC0_OTHER)
             cells.append(f"{r[k]['vs_dp_pct']:.3f} | {r[k]['delta_soc']:+.4f} | {o}")
         print(f"| {c} | " + " | ".join(cells) + " |")
-    for k in ("pi", "ttg"):
+    for k in ("pi", "ttg", "balance"):
         v = [r[k]["vs_dp_pct"] for r in res.values()]
         print(f"{k}: mean {sum(v) / len(v):.3f} %, worst {max(v):.3f} %")
     return 0

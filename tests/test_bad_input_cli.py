@@ -59,6 +59,22 @@ def test_spec_mpc_value_names_the_spec_file_key_value_and_limit(tmp_path):
               absent=("site-packages", "configs/controllers", "overrides {"))
 
 
+def test_spec_mpc_list_value_is_checked_by_the_mpc_config_bounds(tmp_path):
+    # a list-valued MPC key (the price search's grids) reaches MPCConfig, whose bound speaks
+    spec = _spec(tmp_path, 'strategy = "mpc"\n[mpc]\nprice_gain_cap_values = [50.0, 0.0]\n')
+    _one_line(["simulate", "--spec", str(spec)], tmp_path, str(spec), "'mpc.price_gain_cap_values.1'",
+              "gt 0", absent=("valid number",))
+
+
+def test_spec_mpc_list_value_is_accepted_and_reaches_the_config():
+    from emtmpc.control import strategy
+    from emtmpc.sim.spec import spec_from_dict
+
+    spec = spec_from_dict({"strategy": "mpc", "mpc": {"price_gain_values": [3000.0]}})
+    cfg = strategy("mpc").options_from_spec(spec).mpc_config()
+    assert cfg.price_gain_values == [3000.0]       # the shipped file has three gains
+
+
 def test_spec_typo_names_only_the_key_the_user_set(tmp_path):
     spec = _spec(tmp_path, 'strategy = "mpc"\n[mpc]\nhorizn = 5\n')
     line = _one_line(["compare", "--spec", str(spec), "--strategies", "mpc"], tmp_path, str(spec),
@@ -82,6 +98,15 @@ def test_spec_vehicle_override_cross_field_check(tmp_path):
     spec = _spec(tmp_path, 'strategy = "rule"\n[vehicle_overrides]\n"battery.soc0" = 0.95\n')
     _one_line(["simulate", "--spec", str(spec)], tmp_path, str(spec),
               "'vehicle_overrides.battery.soc0'", "0.95", "soc_max", absent=("heavy_tracked.toml",))
+
+
+def test_spec_vehicle_override_list_reaches_the_vehicle_check(tmp_path):
+    # a list-valued vehicle key is accepted by the spec and checked by the vehicle config
+    spec = _spec(tmp_path, 'strategy = "rule"\n[vehicle_overrides]\n'
+                           '"engine.full_load_torque_nm" = [1700.0, 2300.0]\n')
+    _one_line(["simulate", "--spec", str(spec)], tmp_path, str(spec),
+              "'vehicle_overrides.engine.full_load_torque_nm'", "2 points", "10",
+              absent=("valid number",))
 
 
 def test_spec_dp_setting(tmp_path):

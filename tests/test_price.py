@@ -18,7 +18,16 @@ from emtmpc.context import make_context
 from emtmpc.control.base import Observation
 from emtmpc.control.ecms import ECMSController, ECMSParams, load_ecms_config
 from emtmpc.control.mpc import MPCController, OracleTerminal, load_mpc_config
-from emtmpc.control.mpc.price import PricedTerminal, TimeToGoECMS, TimeToGoParams
+from emtmpc.control.mpc.price import (
+    BalanceECMS,
+    BalanceParams,
+    ChargeBalance,
+    PricedTerminal,
+    TimeToGoECMS,
+    TimeToGoParams,
+    price_curve,
+    price_grid,
+)
 from emtmpc.control.mpc.qp import cvxpy_problem, set_cvxpy_params
 from emtmpc.control.preview import PerfectPreview
 from emtmpc.cycles import Cycle
@@ -99,7 +108,7 @@ def _ecms_cost(ctrl: ECMSController, r, d: int, soc: float, dt: float) -> float:
                  + ctrl.cfg.shortfall_penalty_g_per_kj / 1e3 * r.shortfall[0, d])
 
 
-@pytest.mark.parametrize("law", ["pi", "time-to-go"])
+@pytest.mark.parametrize("law", ["pi", "time-to-go", "balance"])
 def test_a_ecms_is_the_mpc_with_one_step_and_a_priced_linear_terminal(ctx300, law):
     """Closed loop, both controllers fed the same SOC (the one A-ECMS's decisions lead to),
     300 stages of the reference cycle with SOC feedback active (kp, ki nonzero; or the
@@ -112,10 +121,20 @@ def test_a_ecms_is_the_mpc_with_one_step_and_a_priced_linear_terminal(ctx300, la
     if law == "pi":
         ecms = ECMSController(ctx300.model, ecfg, params)
         term = PricedTerminal(None, params, ctx300.model, jm, ecms_cfg=ecfg)
-    else:
+    elif law == "time-to-go":
         ttg = TimeToGoParams(s0=2.4, gain=3e4, tau_min_s=60.0)
         ecms = TimeToGoECMS(ctx300.model, ecfg, ttg, n_stages=ctx300.stages.n)
         term = PricedTerminal(None, ECMSParams(2.4, 0.0, 0.0), ctx300.model, jm, ecms_cfg=ecfg, law=ttg)
+    else:
+        # the charge-balance law with a made-up training rate (linear in the price, zero at
+        # 2.45): D_past comes from each controller's own stage (A-ECMS's grid, the MPC's stage-0
+        # points), so the two agree only if both minimise the same costs at every price
+        prices = price_grid(ecfg.s_min, ecfg.s_max)
+        rate = tuple(3e-4 * (prices - 2.45))
+        bal = BalanceParams(offset=-0.03, gain=1e4, tau_min_s=60.0, rate=rate, price_lo=float(prices[0]),
+                            gain_cap=40.0)
+        ecms = BalanceECMS(ctx300.model, ecfg, bal, n_stages=ctx300.stages.n)
+        term = PricedTerminal(None, ECMSParams(2.4, 0.0, 0.0), ctx300.model, jm, ecms_cfg=ecfg, law=bal)
     # A-ECMS's grid and shortfall price (100 g/kJ = 100/J1max V-units per kJ); reg tiny so the
     # QP's strict-convexity terms (reg z^2 / 2 on the SOC, reg on the fills) cannot break a
     # near-tie the other way
@@ -137,7 +156,9 @@ def test_a_ecms_is_the_mpc_with_one_step_and_a_priced_linear_terminal(ctx300, la
         cmd = mpc.step(obs, prev.get(k))
         d, r = ecms.decide(float(st.v[k]), float(st.force[k]), float(st.p_c[k]), soc, dt)
         assert cmd.source == "qp"
-        assert term.s == ecms.s                     # the same price law, the same arithmetic
+        # the same price law, the same arithmetic (the balance law's D_past sums each side's
+        # own stage curve: its costs are scaled differently, hence a relative tolerance)
+        assert term.s == pytest.approx(ecms.s, rel=1e-12 if law != "balance" else 1e-9)
         prices.append(term.s)
         dm = int(np.flatnonzero((ecms.grid.w_e == cmd.w_e) & (ecms.grid.t_e == cmd.t_e))[0])
         if dm == d:
@@ -252,16 +273,21 @@ def test_the_price_is_tuned_on_the_shapes_training_set(tmp_path):
     from emtmpc.control.mpc import CausalTerminal
     from emtmpc.control.mpc.controller import MPCOptions
     from emtmpc.control.rule import load_rule_config
-    from emtmpc.control.setup import CostToGoNeed, ECMSTuningNeed, PriceTuningNeed
+    from emtmpc.control.setup import BalanceTuningNeed, CostToGoNeed, ECMSTuningNeed, PriceTuningNeed
 
     setup = setup_from_context(make_context("reference"), load_rule_config(), objective="fuel")
     train = ("hwfet_tracked", "us06_tracked")
-    shape, price = MPCOptions(train=train).needs(setup)         # the shipped time-to-go law
-    assert isinstance(shape, CostToGoNeed) and isinstance(price, PriceTuningNeed)
+    shape, price = MPCOptions(train=train).needs(setup)         # the shipped charge-balance law
+    assert isinstance(shape, CostToGoNeed) and isinstance(price, BalanceTuningNeed)
     assert shape.train == train and price.train == train
     from emtmpc.control.mpc import load_mpc_config
 
-    caps = tuple(load_mpc_config().price_gain_cap_values)
+    cfg = load_mpc_config()
+    assert price.gains == tuple(cfg.price_balance_gain_values)     # the config's grids reach the tuner
+    assert price.caps == tuple(cfg.price_balance_cap_values) and price.offset_max == cfg.price_offset_max
+    _, price = MPCOptions(train=train, overrides={"price_law": "time-to-go"}).needs(setup)
+    assert isinstance(price, PriceTuningNeed) and price.train == train
+    caps = tuple(cfg.price_gain_cap_values)
     assert caps and price.caps == caps                        # the config's cap grid reaches the tuner
     _, price = MPCOptions(train=train, overrides={"price_law": "pi"}).needs(setup)
     assert isinstance(price, ECMSTuningNeed) and price.train == train
@@ -291,3 +317,42 @@ def test_a_prebuilt_strategy_prepares_no_calibration(monkeypatch):
     assert node.strategy is ecms
     with pytest.raises(AssertionError):     # the monkeypatch acts on the spec's own path
         build_controller_node(RunSpec(cycle="reference", strategy="ecms", objective="fuel"), ctx)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_price_curve_is_the_brute_force_argmin(seed):
+    """The charge-balance law's stage curve (a lower-hull walk) against the brute-force argmin
+    over every point at every price: the same minimum (to 1e-12), on random point sets with
+    repeated SOC increments (ties in x) and with a single point."""
+    rng = np.random.default_rng(seed)
+    prices = price_grid(1.0, 5.0)
+    for n in (1, 2, 7, 60, 400):
+        x = np.round(rng.normal(size=n), 1 if seed % 2 else 6)        # seed 1, 3: many equal x
+        cost = rng.normal(size=n)
+        k = float(rng.uniform(0.1, 3.0))
+        got = price_curve(x, cost, k, prices)
+        brute = (cost[:, None] - prices[None, :] * k * x[:, None]).min(axis=0)
+        at_got = np.array([cost[x == g].min() - p * k * g for g, p in zip(got, prices, strict=True)])
+        assert np.all(np.isin(got, x))
+        np.testing.assert_allclose(at_got, brute, rtol=0, atol=1e-12)
+        assert np.all(np.diff(got) >= 0)      # a dearer charge never charges less
+
+
+def test_charge_balance_price_is_its_closed_form():
+    """With a training rate linear in the price, r(p) = a (p - p0), and a past whose D_past is
+    linear too, D(p) = b (p - p1), lambda is the root of b (p - p1) + tau a (p - p0), i.e.
+    (b p1 + tau a p0) / (b + tau a) (exact on the grid's linear interpolation); and s adds the
+    offset and the residual's gain, min(g / max(tau, tau_min), cap) (SOC_0 + D(lambda) - SOC)."""
+    prices = price_grid(1.0, 5.0)
+    a, p0, b, p1 = 2e-4, 2.45, 0.03, 2.7
+    law = BalanceParams(offset=0.05, gain=5000.0, tau_min_s=100.0, rate=tuple(a * (prices - p0)),
+                        price_lo=1.0, gain_cap=30.0)
+    cb = ChargeBalance(law, 1.0, 5.0)
+    cb.reset(0.5)
+    assert cb.balance_price(600.0) == pytest.approx(p0, abs=1e-12)      # no past: the training price
+    cb.d_past[:] = b * (prices - p1)
+    for tau, soc in ((600.0, 0.48), (50.0, 0.52), (3000.0, 0.5)):
+        lam = (b * p1 + tau * a * p0) / (b + tau * a)
+        assert cb.balance_price(tau) == pytest.approx(lam, abs=1e-9)
+        want = lam + 0.05 + min(5000.0 / max(tau, 100.0), 30.0) * (0.5 + b * (lam - p1) - soc)
+        assert cb.factor(soc, tau) == pytest.approx(min(max(want, 1.0), 5.0), abs=1e-9)

@@ -23,6 +23,7 @@ from typing import Any
 
 from emtmpc.calibration.artifact import overlaps, stages_hash
 from emtmpc.control.setup import (
+    BalanceTuningNeed,
     CalibrationArtifact,
     ControllerSetup,
     CostToGoNeed,
@@ -72,6 +73,13 @@ def prepare(setup: ControllerSetup, needs: Iterable[Need], ctx: Any, *, oracle: 
             ctxs = training_contexts(setup, ctx.stages, need.train, what=what)
             arts[need.kind] = tune_price_on(ctxs, need.config, need.gains, need.tau_mins, need.tau_default_s,
                                             caps=need.caps)
+        elif isinstance(need, BalanceTuningNeed):
+            from emtmpc.calibration.price import tune_balance_on
+            from emtmpc.calibration.training import training_contexts
+
+            ctxs = training_contexts(setup, ctx.stages, need.train, what=what)
+            arts[need.kind] = tune_balance_on(ctxs, need.config, need.gains, need.tau_mins, need.tau_default_s,
+                                              caps=need.caps, offset_max=need.offset_max)
         elif isinstance(need, CostToGoNeed):
             arts[need.kind] = _costtogo(setup, need, ctx, what, progress)
         elif isinstance(need, OracleDPNeed):

@@ -11,6 +11,12 @@ grid, then refined around the best. Only the gain grid differs: ``gain x tau_min
 no cap values: no cap) in place of ``kp x ki``.
 Deterministic. The artifact is keyed by the training cycles' content, the vehicle, both configs'
 search fields and the code.
+
+The charge-balance law (:class:`emtmpc.control.mpc.price.BalanceParams`, kind
+``balance-tuning``) is tuned the same way: the same criterion and rollout, its offset on
+-offset_max..offset_max by A-ECMS's coarse s0 step for every (gain, tau_min, gain_cap) of the MPC
+config's grids, then refined by the fine step. Its training SOC rate r(p) is computed from the
+same training cycles (:func:`training_rate`), so the held-out cycle never enters it.
 """
 
 from __future__ import annotations
@@ -27,7 +33,18 @@ from emtmpc.calibration.artifact import cached, stages_hash, vehicle_hash
 from emtmpc.calibration.ecms import SOURCES as ECMS_SOURCES
 from emtmpc.calibration.ecms import rollout
 from emtmpc.control.ecms import ECMSConfig
-from emtmpc.control.mpc.price import TimeToGoECMS, TimeToGoParams, cap_grid, cap_of, stored_cap
+from emtmpc.control.mpc.price import (
+    BalanceECMS,
+    BalanceParams,
+    TimeToGoECMS,
+    TimeToGoParams,
+    cap_grid,
+    cap_of,
+    price_curve,
+    price_grid,
+    stage_points,
+    stored_cap,
+)
 from emtmpc.control.setup import CalibrationArtifact
 from emtmpc.errors import ConfigError
 
@@ -152,3 +169,115 @@ def search(ctxs: Sequence[Any], cfg: ECMSConfig, gains: Sequence[float], tau_min
     _, s0, g, t, c = best
     log.info("price search: %d candidates, best score %.5f", n_eval, best[0])
     return TimeToGoParams(round(float(s0), 9), float(g), float(t), float(tau_default_s), c)
+
+
+# ---------------------------------------------------------------------- the charge-balance law
+BALANCE_KIND = "balance-tuning"
+BALANCE_FORMAT = "emtmpc-balance-tuning/1"
+
+
+def training_rate(ctxs: Sequence[Any], cfg: ECMSConfig, prices: np.ndarray) -> np.ndarray:
+    """r(p): the SOC rate [1/s] of the training cycles at each constant price p, i.e. every
+    stage's decision grid minimised at p (A-ECMS's minimisation, its feasible set) at the
+    cycle's SOC_0, summed over the stages and divided by their total time."""
+    total = np.zeros(prices.size)
+    time_s = 0.0
+    for c in ctxs:
+        ctrl = BalanceECMS(c.model, cfg, BalanceParams(0.0, 0.0, 1.0, (0.0,) * prices.size, float(prices[0])))
+        soc = float(c.model.battery.soc0)
+        st = c.stages
+        dt = float(st.dt)
+        for k in range(st.n):
+            r = ctrl.grid(np.array([float(st.v[k])]), np.array([float(st.force[k])]),
+                          np.array([float(st.p_c[k])]), soc, dt)
+            x, cost, kk = stage_points(ctrl, r, soc, dt)
+            total += price_curve(x, cost, kk, prices)
+        time_s += st.n * dt
+    return total / time_s
+
+
+def offsets(cfg: ECMSConfig, offset_max: float) -> np.ndarray:
+    """The balance law's coarse offset grid: -offset_max..offset_max by A-ECMS's coarse s0 step."""
+    n = round(offset_max / cfg.s0_coarse_step)
+    return np.round(cfg.s0_coarse_step * np.arange(-n, n + 1), 9)
+
+
+def search_balance(ctxs: Sequence[Any], cfg: ECMSConfig, gains: Sequence[float], tau_mins: Sequence[float],
+                   tau_default_s: float, *, caps: Sequence[float] = (), offset_max: float = 0.3,
+                   progress: Any = None) -> BalanceParams:
+    """A-ECMS's search (criterion, rollout, coarse then fine step) for the charge-balance law:
+    the offset on its coarse grid for every (gain, tau_min, gain_cap), then refined around the
+    best; the training rate r(p) from the same cycles."""
+    from emtmpc.calibration import accounting
+
+    prices = price_grid(cfg.s_min, cfg.s_max)
+    rate = tuple(float(v) for v in training_rate(ctxs, cfg, prices))
+    items = [cycle_item(c) for c in ctxs]
+    base = BalanceParams(0.0, 0.0, 1.0, rate, float(prices[0]), tau_default_s=float(tau_default_s))
+    ctrl = BalanceECMS(ctxs[0].model, cfg, base)
+    memo: dict[tuple[float, float, float, float], float] = {}
+    coarse = offsets(cfg, offset_max)
+    n_fine = round(cfg.s0_coarse_step / cfg.s0_fine_step)
+    n_total = len(coarse) * len(gains) * len(tau_mins) * len(cap_grid(caps)) + 2 * n_fine
+    if progress is None:
+        from emtmpc import progress as ambient
+
+        update = ambient.task(f"charge-balance price tuning on {len(ctxs)} cycles [candidates]", n_total)
+    else:
+        update = progress
+
+    def score(off: float, gain: float, tau_min: float, cap: float) -> float:
+        key = (round(float(off), 9), float(gain), float(tau_min), float(cap))
+        if key not in memo:
+            law = BalanceParams(key[0], key[1], key[2], rate, float(prices[0]), tau_default_s=float(tau_default_s),
+                                gain_cap=key[3])
+            total = 0.0
+            for c, _, lam, floor in items:
+                ctrl.law = law
+                ctrl.set_run_length(c.stages.n)
+                ctrl.model = c.model
+                soc0 = float(c.model.battery.soc0)
+                fuel, soc_f = rollout(ctrl, c.stages, soc0)
+                excess = max(abs(soc_f - soc0) - cfg.sustain_window, 0.0)
+                total += (accounting.fuel_equiv_g(fuel, soc0, soc_f, lam) / floor
+                          + cfg.sustain_penalty_per_soc * excess)
+            memo[key] = total / len(items)
+            update(min(len(memo), n_total), n_total)
+        return memo[key]
+
+    best = min((score(o, g, t, c), float(o), float(g), float(t), c)
+               for g in gains for t in tau_mins for c in cap_grid(caps) for o in coarse)
+    _, o_best, g, t, c = best
+    fine = o_best + cfg.s0_fine_step * np.arange(-n_fine, n_fine + 1)
+    best = min([best] + [(score(float(o), g, t, c), float(o), g, t, c) for o in fine])
+    update(n_total, n_total)
+    _, o, g, t, c = best
+    log.info("charge-balance search: %d candidates, best score %.5f", len(memo), best[0])
+    return BalanceParams(round(float(o), 9), float(g), float(t), rate, float(prices[0]),
+                         tau_default_s=float(tau_default_s), gain_cap=c)
+
+
+def tune_balance_on(ctxs: Sequence[Any], ecms_cfg: ECMSConfig, gains: Sequence[float], tau_mins: Sequence[float],
+                    tau_default_s: float, *, caps: Sequence[float] = (), offset_max: float = 0.3,
+                    use_cache: bool = True) -> CalibrationArtifact:
+    """The charge-balance law's tuning artifact (kind ``balance-tuning``) of the training contexts."""
+    if not ctxs:
+        raise ConfigError("price tuning needs at least one training cycle")
+    if not gains or not tau_mins:
+        raise ConfigError("price tuning: price_gain_values and price_tau_min_values need a value each")
+    inputs = {"vehicle": vehicle_hash(ctxs[0].vehicle_cfg), "train": [stages_hash(c.stages) for c in ctxs],
+              "ecms": ecms_cfg.model_dump(), "gains": [float(g) for g in gains],
+              "tau_mins": [float(t) for t in tau_mins], "tau_default_s": float(tau_default_s),
+              "caps": [float(c) for c in caps], "offset_max": float(offset_max)}
+
+    def compute() -> dict[str, Any]:
+        best = search_balance(ctxs, ecms_cfg, gains, tau_mins, tau_default_s, caps=caps, offset_max=offset_max)
+        return {"offset": best.offset, "gain": best.gain, "tau_min_s": best.tau_min_s, "rate": list(best.rate),
+                "price_lo": best.price_lo, "price_step": best.price_step, "tau_default_s": best.tau_default_s,
+                "gain_cap": stored_cap(best.gain_cap), "trained_on": ",".join(c.cycle.name for c in ctxs)}
+
+    art = cached(BALANCE_KIND, BALANCE_FORMAT, inputs, source_digest(SOURCES), compute, use_cache=use_cache)
+    log.info("charge-balance price tuned on %s: offset %+.3f, gain %.0f, tau_min %.0f s, gain cap %s",
+             art.data["trained_on"], art.data["offset"], art.data["gain"], art.data["tau_min_s"],
+             art.data.get("gain_cap"))
+    return art

@@ -132,6 +132,24 @@ class PriceTuningNeed:
 
 
 @dataclass(frozen=True)
+class BalanceTuningNeed:
+    """The charge-balance price law's (offset, gain, tau_min, gain_cap) and training SOC rate
+    r(p) for the MPC's priced terminal (:class:`emtmpc.control.mpc.price.BalanceParams`), tuned on
+    ``train`` (None: the shipped cycles that are not the cycle under test) by A-ECMS's tuner and
+    criterion (``config``) over ``gains`` x ``tau_mins`` x ``caps`` and offsets up to
+    ``offset_max``."""
+
+    config: Any
+    gains: tuple[float, ...]
+    tau_mins: tuple[float, ...]
+    tau_default_s: float
+    caps: tuple[float, ...] = ()
+    offset_max: float = 0.3
+    train: tuple[str, ...] | None = None
+    kind: str = "balance-tuning"
+
+
+@dataclass(frozen=True)
 class CostToGoNeed:
     """The causal per-pattern cost-to-go, fitted from the DPs of ``train`` (None: the shipped
     cycles that are not the cycle under test), or loaded from an exported ``file``."""
@@ -152,7 +170,7 @@ class OracleDPNeed:
     kind: str = "oracle-dp"
 
 
-Need = ECMSTuningNeed | PriceTuningNeed | CostToGoNeed | OracleDPNeed
+Need = ECMSTuningNeed | PriceTuningNeed | BalanceTuningNeed | CostToGoNeed | OracleDPNeed
 
 
 # ---------------------------------------------------------------------- oracle, setup

@@ -80,8 +80,9 @@ class RunSpec(_Frozen):
 
     cycle: str = "reference"
     vehicle: str = "heavy_tracked"
-    #: dotted vehicle-config keys to replace, e.g. {"battery.capacity_ah": 300}
-    vehicle_overrides: dict[str, float | int | bool | str] = Field(default_factory=dict)
+    #: dotted vehicle-config keys to replace, e.g. {"battery.capacity_ah": 300}; a list for the
+    #: list-valued keys (``engine.full_load_torque_nm``)
+    vehicle_overrides: dict[str, float | int | bool | str | list[float | int | str]] = Field(default_factory=dict)
     ahp: str = "paper"
     #: explicit weights per pattern instead of the preset's, e.g. {"low": [0.5, 0.3, 0.2], ...}
     ahp_weights: dict[Literal["low", "medium", "high"], Weights3] | None = None
@@ -101,7 +102,8 @@ class RunSpec(_Frozen):
     soc0_guess: Annotated[float, Field(ge=0, le=1)] | None = None    # estimator's initial SOC
     rule_config: str = "rule"     # thresholds of the rule strategy and of the one fallback
     mpc_config: str = "mpc"
-    mpc: dict[str, float | int | bool | str] = Field(default_factory=dict)  # MPCConfig overrides
+    #: MPCConfig overrides; a list for the list-valued keys (``price_gain_values = [3000.0]``)
+    mpc: dict[str, float | int | bool | str | list[float | int | str]] = Field(default_factory=dict)
     dp: dict[str, float | int | str] = Field(default_factory=dict)   # DPSettings overrides
     causal: str = ""              # an exported causal cost-to-go (emt dp --export-causal)
     name: str = ""                # the run's label (default: the strategy)
@@ -162,6 +164,8 @@ class RunSpec(_Frozen):
     @model_validator(mode="after")
     def _check(self) -> RunSpec:
         h = self.mpc.get("horizon")
+        if isinstance(h, list):     # a list where a number belongs: MPCConfig names the key
+            raise ValueError(f"mpc.horizon = {h}: need one whole number of stages, not a list")
         if h is not None and self.horizon is not None and int(h) != self.horizon:
             raise ValueError(f"horizon={self.horizon} and mpc.horizon={h} disagree; give one")
         truth = self.plant.truth
@@ -177,7 +181,8 @@ class RunSpec(_Frozen):
     def effective_horizon(self) -> int:
         if self.horizon is not None:
             return self.horizon
-        return int(self.mpc.get("horizon", 20))
+        h = self.mpc.get("horizon", 20)
+        return int(h) if not isinstance(h, list) else 20     # a list is refused by _check
 
     @property
     def label(self) -> str:

@@ -41,6 +41,7 @@ from emtmpc.control.mpc.convexify import Convexifier, Objective, QPData, Stage0P
 from emtmpc.control.mpc.qp import QPLayout
 from emtmpc.control.mpc.qpsolve import ChainBackend, QPOutcome, QPStage
 from emtmpc.control.setup import (
+    BalanceTuningNeed,
     ControllerSetup,
     CostToGoNeed,
     ECMSTuningNeed,
@@ -116,8 +117,14 @@ class MPCConfig(_Frozen):
     causal_file: str = ""
     blend_weights: bool = False
     fit_exclude_end_s: Annotated[float, Field(ge=0, le=100_000)] = 300.0
-    #: the priced terminal's price law: A-ECMS's PI law, or the time-to-go law (price.py)
-    price_law: Literal["pi", "time-to-go"] = "pi"
+    #: the priced terminal's price law: A-ECMS's PI law, the time-to-go law or the
+    #: charge-balance law (price.py)
+    price_law: Literal["pi", "time-to-go", "balance"] = "pi"
+    #: the charge-balance law's residual gains and largest offset to search
+    price_balance_gain_values: list[Annotated[float, Field(ge=0, le=1e9)]] = [3e3, 1e4, 3e4]  # noqa: RUF012 -- pydantic copies defaults
+    price_offset_max: Annotated[float, Field(ge=0, le=2)] = 0.3
+    #: the charge-balance law's gain caps to search (per unit SOC; empty: no cap)
+    price_balance_cap_values: list[Annotated[float, Field(gt=0, le=1e6)]] = [25.0]  # noqa: RUF012 -- pydantic copies defaults
     price_gain_values: list[Annotated[float, Field(ge=0, le=1e9)]] = [1e4, 3e4]  # noqa: RUF012 -- pydantic copies defaults
     price_tau_min_values: list[Annotated[float, Field(gt=0, le=1e6)]] = [120.0]  # noqa: RUF012 -- pydantic copies defaults
     price_tau_default_s: Annotated[float, Field(gt=0, le=1e6)] = 1500.0
@@ -194,6 +201,9 @@ class MPCController:
         backend = stage.backend
         self._chain: ChainQP | None = (backend.solver if cfg.command == "exact"
                                        and isinstance(backend, ChainBackend) else None)
+        #: the terminal learns from each step's stage-0 decisions (the charge-balance price)
+        self._observe = (getattr(self.terminal, "observe_stage", None)
+                         if getattr(self.terminal, "observes", False) else None)
         if cfg.command == "exact" and self._chain is None:
             log.info("command = exact needs the chain solver's cost-to-go; solver %s: nearest "
                      "hull vertex", cfg.solver)
@@ -287,8 +297,11 @@ class MPCController:
                                   int(preview.pattern[min(self.layout.H, preview.horizon) - 1]))
         data = self.build_qp(obs.k, float(obs.soc), preview)
         pts = None
-        if self._chain is not None:
+        if self._chain is not None or self._observe is not None:
             pts = self._stage0_points(preview, float(obs.soc))
+        if self._observe is not None and pts is not None:     # the charge-balance law's D_past
+            self._observe(pts.dsoc_permille, pts.cost, float(obs.soc))
+        if self._chain is not None and pts is not None:
             self._chain.cmd_range = ((float(pts.dsoc_permille.min()), float(pts.dsoc_permille.max()))
                                      if pts.decision.size else None)
         t1 = time.perf_counter()
@@ -327,7 +340,7 @@ class MPCOptions(_Frozen):
     exported causal cost-to-go ``causal_file`` (RunSpec's ``causal``); ``name``."""
 
     config: str = "mpc"
-    overrides: dict[str, float | int | bool | str] = {}  # noqa: RUF012 -- pydantic copies defaults
+    overrides: dict[str, float | int | bool | str | list[float | int | str]] = {}  # noqa: RUF012 -- pydantic copies defaults
     causal_file: str = ""
     #: the training cycles (names or paths) of the cost-to-go's shape AND of the price's A-ECMS
     #: tuning; None: the shipped cycles that do not overlap the cycle under test, or, with a
@@ -361,6 +374,13 @@ class MPCOptions(_Frozen):
                 # time-to-go law's by the same tuner, on the shape's training set: the price
                 # never learns from a cycle the shape did not
                 train = self.train if file == "" else _file_train(file, self.train)
+                if cfg.price_law == "balance":
+                    return (shape, BalanceTuningNeed(config=load_ecms_config(),
+                                                     gains=tuple(cfg.price_balance_gain_values),
+                                                     tau_mins=tuple(cfg.price_tau_min_values),
+                                                     tau_default_s=cfg.price_tau_default_s,
+                                                     caps=tuple(cfg.price_balance_cap_values),
+                                                     offset_max=cfg.price_offset_max, train=train))
                 if cfg.price_law == "time-to-go":
                     return (shape, PriceTuningNeed(config=load_ecms_config(),
                                                    gains=tuple(cfg.price_gain_values),
@@ -420,7 +440,16 @@ def make_causal_mpc(setup: ControllerSetup, options: MPCOptions) -> MPCControlle
             from emtmpc.control.mpc.price import PricedTerminal
             from emtmpc.objectives import j1_max
 
-            if cfg.price_law == "time-to-go":
+            if cfg.price_law == "balance":
+                from emtmpc.control.mpc.price import BalanceParams
+
+                art = setup.artifact("balance-tuning", name)
+                blaw = BalanceParams.from_data(art.data)
+                terminal = PricedTerminal(terminal, ECMSParams(float(blaw.prices[0]), 0.0, 0.0), setup.model,
+                                          j1_max(setup.vehicle_cfg.objective), level="ecms", law=blaw)
+                terminal.meta["price"] = {"law": "balance", "offset": blaw.offset, "gain": blaw.gain,
+                                          "tau_min_s": blaw.tau_min_s, "gain_cap": art.data.get("gain_cap")}
+            elif cfg.price_law == "time-to-go":
                 from emtmpc.control.mpc.price import TimeToGoParams
 
                 art = setup.artifact("price-tuning", name)

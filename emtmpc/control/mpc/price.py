@@ -28,6 +28,13 @@ the same tuner, search, training set and cache as A-ECMS's; the MPC factory
 (:func:`~emtmpc.control.mpc.controller.make_causal_mpc`) builds the terminal from it and the
 ``causal-costtogo`` artifact (the shape). (``level="shape"`` — the shape's own level plus a PI
 tuned with the MPC — is the measured alternative, ``benchmarks/mpc_price_search.py``.)
+
+Two laws replace the PI law's s(t) (``price_law`` in the MPC config): the time-to-go law
+(:class:`TimeToGoParams`) and the shipped charge-balance law (:class:`BalanceParams`), whose
+base price is the constant price that balances charge over the run's past stages plus its
+expected future, and whose SOC feedback acts only on what that constant price does not explain.
+Each has its A-ECMS twin (:class:`TimeToGoECMS`, :class:`BalanceECMS`), the MPC at H = 1 without
+the shape, which is what :mod:`emtmpc.calibration.price` tunes it with.
 """
 
 from __future__ import annotations
@@ -39,8 +46,9 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numba import njit
 
-from emtmpc.control.ecms import ECMSConfig, ECMSController, ECMSParams, load_ecms_config
+from emtmpc.control.ecms import _RELAXED, ECMSConfig, ECMSController, ECMSParams, load_ecms_config
 from emtmpc.model.emt import EMTModel
 
 if TYPE_CHECKING:
@@ -135,6 +143,205 @@ class TimeToGoECMS(ECMSController):
         return self.s
 
 
+# ---------------------------------------------------------------------- the charge-balance law
+#: the price grid's step of the charge-balance law: A-ECMS's fine s0 step (0.02), on [s_min, s_max]
+PRICE_STEP = 0.02
+
+
+def price_grid(lo: float, hi: float, step: float = PRICE_STEP) -> np.ndarray:
+    """The prices the charge-balance law evaluates, lo..hi by ``step`` (rounded: 2.42, not
+    2.4200000000000004)."""
+    n = round((hi - lo) / step) + 1
+    return np.round(lo + step * np.arange(n), 9)
+
+
+@njit(cache=True, error_model="numpy")
+def _curve(x: np.ndarray, cost: np.ndarray, k: float, prices: np.ndarray, out: np.ndarray) -> None:
+    # argmin_j cost_j - p k x_j for every p of ``prices`` (increasing, k > 0): the lower convex
+    # hull of (x, cost) walked from the lowest x, a vertex further each time its slope < p k
+    n = x.size
+    if n == 0:
+        out[:] = 0.0
+        return
+    order = np.argsort(x)           # ties in x: any order (the cheaper point is kept)
+    hx = np.empty(n)
+    hc = np.empty(n)
+    m = 0
+    for t in range(n):
+        xi = x[order[t]]
+        ci = cost[order[t]]
+        if m > 0 and xi == hx[m - 1]:
+            if ci >= hc[m - 1]:
+                continue
+            m -= 1                 # the same increment, cheaper: it replaces the vertex
+        while m >= 2 and ((hc[m - 1] - hc[m - 2]) * (xi - hx[m - 1])
+                          >= (ci - hc[m - 1]) * (hx[m - 1] - hx[m - 2])):
+            m -= 1                 # the last vertex is not below the chord: not on the hull
+        hx[m] = xi
+        hc[m] = ci
+        m += 1
+    h = 0
+    for i in range(prices.size):
+        pk = prices[i] * k
+        while h + 1 < m and hc[h + 1] - hc[h] < pk * (hx[h + 1] - hx[h]):
+            h += 1
+        out[i] = hx[h]
+
+
+def price_curve(x: np.ndarray, cost: np.ndarray, k: float, prices: np.ndarray) -> np.ndarray:
+    """For every price p (increasing), the ``x`` of the point minimising ``cost - p k x`` (k > 0):
+    a stage's SOC increment as a function of the price of charge, where ``cost`` is the
+    decisions' cost without the price and ``p k x`` the price's credit for the charge ``x``. On
+    an exact tie, the lower x. Empty ``x``: zeros."""
+    out = np.empty(prices.size)
+    _curve(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(cost, dtype=float), float(k),
+           np.ascontiguousarray(prices, dtype=float), out)
+    return out
+
+
+@dataclass(frozen=True)
+class BalanceParams:
+    """The charge-balance price law (docs/mpc.md, "The charge-balance price"):
+
+        lambda(t) = the price p at which D_past(p) + tau r(p) = 0
+        s(t) = clip(lambda + offset + min(gain / max(tau, tau_min), gain_cap) * residual, s_min, s_max)
+        residual = SOC_0 + D_past(lambda) - SOC
+
+    D_past(p): the SOC change the stages driven so far would have had at the constant price p
+    (each stage's decision grid minimised at p, exactly, at the SOC it was driven at); r(p): the
+    training cycles' SOC rate per second at p (the same minimisation over their stages at their
+    SOC_0), the expected future; tau the time left. lambda is the constant price that balances
+    charge over the run's past plus its expected future: early in a run the training price,
+    at its end the price that would have balanced this very run. The feedback acts on the
+    residual between the actual SOC and the SOC the constant price lambda would have given, not
+    on SOC_0 - SOC: a swing the cycle's driving causes at a constant price is not read as a price
+    error. ``offset``, ``gain``, ``tau_min_s`` and ``gain_cap`` are tuned as A-ECMS's s0 and
+    gains are; ``rate`` is on the price grid ``price_lo + price_step * i``."""
+
+    offset: float             # [-] added to lambda
+    gain: float               # [s per unit SOC per unit s] on the residual
+    tau_min_s: float          # [s]
+    rate: tuple[float, ...]   # [1/s] the training SOC rate at each price of the grid
+    price_lo: float
+    price_step: float = PRICE_STEP
+    tau_default_s: float = 1500.0
+    gain_cap: float = math.inf
+
+    @classmethod
+    def from_data(cls, data: Mapping[str, Any]) -> BalanceParams:
+        """The law of a ``balance-tuning`` artifact's data."""
+        return cls(float(data["offset"]), float(data["gain"]), float(data["tau_min_s"]),
+                   tuple(float(r) for r in data["rate"]), float(data["price_lo"]),
+                   float(data["price_step"]), float(data["tau_default_s"]), cap_of(data.get("gain_cap")))
+
+    @property
+    def prices(self) -> np.ndarray:
+        return price_grid(self.price_lo, self.price_lo + self.price_step * (len(self.rate) - 1), self.price_step)
+
+
+class ChargeBalance:
+    """The state of the charge-balance law (:class:`BalanceParams`): D_past on the price grid.
+    :meth:`factor` gives s(t) before a step, :meth:`observe` adds the step's stage after it."""
+
+    def __init__(self, law: BalanceParams, s_min: float, s_max: float) -> None:
+        self.law = law
+        self.prices = law.prices
+        self.rate = np.asarray(law.rate, dtype=float)
+        self.s_min, self.s_max = float(s_min), float(s_max)
+        self.d_past = np.zeros(self.prices.size)
+        self.soc_ref = 0.5
+        self.lam = float(self.prices[0])
+
+    def reset(self, soc0: float) -> None:
+        self.soc_ref = float(soc0)
+        self.d_past[:] = 0.0
+
+    def balance_price(self, tau_s: float) -> float:
+        """lambda: the root of D_past(p) + tau r(p) (increasing in p), linear between grid
+        prices; the grid's end where it has none."""
+        g = self.d_past + tau_s * self.rate
+        p = self.prices
+        if g[0] >= 0.0:
+            return float(p[0])
+        if g[-1] <= 0.0:
+            return float(p[-1])
+        i = int(np.argmax(g > 0.0))
+        return float(p[i - 1] + (p[i] - p[i - 1]) * (-g[i - 1]) / (g[i] - g[i - 1]))
+
+    def factor(self, soc: float, tau_s: float) -> float:
+        law = self.law
+        self.lam = lam = self.balance_price(tau_s)
+        resid = self.soc_ref + float(np.interp(lam, self.prices, self.d_past)) - float(soc)
+        s = lam + law.offset + min(law.gain / max(tau_s, law.tau_min_s), law.gain_cap) * resid
+        return min(max(s, self.s_min), self.s_max)
+
+    def observe(self, x: np.ndarray, cost: np.ndarray, k: float, scale: float = 1.0) -> None:
+        """Add one stage: its decisions' SOC increments ``x`` (``x * scale`` in unit SOC), costs
+        without the price, and ``k`` the price's credit per unit price and unit ``x``."""
+        self.d_past += price_curve(x, cost, k, self.prices) * scale
+
+
+class BalanceECMS(ECMSController):
+    """A-ECMS's minimisation with the charge-balance price law: the MPC with the balance-priced
+    terminal at H = 1 (no shape), and what the law is tuned with (:mod:`emtmpc.calibration.price`).
+    The run's length comes from :meth:`set_run_length` or ``n_stages``."""
+
+    name = "ecms-balance"
+
+    def __init__(self, model: EMTModel, cfg: ECMSConfig, law: BalanceParams,
+                 n_stages: int | None = None) -> None:
+        self.n_stages = n_stages
+        self._k = 0
+        self.balance = ChargeBalance(law, cfg.s_min, cfg.s_max)
+        super().__init__(model, cfg, ECMSParams(float(law.prices[0]), 0.0, 0.0), source="ecms")
+
+    @property
+    def law(self) -> BalanceParams:
+        return self.balance.law
+
+    @law.setter
+    def law(self, law: BalanceParams) -> None:
+        self.balance = ChargeBalance(law, self.cfg.s_min, self.cfg.s_max)
+
+    def set_run_length(self, n_stages: int | None) -> None:
+        self.n_stages = None if n_stages is None else int(n_stages)
+
+    def reset(self, soc0: float) -> None:
+        super().reset(soc0)
+        self._k = 0
+        if hasattr(self, "balance"):
+            self.balance.reset(soc0)
+
+    def equivalence_factor(self, soc: float, dt: float) -> float:
+        tau = time_to_go_s(self._k, self.n_stages, dt, self.law.tau_default_s)
+        self._k += 1
+        self.s = self.balance.factor(soc, tau)
+        return self.s
+
+    def decide(self, v: float, force: float, p_c: float, soc: float, dt: float) -> tuple[int, Any]:
+        d, r = super().decide(v, force, p_c, soc, dt)
+        x, cost, k = stage_points(self, r, soc, dt)
+        self.balance.observe(x, cost, k)
+        return d, r
+
+
+def stage_points(ctrl: ECMSController, r: Any, soc: float, dt: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """A stage's decisions as the charge-balance law sees them on A-ECMS's grid: the SOC
+    increments and the costs without the price (fuel + shortfall penalty, g/s) of the decisions
+    A-ECMS may take (:meth:`ECMSController.decide`'s feasible set), and the price's credit per
+    unit price and unit SOC, C V_oc / (Q_lhv dt)."""
+    mask = r.mask[0]
+    ok = mask == 0
+    if not ok.any():
+        ok = (mask & _RELAXED) == 0
+        if not ok.any():
+            ok = np.ones_like(ok)
+    bat = ctrl.model.battery
+    k = bat.capacity_as * float(bat.v_oc(soc)) / dt * ctrl._per_j
+    cost = r.fuel_rate[0] + ctrl._sf * r.shortfall[0]
+    return r.dsoc[0][ok], cost[ok], k
+
+
 class PricedTerminal:
     """The DP-derived shape with an adaptive price of charge (module docstring).
 
@@ -152,7 +359,7 @@ class PricedTerminal:
 
     def __init__(self, shape: CausalTerminal | None, params: ECMSParams, model: EMTModel, j1max: float, *,
                  soc0_shape: float | None = None, ecms_cfg: ECMSConfig | None = None,
-                 level: str = "ecms", law: TimeToGoParams | None = None) -> None:
+                 level: str = "ecms", law: TimeToGoParams | BalanceParams | None = None) -> None:
         if level not in ("ecms", "shape"):
             from emtmpc.errors import ConfigError
 
@@ -167,10 +374,24 @@ class PricedTerminal:
         self.j1max = float(j1max)
         self.soc0_shape = float(model.battery.soc0 if soc0_shape is None else soc0_shape)
         self.meta = dict(getattr(shape, "meta", {}) or {})
-        #: the time-to-go law replacing the PI law (None: the PI law of ``params``)
+        #: the time-to-go or charge-balance law replacing the PI law (None: the PI law of ``params``)
         self.law = law
+        self._balance = ChargeBalance(law, self.s_min, self.s_max) if isinstance(law, BalanceParams) else None
         self.n_stages: int | None = None
         self.reset(float(model.battery.soc0))
+
+    @property
+    def observes(self) -> bool:
+        """Whether the price learns from each step's stage (:meth:`observe_stage`)."""
+        return self._balance is not None
+
+    def observe_stage(self, dsoc_permille: np.ndarray, cost: np.ndarray, soc: float) -> None:
+        """The charge-balance law's D_past gains the step's stage: its decisions' SOC increments
+        [per mille] and unscaled stage costs (the MPC's stage-0 points), at the step's SOC. The
+        price's credit per unit price and per mille is -dT/dSOC / 1000 (:meth:`_per_s`), so the
+        minimisation is the exact command's at H = 1 with a linear terminal."""
+        if self._balance is not None:
+            self._balance.observe(dsoc_permille, cost, -self._per_s(soc) / 1000.0, scale=1e-3)
 
     def set_run_length(self, n_stages: int | None) -> None:
         """The run's length in stages (the time-to-go law's tau; the PI law ignores it)."""
@@ -181,7 +402,11 @@ class PricedTerminal:
         self.soc_now = float(soc0)
         self._integral = 0.0
         self._k = 0
-        self.s = self.params.s0 if self.law is None else self.law.s0
+        if self._balance is not None:
+            self._balance.reset(soc0)
+            self.s = self._balance.factor(soc0, self._balance.law.tau_default_s)
+        else:
+            self.s = self.law.s0 if isinstance(self.law, TimeToGoParams) else self.params.s0
         self._slope = self.price_slope(self.s, self.soc_now)
 
     def _per_s(self, soc: float) -> float:
@@ -209,7 +434,14 @@ class PricedTerminal:
         added to s0: the integral is frozen while s is clipped (anti-windup)."""
         p = self.params
         e = self.soc_ref - soc
-        if self.law is not None:     # the time-to-go law (level "ecms": no shape level)
+        if self._balance is not None:     # the charge-balance law (level "ecms")
+            tau = time_to_go_s(self._k, self.n_stages, dt, self._balance.law.tau_default_s)
+            self._k += 1
+            self.s = self._balance.factor(soc, tau)
+            self.soc_now = float(soc)
+            self._slope = self.price_slope(self.s, self.soc_now)
+            return self.s
+        if isinstance(self.law, TimeToGoParams):     # the time-to-go law (level "ecms": no shape level)
             tau = time_to_go_s(self._k, self.n_stages, dt, self.law.tau_default_s)
             self._k += 1
             self.s = time_to_go_factor(self.law, e, tau, self.s_min, self.s_max)
