@@ -47,6 +47,19 @@ def rollout(ctrl: ECMSController, stages: Any, soc0: float) -> tuple[float, floa
     return fuel, soc
 
 
+def criterion_term(ctrl: ECMSController, ctx: Any, g_per_soc: float, floor_g: float, cfg: ECMSConfig) -> float:
+    """One training cycle's term of the tuning criterion for ``ctrl`` as it is set: its
+    :func:`rollout` from the cycle's SOC_0, ``fuel_equiv_g / floor_g + sustain_penalty_per_soc *
+    max(|dSOC| - sustain_window, 0)`` (``g_per_soc``: the cycle's marginal value of charge,
+    ``floor_g``: its lossless floor)."""
+    from emtmpc.calibration import accounting
+
+    soc0 = float(ctx.model.battery.soc0)
+    fuel, soc_f = rollout(ctrl, ctx.stages, soc0)
+    excess = max(abs(soc_f - soc0) - cfg.sustain_window, 0.0)
+    return accounting.fuel_equiv_g(fuel, soc0, soc_f, g_per_soc) / floor_g + cfg.sustain_penalty_per_soc * excess
+
+
 def tune_on(ctxs: Sequence[Any], cfg: ECMSConfig | None = None, *, use_cache: bool = True,
             progress: Any = None) -> CalibrationArtifact:
     """The tuning artifact of the training contexts ``ctxs`` (already free of the test cycle)."""
@@ -109,14 +122,7 @@ def _search(ctxs: Sequence[Any], cfg: ECMSConfig, progress: Any = None) -> ECMSP
         k = (round(s0, 9), kp, ki)
         if k not in memo:
             ctrl.params = ECMSParams(s0, kp, ki)
-            total = 0.0
-            for c, lam, floor in items:
-                soc0 = float(c.model.battery.soc0)
-                fuel, soc_f = rollout(ctrl, c.stages, soc0)
-                excess = max(abs(soc_f - soc0) - cfg.sustain_window, 0.0)
-                total += (accounting.fuel_equiv_g(fuel, soc0, soc_f, lam) / floor
-                          + cfg.sustain_penalty_per_soc * excess)
-            memo[k] = total / len(items)
+            memo[k] = sum(criterion_term(ctrl, c, lam, floor, cfg) for c, lam, floor in items) / len(items)
             if progress is not None:
                 progress(len(memo))
         return memo[k]

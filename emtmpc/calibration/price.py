@@ -31,7 +31,7 @@ import numpy as np
 from emtmpc.cache import source_digest
 from emtmpc.calibration.artifact import cached, stages_hash, vehicle_hash
 from emtmpc.calibration.ecms import SOURCES as ECMS_SOURCES
-from emtmpc.calibration.ecms import rollout
+from emtmpc.calibration.ecms import criterion_term
 from emtmpc.control.ecms import ECMSConfig
 from emtmpc.control.mpc.price import (
     BalanceECMS,
@@ -78,18 +78,25 @@ def preload(vehicle_cfg: Any, cfg: ECMSConfig, entries: Sequence[Sequence[Any]])
         memo[(str(h), float(s0), float(g), float(t), cap_of(c))] = float(v)
 
 
+def _inputs(ctxs: Sequence[Any], ecms_cfg: ECMSConfig, gains: Sequence[float], tau_mins: Sequence[float],
+            tau_default_s: float, gains_key: str) -> dict[str, Any]:
+    """What a price tuning's artifact depends on, common to both laws, after checking that there
+    is something to tune on and to search (``gains_key``: the MPC config's key of ``gains``)."""
+    if not ctxs:
+        raise ConfigError("price tuning needs at least one training cycle")
+    if not gains or not tau_mins:
+        raise ConfigError(f"price tuning: {gains_key} and price_tau_min_values need a value each")
+    return {"vehicle": vehicle_hash(ctxs[0].vehicle_cfg), "train": [stages_hash(c.stages) for c in ctxs],
+            "ecms": ecms_cfg.model_dump(), "gains": [float(g) for g in gains],
+            "tau_mins": [float(t) for t in tau_mins], "tau_default_s": float(tau_default_s)}
+
+
 def tune_on(ctxs: Sequence[Any], ecms_cfg: ECMSConfig, gains: Sequence[float], tau_mins: Sequence[float],
             tau_default_s: float, *, caps: Sequence[float] = (), use_cache: bool = True,
             memo: Memo | None = None) -> CalibrationArtifact:
     """The tuning artifact of the training contexts ``ctxs`` (already free of the test cycle);
     ``caps``: the gain caps to search (empty: no cap)."""
-    if not ctxs:
-        raise ConfigError("price tuning needs at least one training cycle")
-    if not gains or not tau_mins:
-        raise ConfigError("price tuning: price_gain_values and price_tau_min_values need a value each")
-    inputs = {"vehicle": vehicle_hash(ctxs[0].vehicle_cfg), "train": [stages_hash(c.stages) for c in ctxs],
-              "ecms": ecms_cfg.model_dump(), "gains": [float(g) for g in gains],
-              "tau_mins": [float(t) for t in tau_mins], "tau_default_s": float(tau_default_s)}
+    inputs = _inputs(ctxs, ecms_cfg, gains, tau_mins, tau_default_s, "price_gain_values")
     if caps:     # a key without caps is the uncapped law's, as before caps existed
         inputs["caps"] = [float(c) for c in caps]
 
@@ -128,19 +135,13 @@ def cycle_term(item: tuple[Any, str, float, float], law: TimeToGoParams, cfg: EC
     """One training cycle's term of the criterion for ``law`` (``item`` from :func:`cycle_item`):
     ``fuel_equiv_g / lossless_floor_g + sustain_penalty_per_soc * max(|dSOC| - sustain_window,
     0)`` of the rollout, memoised in ``memo``."""
-    from emtmpc.calibration import accounting
-
     c, h, lam, floor = item
     k = (h, law.s0, law.gain, law.tau_min_s, law.gain_cap)
     if k not in memo:
         ctrl = ctrl or TimeToGoECMS(c.model, cfg, law)
         ctrl.law = law
         ctrl.set_run_length(c.stages.n)
-        soc0 = float(c.model.battery.soc0)
-        fuel, soc_f = rollout(ctrl, c.stages, soc0)
-        excess = max(abs(soc_f - soc0) - cfg.sustain_window, 0.0)
-        memo[k] = (accounting.fuel_equiv_g(fuel, soc0, soc_f, lam) / floor
-                   + cfg.sustain_penalty_per_soc * excess)
+        memo[k] = criterion_term(ctrl, c, lam, floor, cfg)
     return memo[k]
 
 
@@ -182,8 +183,9 @@ def training_rate(ctxs: Sequence[Any], cfg: ECMSConfig, prices: np.ndarray) -> n
     cycle's SOC_0, summed over the stages and divided by their total time."""
     total = np.zeros(prices.size)
     time_s = 0.0
+    # A-ECMS's grid of the training vehicle, as the search's rollouts use it
+    ctrl = BalanceECMS(ctxs[0].model, cfg, BalanceParams(0.0, 0.0, 1.0, (0.0,) * prices.size, float(prices[0])))
     for c in ctxs:
-        ctrl = BalanceECMS(c.model, cfg, BalanceParams(0.0, 0.0, 1.0, (0.0,) * prices.size, float(prices[0])))
         soc = float(c.model.battery.soc0)
         st = c.stages
         dt = float(st.dt)
@@ -208,8 +210,6 @@ def search_balance(ctxs: Sequence[Any], cfg: ECMSConfig, gains: Sequence[float],
     """A-ECMS's search (criterion, rollout, coarse then fine step) for the charge-balance law:
     the offset on its coarse grid for every (gain, tau_min, gain_cap), then refined around the
     best; the training rate r(p) from the same cycles."""
-    from emtmpc.calibration import accounting
-
     prices = price_grid(cfg.s_min, cfg.s_max)
     rate = tuple(float(v) for v in training_rate(ctxs, cfg, prices))
     items = [cycle_item(c) for c in ctxs]
@@ -235,12 +235,7 @@ def search_balance(ctxs: Sequence[Any], cfg: ECMSConfig, gains: Sequence[float],
             for c, _, lam, floor in items:
                 ctrl.law = law
                 ctrl.set_run_length(c.stages.n)
-                ctrl.model = c.model
-                soc0 = float(c.model.battery.soc0)
-                fuel, soc_f = rollout(ctrl, c.stages, soc0)
-                excess = max(abs(soc_f - soc0) - cfg.sustain_window, 0.0)
-                total += (accounting.fuel_equiv_g(fuel, soc0, soc_f, lam) / floor
-                          + cfg.sustain_penalty_per_soc * excess)
+                total += criterion_term(ctrl, c, lam, floor, cfg)
             memo[key] = total / len(items)
             update(min(len(memo), n_total), n_total)
         return memo[key]
@@ -261,13 +256,7 @@ def tune_balance_on(ctxs: Sequence[Any], ecms_cfg: ECMSConfig, gains: Sequence[f
                     tau_default_s: float, *, caps: Sequence[float] = (), offset_max: float = 0.3,
                     use_cache: bool = True) -> CalibrationArtifact:
     """The charge-balance law's tuning artifact (kind ``balance-tuning``) of the training contexts."""
-    if not ctxs:
-        raise ConfigError("price tuning needs at least one training cycle")
-    if not gains or not tau_mins:
-        raise ConfigError("price tuning: price_gain_values and price_tau_min_values need a value each")
-    inputs = {"vehicle": vehicle_hash(ctxs[0].vehicle_cfg), "train": [stages_hash(c.stages) for c in ctxs],
-              "ecms": ecms_cfg.model_dump(), "gains": [float(g) for g in gains],
-              "tau_mins": [float(t) for t in tau_mins], "tau_default_s": float(tau_default_s),
+    inputs = {**_inputs(ctxs, ecms_cfg, gains, tau_mins, tau_default_s, "price_balance_gain_values"),
               "caps": [float(c) for c in caps], "offset_max": float(offset_max)}
 
     def compute() -> dict[str, Any]:

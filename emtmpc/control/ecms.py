@@ -97,6 +97,18 @@ class ECMSParams:
     ki: float            # [1 per (unit SOC * s)]
 
 
+def feasible(mask: np.ndarray) -> np.ndarray:
+    """The decisions A-ECMS may take, from a stage's grid mask: the feasible ones; if there are
+    none (SOC or battery limits at every point), those within the component limits (the plant
+    projects the choice onto what the battery allows); if there are none of those either, all."""
+    ok = mask == 0
+    if not ok.any():
+        ok = (mask & _RELAXED) == 0
+        if not ok.any():
+            ok = np.ones_like(ok)
+    return ok
+
+
 class ECMSController:
     """Adaptive ECMS (module docstring). ``decide`` is the whole strategy; ``step`` wraps it."""
 
@@ -135,14 +147,7 @@ class ECMSController:
         r = self.grid(np.array([v]), np.array([force]), np.array([p_c]), soc, dt)
         p_ech = -r.dsoc[0] * (bat.capacity_as * float(bat.v_oc(soc)) / dt)
         cost = r.fuel_rate[0] + (s * self._per_j) * p_ech + self._sf * r.shortfall[0]
-        mask = r.mask[0]
-        ok = mask == 0
-        if not ok.any():
-            # nothing feasible (SOC or battery limits at every point): the best decision within
-            # the component limits; the plant projects it onto what the battery allows
-            ok = (mask & _RELAXED) == 0
-            if not ok.any():
-                ok = np.ones_like(ok)
+        ok = feasible(r.mask[0])
         return int(np.argmin(np.where(ok, cost, np.inf))), r
 
     def step(self, obs: Observation, preview: Preview) -> Command:

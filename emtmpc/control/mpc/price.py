@@ -48,7 +48,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numba import njit
 
-from emtmpc.control.ecms import _RELAXED, ECMSConfig, ECMSController, ECMSParams, load_ecms_config
+from emtmpc.control.ecms import ECMSConfig, ECMSController, ECMSParams, feasible, load_ecms_config
 from emtmpc.model.emt import EMTModel
 
 if TYPE_CHECKING:
@@ -328,14 +328,9 @@ class BalanceECMS(ECMSController):
 def stage_points(ctrl: ECMSController, r: Any, soc: float, dt: float) -> tuple[np.ndarray, np.ndarray, float]:
     """A stage's decisions as the charge-balance law sees them on A-ECMS's grid: the SOC
     increments and the costs without the price (fuel + shortfall penalty, g/s) of the decisions
-    A-ECMS may take (:meth:`ECMSController.decide`'s feasible set), and the price's credit per
-    unit price and unit SOC, C V_oc / (Q_lhv dt)."""
-    mask = r.mask[0]
-    ok = mask == 0
-    if not ok.any():
-        ok = (mask & _RELAXED) == 0
-        if not ok.any():
-            ok = np.ones_like(ok)
+    A-ECMS may take (:func:`emtmpc.control.ecms.feasible`), and the price's credit per unit price
+    and unit SOC, C V_oc / (Q_lhv dt)."""
+    ok = feasible(r.mask[0])
     bat = ctrl.model.battery
     k = bat.capacity_as * float(bat.v_oc(soc)) / dt * ctrl._per_j
     cost = r.fuel_rate[0] + ctrl._sf * r.shortfall[0]
