@@ -2,8 +2,11 @@
 cycle, the same QPs re-solved by a plain cvxpy ``problem.solve()`` in the same run, and (with
 ``solvers``) the QP solvers compared on the QPs of whole closed-loop runs.
 
-**Latency.** For each horizon H the MPC (causal terminal cost, predicted preview: the default)
-runs the whole cycle in THE closed loop (:func:`emtmpc.sim.loop.simulate`). Per step:
+**Latency.** For each horizon H the MPC (``terminal``: none, the default, with no training;
+``causal``, the DP shape; ``oracle``, V*; ``priced``, the shipped MPC under the fuel objective,
+the DP shape with the charge-balance price, whose per-step price update is then timed too; the
+predicted preview by default) runs the whole cycle in THE closed loop
+(:func:`emtmpc.sim.loop.simulate`). Per step:
 
 * ``step``: the wall time of ``controller.step`` as the loop measures it — the linearisation
   (one compiled pass: horizon grid, stage costs, hulls, terminal slopes, QP vectors, stage-0
@@ -148,6 +151,9 @@ class _CpuTimed:
     def reset(self, soc0: float) -> None:
         self._mpc.reset(soc0)
 
+    def set_run_length(self, n_stages: int | None) -> None:
+        self._mpc.set_run_length(n_stages)       # the priced terminal's time to go
+
     def step(self, obs: Observation, preview: Preview) -> Command:
         n = len(self._rec.copy_s)
         t0 = time.thread_time_ns()
@@ -161,27 +167,58 @@ class _CpuTimed:
         return self._mpc.report()
 
 
-def _closed_loop(ctx: StrategyContext, H: int, preview: str, terminal: Terminal, objective: Objective,
+class Shipped:
+    """The benchmark's ``priced`` terminal: the shipped MPC (strategy ``mpc`` under the fuel
+    objective: the DP shape with the charge-balance price of the MPC config), built by the
+    strategy's own factory from ``setup``, its calibration prepared before any timing."""
+
+    def __init__(self, setup: Any) -> None:
+        self.setup = setup
+
+
+def _closed_loop(ctx: StrategyContext, H: int, preview: str, terminal: Terminal | Shipped, objective: Objective,
                  solver: str | None = None) -> tuple[MPCController, _Recorder, SimResult]:
-    """One whole-cycle closed-loop run; returns (controller, recorder, SimResult)."""
+    """One whole-cycle closed-loop run; returns (controller, recorder, SimResult). With a
+    :class:`Shipped` terminal the controller is the shipped MPC and the objective its setup's."""
     from emtmpc.calibration import setup_from_context
     from emtmpc.control.mpc import MPCController, load_mpc_config
     from emtmpc.control.rule import load_rule_config
     from emtmpc.sim.loop import run_on_context
 
     over: dict[str, Any] = {"horizon": int(H)} | ({"solver": solver} if solver else {})
-    setup = setup_from_context(ctx, load_rule_config(), objective=objective)
-    mpc = MPCController(setup, load_mpc_config(**over), terminal, name=f"mpc-H{H}",
-                        objective=objective, fallback=_rule_fallback(ctx))
+    if isinstance(terminal, Shipped):
+        from emtmpc.control import make_controller
+
+        built = make_controller("mpc", terminal.setup, {"overrides": over, "name": f"mpc-H{H}"})
+        if not isinstance(built, MPCController):
+            raise TypeError(f"strategy mpc built a {type(built).__name__}")
+        mpc = built
+        objective = terminal.setup.objective
+    else:
+        setup = setup_from_context(ctx, load_rule_config(), objective=objective)
+        mpc = MPCController(setup, load_mpc_config(**over), terminal, name=f"mpc-H{H}",
+                            objective=objective, fallback=_rule_fallback(ctx))
     rec = _Recorder(mpc)
     gc.collect()
     with gc_off():
-        res = run_on_context(ctx, _CpuTimed(mpc, rec), preview=preview, horizon=int(H))
+        res = run_on_context(ctx, _CpuTimed(mpc, rec), preview=preview, horizon=int(H), objective=objective)
     return mpc, rec, res
 
 
-def terminal_for(ctx: StrategyContext, kind: str, progress: Callable[[str], None] | None = None) -> Terminal:
-    """The terminal cost of the benchmark runs (built before any timing)."""
+def terminal_for(ctx: StrategyContext, kind: str,
+                 progress: Callable[[str], None] | None = None) -> Terminal | Shipped:
+    """The terminal cost of the benchmark runs (built before any timing). ``priced``: the
+    shipped MPC's (:class:`Shipped`), whose calibration — the shape's DPs and the price's tuning
+    on the shipped cycles that do not overlap ``ctx``'s, from the calibration cache when there
+    — is prepared here."""
+    if kind == "priced":
+        from emtmpc.sim.build import build_setup
+        from emtmpc.sim.spec import RunSpec
+
+        if progress:
+            progress("calibration of the shipped MPC (fuel objective: the DP shape and the price's tuning)")
+        spec = RunSpec(cycle=ctx.cycle.name, strategy="mpc", objective="fuel")
+        return Shipped(build_setup(spec, ctx, oracle=False))
     if kind == "none":
         from emtmpc.control.mpc import ZeroTerminal
 
@@ -522,7 +559,9 @@ def bench_mpc(cycle: str = "reference", horizons: Sequence[int] = (20, 50), prev
             c = ctx if cyc == cycle else make_context(cyc)
             t = term if cyc == cycle else terminal_for(c, terminal, progress=progress)
             objective: Objective
-            for objective in ("paper", "fuel"):
+            # the shipped MPC runs under the fuel objective only (its price is the fuel objective's)
+            objectives: tuple[Objective, ...] = ("fuel",) if isinstance(t, Shipped) else ("paper", "fuel")
+            for objective in objectives:
                 note(f"solvers: capturing the QPs of {cyc} ({objective}, H=20)")
                 mpc, rec, _ = _closed_loop(c, 20, preview, t, objective)
                 sets.append((f"{cyc}/{objective}", mpc.layout, rec.qps))

@@ -66,6 +66,14 @@ def test_spec_mpc_list_value_is_checked_by_the_mpc_config_bounds(tmp_path):
               "gt 0", absent=("valid number",))
 
 
+@pytest.mark.parametrize("key", ["price_balance_gain_values", "price_gain_values", "price_tau_min_values"])
+def test_spec_mpc_empty_search_grid_is_refused_before_any_work(tmp_path, key):
+    # a price search needs a value on each axis: refused when the spec is read, not at tuning time
+    spec = _spec(tmp_path, f'strategy = "mpc"\nobjective = "fuel"\n[mpc]\n{key} = []\n')
+    _one_line(["simulate", "--spec", str(spec)], tmp_path, str(spec), f"'mpc.{key}'", "at least 1",
+              absent=("price tuning",))
+
+
 def test_spec_mpc_list_value_is_accepted_and_reaches_the_config():
     from emtmpc.control import strategy
     from emtmpc.sim.spec import spec_from_dict

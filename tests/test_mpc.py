@@ -411,3 +411,28 @@ def test_horizon_stops_at_the_end_of_a_finite_cycle(short_ctx):
             np.testing.assert_array_equal(u[n - k:], 0.0)
         else:
             assert at_end < -10.0 - 1e-3
+
+
+def test_bench_times_the_shipped_controller_as_the_loop_runs_it():
+    """``emt bench mpc --terminal priced`` times the product's MPC (the fuel objective, the DP
+    shape and the charge-balance price): its wrapped closed loop — QP recorder, CPU timer —
+    drives the same trajectory as the strategy run plainly, to the bit (the price's time to go
+    reaches the controller through the wrappers). Trained on us06 alone, to stay cheap."""
+    from emtmpc.bench_mpc import Shipped, _closed_loop
+    from emtmpc.calibration import prepare
+    from emtmpc.context import make_context
+    from emtmpc.control import make_controller, strategy
+    from emtmpc.sim.build import base_setup
+    from emtmpc.sim.loop import run_on_context
+    from emtmpc.sim.spec import RunSpec
+
+    ctx = make_context("tsdc42648_tracked")
+    base = base_setup(RunSpec(cycle="tsdc42648_tracked", strategy="mpc", objective="fuel"), ctx)
+    entry = strategy("mpc")
+    setup = prepare(base, entry.needs(base, entry.make_options({"train": ("us06_tracked",)})), ctx)
+    mpc, _, timed = _closed_loop(ctx, 20, "predicted", Shipped(setup), "paper")
+    assert mpc.terminal.meta["price"]["law"] == "balance" and setup.objective == "fuel"
+    plain = run_on_context(ctx, make_controller("mpc", setup, {}), preview="predicted", horizon=20,
+                           objective="fuel")
+    assert timed.metrics["fuel_equiv_g"] == plain.metrics["fuel_equiv_g"]
+    assert np.array_equal(timed.trace.soc, plain.trace.soc)

@@ -58,7 +58,9 @@ def bench_mpc(
     horizons: str = typer.Option("20,50", "--horizons", help="Comma-separated horizons [steps]."),
     preview: str = typer.Option("predicted", "--preview", help="predicted (causal, default) or perfect."),
     terminal: str = typer.Option("none", "--terminal",
-                                 help="none (default: no training), causal (trains three DPs first) or oracle."),
+                                 help="none (default: no training), causal (trains three DPs first), oracle, or priced "
+                                      "(the shipped MPC under the fuel objective: its DP shape and "
+                                      "price tuning first, minutes unless cached)."),
     repeats: int = typer.Option(1, "--repeats", help="Identical runs per horizon; the median-p99 run is reported."),
     solvers: str = typer.Option("", "--solvers",
                                 help="Compare QP solvers on captured closed-loop QPs, "
@@ -81,9 +83,9 @@ def bench_mpc(
         raise EmtError(f"--horizons {horizons!r}: expected comma-separated integers such as 20,50") from None
     if not hs or any(not 1 <= h <= 500 for h in hs):
         raise EmtError(f"--horizons {horizons!r}: each horizon must be in 1..500")
-    if preview not in ("predicted", "perfect") or terminal not in ("none", "causal", "oracle"):
+    if preview not in ("predicted", "perfect") or terminal not in ("none", "causal", "oracle", "priced"):
         raise EmtError(f"--preview {preview!r} / --terminal {terminal!r}: allowed predicted|perfect, "
-                       "none|causal|oracle")
+                       "none|causal|oracle|priced")
     if not 1 <= repeats <= 20:
         raise EmtError(f"--repeats {repeats}: allowed 1..20")
     names = [s.strip() for s in solvers.split(",") if s.strip()]

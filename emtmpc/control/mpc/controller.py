@@ -91,6 +91,10 @@ class OSQPSettings(_Frozen):
     verbose: bool = False
 
 
+#: a price search's gain grid: at least one value (an empty axis has nothing to search)
+_SearchGains = Annotated[list[Annotated[float, Field(ge=0, le=1e9)]], Field(min_length=1)]
+
+
 class MPCConfig(_Frozen):
     """The receding-horizon MPC; every field is explained in configs/controllers/mpc.toml.
 
@@ -121,12 +125,12 @@ class MPCConfig(_Frozen):
     #: charge-balance law (price.py)
     price_law: Literal["pi", "time-to-go", "balance"] = "pi"
     #: the charge-balance law's residual gains and largest offset to search
-    price_balance_gain_values: list[Annotated[float, Field(ge=0, le=1e9)]] = [3e3, 1e4, 3e4]  # noqa: RUF012 -- pydantic copies defaults
+    price_balance_gain_values: _SearchGains = [3e3, 1e4, 3e4]  # noqa: RUF012 -- pydantic copies defaults
     price_offset_max: Annotated[float, Field(ge=0, le=2)] = 0.3
     #: the charge-balance law's gain caps to search (per unit SOC; empty: no cap)
     price_balance_cap_values: list[Annotated[float, Field(gt=0, le=1e6)]] = [25.0]  # noqa: RUF012 -- pydantic copies defaults
-    price_gain_values: list[Annotated[float, Field(ge=0, le=1e9)]] = [1e4, 3e4]  # noqa: RUF012 -- pydantic copies defaults
-    price_tau_min_values: list[Annotated[float, Field(gt=0, le=1e6)]] = [120.0]  # noqa: RUF012 -- pydantic copies defaults
+    price_gain_values: _SearchGains = [1e4, 3e4]  # noqa: RUF012 -- pydantic copies defaults
+    price_tau_min_values: Annotated[list[Annotated[float, Field(gt=0, le=1e6)]], Field(min_length=1)] = [120.0]  # noqa: RUF012 -- pydantic copies defaults
     price_tau_default_s: Annotated[float, Field(gt=0, le=1e6)] = 1500.0
     #: the time-to-go law's gain caps to search (per unit SOC; empty: no cap)
     price_gain_cap_values: list[Annotated[float, Field(gt=0, le=1e6)]] = []  # noqa: RUF012 -- pydantic copies defaults

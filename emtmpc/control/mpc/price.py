@@ -156,12 +156,15 @@ def price_grid(lo: float, hi: float, step: float = PRICE_STEP) -> np.ndarray:
 
 
 @njit(cache=True, error_model="numpy")
-def _curve(x: np.ndarray, cost: np.ndarray, k: float, prices: np.ndarray, out: np.ndarray) -> None:
+def _curve(x: np.ndarray, cost: np.ndarray, k: float, prices: np.ndarray, out: np.ndarray,
+           scale: float, add: bool) -> None:
     # argmin_j cost_j - p k x_j for every p of ``prices`` (increasing, k > 0): the lower convex
-    # hull of (x, cost) walked from the lowest x, a vertex further each time its slope < p k
+    # hull of (x, cost) walked from the lowest x, a vertex further each time its slope < p k;
+    # out[i] = x there (add: out[i] += x scale)
     n = x.size
     if n == 0:
-        out[:] = 0.0
+        if not add:
+            out[:] = 0.0
         return
     order = np.argsort(x)           # ties in x: any order (the cheaper point is kept)
     hx = np.empty(n)
@@ -185,7 +188,28 @@ def _curve(x: np.ndarray, cost: np.ndarray, k: float, prices: np.ndarray, out: n
         pk = prices[i] * k
         while h + 1 < m and hc[h + 1] - hc[h] < pk * (hx[h + 1] - hx[h]):
             h += 1
-        out[i] = hx[h]
+        if add:
+            out[i] += hx[h] * scale
+        else:
+            out[i] = hx[h]
+
+
+@njit(cache=True, error_model="numpy")
+def _balance_root(d: np.ndarray, r: np.ndarray, p: np.ndarray, tau: float) -> float:
+    # the root of g = d + tau r (increasing), linear between grid prices; the grid's end where
+    # it has none (ChargeBalance.balance_price)
+    n = d.size
+    g_prev = d[0] + tau * r[0]
+    if g_prev >= 0.0:
+        return p[0]
+    if d[n - 1] + tau * r[n - 1] <= 0.0:
+        return p[n - 1]
+    for i in range(1, n):
+        g = d[i] + tau * r[i]
+        if g > 0.0:
+            return p[i - 1] + (p[i] - p[i - 1]) * (-g_prev) / (g - g_prev)
+        g_prev = g
+    return p[n - 1]
 
 
 def price_curve(x: np.ndarray, cost: np.ndarray, k: float, prices: np.ndarray) -> np.ndarray:
@@ -195,7 +219,7 @@ def price_curve(x: np.ndarray, cost: np.ndarray, k: float, prices: np.ndarray) -
     an exact tie, the lower x. Empty ``x``: zeros."""
     out = np.empty(prices.size)
     _curve(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(cost, dtype=float), float(k),
-           np.ascontiguousarray(prices, dtype=float), out)
+           np.ascontiguousarray(prices, dtype=float), out, 1.0, False)
     return out
 
 
@@ -259,14 +283,7 @@ class ChargeBalance:
     def balance_price(self, tau_s: float) -> float:
         """lambda: the root of D_past(p) + tau r(p) (increasing in p), linear between grid
         prices; the grid's end where it has none."""
-        g = self.d_past + tau_s * self.rate
-        p = self.prices
-        if g[0] >= 0.0:
-            return float(p[0])
-        if g[-1] <= 0.0:
-            return float(p[-1])
-        i = int(np.argmax(g > 0.0))
-        return float(p[i - 1] + (p[i] - p[i - 1]) * (-g[i - 1]) / (g[i] - g[i - 1]))
+        return float(_balance_root(self.d_past, self.rate, self.prices, float(tau_s)))
 
     def factor(self, soc: float, tau_s: float) -> float:
         law = self.law
@@ -278,7 +295,8 @@ class ChargeBalance:
     def observe(self, x: np.ndarray, cost: np.ndarray, k: float, scale: float = 1.0) -> None:
         """Add one stage: its decisions' SOC increments ``x`` (``x * scale`` in unit SOC), costs
         without the price, and ``k`` the price's credit per unit price and unit ``x``."""
-        self.d_past += price_curve(x, cost, k, self.prices) * scale
+        _curve(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(cost, dtype=float), float(k),
+               self.prices, self.d_past, float(scale), True)
 
 
 class BalanceECMS(ECMSController):
@@ -373,6 +391,8 @@ class PricedTerminal:
         self.law = law
         self._balance = ChargeBalance(law, self.s_min, self.s_max) if isinstance(law, BalanceParams) else None
         self.n_stages: int | None = None
+        self._slope_at: tuple[int, float] | None = None
+        self._slope_val = 0.0
         self.reset(float(model.battery.soc0))
 
     @property
@@ -459,6 +479,15 @@ class PricedTerminal:
             # the shape's curvature around the present SOC; its level is replaced by s(t)
             shift = self.soc0_shape - self.soc_ref
             phi = np.asarray(self.shape.values(k, horizon, pattern_end, socs + shift), dtype=float)
-            out = out + phi - self.shape.slope(int(pattern_end), self.soc_now + shift) * rel
+            out = out + phi - self._shape_slope(int(pattern_end), self.soc_now + shift) * rel
         return out
+
+    def _shape_slope(self, pattern: int, x: float) -> float:
+        """The shape's slope at ``x``: the MPC asks for the terminal's values more than once a
+        step (the window's edge tangents) at the same present SOC, so the last one is kept."""
+        if self._slope_at != (pattern, x):
+            assert self.shape is not None
+            self._slope_at = (pattern, x)
+            self._slope_val = float(self.shape.slope(pattern, x))
+        return self._slope_val
 
