@@ -89,8 +89,10 @@ def run(cycles: list[str], progress=print, memo_in: list[Path] | None = None) ->
                                                     caps=mcfg.price_gain_cap_values, memo=memo))
         bal = BalanceParams.from_data(price_cal.tune_balance_on(
             train, ecfg, mcfg.price_balance_gain_values, mcfg.price_tau_min_values, mcfg.price_tau_default_s,
-            caps=mcfg.price_balance_cap_values, offset_max=mcfg.price_offset_max).data)
-        bal_params = {"offset": bal.offset, "gain": bal.gain, "tau_min_s": bal.tau_min_s, "gain_cap": bal.gain_cap}
+            caps=mcfg.price_balance_cap_values, offset_max=mcfg.price_offset_max,
+            prior_s=mcfg.price_balance_prior_s).data)
+        bal_params = {"offset": bal.offset, "gain": bal.gain, "tau_min_s": bal.tau_min_s, "gain_cap": bal.gain_cap,
+                      "prior_s": bal.prior_s}
         row: dict = {"dp_fuel_equiv_g": dp, "trained_on": [c.cycle.name for c in train]}
         for label, ctrl in (("pi", ECMSController(ctx.model, ecfg, ECMSParams(pi.s0, pi.kp, pi.ki))),
                             ("ttg", TimeToGoECMS(ctx.model, ecfg, ttg, n_stages=ctx.stages.n)),

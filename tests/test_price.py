@@ -10,6 +10,8 @@
   the run's SOC_0.
 """
 
+import math
+
 import numpy as np
 import pytest
 from _util import rule_fallback
@@ -356,3 +358,36 @@ def test_charge_balance_price_is_its_closed_form():
         assert cb.balance_price(tau) == pytest.approx(lam, abs=1e-9)
         want = lam + 0.05 + min(5000.0 / max(tau, 100.0), 30.0) * (0.5 + b * (lam - p1) - soc)
         assert cb.factor(soc, tau) == pytest.approx(min(max(want, 1.0), 5.0), abs=1e-9)
+
+
+def test_charge_balance_prior_pools_the_runs_own_rate_in_closed_form():
+    """With the prior weight T0 the future's rate is (T0 r(p) + D(p)) / (T0 + t): for the linear
+    r and D above, lambda solves D(p) + tau (T0 r(p) + D(p)) / (T0 + t) = 0, i.e.
+    (w b p1 + v a p0) / (w b + v a) with w = 1 + tau / (T0 + t), v = tau T0 / (T0 + t). Without a
+    past it is the training price whatever T0; T0 = inf is the law without the prior, exactly; a
+    shorter T0 moves lambda towards the run's own balancing price p1."""
+    prices = price_grid(1.0, 5.0)
+    a, p0, b, p1 = 2e-4, 2.45, 0.03, 2.7
+    rate = tuple(a * (prices - p0))
+
+    def law(t0: float) -> ChargeBalance:
+        cb = ChargeBalance(BalanceParams(offset=0.0, gain=5000.0, tau_min_s=100.0, rate=rate, price_lo=1.0,
+                                         prior_s=t0), 1.0, 5.0)
+        cb.reset(0.5)
+        return cb
+
+    assert law(3000.0).balance_price(600.0, 0.0) == pytest.approx(p0, abs=1e-12)
+    prev = None
+    for t0 in (math.inf, 3000.0, 600.0):
+        cb, ref = law(t0), law(math.inf)
+        cb.d_past[:] = ref.d_past[:] = b * (prices - p1)
+        tau, t = 600.0, 900.0
+        w, v = (1.0, tau) if math.isinf(t0) else (1 + tau / (t0 + t), tau * t0 / (t0 + t))
+        lam = (w * b * p1 + v * a * p0) / (w * b + v * a)
+        got = cb.balance_price(tau, t)
+        assert got == pytest.approx(lam, abs=1e-9)
+        if math.isinf(t0):
+            assert got == ref.balance_price(tau)         # bit for bit the law without the prior
+        else:
+            assert p0 < prev < got < p1                  # nearer the run's own price as T0 shrinks
+        prev = got

@@ -79,7 +79,7 @@ def prepare(setup: ControllerSetup, needs: Iterable[Need], ctx: Any, *, oracle: 
 
             ctxs = training_contexts(setup, ctx.stages, need.train, what=what)
             arts[need.kind] = tune_balance_on(ctxs, need.config, need.gains, need.tau_mins, need.tau_default_s,
-                                              caps=need.caps, offset_max=need.offset_max)
+                                              caps=need.caps, offset_max=need.offset_max, prior_s=need.prior_s)
         elif isinstance(need, CostToGoNeed):
             arts[need.kind] = _costtogo(setup, need, ctx, what, progress)
         elif isinstance(need, OracleDPNeed):

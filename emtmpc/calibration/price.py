@@ -22,6 +22,7 @@ same training cycles (:func:`training_rate`), so the held-out cycle never enters
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import asdict
 from typing import Any
@@ -206,10 +207,11 @@ def offsets(cfg: ECMSConfig, offset_max: float) -> np.ndarray:
 
 def search_balance(ctxs: Sequence[Any], cfg: ECMSConfig, gains: Sequence[float], tau_mins: Sequence[float],
                    tau_default_s: float, *, caps: Sequence[float] = (), offset_max: float = 0.3,
-                   progress: Any = None) -> BalanceParams:
+                   prior_s: float = math.inf, progress: Any = None) -> BalanceParams:
     """A-ECMS's search (criterion, rollout, coarse then fine step) for the charge-balance law:
     the offset on its coarse grid for every (gain, tau_min, gain_cap), then refined around the
-    best; the training rate r(p) from the same cycles."""
+    best; the training rate r(p) from the same cycles; ``prior_s`` (T0) is the config's, not
+    searched (MPCConfig.price_balance_prior_s gives the reason)."""
     prices = price_grid(cfg.s_min, cfg.s_max)
     rate = tuple(float(v) for v in training_rate(ctxs, cfg, prices))
     items = [cycle_item(c) for c in ctxs]
@@ -230,7 +232,7 @@ def search_balance(ctxs: Sequence[Any], cfg: ECMSConfig, gains: Sequence[float],
         key = (round(float(off), 9), float(gain), float(tau_min), float(cap))
         if key not in memo:
             law = BalanceParams(key[0], key[1], key[2], rate, float(prices[0]), tau_default_s=float(tau_default_s),
-                                gain_cap=key[3])
+                                gain_cap=key[3], prior_s=float(prior_s))
             total = 0.0
             for c, _, lam, floor in items:
                 ctrl.law = law
@@ -249,24 +251,28 @@ def search_balance(ctxs: Sequence[Any], cfg: ECMSConfig, gains: Sequence[float],
     _, o, g, t, c = best
     log.info("charge-balance search: %d candidates, best score %.5f", len(memo), best[0])
     return BalanceParams(round(float(o), 9), float(g), float(t), rate, float(prices[0]),
-                         tau_default_s=float(tau_default_s), gain_cap=c)
+                         tau_default_s=float(tau_default_s), gain_cap=c, prior_s=float(prior_s))
 
 
 def tune_balance_on(ctxs: Sequence[Any], ecms_cfg: ECMSConfig, gains: Sequence[float], tau_mins: Sequence[float],
                     tau_default_s: float, *, caps: Sequence[float] = (), offset_max: float = 0.3,
-                    use_cache: bool = True) -> CalibrationArtifact:
+                    prior_s: float = math.inf, use_cache: bool = True) -> CalibrationArtifact:
     """The charge-balance law's tuning artifact (kind ``balance-tuning``) of the training contexts."""
     inputs = {**_inputs(ctxs, ecms_cfg, gains, tau_mins, tau_default_s, "price_balance_gain_values"),
               "caps": [float(c) for c in caps], "offset_max": float(offset_max)}
+    if not math.isinf(prior_s):      # a key without it is the training-rate-only law's, as before
+        inputs["prior_s"] = float(prior_s)
 
     def compute() -> dict[str, Any]:
-        best = search_balance(ctxs, ecms_cfg, gains, tau_mins, tau_default_s, caps=caps, offset_max=offset_max)
+        best = search_balance(ctxs, ecms_cfg, gains, tau_mins, tau_default_s, caps=caps, offset_max=offset_max,
+                              prior_s=prior_s)
         return {"offset": best.offset, "gain": best.gain, "tau_min_s": best.tau_min_s, "rate": list(best.rate),
                 "price_lo": best.price_lo, "price_step": best.price_step, "tau_default_s": best.tau_default_s,
-                "gain_cap": stored_cap(best.gain_cap), "trained_on": ",".join(c.cycle.name for c in ctxs)}
+                "gain_cap": stored_cap(best.gain_cap), "prior_s": stored_cap(best.prior_s),
+                "trained_on": ",".join(c.cycle.name for c in ctxs)}
 
     art = cached(BALANCE_KIND, BALANCE_FORMAT, inputs, source_digest(SOURCES), compute, use_cache=use_cache)
-    log.info("charge-balance price tuned on %s: offset %+.3f, gain %.0f, tau_min %.0f s, gain cap %s",
-             art.data["trained_on"], art.data["offset"], art.data["gain"], art.data["tau_min_s"],
-             art.data.get("gain_cap"))
+    log.info("charge-balance price tuned on %s: offset %+.3f, gain %.0f, tau_min %.0f s, gain cap %s, "
+             "prior %s s", art.data["trained_on"], art.data["offset"], art.data["gain"], art.data["tau_min_s"],
+             art.data.get("gain_cap"), art.data.get("prior_s"))
     return art

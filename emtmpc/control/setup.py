@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -137,7 +138,7 @@ class BalanceTuningNeed:
     r(p) for the MPC's priced terminal (:class:`emtmpc.control.mpc.price.BalanceParams`), tuned on
     ``train`` (None: the shipped cycles that are not the cycle under test) by A-ECMS's tuner and
     criterion (``config``) over ``gains`` x ``tau_mins`` x ``caps`` and offsets up to
-    ``offset_max``."""
+    ``offset_max``, with the training rate's weight ``prior_s``."""
 
     config: Any
     gains: tuple[float, ...]
@@ -146,6 +147,7 @@ class BalanceTuningNeed:
     caps: tuple[float, ...] = ()
     offset_max: float = 0.3
     train: tuple[str, ...] | None = None
+    prior_s: float = math.inf
     kind: str = "balance-tuning"
 
 

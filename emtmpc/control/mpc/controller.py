@@ -25,6 +25,7 @@ logged; the controller never raises inside the loop.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -127,6 +128,9 @@ class MPCConfig(_Frozen):
     #: the charge-balance law's residual gains and largest offset to search
     price_balance_gain_values: _SearchGains = [3e3, 1e4, 3e4]  # noqa: RUF012 -- pydantic copies defaults
     price_offset_max: Annotated[float, Field(ge=0, le=2)] = 0.3
+    #: the charge-balance law's T0: the training rate's weight in seconds of the run's own driving
+    #: (inf: the training rate alone)
+    price_balance_prior_s: Annotated[float, Field(gt=0)] = math.inf
     #: the charge-balance law's gain caps to search (per unit SOC; empty: no cap)
     price_balance_cap_values: list[Annotated[float, Field(gt=0, le=1e6)]] = [25.0]  # noqa: RUF012 -- pydantic copies defaults
     price_gain_values: _SearchGains = [1e4, 3e4]  # noqa: RUF012 -- pydantic copies defaults
@@ -384,7 +388,8 @@ class MPCOptions(_Frozen):
                                                      tau_mins=tuple(cfg.price_tau_min_values),
                                                      tau_default_s=cfg.price_tau_default_s,
                                                      caps=tuple(cfg.price_balance_cap_values),
-                                                     offset_max=cfg.price_offset_max, train=train))
+                                                     offset_max=cfg.price_offset_max, train=train,
+                                                     prior_s=cfg.price_balance_prior_s))
                 if cfg.price_law == "time-to-go":
                     return (shape, PriceTuningNeed(config=load_ecms_config(),
                                                    gains=tuple(cfg.price_gain_values),
@@ -452,7 +457,8 @@ def make_causal_mpc(setup: ControllerSetup, options: MPCOptions) -> MPCControlle
                 terminal = PricedTerminal(terminal, ECMSParams(float(blaw.prices[0]), 0.0, 0.0), setup.model,
                                           j1_max(setup.vehicle_cfg.objective), level="ecms", law=blaw)
                 terminal.meta["price"] = {"law": "balance", "offset": blaw.offset, "gain": blaw.gain,
-                                          "tau_min_s": blaw.tau_min_s, "gain_cap": art.data.get("gain_cap")}
+                                          "tau_min_s": blaw.tau_min_s, "gain_cap": art.data.get("gain_cap"),
+                                          "prior_s": art.data.get("prior_s")}
             elif cfg.price_law == "time-to-go":
                 from emtmpc.control.mpc.price import TimeToGoParams
 

@@ -195,17 +195,23 @@ def _curve(x: np.ndarray, cost: np.ndarray, k: float, prices: np.ndarray, out: n
 
 
 @njit(cache=True, error_model="numpy")
-def _balance_root(d: np.ndarray, r: np.ndarray, p: np.ndarray, tau: float) -> float:
-    # the root of g = d + tau r (increasing), linear between grid prices; the grid's end where
-    # it has none (ChargeBalance.balance_price)
+def _balance_root(d: np.ndarray, r: np.ndarray, p: np.ndarray, tau: float, prior: float, elapsed: float) -> float:
+    # the root of g = w_d d + w_r r (increasing), linear between grid prices; the grid's end where
+    # it has none (ChargeBalance.balance_price). prior = inf: w_d = 1, w_r = tau
     n = d.size
-    g_prev = d[0] + tau * r[0]
+    w_d = 1.0
+    w_r = tau
+    if prior < np.inf:
+        w_d = 1.0 + tau / (prior + elapsed)
+        w_r = tau * prior / (prior + elapsed)
+    g_prev = w_d * d[0] + w_r * r[0] if prior < np.inf else d[0] + tau * r[0]
     if g_prev >= 0.0:
         return p[0]
-    if d[n - 1] + tau * r[n - 1] <= 0.0:
+    g_last = w_d * d[n - 1] + w_r * r[n - 1] if prior < np.inf else d[n - 1] + tau * r[n - 1]
+    if g_last <= 0.0:
         return p[n - 1]
     for i in range(1, n):
-        g = d[i] + tau * r[i]
+        g = w_d * d[i] + w_r * r[i] if prior < np.inf else d[i] + tau * r[i]
         if g > 0.0:
             return p[i - 1] + (p[i] - p[i - 1]) * (-g_prev) / (g - g_prev)
         g_prev = g
@@ -227,7 +233,8 @@ def price_curve(x: np.ndarray, cost: np.ndarray, k: float, prices: np.ndarray) -
 class BalanceParams:
     """The charge-balance price law (docs/mpc.md, "The charge-balance price"):
 
-        lambda(t) = the price p at which D_past(p) + tau r(p) = 0
+        lambda(t) = the price p at which D_past(p) + tau r_hat(p) = 0,
+        r_hat(p) = (T0 r(p) + D_past(p)) / (T0 + t)
         s(t) = clip(lambda + offset + min(gain / max(tau, tau_min), gain_cap) * residual, s_min, s_max)
         residual = SOC_0 + D_past(lambda) - SOC
 
@@ -239,8 +246,13 @@ class BalanceParams:
     at its end the price that would have balanced this very run. The feedback acts on the
     residual between the actual SOC and the SOC the constant price lambda would have given, not
     on SOC_0 - SOC: a swing the cycle's driving causes at a constant price is not read as a price
-    error. ``offset``, ``gain``, ``tau_min_s`` and ``gain_cap`` are tuned as A-ECMS's s0 and
-    gains are; ``rate`` is on the price grid ``price_lo + price_step * i``."""
+    error. r_hat is the future's rate: the training rate counted as ``prior_s`` = T0 seconds of
+    driving, pooled with the run's own rate over the t seconds driven so far (an empirical-Bayes
+    shrinkage of the run's rate towards the training cycles'; T0 = inf: the training rate alone).
+    A run whose own price is far from the training cycles' then learns it within a few T0
+    instead of by its end (docs/mpc.md, "A prior worth T0 seconds"). ``offset``, ``gain``,
+    ``tau_min_s`` and ``gain_cap`` are tuned as A-ECMS's s0 and gains are; ``rate`` is on the
+    price grid ``price_lo + price_step * i``."""
 
     offset: float             # [-] added to lambda
     gain: float               # [s per unit SOC per unit s] on the residual
@@ -250,13 +262,16 @@ class BalanceParams:
     price_step: float = PRICE_STEP
     tau_default_s: float = 1500.0
     gain_cap: float = math.inf
+    prior_s: float = math.inf   # [s] T0, the training rate's weight (inf: the training rate alone)
 
     @classmethod
     def from_data(cls, data: Mapping[str, Any]) -> BalanceParams:
-        """The law of a ``balance-tuning`` artifact's data."""
+        """The law of a ``balance-tuning`` artifact's data (``gain_cap`` and ``prior_s`` in stored
+        form: None for inf)."""
         return cls(float(data["offset"]), float(data["gain"]), float(data["tau_min_s"]),
                    tuple(float(r) for r in data["rate"]), float(data["price_lo"]),
-                   float(data["price_step"]), float(data["tau_default_s"]), cap_of(data.get("gain_cap")))
+                   float(data["price_step"]), float(data["tau_default_s"]), cap_of(data.get("gain_cap")),
+                   cap_of(data.get("prior_s")))
 
     @property
     def prices(self) -> np.ndarray:
@@ -280,14 +295,16 @@ class ChargeBalance:
         self.soc_ref = float(soc0)
         self.d_past[:] = 0.0
 
-    def balance_price(self, tau_s: float) -> float:
-        """lambda: the root of D_past(p) + tau r(p) (increasing in p), linear between grid
-        prices; the grid's end where it has none."""
-        return float(_balance_root(self.d_past, self.rate, self.prices, float(tau_s)))
+    def balance_price(self, tau_s: float, elapsed_s: float = 0.0) -> float:
+        """lambda: the root of D_past(p) + tau r_hat(p) (increasing in p), linear between grid
+        prices; the grid's end where it has none. ``elapsed_s``: the time driven so far."""
+        return float(_balance_root(self.d_past, self.rate, self.prices, float(tau_s), float(self.law.prior_s),
+                                   float(elapsed_s)))
 
-    def factor(self, soc: float, tau_s: float) -> float:
+    def factor(self, soc: float, tau_s: float, elapsed_s: float = 0.0) -> float:
+        """s(t) at the SOC ``soc`` with ``tau_s`` left and ``elapsed_s`` driven."""
         law = self.law
-        self.lam = lam = self.balance_price(tau_s)
+        self.lam = lam = self.balance_price(tau_s, elapsed_s)
         resid = self.soc_ref + float(np.interp(lam, self.prices, self.d_past)) - float(soc)
         s = lam + law.offset + min(law.gain / max(tau_s, law.tau_min_s), law.gain_cap) * resid
         return min(max(s, self.s_min), self.s_max)
@@ -332,8 +349,9 @@ class BalanceECMS(ECMSController):
 
     def equivalence_factor(self, soc: float, dt: float) -> float:
         tau = time_to_go_s(self._k, self.n_stages, dt, self.law.tau_default_s)
+        elapsed = self._k * float(dt)
         self._k += 1
-        self.s = self.balance.factor(soc, tau)
+        self.s = self.balance.factor(soc, tau, elapsed)
         return self.s
 
     def decide(self, v: float, force: float, p_c: float, soc: float, dt: float) -> tuple[int, Any]:
@@ -451,8 +469,9 @@ class PricedTerminal:
         e = self.soc_ref - soc
         if self._balance is not None:     # the charge-balance law (level "ecms")
             tau = time_to_go_s(self._k, self.n_stages, dt, self._balance.law.tau_default_s)
+            elapsed = self._k * float(dt)
             self._k += 1
-            self.s = self._balance.factor(soc, tau)
+            self.s = self._balance.factor(soc, tau, elapsed)
             self.soc_now = float(soc)
             self._slope = self.price_slope(self.s, self.soc_now)
             return self.s
