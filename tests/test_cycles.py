@@ -460,3 +460,30 @@ def test_shipped_cycle_length_fits_a_ci_dp(name):
     """Every shipped cycle is at most 3600 stages: the DP costs 15-25 ms per stage here, so one
     DP stays within about 1.5 min (configs/cycles/README.md)."""
     assert load_cycle(name).n_stages <= 3600
+
+
+def test_probe_cycles_are_the_segment_tables_adapted_like_the_shipped_cycles(tmp_path):
+    """benchmarks/probe_cycles.py: each probe is its segment table (duration = the sum of the
+    segments' durations, counted here; the speed a linear ramp between segment ends) run through
+    the shipped cycles' adaptation (top speed scaled to 92 % of the vehicle's, then the vehicle's
+    limits), and loads as a cycle under those limits."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "probe_cycles.py"
+    spec = importlib.util.spec_from_file_location("probe_cycles", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    t, v, _ = mod.trace([(2, 10.0), (3, 10.0), (1, 0.0)])
+    np.testing.assert_allclose(v * 3.6, [0, 5, 10, 10, 10, 10, 0], atol=1e-12)   # ramps, by hand
+    np.testing.assert_array_equal(t, np.arange(7.0))                              # 1 Hz from 0
+    paths = mod.write(tmp_path)
+    assert [p.name for p in paths] == ["probe_modal_tracked.csv", "probe_cruise_tracked.csv",
+                                       "probe_stopgo_tracked.csv"]
+    body = BODY
+    for p, (segments, _) in zip(paths, mod.PROBES.values(), strict=True):
+        cyc = load_cycle(p, max_accel_m_s2=body.max_accel_m_s2)
+        assert cyc.n_stages == sum(d for d, _ in segments)          # 1180 / 1100 / 1290 s
+        # the top speed: 92 % of the vehicle's where the limits leave the peak alone, below it
+        # where they cap the climb to it (the stop-and-go blocks are too short to reach it);
+        # 0.5e-3 km/h: the CSV's 3 decimals
+        assert cyc.speed_kmh.max() <= 0.92 * body.max_speed_kmh + 5e-4
