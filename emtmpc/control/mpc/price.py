@@ -249,8 +249,8 @@ class BalanceParams:
     error. r_hat is the future's rate: the training rate counted as ``prior_s`` = T0 seconds of
     driving, pooled with the run's own rate over the t seconds driven so far (an empirical-Bayes
     shrinkage of the run's rate towards the training cycles'; T0 = inf: the training rate alone).
-    A run whose own price is far from the training cycles' then learns it within a few T0
-    instead of by its end (docs/mpc.md, "A prior worth T0 seconds"). ``offset``, ``gain``,
+    A run whose own price is far from the training cycles' then learns it sooner: once t = T0,
+    its own rate weighs as much as the training one (docs/mpc.md, "A prior worth T0 seconds"). ``offset``, ``gain``,
     ``tau_min_s`` and ``gain_cap`` are tuned as A-ECMS's s0 and gains are; ``rate`` is on the
     price grid ``price_lo + price_step * i``."""
 
