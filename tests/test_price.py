@@ -391,3 +391,5 @@ def test_charge_balance_prior_pools_the_runs_own_rate_in_closed_form():
         else:
             assert p0 < prev < got < p1                  # nearer the run's own price as T0 shrinks
         prev = got
+        # a run's step k of n, 1 s each: tau = n - k left, t = k driven (step 900 of 1500 here)
+        assert cb.factor_at(0.49, 900, 1500, 1.0) == cb.factor(0.49, tau, t)

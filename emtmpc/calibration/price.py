@@ -24,7 +24,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Sequence
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from typing import Any
 
 import numpy as np
@@ -215,8 +215,13 @@ def search_balance(ctxs: Sequence[Any], cfg: ECMSConfig, gains: Sequence[float],
     prices = price_grid(cfg.s_min, cfg.s_max)
     rate = tuple(float(v) for v in training_rate(ctxs, cfg, prices))
     items = [cycle_item(c) for c in ctxs]
-    base = BalanceParams(0.0, 0.0, 1.0, rate, float(prices[0]), tau_default_s=float(tau_default_s))
+    base = BalanceParams(0.0, 0.0, 1.0, rate, float(prices[0]), tau_default_s=float(tau_default_s),
+                         prior_s=float(prior_s))
     ctrl = BalanceECMS(ctxs[0].model, cfg, base)
+
+    def law_of(off: float, gain: float, tau_min: float, cap: float) -> BalanceParams:
+        return replace(base, offset=round(float(off), 9), gain=float(gain), tau_min_s=float(tau_min), gain_cap=cap)
+
     memo: dict[tuple[float, float, float, float], float] = {}
     coarse = offsets(cfg, offset_max)
     n_fine = round(cfg.s0_coarse_step / cfg.s0_fine_step)
@@ -231,8 +236,7 @@ def search_balance(ctxs: Sequence[Any], cfg: ECMSConfig, gains: Sequence[float],
     def score(off: float, gain: float, tau_min: float, cap: float) -> float:
         key = (round(float(off), 9), float(gain), float(tau_min), float(cap))
         if key not in memo:
-            law = BalanceParams(key[0], key[1], key[2], rate, float(prices[0]), tau_default_s=float(tau_default_s),
-                                gain_cap=key[3], prior_s=float(prior_s))
+            law = law_of(*key)
             total = 0.0
             for c, _, lam, floor in items:
                 ctrl.law = law
@@ -250,8 +254,7 @@ def search_balance(ctxs: Sequence[Any], cfg: ECMSConfig, gains: Sequence[float],
     update(n_total, n_total)
     _, o, g, t, c = best
     log.info("charge-balance search: %d candidates, best score %.5f", len(memo), best[0])
-    return BalanceParams(round(float(o), 9), float(g), float(t), rate, float(prices[0]),
-                         tau_default_s=float(tau_default_s), gain_cap=c, prior_s=float(prior_s))
+    return law_of(o, g, t, c)
 
 
 def tune_balance_on(ctxs: Sequence[Any], ecms_cfg: ECMSConfig, gains: Sequence[float], tau_mins: Sequence[float],

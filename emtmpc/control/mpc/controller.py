@@ -307,11 +307,11 @@ class MPCController:
         pts = None
         if self._chain is not None or self._observe is not None:
             pts = self._stage0_points(preview, float(obs.soc))
-        if self._observe is not None and pts is not None:     # the charge-balance law's D_past
-            self._observe(pts.dsoc_permille, pts.cost, float(obs.soc))
-        if self._chain is not None and pts is not None:
-            self._chain.cmd_range = ((float(pts.dsoc_permille.min()), float(pts.dsoc_permille.max()))
-                                     if pts.decision.size else None)
+            if self._observe is not None:     # the charge-balance law's D_past
+                self._observe(pts.dsoc_permille, pts.cost, float(obs.soc))
+            if self._chain is not None:
+                self._chain.cmd_range = ((float(pts.dsoc_permille.min()), float(pts.dsoc_permille.max()))
+                                         if pts.decision.size else None)
         t1 = time.perf_counter()
         out = self.qp.solve(data)
         st = self.stats

@@ -197,21 +197,20 @@ def _curve(x: np.ndarray, cost: np.ndarray, k: float, prices: np.ndarray, out: n
 @njit(cache=True, error_model="numpy")
 def _balance_root(d: np.ndarray, r: np.ndarray, p: np.ndarray, tau: float, prior: float, elapsed: float) -> float:
     # the root of g = w_d d + w_r r (increasing), linear between grid prices; the grid's end where
-    # it has none (ChargeBalance.balance_price). prior = inf: w_d = 1, w_r = tau
+    # it has none (ChargeBalance.balance_price). prior = inf: w_d = 1, w_r = tau, exactly
     n = d.size
     w_d = 1.0
     w_r = tau
     if prior < np.inf:
         w_d = 1.0 + tau / (prior + elapsed)
         w_r = tau * prior / (prior + elapsed)
-    g_prev = w_d * d[0] + w_r * r[0] if prior < np.inf else d[0] + tau * r[0]
+    g_prev = w_d * d[0] + w_r * r[0]
     if g_prev >= 0.0:
         return p[0]
-    g_last = w_d * d[n - 1] + w_r * r[n - 1] if prior < np.inf else d[n - 1] + tau * r[n - 1]
-    if g_last <= 0.0:
+    if w_d * d[n - 1] + w_r * r[n - 1] <= 0.0:
         return p[n - 1]
     for i in range(1, n):
-        g = w_d * d[i] + w_r * r[i] if prior < np.inf else d[i] + tau * r[i]
+        g = w_d * d[i] + w_r * r[i]
         if g > 0.0:
             return p[i - 1] + (p[i] - p[i - 1]) * (-g_prev) / (g - g_prev)
         g_prev = g
@@ -301,6 +300,12 @@ class ChargeBalance:
         return float(_balance_root(self.d_past, self.rate, self.prices, float(tau_s), float(self.law.prior_s),
                                    float(elapsed_s)))
 
+    def factor_at(self, soc: float, k: int, n_stages: int | None, dt: float) -> float:
+        """s(t) before step ``k`` (0-based) of a run of ``n_stages`` stages of ``dt``: the time to go
+        (:func:`time_to_go_s`) and the time driven, ``k dt``."""
+        tau = time_to_go_s(k, n_stages, dt, self.law.tau_default_s)
+        return self.factor(soc, tau, k * float(dt))
+
     def factor(self, soc: float, tau_s: float, elapsed_s: float = 0.0) -> float:
         """s(t) at the SOC ``soc`` with ``tau_s`` left and ``elapsed_s`` driven."""
         law = self.law
@@ -348,10 +353,8 @@ class BalanceECMS(ECMSController):
             self.balance.reset(soc0)
 
     def equivalence_factor(self, soc: float, dt: float) -> float:
-        tau = time_to_go_s(self._k, self.n_stages, dt, self.law.tau_default_s)
-        elapsed = self._k * float(dt)
+        self.s = self.balance.factor_at(soc, self._k, self.n_stages, dt)
         self._k += 1
-        self.s = self.balance.factor(soc, tau, elapsed)
         return self.s
 
     def decide(self, v: float, force: float, p_c: float, soc: float, dt: float) -> tuple[int, Any]:
@@ -409,8 +412,6 @@ class PricedTerminal:
         self.law = law
         self._balance = ChargeBalance(law, self.s_min, self.s_max) if isinstance(law, BalanceParams) else None
         self.n_stages: int | None = None
-        self._slope_at: tuple[int, float] | None = None
-        self._slope_val = 0.0
         self.reset(float(model.battery.soc0))
 
     @property
@@ -468,10 +469,8 @@ class PricedTerminal:
         p = self.params
         e = self.soc_ref - soc
         if self._balance is not None:     # the charge-balance law (level "ecms")
-            tau = time_to_go_s(self._k, self.n_stages, dt, self._balance.law.tau_default_s)
-            elapsed = self._k * float(dt)
+            self.s = self._balance.factor_at(soc, self._k, self.n_stages, dt)
             self._k += 1
-            self.s = self._balance.factor(soc, tau, elapsed)
             self.soc_now = float(soc)
             self._slope = self.price_slope(self.s, self.soc_now)
             return self.s
@@ -498,15 +497,6 @@ class PricedTerminal:
             # the shape's curvature around the present SOC; its level is replaced by s(t)
             shift = self.soc0_shape - self.soc_ref
             phi = np.asarray(self.shape.values(k, horizon, pattern_end, socs + shift), dtype=float)
-            out = out + phi - self._shape_slope(int(pattern_end), self.soc_now + shift) * rel
+            out = out + phi - self.shape.slope(int(pattern_end), self.soc_now + shift) * rel
         return out
-
-    def _shape_slope(self, pattern: int, x: float) -> float:
-        """The shape's slope at ``x``: the MPC asks for the terminal's values more than once a
-        step (the window's edge tangents) at the same present SOC, so the last one is kept."""
-        if self._slope_at != (pattern, x):
-            assert self.shape is not None
-            self._slope_at = (pattern, x)
-            self._slope_val = float(self.shape.slope(pattern, x))
-        return self._slope_val
 
