@@ -39,6 +39,7 @@ from emtmpc.control.base import Command, Controller, Observation, Preview
 from emtmpc.control.mpc.chainqp import ChainQP
 from emtmpc.control.mpc.command import CommandSelector
 from emtmpc.control.mpc.convexify import Convexifier, Objective, QPData, Stage0Points
+from emtmpc.control.mpc.envelope_batch import span
 from emtmpc.control.mpc.qp import QPLayout
 from emtmpc.control.mpc.qpsolve import ChainBackend, QPOutcome, QPStage
 from emtmpc.control.setup import (
@@ -310,8 +311,7 @@ class MPCController:
             if self._observe is not None:     # the charge-balance law's D_past
                 self._observe(pts.dsoc_permille, pts.cost, float(obs.soc))
             if self._chain is not None:
-                self._chain.cmd_range = ((float(pts.dsoc_permille.min()), float(pts.dsoc_permille.max()))
-                                         if pts.decision.size else None)
+                self._chain.cmd_range = span(pts.dsoc_permille) if pts.decision.size else None
         t1 = time.perf_counter()
         out = self.qp.solve(data)
         st = self.stats

@@ -40,6 +40,7 @@ from emtmpc.control.mpc.envelope_batch import (
     convex_slopes,
     envelope_rows_into,
     envelopes,
+    span,
     stage0_hull_into,
     stage_cost_grid,
 )
@@ -404,9 +405,10 @@ class Convexifier:
         socs = np.asarray(socs, dtype=float)
         H = self.layout.H
         lo, hi = self.soc_lo, self.soc_hi
-        below, above = socs < lo, socs > hi
-        if not (below.any() or above.any()) or self.cfg.terminal_edge == "hold":
+        s_lo, s_hi = span(socs)
+        if (lo <= s_lo and s_hi <= hi) or self.cfg.terminal_edge == "hold":
             return np.asarray(self.terminal.values(k, H, pattern_end, socs), dtype=float)
+        below, above = socs < lo, socs > hi
         vals = np.asarray(self.terminal.values(k, H, pattern_end, np.clip(socs, lo, hi)), dtype=float)
         h = TERMINAL_EDGE_SOC
         e = np.asarray(self.terminal.values(k, H, pattern_end, np.array([lo, lo + h, hi - h, hi])),

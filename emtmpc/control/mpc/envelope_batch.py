@@ -433,3 +433,18 @@ def nearest_of(hull_x: np.ndarray, hull_d: np.ndarray, n: int, u0: float) -> int
             bd = dist
             best = hull_d[t]
     return best
+
+
+@njit(cache=True)
+def span(x: np.ndarray) -> tuple[float, float]:
+    """(min, max) of a non-empty ``x`` in one compiled pass (two numpy reductions from Python
+    cost ~4 us a step)."""
+    lo = x[0]
+    hi = x[0]
+    for i in range(1, x.size):
+        v = x[i]
+        if v < lo:
+            lo = v
+        if v > hi:
+            hi = v
+    return lo, hi

@@ -49,6 +49,7 @@ import numpy as np
 from numba import njit
 
 from emtmpc.control.ecms import ECMSConfig, ECMSController, ECMSParams, feasible, load_ecms_config
+from emtmpc.control.mpc.envelope_batch import sort_by_x
 from emtmpc.model.emt import EMTModel
 
 if TYPE_CHECKING:
@@ -166,7 +167,10 @@ def _curve(x: np.ndarray, cost: np.ndarray, k: float, prices: np.ndarray, out: n
         if not add:
             out[:] = 0.0
         return
-    order = np.argsort(x)           # ties in x: any order (the cheaper point is kept)
+    # by increasing x; ties in any order: the cheaper point is kept, and a vertex the dearer of
+    # two tied points pops the cheaper pops too (the chord test is monotone in the cost)
+    order = np.empty(n, dtype=np.int64)
+    sort_by_x(x, n, order, np.empty(n + 1, dtype=np.int64))
     hx = np.empty(n)
     hc = np.empty(n)
     m = 0
@@ -215,6 +219,30 @@ def _balance_root(d: np.ndarray, r: np.ndarray, p: np.ndarray, tau: float, prior
             return p[i - 1] + (p[i] - p[i - 1]) * (-g_prev) / (g - g_prev)
         g_prev = g
     return p[n - 1]
+
+
+@njit(cache=True, error_model="numpy")
+def _balance_factor(d: np.ndarray, r: np.ndarray, p: np.ndarray, tau: float, prior: float, elapsed: float,
+                    soc_ref: float, soc: float, offset: float, gain: float, tau_min: float, cap: float,
+                    s_min: float, s_max: float) -> tuple[float, float]:
+    # (lambda, s(t)) of ChargeBalance.factor: the root, the residual at lambda, the clipped factor
+    lam = _balance_root(d, r, p, tau, prior, elapsed)
+    resid = soc_ref + np.interp(lam, p, d) - soc
+    s = lam + offset + min(gain / max(tau, tau_min), cap) * resid
+    return lam, min(max(s, s_min), s_max)
+
+
+@njit(cache=True, error_model="numpy")
+def _shaped_values(socs: np.ndarray, slope: float, soc_now: float, shift: float, grid: np.ndarray,
+                   phi: np.ndarray, mid: np.ndarray, dphi: np.ndarray) -> np.ndarray:
+    # PricedTerminal.values with a shape: the price's line plus the shape's curvature around SOC_now
+    # (the shape's values at socs + shift, less its own slope at SOC_now + shift times the offset)
+    s_shape = np.interp(soc_now + shift, mid, dphi)
+    out = np.empty(socs.size)
+    for i in range(socs.size):
+        rel = socs[i] - soc_now
+        out[i] = slope * rel + np.interp(socs[i] + shift, grid, phi) - s_shape * rel
+    return out
 
 
 def price_curve(x: np.ndarray, cost: np.ndarray, k: float, prices: np.ndarray) -> np.ndarray:
@@ -309,10 +337,12 @@ class ChargeBalance:
     def factor(self, soc: float, tau_s: float, elapsed_s: float = 0.0) -> float:
         """s(t) at the SOC ``soc`` with ``tau_s`` left and ``elapsed_s`` driven."""
         law = self.law
-        self.lam = lam = self.balance_price(tau_s, elapsed_s)
-        resid = self.soc_ref + float(np.interp(lam, self.prices, self.d_past)) - float(soc)
-        s = lam + law.offset + min(law.gain / max(tau_s, law.tau_min_s), law.gain_cap) * resid
-        return min(max(s, self.s_min), self.s_max)
+        # one compiled call: lambda, then s = clip(lambda + offset + min(gain / max(tau, tau_min),
+        # gain_cap) (SOC_0 + D_past(lambda) - SOC), s_min, s_max)
+        self.lam, s = _balance_factor(self.d_past, self.rate, self.prices, float(tau_s), float(law.prior_s),
+                                      float(elapsed_s), self.soc_ref, float(soc), law.offset, law.gain,
+                                      law.tau_min_s, law.gain_cap, self.s_min, self.s_max)
+        return s
 
     def observe(self, x: np.ndarray, cost: np.ndarray, k: float, scale: float = 1.0) -> None:
         """Add one stage: its decisions' SOC increments ``x`` (``x * scale`` in unit SOC), costs
@@ -379,7 +409,7 @@ def stage_points(ctrl: ECMSController, r: Any, soc: float, dt: float) -> tuple[n
 class PricedTerminal:
     """The DP-derived shape with an adaptive price of charge (module docstring).
 
-    ``shape``: a terminal with ``values`` and ``slope`` (:class:`CausalTerminal`), or None
+    ``shape``: the fitted cost-to-go (:class:`CausalTerminal`: its grid, curves and slope table), or None
     (linear: the pure price, A-ECMS's special case). ``params``: the PI law's ``s0`` (added to
     the shape's level; with no shape, the nominal factor itself), ``kp``, ``ki``;
     ``ecms_cfg`` gives the clip ``[s_min, s_max]``. ``level``: ``"ecms"`` (s(t) is A-ECMS's
@@ -412,6 +442,8 @@ class PricedTerminal:
         self.law = law
         self._balance = ChargeBalance(law, self.s_min, self.s_max) if isinstance(law, BalanceParams) else None
         self.n_stages: int | None = None
+        self._per_s_at = math.nan        # the SOC of the last _per_s (nan: none yet)
+        self._per_s_value = 0.0
         self.reset(float(model.battery.soc0))
 
     @property
@@ -446,8 +478,11 @@ class PricedTerminal:
     def _per_s(self, soc: float) -> float:
         """dT/dSOC [V-units per unit SOC] per unit of the factor s at ``soc``: charge worth
         s C V_oc / Q_lhv grams of fuel per unit SOC (A-ECMS's P_ech / Q_lhv per step)."""
-        bat = self.battery
-        return -bat.capacity_as * float(bat.v_oc(soc)) / (self.lhv * self.j1max)
+        if soc != self._per_s_at:       # once a step: advance and observe_stage ask at the same SOC
+            bat = self.battery
+            self._per_s_value = -bat.capacity_as * float(bat.v_oc(soc)) / (self.lhv * self.j1max)
+            self._per_s_at = soc
+        return self._per_s_value
 
     def price_slope(self, s: float, soc: float) -> float:
         return s * self._per_s(soc)
@@ -491,12 +526,11 @@ class PricedTerminal:
 
     def values(self, k: int, horizon: int, pattern_end: int, socs: np.ndarray) -> np.ndarray:
         socs = np.asarray(socs, dtype=float)
-        rel = socs - self.soc_now
-        out = self._slope * rel
-        if self.shape is not None:
-            # the shape's curvature around the present SOC; its level is replaced by s(t)
-            shift = self.soc0_shape - self.soc_ref
-            phi = np.asarray(self.shape.values(k, horizon, pattern_end, socs + shift), dtype=float)
-            out = out + phi - self.shape.slope(int(pattern_end), self.soc_now + shift) * rel
-        return out
+        if self.shape is None:
+            return self._slope * (socs - self.soc_now)
+        # the shape's curvature around the present SOC; its level is replaced by s(t): the
+        # shape's values at socs + shift less its slope at SOC_now + shift times (SOC - SOC_now)
+        sh, p = self.shape, int(pattern_end)
+        return _shaped_values(socs, self._slope, self.soc_now, self.soc0_shape - self.soc_ref, sh.grid,
+                              sh.phi[p], sh.mid, sh.dphi[p])
 

@@ -55,10 +55,10 @@ class CausalTerminal:
         self.grid = np.asarray(grid, dtype=float)
         self.phi = np.asarray(phi, dtype=float)      # (3, S): one curve per pattern
         self.meta = meta or {}
-        # the slope's table (:meth:`slope`): each cell's difference quotient at its midpoint,
-        # computed once (the MPC asks for it every step)
-        self._mid = self.grid[:-1] + 0.5 * np.diff(self.grid)
-        self._dphi = np.diff(self.phi, axis=1) / np.diff(self.grid)
+        #: the slope's table (:meth:`slope`): the cells' midpoints and each cell's difference
+        #: quotient (3, S - 1), computed once (the MPC asks for it every step)
+        self.mid = self.grid[:-1] + 0.5 * np.diff(self.grid)
+        self.dphi = np.diff(self.phi, axis=1) / np.diff(self.grid)
 
     def values(self, k: int, horizon: int, pattern_end: int, socs: np.ndarray) -> np.ndarray:
         return np.interp(socs, self.grid, self.phi[int(pattern_end)])
@@ -73,7 +73,7 @@ class CausalTerminal:
 
     def slope(self, pattern: int, soc: float) -> float:
         """dPhi_p/dSOC at ``soc``: the cells' difference quotients, linear between midpoints."""
-        return float(np.interp(soc, self._mid, self._dphi[pattern]))
+        return float(np.interp(soc, self.mid, self.dphi[pattern]))
 
     def save(self, path: str | Path) -> Path:
         with atomic_open(path, "wb") as fh:
