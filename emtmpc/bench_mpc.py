@@ -19,7 +19,10 @@ each compiled function's first call) is reported as ``setup_ms`` and excluded fr
 statistics. ``calibration_us`` is a fixed small numpy workload timed just before each run (the
 machine's speed at that moment, unchanged since the first benchmark so the figures stay
 comparable); ``p99_over_calibration`` is the step p99 in units of it, the stable figure on a
-shared VM whose speed varies by 2x.
+shared VM whose speed varies by 2x. ``calibration_after_us`` is the same workload just after the
+run; ``calibration_steady`` is false when the two differ by more than
+``CALIBRATION_STEADY_TOL`` (the machine changed speed during the run, and its ratio is then not
+comparable with other runs').
 
 **cvxpy.** Every QP is captured and afterwards re-solved in order through the cvxpy twin
 (:func:`emtmpc.control.mpc.qp.cvxpy_problem`, DPP parameters, OSQP with the configured settings,
@@ -68,6 +71,12 @@ log = logging.getLogger(__name__)
 
 #: targets of issue 13, in units of the calibration workload (step p99)
 TARGET_P99_OVER_CALIBRATION = {20: 150.0, 50: 300.0}
+#: the calibration workload before and after a run within this fraction of each other: the
+#: run's ratio to it is comparable. On these VMs the workload has two speeds, 2.6-2.9 and
+#: 3.9-4.6 us, that alternate on the host's schedule (minutes), while the step's own time moves
+#: by ~7 % between them (docs/mpc.md, "The calibration workload is bimodal"): a run across a
+#: change is flagged, not re-timed.
+CALIBRATION_STEADY_TOL = 0.25
 #: the step at H = 20 at least this many times faster at p99 than through cvxpy's solve()
 TARGET_CVXPY_RATIO_P99 = 10.0
 SOLVERS = ("chain", "osqp", "daqp", "piqp", "clarabel")
@@ -495,6 +504,11 @@ def bench_mpc(cycle: str = "reference", horizons: Sequence[int] = (20, 50), prev
         note(f"H={H}: closed-loop run {rep + 1}/{repeats} on {cycle} ({ctx.n} steps)")
         calibration = _calibration_us()      # the machine's speed just before this run
         mpc, rec, res = _closed_loop(ctx, H, preview, term, "paper")
+        after = _calibration_us()            # ... and just after it: a mode change shows here
+        steady = abs(after / calibration - 1.0) <= CALIBRATION_STEADY_TOL
+        if not steady:
+            log.warning("H=%d run %d: the calibration workload took %.2f us before the run and %.2f us "
+                        "after it; this run's ratio to it is not comparable", H, rep + 1, calibration, after)
         # the loop's wall time of each step, less the benchmark's own copying of the QP
         wall = res.trace.step_time_s * 1e3 - np.asarray(rec.step_copy_ms)
         cpu = np.asarray(rec.cpu_ms)
@@ -510,6 +524,7 @@ def bench_mpc(cycle: str = "reference", horizons: Sequence[int] = (20, 50), prev
         ratio = s_step["p99_ms"] * 1e3 / calibration
         return {
             "horizon": int(H), "solver": mpc.qp.solver, "calibration_us": calibration,
+            "calibration_after_us": after, "calibration_steady": bool(steady),
             "steps": int(wall.size), "n_variables": mpc.layout.n,
             "step": s_step, "p99_over_calibration": round(ratio, 1),
             "target_p99_over_calibration": target,
@@ -538,7 +553,8 @@ def bench_mpc(cycle: str = "reference", horizons: Sequence[int] = (20, 50), prev
         cpu_ms[int(H)] = chosen.pop("_cpu")
         chosen["repeats"] = [{"step_median_ms": r["step"]["median_ms"], "step_p99_ms": r["step"]["p99_ms"],
                               "step_max_ms": r["step"]["max_ms"], "p99_over_calibration": r["p99_over_calibration"],
-                              "calibration_us": r["calibration_us"]} for r in reps]
+                              "calibration_us": r["calibration_us"],
+                              "calibration_after_us": r["calibration_after_us"]} for r in reps]
         runs.append(chosen)
         log.info("H=%d: step median %.3f ms p99 %.3f ms (%.0fx calibration)", H,
                  chosen["step"]["median_ms"], chosen["step"]["p99_ms"], chosen["p99_over_calibration"])

@@ -436,3 +436,20 @@ def test_bench_times_the_shipped_controller_as_the_loop_runs_it():
                            objective="fuel")
     assert timed.metrics["fuel_equiv_g"] == plain.metrics["fuel_equiv_g"]
     assert np.array_equal(timed.trace.soc, plain.trace.soc)
+
+
+def test_bench_flags_a_run_across_which_the_calibration_changed(monkeypatch):
+    """``emt bench mpc`` times the calibration workload before and after each run; a run across
+    which it changed by more than the tolerance is flagged (its ratio is not comparable), one
+    within it is not. The readings are injected: 2.0 then 4.0 us (a change of 100 %), and 3.0
+    then 3.3 us (10 %, inside the 25 % tolerance)."""
+    import emtmpc.bench_mpc as bm
+
+    for readings, steady in (([2.0, 4.0], False), ([3.0, 3.3], True)):
+        it = iter(readings)
+        monkeypatch.setattr(bm, "_calibration_us", lambda it=it: next(it))
+        doc = bm.bench_mpc("tsdc42648_tracked", [3], terminal="none", repeats=1)
+        r = doc["runs"][0]
+        assert (r["calibration_us"], r["calibration_after_us"]) == tuple(readings)
+        assert r["calibration_steady"] is steady
+        assert r["p99_over_calibration"] == pytest.approx(r["step"]["p99_ms"] * 1e3 / readings[0], abs=0.05)

@@ -116,6 +116,10 @@ def bench_mpc(
                    f"{r['setup_ms']:.1f} ms | cvxpy step median {cv['median_ms']:.3f} ms, p99 {cv['p99_ms']:.3f} ms | "
                    f"ratio {r['ratio_cvxpy_over_direct_median']:.1f}x median, "
                    f"{r['ratio_cvxpy_over_direct_p99']:.1f}x p99 | failures {sum(r['failures'].values())}")
+        if not r["calibration_steady"]:
+            echo_wrapped(f"H={r['horizon']:3d}: the calibration took {r['calibration_us']:.2f} us before the run "
+                         f"and {r['calibration_after_us']:.2f} us after it: the machine changed speed, "
+                         f"so this ratio is not comparable with other runs'")
     if doc.get("plot"):
         typer.echo(f"latency histogram and CDF: {doc['plot']}")
     cmp_ = doc.get("solver_comparison")
