@@ -1,7 +1,7 @@
-"""Three synthetic probe cycles unlike the shipped ones, and the causal strategies on them
-(docs/mpc.md, "A prior worth T0 seconds").
+"""Five synthetic probe cycles unlike the shipped ones, and the causal strategies on them
+(docs/mpc.md, "A prior worth T0 seconds" and "Where the MPC still loses").
 
-    python benchmarks/probe_cycles.py --write DIR            # the three CSVs only
+    python benchmarks/probe_cycles.py --write DIR            # the five CSVs only
     python benchmarks/probe_cycles.py --run [--out FILE]     # write them to a temporary folder, run them
 
 The shipped cycles are recorded or standard traces; all ten of them train the causal strategies
@@ -17,9 +17,15 @@ km/h, resistance by speed, the seeded electric bursts, the vehicle's limits):
 * ``probe_cruise``: two long cruises at constant speed with one stop, 1100 s;
 * ``probe_stopgo``: thirty repetitions of 15 s at rest, 10 s up to 40 km/h, 10 s at 40 km/h and
   8 s down to rest (scaled to 66 km/h, then limited by the vehicle), 1290 s: stationary driving
-  whose price of charge is far below the training cycles'.
+  whose price of charge is far below the training cycles';
+* ``probe_bus``: twenty stops of a bus route, 30 s at rest, 12 s up to 30 km/h, 20 s at it,
+  10 s down and 45 s at rest (scaled to 66 km/h, then limited by the vehicle), 2370 s: long
+  standstills with the on-board electric load, a price of charge below the training cycles';
+* ``probe_hill``: a cruise at 50 km/h (scaled to 66, limited by the vehicle) over a road that
+  climbs at 3 % and descends at 3 % in turns of 300 s, 1920 s: a price far above the training
+  cycles'.
 
-``--run`` is ``emt crossval --objective fuel`` on the three files (every causal strategy trained
+``--run`` is ``emt crossval --objective fuel`` on the five files (every causal strategy trained
 on the ten shipped cycles, the DP as the reference; minutes), and prints its table.
 """
 
@@ -42,40 +48,53 @@ _ECE = [(11, 0), (4, 15), (8, 15), (5, 0), (21, 0), (5, 15), (2, 15), (5, 32), (
         (5, 15), (2, 15), (9, 35), (2, 35), (8, 50), (12, 50), (8, 35), (13, 35), (12, 0), (7, 0)]
 _EXTRA = [(20, 0), (41, 70), (50, 70), (8, 50), (69, 50), (13, 70), (50, 70), (35, 100), (30, 100),
           (20, 120), (10, 120), (34, 0), (20, 0)]
-#: name -> (segments, seed of the electric bursts)
-PROBES: dict[str, tuple[list[tuple[int, float]], int]] = {
-    "probe_modal": (_ECE * 4 + _EXTRA, 1180),
-    "probe_cruise": ([(20, 0), (40, 100), (600, 100), (40, 0), (20, 0), (30, 80), (300, 80), (30, 0), (20, 0)], 1100),
-    "probe_stopgo": ([(15, 0), (10, 40), (10, 40), (8, 0)] * 30, 1290),
+#: a road grade: (start [s], period [s], amplitude [rise/run]) of a square wave, up first
+Grade = tuple[float, float, float]
+#: name -> (segments, seed of the electric bursts (the duration), road grade or None: flat)
+PROBES: dict[str, tuple[list[tuple[int, float]], int, Grade | None]] = {
+    "probe_modal": (_ECE * 4 + _EXTRA, 1180, None),
+    "probe_cruise": ([(20, 0), (40, 100), (600, 100), (40, 0), (20, 0), (30, 80), (300, 80), (30, 0), (20, 0)], 1100,
+                     None),
+    "probe_stopgo": ([(15, 0), (10, 40), (10, 40), (8, 0)] * 30, 1290, None),
+    "probe_bus": ([(30, 0), (12, 30), (20, 30), (10, 0), (45, 0)] * 20 + [(30, 0)], 2370, None),
+    "probe_hill": ([(20, 0), (40, 50)] + [(600, 50)] * 3 + [(40, 0), (20, 0)], 1920, (60.0, 600.0, 0.03)),
 }
 
 
-def trace(segments: list[tuple[int, float]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Time [s], speed [m/s] and grade (0) at 1 Hz from rest through ``segments``."""
+def trace(segments: list[tuple[int, float]], grade: Grade | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Time [s], speed [m/s] and grade [rise/run] at 1 Hz from rest through ``segments``; the
+    grade 0, or from ``grade``'s start a square wave of its period and amplitude (up in the first
+    half of each period, down in the second)."""
     v = [0.0]
     for dur, v_end in segments:
         v0 = v[-1]
         v.extend(v0 + (v_end - v0) * i / dur for i in range(1, int(dur) + 1))
     speed = np.asarray(v) / 3.6
-    return np.arange(speed.size, dtype=float), speed, np.zeros(speed.size)
+    t = np.arange(speed.size, dtype=float)
+    g = np.zeros(speed.size)
+    if grade is not None:
+        start, period, amp = grade
+        on = t >= start
+        g[on] = np.where((t[on] - start) % period < period / 2.0, amp, -amp)
+    return t, speed, g
 
 
 def write(out_dir: Path) -> list[Path]:
-    """The three probes, adapted by the shipped cycles' rules, as ``<name>_tracked.csv``."""
+    """The five probes, adapted by the shipped cycles' rules, as ``<name>_tracked.csv``."""
     sys.path.insert(0, str(ROOT / "configs" / "cycles"))
     import adapt_public
 
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
-    for name, (segments, seed) in PROBES.items():
-        adapt_public.SOURCES[name] = (name, lambda _path, s=segments: trace(s), seed)
+    for name, (segments, seed, grade) in PROBES.items():
+        adapt_public.SOURCES[name] = (name, lambda _path, s=segments, g=grade: trace(s, g), seed)
         paths.append(adapt_public.adapt(name, out_dir, out_dir))
     return paths
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--write", type=Path, help="write the three CSVs to this folder")
+    ap.add_argument("--write", type=Path, help="write the five CSVs to this folder")
     ap.add_argument("--run", action="store_true", help="run emt crossval --objective fuel on them")
     ap.add_argument("--out", type=Path, help="with --run: also write crossval's JSON here")
     args = ap.parse_args()

@@ -473,16 +473,23 @@ def test_probe_cycles_are_the_segment_tables_adapted_like_the_shipped_cycles(tmp
     spec = importlib.util.spec_from_file_location("probe_cycles", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    t, v, _ = mod.trace([(2, 10.0), (3, 10.0), (1, 0.0)])
+    t, v, g = mod.trace([(2, 10.0), (3, 10.0), (1, 0.0)])
     np.testing.assert_allclose(v * 3.6, [0, 5, 10, 10, 10, 10, 0], atol=1e-12)   # ramps, by hand
     np.testing.assert_array_equal(t, np.arange(7.0))                              # 1 Hz from 0
+    np.testing.assert_array_equal(g, 0.0)                                         # flat by default
+    # a square wave from t = 2 s, period 4 s, 3 %: up at 2 and 3, down at 4 and 5, up at 6
+    _, _, g = mod.trace([(2, 10.0), (3, 10.0), (1, 0.0)], (2.0, 4.0, 0.03))
+    np.testing.assert_array_equal(g, [0, 0, 0.03, 0.03, -0.03, -0.03, 0.03])
     paths = mod.write(tmp_path)
     assert [p.name for p in paths] == ["probe_modal_tracked.csv", "probe_cruise_tracked.csv",
-                                       "probe_stopgo_tracked.csv"]
+                                       "probe_stopgo_tracked.csv", "probe_bus_tracked.csv",
+                                       "probe_hill_tracked.csv"]
     body = BODY
-    for p, (segments, _) in zip(paths, mod.PROBES.values(), strict=True):
+    hill = load_cycle(paths[-1], max_accel_m_s2=body.max_accel_m_s2)
+    assert set(np.round(hill.grade_pct, 6)) == {-3.0, 0.0, 3.0}       # flat, then the table's road
+    for p, (segments, _, _) in zip(paths, mod.PROBES.values(), strict=True):
         cyc = load_cycle(p, max_accel_m_s2=body.max_accel_m_s2)
-        assert cyc.n_stages == sum(d for d, _ in segments)          # 1180 / 1100 / 1290 s
+        assert cyc.n_stages == sum(d for d, _ in segments)          # 1180 / 1100 / 1290 / 2370 / 1920 s
         # the top speed: 92 % of the vehicle's where the limits leave the peak alone, below it
         # where they cap the climb to it (the stop-and-go blocks are too short to reach it);
         # 0.5e-3 km/h: the CSV's 3 decimals
