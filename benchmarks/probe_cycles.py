@@ -3,6 +3,7 @@
 
     python benchmarks/probe_cycles.py --write DIR            # the five CSVs only
     python benchmarks/probe_cycles.py --run [--out FILE]     # write them to a temporary folder, run them
+                                                             # (docs/results/probes.json: --out's last run)
 
 The shipped cycles are recorded or standard traces; all ten of them train the causal strategies
 for a cycle outside the set. These probes test what the leave-one-out study cannot: driving that
@@ -111,6 +112,8 @@ def main() -> int:
             print(done.stderr, file=sys.stderr)
             return done.returncode
         doc = json.loads(done.stdout)
+        for row in doc["rows"]:         # the probe's name: its CSV lived in a temporary folder
+            row["cycle"] = Path(row["cycle"]).stem
         if args.out:
             args.out.write_text(json.dumps(doc, indent=1) + "\n")
         print("| probe | causal MPC | ΔSOC | A-ECMS | ΔSOC | oracle MPC |")
@@ -121,7 +124,7 @@ def main() -> int:
             def gap(k: str, m=m, dp=dp) -> str:
                 return f"{100 * (m[k]['fuel_equiv_g'] - dp) / dp:.3f} %"
 
-            print(f"| {Path(row['cycle']).stem} | {gap('mpc')} | {m['mpc']['delta_soc']:+.4f} | {gap('ecms')} | "
+            print(f"| {row['cycle']} | {gap('mpc')} | {m['mpc']['delta_soc']:+.4f} | {gap('ecms')} | "
                   f"{m['ecms']['delta_soc']:+.4f} | {gap('mpc-oracle')} |")
     return 0
 
