@@ -173,6 +173,16 @@ def test_a_ecms_is_the_mpc_with_one_step_and_a_priced_linear_terminal(ctx300, la
     assert same + ties == st.n
     assert same >= st.n - 3          # a tie is the exception: the test is not vacuous
     assert np.ptp(prices) > 0.01     # and the price did adapt (the SOC moved)
+    # the run's price as the MPC reports it: the prices recorded above, exactly; with the balance
+    # law also the training price, the root of the made-up rate (2.45: linear, so the root's
+    # interpolation is exact to round-off), and lambda at the last step, A-ECMS's twin's
+    price = mpc.report()["price"]
+    assert price["law"] == law
+    assert (price["s_first"], price["s_end"], price["s_min"], price["s_max"]) == (
+        prices[0], prices[-1], min(prices), max(prices))
+    if law == "balance":
+        assert price["lambda_train"] == pytest.approx(2.45, abs=1e-12)
+        assert price["lambda_end"] == pytest.approx(ecms.balance.lam, rel=1e-9)
 
 
 def test_priced_terminal_keeps_the_shape_and_prices_the_present_soc(ctx300):

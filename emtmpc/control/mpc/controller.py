@@ -266,6 +266,8 @@ class MPCController:
             "solve_ms_median": float(np.median(sm)) if sm.size else None,
             "solve_ms_p99": float(np.percentile(sm, 99)) if sm.size else None,
             "horizon": self.layout.H, "terminal": getattr(self.terminal, "name", "?"),
+            # the priced terminal's price of charge over the run (price.PricedTerminal.report)
+            **({"price": self.terminal.report()} if hasattr(self.terminal, "report") else {}),
         }
 
     # ------------------------------------------------------------------ pieces

@@ -317,6 +317,8 @@ class ChargeBalance:
         self.d_past = np.zeros(self.prices.size)
         self.soc_ref = 0.5
         self.lam = float(self.prices[0])
+        #: the training cycles' own balancing price: lambda with no past (the root of r alone)
+        self.lam_train = float(_balance_root(self.d_past, self.rate, self.prices, 1.0, math.inf, 0.0))
 
     def reset(self, soc0: float) -> None:
         self.soc_ref = float(soc0)
@@ -468,6 +470,7 @@ class PricedTerminal:
         self.soc_now = float(soc0)
         self._integral = 0.0
         self._k = 0
+        self._s_seen: tuple[float, float, float] | None = None     # s(t): first, lowest, highest
         if self._balance is not None:
             self._balance.reset(soc0)
             self.s = self._balance.factor(soc0, self._balance.law.tau_default_s)
@@ -497,10 +500,32 @@ class PricedTerminal:
         return float(self.shape.slope(int(pattern_end), x)) / self._per_s(soc)
 
     def advance(self, soc: float, dt: float, pattern_end: int = 0) -> float:
-        """One step of the PI law at the SOC estimate ``soc`` (the shape's level at the
-        horizon end's pattern ``pattern_end``); returns s(t). The law of
-        :meth:`emtmpc.control.ecms.ECMSController.equivalence_factor`, with the shape's level
-        added to s0: the integral is frozen while s is clipped (anti-windup)."""
+        """One step of the price law at the SOC estimate ``soc`` (the shape's level at the
+        horizon end's pattern ``pattern_end``); returns s(t), which :meth:`report` summarises."""
+        s = self._next_price(soc, dt, pattern_end)
+        self._s_seen = (s, s, s) if self._s_seen is None else (self._s_seen[0], min(self._s_seen[1], s),
+                                                                max(self._s_seen[2], s))
+        return s
+
+    def report(self) -> dict[str, Any]:
+        """The price of charge over the run so far (the MPC's report, ``price``): the law, the
+        first, last, lowest and highest s(t); with the charge-balance law also the training
+        cycles' balancing price and the run's own lambda at its last step. Far apart, the run
+        drives unlike the training cycles, where the law learns late (docs/mpc.md, "Where the
+        MPC still loses")."""
+        law = ("balance" if self._balance is not None else
+               "time-to-go" if isinstance(self.law, TimeToGoParams) else "pi")
+        first, lo, hi = self._s_seen if self._s_seen is not None else (None, None, None)
+        out: dict[str, Any] = {"law": law, "s_first": first, "s_end": self.s if first is not None else None,
+                               "s_min": lo, "s_max": hi}
+        if self._balance is not None:
+            out["lambda_train"] = self._balance.lam_train
+            out["lambda_end"] = self._balance.lam if first is not None else None
+        return out
+
+    def _next_price(self, soc: float, dt: float, pattern_end: int) -> float:
+        # the PI law is :meth:`emtmpc.control.ecms.ECMSController.equivalence_factor`'s, with
+        # the shape's level added to s0: the integral is frozen while s is clipped (anti-windup)
         p = self.params
         e = self.soc_ref - soc
         if self._balance is not None:     # the charge-balance law (level "ecms")
