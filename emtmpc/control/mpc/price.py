@@ -502,7 +502,9 @@ class PricedTerminal:
     def advance(self, soc: float, dt: float, pattern_end: int = 0) -> float:
         """One step of the price law at the SOC estimate ``soc`` (the shape's level at the
         horizon end's pattern ``pattern_end``); returns s(t), which :meth:`report` summarises."""
-        s = self._next_price(soc, dt, pattern_end)
+        self.s = s = self._next_price(soc, dt, pattern_end)
+        self.soc_now = float(soc)
+        self._slope = self.price_slope(s, self.soc_now)
         self._s_seen = (s, s, s) if self._s_seen is None else (self._s_seen[0], min(self._s_seen[1], s),
                                                                 max(self._s_seen[2], s))
         return s
@@ -524,30 +526,23 @@ class PricedTerminal:
         return out
 
     def _next_price(self, soc: float, dt: float, pattern_end: int) -> float:
-        # the PI law is :meth:`emtmpc.control.ecms.ECMSController.equivalence_factor`'s, with
-        # the shape's level added to s0: the integral is frozen while s is clipped (anti-windup)
-        p = self.params
-        e = self.soc_ref - soc
+        # s(t) of the law at the SOC estimate ``soc``. The PI law is
+        # :meth:`emtmpc.control.ecms.ECMSController.equivalence_factor`'s, with the shape's level
+        # added to s0: the integral is frozen while s is clipped (anti-windup)
         if self._balance is not None:     # the charge-balance law (level "ecms")
-            self.s = self._balance.factor_at(soc, self._k, self.n_stages, dt)
+            s = self._balance.factor_at(soc, self._k, self.n_stages, dt)
             self._k += 1
-            self.soc_now = float(soc)
-            self._slope = self.price_slope(self.s, self.soc_now)
-            return self.s
+            return s
+        e = self.soc_ref - soc
         if isinstance(self.law, TimeToGoParams):     # the time-to-go law (level "ecms": no shape level)
             tau = time_to_go_s(self._k, self.n_stages, dt, self.law.tau_default_s)
             self._k += 1
-            self.s = time_to_go_factor(self.law, e, tau, self.s_min, self.s_max)
-            self.soc_now = float(soc)
-            self._slope = self.price_slope(self.s, self.soc_now)
-            return self.s
+            return time_to_go_factor(self.law, e, tau, self.s_min, self.s_max)
+        p = self.params
         s = self.level(pattern_end, soc) + p.s0 + p.kp * e + p.ki * self._integral
         if self.s_min < s < self.s_max:
             self._integral += e * dt
-        self.s = min(max(s, self.s_min), self.s_max)
-        self.soc_now = float(soc)
-        self._slope = self.price_slope(self.s, self.soc_now)
-        return self.s
+        return min(max(s, self.s_min), self.s_max)
 
     def values(self, k: int, horizon: int, pattern_end: int, socs: np.ndarray) -> np.ndarray:
         socs = np.asarray(socs, dtype=float)
