@@ -130,4 +130,8 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:       # Ctrl-C: crossval got it too; nothing was written
+        print("probe_cycles: aborted", file=sys.stderr)
+        sys.exit(130)
