@@ -69,8 +69,9 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-#: targets of issue 13, in units of the calibration workload (step p99)
-TARGET_P99_OVER_CALIBRATION = {20: 150.0, 50: 300.0}
+#: step p99 targets in units of the calibration workload: H = 20 issue 19's (no regression from
+#: its 69x: at most 100x; issue 13's was 150x), H = 50 issue 13's
+TARGET_P99_OVER_CALIBRATION = {20: 100.0, 50: 300.0}
 #: the calibration workload before and after a run within this fraction of each other: the
 #: run's ratio to it is comparable. On these VMs the workload has two speeds, 2.6-2.9 and
 #: 3.9-4.6 us, that alternate on the host's schedule (minutes), while the step's own time moves

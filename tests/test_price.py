@@ -218,6 +218,51 @@ def test_priced_terminal_keeps_the_shape_and_prices_the_present_soc(ctx300):
     assert (v2[2] - 2 * v2[1] + v2[0]) / H2 ** 2 == pytest.approx(curv[1] + 12000.0 * (0.48 - 0.5), rel=1e-3)
 
 
+def test_priced_terminal_with_shape_soc_adds_the_shapes_rise_from_soc0(ctx300):
+    """``shape_soc``: the applied price is the law's s(t) plus the shape's own rise of the price
+    from SOC_0 to the present SOC. On a shape that is exactly quadratic in SOC, with the slope
+    table's cells 0.001 wide, the shape's slope at x is the quadratic's derivative c (x - 0.5) + b
+    to round-off (a difference quotient of a quadratic is exact at the cell's midpoint, and linear
+    between midpoints it is the same line), so the rise is the closed form
+    (c (x_now - 0.5) + b) / k(SOC_now) - (c (x_0 - 0.5) + b) / k(SOC_0), k(SOC) = -C V_oc(SOC) /
+    (Q_lhv J1max), x = SOC + (0.5 - SOC_0). The law is a constant s0 (kp = ki = 0), so nothing
+    else moves the price; at SOC_0 the rise is zero, and the terminal's slope at the present SOC
+    is the applied price's (finite difference, tolerance 1e-6 relative as above). Without
+    ``shape_soc`` the price is s0 wherever the SOC is."""
+    from emtmpc.control.mpc import CausalTerminal
+
+    m = ctx300.model
+    bat = m.battery
+    jm = j1_max(ctx300.vehicle_cfg.objective)
+
+    def k(soc):
+        return -bat.capacity_as * float(bat.v_oc(soc)) / (m.engine.lhv_j_per_g * jm)
+
+    # in price units at the nominal SOC: a factor 2.45 at 0.5, falling by 1-3 per unit SOC
+    b = 2.45 * k(0.5)
+    curv = -np.array([1.0, 2.0, 3.0]) * k(0.5)
+    grid = np.linspace(0.3, 0.8, 501)
+    phi = 0.5 * curv[:, None] * (grid[None, :] - 0.5) ** 2 + b * grid[None, :]
+    shape = CausalTerminal(grid, phi)
+
+    soc0 = 0.45
+    term = PricedTerminal(shape, ECMSParams(2.4, 0.0, 0.0), m, jm, level="ecms", shape_soc=True)
+    plain = PricedTerminal(shape, ECMSParams(2.4, 0.0, 0.0), m, jm, level="ecms")
+    term.reset(soc0)
+    plain.reset(soc0)
+    assert term.advance(soc0, 1.0, pattern_end=2) == pytest.approx(2.4, abs=1e-12)
+    for soc, pat in ((0.38, 2), (0.52, 0), (0.33, 1)):
+        x_now, x_0 = soc + 0.5 - soc0, 0.5
+        rise = (curv[pat] * (x_now - 0.5) + b) / k(soc) - (curv[pat] * (x_0 - 0.5) + b) / k(soc0)
+        s = term.advance(soc, 1.0, pattern_end=pat)
+        assert s == pytest.approx(2.4 + rise, rel=1e-9)
+        assert plain.advance(soc, 1.0, pattern_end=pat) == 2.4
+        assert (rise > 0) == (soc < soc0)       # charge is worth more below SOC_0 (a convex shape)
+        h = 1e-4
+        v = term.values(0, 20, pat, soc + np.array([-h, 0.0, h]))
+        assert (v[2] - v[0]) / (2 * h) == pytest.approx(s * k(soc), rel=1e-6)
+
+
 def _law_pair(law, n, soc0):
     """A-ECMS with the time-to-go ``law`` and the priced linear terminal with it, both told the
     run's length ``n`` and reset at ``soc0``; with the ECMS config whose clip both apply."""

@@ -132,6 +132,8 @@ class MPCConfig(_Frozen):
     #: the charge-balance law's T0: the training rate's weight in seconds of the run's own driving
     #: (inf: the training rate alone)
     price_balance_prior_s: Annotated[float, Field(gt=0)] = math.inf
+    #: the priced terminal keeps the shape's own rise of the price from SOC_0 (price.py)
+    price_shape_soc: bool = False
     #: the charge-balance law's gain caps to search (per unit SOC; empty: no cap)
     price_balance_cap_values: list[Annotated[float, Field(gt=0, le=1e6)]] = [25.0]  # noqa: RUF012 -- pydantic copies defaults
     price_gain_values: _SearchGains = [1e4, 3e4]  # noqa: RUF012 -- pydantic copies defaults
@@ -457,26 +459,29 @@ def make_causal_mpc(setup: ControllerSetup, options: MPCOptions) -> MPCControlle
                 art = setup.artifact("balance-tuning", name)
                 blaw = BalanceParams.from_data(art.data)
                 terminal = PricedTerminal(terminal, ECMSParams(float(blaw.prices[0]), 0.0, 0.0), setup.model,
-                                          j1_max(setup.vehicle_cfg.objective), level="ecms", law=blaw)
+                                          j1_max(setup.vehicle_cfg.objective), level="ecms", law=blaw,
+                                          shape_soc=cfg.price_shape_soc)
                 terminal.meta["price"] = {"law": "balance", "offset": blaw.offset, "gain": blaw.gain,
                                           "tau_min_s": blaw.tau_min_s, "gain_cap": art.data.get("gain_cap"),
-                                          "prior_s": art.data.get("prior_s")}
+                                          "prior_s": art.data.get("prior_s"), "shape_soc": cfg.price_shape_soc}
             elif cfg.price_law == "time-to-go":
                 from emtmpc.control.mpc.price import TimeToGoParams
 
                 art = setup.artifact("price-tuning", name)
                 law = TimeToGoParams.from_data(art.data)
                 terminal = PricedTerminal(terminal, ECMSParams(law.s0, 0.0, 0.0), setup.model,
-                                          j1_max(setup.vehicle_cfg.objective), level="ecms", law=law)
+                                          j1_max(setup.vehicle_cfg.objective), level="ecms", law=law,
+                                          shape_soc=cfg.price_shape_soc)
                 terminal.meta["price"] = {"law": "time-to-go", "s0": law.s0, "gain": law.gain,
                                           "tau_min_s": law.tau_min_s,
-                                          "gain_cap": art.data.get("gain_cap")}
+                                          "gain_cap": art.data.get("gain_cap"), "shape_soc": cfg.price_shape_soc}
             else:
                 art = setup.artifact("ecms-tuning", name)
                 params = ECMSParams(**{k: float(art.data[k]) for k in ("s0", "kp", "ki")})
                 terminal = PricedTerminal(terminal, params, setup.model, j1_max(setup.vehicle_cfg.objective),
-                                          level="ecms")
-                terminal.meta["price"] = {"law": "pi", "s0": params.s0, "kp": params.kp, "ki": params.ki}
+                                          level="ecms", shape_soc=cfg.price_shape_soc)
+                terminal.meta["price"] = {"law": "pi", "s0": params.s0, "kp": params.kp, "ki": params.ki,
+                                          "shape_soc": cfg.price_shape_soc}
     elif cfg.terminal == "none":
         terminal = ZeroTerminal()
     else:

@@ -35,6 +35,17 @@ base price is the constant price that balances charge over the run's past stages
 expected future, and whose SOC feedback acts only on what that constant price does not explain.
 Each has its A-ECMS twin (:class:`TimeToGoECMS`, :class:`BalanceECMS`), the MPC at H = 1 without
 the shape, which is what :mod:`emtmpc.calibration.price` tunes it with.
+
+``shape_soc`` (the MPC config's ``price_shape_soc``) keeps the rest of the shape's level too:
+the law's s(t) is then the price at SOC_0, and the price at the present SOC adds the shape's own
+rise from SOC_0 to it at the horizon end's pattern p,
+
+    s_applied = clip(s(t) + Phi_p'(x_now) / k(SOC_now) - Phi_p'(x_0) / k(SOC_0), s_min, s_max),
+
+k(SOC) = -C V_oc(SOC) / (Q_lhv J1max) the price's slope per unit factor: the training DPs' own
+knowledge that charge is worth more near the SOC window's floor and less near its ceiling
+(docs/mpc.md, "The shape's own rise of the price"). Without a shape there is none (A-ECMS's
+special case is unchanged).
 """
 
 from __future__ import annotations
@@ -416,8 +427,9 @@ class PricedTerminal:
     the shape's level; with no shape, the nominal factor itself), ``kp``, ``ki``;
     ``ecms_cfg`` gives the clip ``[s_min, s_max]``. ``level``: ``"ecms"`` (s(t) is A-ECMS's
     law itself, s0 its nominal factor) or ``"shape"`` (s0 is an offset on the shape's own price
-    at the present SOC). ``soc0_shape``: the initial SOC the
-    shape's training DPs were solved from. ``j1max``: the MPC's V-units per g/s of fuel. The
+    at the present SOC). ``shape_soc``: with ``level = "ecms"`` and a shape, the shape's own
+    rise of the price from SOC_0 is added to s(t) (module docstring). ``soc0_shape``: the initial
+    SOC the shape's training DPs were solved from. ``j1max``: the MPC's V-units per g/s of fuel. The
     price state is reset by :meth:`reset` (the run's SOC_0) and advanced by :meth:`advance`,
     once per step, before :meth:`values` is asked."""
 
@@ -425,7 +437,8 @@ class PricedTerminal:
 
     def __init__(self, shape: CausalTerminal | None, params: ECMSParams, model: EMTModel, j1max: float, *,
                  soc0_shape: float | None = None, ecms_cfg: ECMSConfig | None = None,
-                 level: str = "ecms", law: TimeToGoParams | BalanceParams | None = None) -> None:
+                 level: str = "ecms", law: TimeToGoParams | BalanceParams | None = None,
+                 shape_soc: bool = False) -> None:
         if level not in ("ecms", "shape"):
             from emtmpc.errors import ConfigError
 
@@ -440,6 +453,9 @@ class PricedTerminal:
         self.j1max = float(j1max)
         self.soc0_shape = float(model.battery.soc0 if soc0_shape is None else soc0_shape)
         self.meta = dict(getattr(shape, "meta", {}) or {})
+        #: the shape's own rise of the price from SOC_0 added to s(t) (module docstring)
+        self.shape_soc = bool(shape_soc) and shape is not None and level == "ecms"
+        self._rise_ref = np.zeros(0)     # the shape's price at SOC_0 per pattern (reset)
         #: the time-to-go or charge-balance law replacing the PI law (None: the PI law of ``params``)
         self.law = law
         self._balance = ChargeBalance(law, self.s_min, self.s_max) if isinstance(law, BalanceParams) else None
@@ -476,6 +492,11 @@ class PricedTerminal:
             self.s = self._balance.factor(soc0, self._balance.law.tau_default_s)
         else:
             self.s = self.law.s0 if isinstance(self.law, TimeToGoParams) else self.params.s0
+        if self.shape_soc and self.shape is not None:
+            sh = self.shape
+            bat = self.battery
+            per_s0 = -bat.capacity_as * float(bat.v_oc(self.soc_ref)) / (self.lhv * self.j1max)
+            self._rise_ref = np.array([sh.slope(p, self.soc0_shape) / per_s0 for p in range(sh.dphi.shape[0])])
         self._slope = self.price_slope(self.s, self.soc_now)
 
     def _per_s(self, soc: float) -> float:
@@ -501,8 +522,14 @@ class PricedTerminal:
 
     def advance(self, soc: float, dt: float, pattern_end: int = 0) -> float:
         """One step of the price law at the SOC estimate ``soc`` (the shape's level at the
-        horizon end's pattern ``pattern_end``); returns s(t), which :meth:`report` summarises."""
-        self.s = s = self._next_price(soc, dt, pattern_end)
+        horizon end's pattern ``pattern_end``); returns the price applied, s(t) plus the shape's
+        rise with ``shape_soc``, which :meth:`report` summarises."""
+        s = self._next_price(soc, dt, pattern_end)
+        if self.shape_soc and self.shape is not None:    # the shape's rise from SOC_0 to the present SOC
+            p = int(pattern_end)
+            rise = self.shape.slope(p, soc + self.soc0_shape - self.soc_ref) / self._per_s(soc) - self._rise_ref[p]
+            s = min(max(s + float(rise), self.s_min), self.s_max)
+        self.s = s
         self.soc_now = float(soc)
         self._slope = self.price_slope(s, self.soc_now)
         self._s_seen = (s, s, s) if self._s_seen is None else (self._s_seen[0], min(self._s_seen[1], s),
