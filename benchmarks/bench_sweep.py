@@ -201,9 +201,13 @@ def main(argv: list[str] | None = None) -> int:
     text = json.dumps(doc, indent=2)
     print(text)
     if args.out is not None:
-        args.out.write_text(text + "\n")
+        from emtmpc.io import write_atomic
+
+        write_atomic(args.out, text + "\n")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from emtmpc.cli.script import run as run_script
+
+    run_script(main, "bench_sweep")

@@ -162,4 +162,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from emtmpc.cli.script import run as run_script
+
+    run_script(main, "causal_bound")

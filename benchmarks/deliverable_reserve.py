@@ -60,4 +60,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from emtmpc.cli.script import run as run_script
+
+    run_script(main, "deliverable_reserve")

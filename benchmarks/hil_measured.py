@@ -170,13 +170,15 @@ def render(doc: dict) -> str:
 
 
 def update() -> None:
+    from emtmpc.io import write_atomic
+
     doc = json.loads(DATA.read_text())
     text = DOC.read_text()
     if BEGIN not in text or END not in text:
         raise SystemExit(f"{DOC}: no {BEGIN} ... {END} block")
     head, rest = text.split(BEGIN, 1)
     _, tail = rest.split(END, 1)
-    DOC.write_text(head + BEGIN + "\n" + render(doc) + "\n" + END + tail)
+    write_atomic(DOC, head + BEGIN + "\n" + render(doc) + "\n" + END + tail)
 
 
 def main() -> None:
@@ -188,10 +190,14 @@ def main() -> None:
     args = ap.parse_args()
     if args.run:
         doc = run(args.stages, tuple(float(p) for p in args.periods.split(",")))
-        DATA.write_text(json.dumps(doc, indent=1) + "\n")
+        from emtmpc.io import write_atomic
+
+        write_atomic(DATA, json.dumps(doc, indent=1) + "\n")
     if args.update or args.run:
         update()
 
 
 if __name__ == "__main__":
-    main()
+    from emtmpc.cli.script import run as run_script
+
+    run_script(main, "hil_measured")

@@ -66,6 +66,8 @@ def run(cycles, horizons, progress=print) -> dict:
 def plot(doc: dict, path: Path) -> None:
     import matplotlib
 
+    from emtmpc.io import write_atomic
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -93,7 +95,7 @@ def plot(doc: dict, path: Path) -> None:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    write_atomic(path, lambda fh: fig.savefig(fh, dpi=110, format="png"))
     plt.close(fig)
 
 
@@ -103,16 +105,20 @@ def main() -> int:
     ap.add_argument("--horizons", default="1,5,10,20,40")
     ap.add_argument("--plot-only", action="store_true", help="redraw the PNG from the JSON")
     a = ap.parse_args()
+    from emtmpc.io import write_atomic
+
     if a.plot_only:
         plot(json.loads(DATA.read_text()), PNG)
         return 0
     hs = [int(h) for h in a.horizons.split(",")]
     doc = run(a.cycles.split(","), hs, progress=lambda msg: print(msg, file=sys.stderr, flush=True))
-    DATA.write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
+    write_atomic(DATA, json.dumps(doc, indent=1, sort_keys=True) + "\n")
     plot(doc, PNG)
     print(f"wrote {DATA} and {PNG}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from emtmpc.cli.script import run as run_script
+
+    run_script(main, "mpc_horizon")

@@ -132,4 +132,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from emtmpc.cli.script import run as run_script
+
+    run_script(main, "mpc_price_search")

@@ -104,12 +104,14 @@ def main() -> None:
     ap.add_argument("--cycles", default=",".join(CYCLES))
     ap.add_argument("--json", default=str(ROOT / "docs" / "paper_fidelity.json"))
     args = ap.parse_args()
+    from emtmpc.io import write_atomic
+
     results = []
     for cycle in args.cycles.split(","):
         print(f"{cycle} ...", file=sys.stderr, flush=True)
         results.append(measure(cycle))
-    Path(args.json).write_text(json.dumps({"quasi_static_plant": True, "estimator": "truth",
-                                           "results": results}, indent=1) + "\n")
+    write_atomic(args.json, json.dumps({"quasi_static_plant": True, "estimator": "truth",
+                                        "results": results}, indent=1) + "\n")
     for r in results:
         print(f"\n{r['cycle']}: floor {r['lossless_floor_l']:.2f} L, charge value "
               f"{r['charge_value_g_per_kwh']:.1f} g/kWh")
@@ -121,4 +123,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from emtmpc.cli.script import run as run_script
+
+    run_script(main, "paper_fidelity")

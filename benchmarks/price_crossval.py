@@ -88,10 +88,14 @@ def main() -> int:
         return 2
     res = run(cycles, laws, a.soc0, progress=lambda m: print(m, file=sys.stderr, flush=True))
     if a.out is not None:
-        a.out.write_text(json.dumps(res, indent=1) + "\n")
+        from emtmpc.io import write_atomic
+
+        write_atomic(a.out, json.dumps(res, indent=1) + "\n")
     print(table(res))
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from emtmpc.cli.script import run as run_script
+
+    run_script(main, "price_crossval")

@@ -146,4 +146,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from emtmpc.cli.script import run as run_script
+
+    run_script(main, "price_law_study")

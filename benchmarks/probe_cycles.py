@@ -115,7 +115,9 @@ def main() -> int:
         for row in doc["rows"]:         # the probe's name: its CSV lived in a temporary folder
             row["cycle"] = Path(row["cycle"]).stem
         if args.out:
-            args.out.write_text(json.dumps(doc, indent=1) + "\n")
+            from emtmpc.io import write_atomic
+
+            write_atomic(args.out, json.dumps(doc, indent=1) + "\n")
         print("| probe | causal MPC | ΔSOC | A-ECMS | ΔSOC | oracle MPC |")
         print("|---|---:|---:|---:|---:|---:|")
         for row in doc["rows"]:
@@ -130,8 +132,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except KeyboardInterrupt:       # Ctrl-C: crossval got it too; nothing was written
-        print("probe_cycles: aborted", file=sys.stderr)
-        sys.exit(130)
+    from emtmpc.cli.script import run as run_script
+
+    run_script(main, "probe_cycles")

@@ -34,6 +34,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:          # run from a checkout: the checkout's package first
+    sys.path.insert(0, str(ROOT))
 OUT = ROOT / "docs" / "results" / "quickstart.json"
 
 
@@ -99,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=OUT, help=f"JSON record (default {OUT.relative_to(ROOT)})")
     ap.add_argument("--keep", action="store_true", help="keep the temporary folder")
     args = ap.parse_args(argv)
+    from emtmpc.io import write_atomic
 
     tmp = Path(tempfile.mkdtemp(prefix="emt-quickstart-"))
     log = tmp / "quickstart.log"
@@ -125,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
                "pip_cache": "the user's (not emptied)",
                "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(doc, indent=1) + "\n")
+        write_atomic(args.out, json.dumps(doc, indent=1) + "\n")
         first = steps[0]["wall_s"] + steps[1]["wall_s"]
         mach = doc["machine"]
         loads = [s["load_before"] for s in steps if s["load_before"] is not None]
@@ -147,4 +150,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from emtmpc.cli.script import run as run_script
+
+    run_script(main, "quickstart_timing")

@@ -136,9 +136,11 @@ def main(argv=None) -> int:
     g.add_argument("--render", action="store_true")
     g.add_argument("--update", action="store_true")
     args = ap.parse_args(argv)
+    from emtmpc.io import write_atomic
+
     if args.run:
         doc = run()
-        DATA.write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
+        write_atomic(DATA, json.dumps(doc, indent=1, sort_keys=True) + "\n")
         print(f"wrote {DATA} ({doc['elapsed_s']} s)")
         return 0
     doc = json.loads(DATA.read_text())
@@ -148,10 +150,12 @@ def main(argv=None) -> int:
     text = README.read_text()
     head, rest = text.split(BEGIN, 1)
     _, tail = rest.split(END, 1)
-    README.write_text(f"{head}{BEGIN}\n{render(doc)}{END}{tail}")
+    write_atomic(README, f"{head}{BEGIN}\n{render(doc)}{END}{tail}")
     print(f"updated {README}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from emtmpc.cli.script import run as run_script
+
+    run_script(main, "readme_results")

@@ -79,7 +79,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     new = collect()
     if args.record:
-        args.record.write_text(json.dumps(new, indent=1, sort_keys=True) + "\n")
+        from emtmpc.io import write_atomic
+
+        write_atomic(args.record, json.dumps(new, indent=1, sort_keys=True) + "\n")
         print(f"recorded {len(new)} runs to {args.record}")
         return 0
     bad = compare(json.loads(args.check.read_text()), new, args.rtol)
@@ -90,4 +92,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from emtmpc.cli.script import run as run_script
+
+    run_script(main, "regression_figures")

@@ -20,7 +20,6 @@ import argparse
 import json
 import os
 import platform
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -63,6 +62,8 @@ def _available(estimator: str) -> bool:
 
 
 def run(matrices: tuple[tuple[str, str, tuple[str, ...]], ...] = MATRICES) -> None:
+    from emtmpc.io import write_atomic
+
     DATA.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     for cycle, est, flags in matrices:
@@ -90,8 +91,8 @@ def run(matrices: tuple[tuple[str, str, tuple[str, ...]], ...] = MATRICES) -> No
                                "python": platform.python_version()}
             for key in ("cases_file", "summary", "files"):     # machine-local paths
                 doc.pop(key, None)
-            (DATA / f"{name}.json").write_text(json.dumps(doc, indent=1) + "\n")
-            shutil.copyfile(out.with_suffix(".png"), DATA / f"{name}.png")
+            write_atomic(DATA / f"{name}.json", json.dumps(doc, indent=1) + "\n")
+            write_atomic(DATA / f"{name}.png", out.with_suffix(".png").read_bytes())
 
 
 def _cell(r: dict) -> str:
@@ -160,11 +161,13 @@ def render() -> str:
 
 
 def update() -> None:
+    from emtmpc.io import write_atomic
+
     text = DOC.read_text()
     if BEGIN not in text or END not in text:
         raise SystemExit(f"{DOC}: markers {BEGIN} … {END} not found")
     a, b = text.index(BEGIN) + len(BEGIN), text.index(END)
-    DOC.write_text(text[:a] + "\n" + render() + text[b:])
+    write_atomic(DOC, text[:a] + "\n" + render() + text[b:])
     print(f"updated {DOC}")
 
 
@@ -185,4 +188,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from emtmpc.cli.script import run as run_script
+
+    run_script(main, "robustness_results")

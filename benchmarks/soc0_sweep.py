@@ -154,4 +154,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from emtmpc.cli.script import run as run_script
+
+    run_script(main, "soc0_sweep")
