@@ -355,7 +355,10 @@ def session(tmp_path_factory):
 
     for c in (c60, c120):        # c120 is also the cycle of tests/test_hil_link.py
         simulate(RunSpec(cycle=str(c), strategy="rule"))
-    (work / "session.sh").write_text(f"ROOT={ROOT}\n" + SESSION)
+    # the guest's PATH is the host's: put this interpreter's folder first, so that the session's
+    # python and emt are this environment's also when it was not activated (pytest run as
+    # .venv/bin/python -m pytest, with a pyenv shim first on PATH, which the guest cannot run)
+    (work / "session.sh").write_text(f"ROOT={ROOT}\nexport PATH={Path(sys.executable).parent}:$PATH\n" + SESSION)
     t0 = time.monotonic()
     r = emt("hil", "vm", "--timeout-s", "2400", "--", "sh", "session.sh", cwd=work, timeout=2500)
     wall = time.monotonic() - t0
