@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
 import numpy as np
+from numba import njit
 from pydantic import Field, model_validator
 
 from emtmpc.config import _Frozen, load_with_overrides
@@ -101,12 +102,35 @@ def feasible(mask: np.ndarray) -> np.ndarray:
     """The decisions A-ECMS may take, from a stage's grid mask: the feasible ones; if there are
     none (SOC or battery limits at every point), those within the component limits (the plant
     projects the choice onto what the battery allows); if there are none of those either, all."""
+    return _feasible(np.ascontiguousarray(mask), _RELAXED)
+
+
+@njit(cache=True)
+def _feasible(mask: np.ndarray, relaxed: int) -> np.ndarray:
+    # feasible()'s three levels, in one pass each
     ok = mask == 0
     if not ok.any():
-        ok = (mask & _RELAXED) == 0
+        ok = (mask & relaxed) == 0
         if not ok.any():
-            ok = np.ones_like(ok)
+            ok = np.ones(mask.size, dtype=np.bool_)
     return ok
+
+
+@njit(cache=True)
+def _argmin_j(fuel: np.ndarray, dsoc: np.ndarray, shortfall: np.ndarray, ok: np.ndarray, s_per_j: float,
+              c_dt: float, sf: float) -> int:
+    # argmin over the feasible decisions of J = fuel + (s / Q_lhv) (-dSOC C V_oc / dt) + c_sf shortfall,
+    # as np.argmin(np.where(ok, J, inf)) computes it: the same operations in the same order, the
+    # first index of the least value (of the first NaN if there is one; 0 if every value is inf)
+    best_i = 0
+    best = np.inf
+    for i in range(fuel.size):
+        v = fuel[i] + s_per_j * (-dsoc[i] * c_dt) + sf * shortfall[i] if ok[i] else np.inf
+        if np.isnan(v):
+            return i
+        if i == 0 or v < best:
+            best, best_i = v, i
+    return best_i
 
 
 class ECMSController:
@@ -142,13 +166,20 @@ class ECMSController:
 
     def decide(self, v: float, force: float, p_c: float, soc: float, dt: float) -> tuple[int, Any]:
         """Index of the decision minimising J at this stage and SOC, and the grid result."""
+        d, r, _, _ = self._decide(v, force, p_c, soc, dt)
+        return d, r
+
+    def _decide(self, v: float, force: float, p_c: float, soc: float,
+                dt: float) -> tuple[int, Any, np.ndarray, float]:
+        # decide() and what the charge-balance law's observation reuses: the feasible set and
+        # C V_oc / dt, the chemical power per unit SOC increment
         s = self.equivalence_factor(soc, dt)
         bat = self.model.battery
         r = self.grid(np.array([v]), np.array([force]), np.array([p_c]), soc, dt)
-        p_ech = -r.dsoc[0] * (bat.capacity_as * float(bat.v_oc(soc)) / dt)
-        cost = r.fuel_rate[0] + (s * self._per_j) * p_ech + self._sf * r.shortfall[0]
-        ok = feasible(r.mask[0])
-        return int(np.argmin(np.where(ok, cost, np.inf))), r
+        c_dt = bat.capacity_as * float(bat.v_oc(soc)) / dt
+        ok = _feasible(r.mask[0], _RELAXED)
+        d = _argmin_j(r.fuel_rate[0], r.dsoc[0], r.shortfall[0], ok, s * self._per_j, c_dt, self._sf)
+        return int(d), r, ok, c_dt
 
     def step(self, obs: Observation, preview: Preview) -> Command:
         d, _ = self.decide(float(preview.v[0]), float(preview.force[0]), float(preview.p_c[0]),

@@ -401,10 +401,31 @@ class BalanceECMS(ECMSController):
         return self.s
 
     def decide(self, v: float, force: float, p_c: float, soc: float, dt: float) -> tuple[int, Any]:
-        d, r = super().decide(v, force, p_c, soc, dt)
-        x, cost, k = stage_points(self, r, soc, dt)
-        self.balance.observe(x, cost, k)
+        d, r, ok, c_dt = self._decide(v, force, p_c, soc, dt)
+        # the stage's points as stage_points() gives them, from the feasible set just used
+        b = self.balance
+        _observe_grid(r.dsoc[0], r.fuel_rate[0], r.shortfall[0], ok, self._sf, c_dt * self._per_j, b.prices,
+                      b.d_past)
         return d, r
+
+
+@njit(cache=True, error_model="numpy")
+def _observe_grid(dsoc: np.ndarray, fuel: np.ndarray, shortfall: np.ndarray, ok: np.ndarray, sf: float, k: float,
+                  prices: np.ndarray, d_past: np.ndarray) -> None:
+    # BalanceECMS's ChargeBalance.observe(*stage_points(...)) in one call: the feasible decisions'
+    # increments and costs without the price (fuel + c_sf shortfall), in decision order
+    n = 0
+    for i in range(ok.size):
+        n += ok[i]
+    x = np.empty(n)
+    cost = np.empty(n)
+    j = 0
+    for i in range(ok.size):
+        if ok[i]:
+            x[j] = dsoc[i]
+            cost[j] = fuel[i] + sf * shortfall[i]
+            j += 1
+    _curve(x, cost, k, prices, d_past, 1.0, True)
 
 
 def stage_points(ctrl: ECMSController, r: Any, soc: float, dt: float) -> tuple[np.ndarray, np.ndarray, float]:
