@@ -39,11 +39,10 @@ from emtmpc.control.mpc.price import (
     BalanceParams,
     TimeToGoECMS,
     TimeToGoParams,
+    add_stage_curve,
     cap_grid,
     cap_of,
-    price_curve,
     price_grid,
-    stage_points,
     stored_cap,
 )
 from emtmpc.control.setup import CalibrationArtifact
@@ -191,10 +190,8 @@ def training_rate(ctxs: Sequence[Any], cfg: ECMSConfig, prices: np.ndarray) -> n
         st = c.stages
         dt = float(st.dt)
         for k in range(st.n):
-            r = ctrl.grid(np.array([float(st.v[k])]), np.array([float(st.force[k])]),
-                          np.array([float(st.p_c[k])]), soc, dt)
-            x, cost, kk = stage_points(ctrl, r, soc, dt)
-            total += price_curve(x, cost, kk, prices)
+            r, ok, c_dt = ctrl.stage(float(st.v[k]), float(st.force[k]), float(st.p_c[k]), soc, dt)
+            add_stage_curve(ctrl, r, ok, c_dt, prices, total)
         time_s += st.n * dt
     return total / time_s
 

@@ -98,16 +98,12 @@ class ECMSParams:
     ki: float            # [1 per (unit SOC * s)]
 
 
-def feasible(mask: np.ndarray) -> np.ndarray:
+@njit(cache=True)
+def feasible(mask: np.ndarray, relaxed: int = _RELAXED) -> np.ndarray:
     """The decisions A-ECMS may take, from a stage's grid mask: the feasible ones; if there are
     none (SOC or battery limits at every point), those within the component limits (the plant
-    projects the choice onto what the battery allows); if there are none of those either, all."""
-    return _feasible(np.ascontiguousarray(mask), _RELAXED)
-
-
-@njit(cache=True)
-def _feasible(mask: np.ndarray, relaxed: int) -> np.ndarray:
-    # feasible()'s three levels, in one pass each
+    projects the choice onto what the battery allows); if there are none of those either, all.
+    ``relaxed``: the mask bits of the component limits (compiled, one pass per level)."""
     ok = mask == 0
     if not ok.any():
         ok = (mask & relaxed) == 0
@@ -128,7 +124,7 @@ def _argmin_j(fuel: np.ndarray, dsoc: np.ndarray, shortfall: np.ndarray, ok: np.
         v = fuel[i] + s_per_j * (-dsoc[i] * c_dt) + sf * shortfall[i] if ok[i] else np.inf
         if np.isnan(v):
             return i
-        if i == 0 or v < best:
+        if v < best:
             best, best_i = v, i
     return best_i
 
@@ -169,15 +165,19 @@ class ECMSController:
         d, r, _, _ = self._decide(v, force, p_c, soc, dt)
         return d, r
 
-    def _decide(self, v: float, force: float, p_c: float, soc: float,
-                dt: float) -> tuple[int, Any, np.ndarray, float]:
-        # decide() and what the charge-balance law's observation reuses: the feasible set and
-        # C V_oc / dt, the chemical power per unit SOC increment
-        s = self.equivalence_factor(soc, dt)
+    def stage(self, v: float, force: float, p_c: float, soc: float, dt: float) -> tuple[Any, np.ndarray, float]:
+        """One stage on the decision grid at ``soc``: the grid result, the decisions A-ECMS may
+        take (:func:`feasible`) and C V_oc / dt, the chemical power per unit SOC increment."""
         bat = self.model.battery
         r = self.grid(np.array([v]), np.array([force]), np.array([p_c]), soc, dt)
-        c_dt = bat.capacity_as * float(bat.v_oc(soc)) / dt
-        ok = _feasible(r.mask[0], _RELAXED)
+        return r, feasible(r.mask[0]), bat.capacity_as * float(bat.v_oc(soc)) / dt
+
+    def _decide(self, v: float, force: float, p_c: float, soc: float,
+                dt: float) -> tuple[int, Any, np.ndarray, float]:
+        # decide(), with :meth:`stage`'s feasible set and C V_oc / dt, which the charge-balance
+        # law's observation reuses
+        s = self.equivalence_factor(soc, dt)
+        r, ok, c_dt = self.stage(v, force, p_c, soc, dt)
         d = _argmin_j(r.fuel_rate[0], r.dsoc[0], r.shortfall[0], ok, s * self._per_j, c_dt, self._sf)
         return int(d), r, ok, c_dt
 

@@ -59,7 +59,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numba import njit
 
-from emtmpc.control.ecms import ECMSConfig, ECMSController, ECMSParams, feasible, load_ecms_config
+from emtmpc.control.ecms import ECMSConfig, ECMSController, ECMSParams, load_ecms_config
 from emtmpc.control.mpc.envelope_batch import sort_by_x
 from emtmpc.model.emt import EMTModel
 
@@ -402,18 +402,25 @@ class BalanceECMS(ECMSController):
 
     def decide(self, v: float, force: float, p_c: float, soc: float, dt: float) -> tuple[int, Any]:
         d, r, ok, c_dt = self._decide(v, force, p_c, soc, dt)
-        # the stage's points as stage_points() gives them, from the feasible set just used
-        b = self.balance
-        _observe_grid(r.dsoc[0], r.fuel_rate[0], r.shortfall[0], ok, self._sf, c_dt * self._per_j, b.prices,
-                      b.d_past)
+        add_stage_curve(self, r, ok, c_dt, self.balance.prices, self.balance.d_past)   # D_past gains it
         return d, r
+
+
+def add_stage_curve(ctrl: ECMSController, r: Any, ok: np.ndarray, c_dt: float, prices: np.ndarray,
+                    out: np.ndarray) -> None:
+    """Add to ``out`` the stage's SOC increment at every price of ``prices``, as the
+    charge-balance law sees a stage on A-ECMS's grid (:meth:`ECMSController.stage`'s ``r``,
+    ``ok``, ``c_dt``): the decisions A-ECMS may take, their costs without the price (fuel +
+    shortfall penalty, g/s), minimised at each price with its credit C V_oc / (Q_lhv dt) per unit
+    price and unit SOC (:func:`price_curve`)."""
+    _observe_grid(r.dsoc[0], r.fuel_rate[0], r.shortfall[0], ok, ctrl._sf, c_dt * ctrl._per_j, prices, out)
 
 
 @njit(cache=True, error_model="numpy")
 def _observe_grid(dsoc: np.ndarray, fuel: np.ndarray, shortfall: np.ndarray, ok: np.ndarray, sf: float, k: float,
                   prices: np.ndarray, d_past: np.ndarray) -> None:
-    # BalanceECMS's ChargeBalance.observe(*stage_points(...)) in one call: the feasible decisions'
-    # increments and costs without the price (fuel + c_sf shortfall), in decision order
+    # add_stage_curve in one call: the feasible decisions' increments and costs without the
+    # price, in decision order, through the hull walk
     n = 0
     for i in range(ok.size):
         n += ok[i]
@@ -426,18 +433,6 @@ def _observe_grid(dsoc: np.ndarray, fuel: np.ndarray, shortfall: np.ndarray, ok:
             cost[j] = fuel[i] + sf * shortfall[i]
             j += 1
     _curve(x, cost, k, prices, d_past, 1.0, True)
-
-
-def stage_points(ctrl: ECMSController, r: Any, soc: float, dt: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """A stage's decisions as the charge-balance law sees them on A-ECMS's grid: the SOC
-    increments and the costs without the price (fuel + shortfall penalty, g/s) of the decisions
-    A-ECMS may take (:func:`emtmpc.control.ecms.feasible`), and the price's credit per unit price
-    and unit SOC, C V_oc / (Q_lhv dt)."""
-    ok = feasible(r.mask[0])
-    bat = ctrl.model.battery
-    k = bat.capacity_as * float(bat.v_oc(soc)) / dt * ctrl._per_j
-    cost = r.fuel_rate[0] + ctrl._sf * r.shortfall[0]
-    return r.dsoc[0][ok], cost[ok], k
 
 
 class PricedTerminal:
@@ -514,10 +509,8 @@ class PricedTerminal:
         else:
             self.s = self.law.s0 if isinstance(self.law, TimeToGoParams) else self.params.s0
         if self.shape_soc and self.shape is not None:
-            sh = self.shape
-            bat = self.battery
-            per_s0 = -bat.capacity_as * float(bat.v_oc(self.soc_ref)) / (self.lhv * self.j1max)
-            self._rise_ref = np.array([sh.slope(p, self.soc0_shape) / per_s0 for p in range(sh.dphi.shape[0])])
+            self._rise_ref = np.array([self._shape_price(self.shape, p, self.soc0_shape, self.soc_ref)
+                                       for p in range(self.shape.dphi.shape[0])])
         self._slope = self.price_slope(self.s, self.soc_now)
 
     def _per_s(self, soc: float) -> float:
@@ -538,8 +531,12 @@ class PricedTerminal:
         factor and s(t) is exactly A-ECMS's)."""
         if self.shape is None or self.level_source == "ecms":
             return 0.0
-        x = soc + self.soc0_shape - self.soc_ref
-        return float(self.shape.slope(int(pattern_end), x)) / self._per_s(soc)
+        return self._shape_price(self.shape, int(pattern_end), soc + self.soc0_shape - self.soc_ref, soc)
+
+    def _shape_price(self, shape: CausalTerminal, pattern: int, x: float, soc: float) -> float:
+        # the shape's price of charge as an equivalence factor: its slope at the shape's SOC x
+        # over the price's slope per unit factor at the run's SOC
+        return float(shape.slope(pattern, x)) / self._per_s(soc)
 
     def advance(self, soc: float, dt: float, pattern_end: int = 0) -> float:
         """One step of the price law at the SOC estimate ``soc`` (the shape's level at the
@@ -548,8 +545,9 @@ class PricedTerminal:
         s = self._next_price(soc, dt, pattern_end)
         if self.shape_soc and self.shape is not None:    # the shape's rise from SOC_0 to the present SOC
             p = int(pattern_end)
-            rise = self.shape.slope(p, soc + self.soc0_shape - self.soc_ref) / self._per_s(soc) - self._rise_ref[p]
-            s = min(max(s + float(rise), self.s_min), self.s_max)
+            x = soc + self.soc0_shape - self.soc_ref
+            rise = self._shape_price(self.shape, p, x, soc) - float(self._rise_ref[p])
+            s = min(max(s + rise, self.s_min), self.s_max)
         self.s = s
         self.soc_now = float(soc)
         self._slope = self.price_slope(s, self.soc_now)
