@@ -55,10 +55,16 @@ def _caused_by_interrupt(exc: BaseException | None) -> bool:
     return False
 
 
+def is_interrupt(exc: BaseException) -> bool:
+    """Whether ``exc`` is an interrupt in disguise: a signal was recorded, or ``exc`` was caused
+    by a KeyboardInterrupt (a command's last handler then ends it as aborted)."""
+    return _received is not None or _caused_by_interrupt(exc)
+
+
 def reraise_if_interrupted(exc: BaseException) -> None:
-    """Raise :class:`Interrupted` (from ``exc``) when ``exc`` is an interrupt in disguise: a
-    signal was recorded, or ``exc`` was caused by a KeyboardInterrupt. Returns otherwise."""
-    if _received is not None or _caused_by_interrupt(exc):
+    """Raise :class:`Interrupted` (from ``exc``) when ``exc`` is an interrupt in disguise
+    (:func:`is_interrupt`). Returns otherwise."""
+    if is_interrupt(exc):
         raise Interrupted(_received if _received is not None else signal.SIGINT) from exc
 
 

@@ -162,11 +162,14 @@ def _env() -> dict[str, str]:
     return env
 
 
+EMT = (sys.executable, "-m", "emtmpc.entry")
+
+
 def _interrupt(argv: list[str], when: str | None, sig: int = signal.SIGINT, cwd: Path | None = None,
-               timeout: float = 300) -> tuple[int, str]:
-    """Run ``emt argv``; send ``sig`` when a stderr line contains ``when`` (None: at once,
-    during the imports); return the exit code and the whole stderr."""
-    proc = subprocess.Popen([sys.executable, "-m", "emtmpc.entry", *argv], stdout=subprocess.PIPE,
+               timeout: float = 300, prog: tuple[str, ...] = EMT) -> tuple[int, str]:
+    """Run ``emt argv`` (or ``prog argv``); send ``sig`` when a stderr line contains ``when``
+    (None: at once, during the imports); return the exit code and the whole stderr."""
+    proc = subprocess.Popen([*prog, *argv], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=_env(), cwd=cwd or ROOT)
     lines: list[str] = []
     sent = False
@@ -192,9 +195,9 @@ def _interrupt(argv: list[str], when: str | None, sig: int = signal.SIGINT, cwd:
     return proc.returncode, err
 
 
-def _aborted(code: int, err: str, expected: int = 130) -> None:
+def _aborted(code: int, err: str, expected: int = 130, prog: str = "emt") -> None:
     assert code == expected, err
-    assert err.rstrip().splitlines()[-1] == "emt: aborted", err
+    assert err.rstrip().splitlines()[-1] == f"{prog}: aborted", err
     assert "Traceback" not in err and "Exception ignored" not in err, err
 
 
@@ -288,6 +291,18 @@ def test_crossval_interrupted(tmp_path, cyc):
     code, err = _interrupt(["crossval", "--cycles", str(cyc), "--out", str(out)], "emt: ")
     _aborted(code, err)
     assert not out.exists()
+
+
+@pytest.mark.parametrize("sig,expected", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_benchmark_script_interrupted(tmp_path, cyc, sig, expected):
+    """A script under benchmarks/ (emtmpc.cli.script.run): the signal at soc0_sweep's first
+    progress line, while the first crossval at SOC_0 0.5 runs. It writes its folder only after a
+    whole SOC_0, so the folder holds nothing."""
+    out = tmp_path / "out"
+    code, err = _interrupt(["--cycles", str(cyc), "--soc0", "0.5", "--out-dir", str(out)], "soc0_sweep: ", sig,
+                           prog=(sys.executable, "benchmarks/soc0_sweep.py"))
+    _aborted(code, err, expected, prog="soc0_sweep")
+    assert not out.exists()          # fails if a half-done sweep was written as if whole
 
 
 def test_robustness_interrupted_after_the_first_run(tmp_path, cyc):

@@ -141,9 +141,7 @@ def _run(argv: list[str] | None) -> int:
     except Exception as exc:
         from emtmpc import interrupt
 
-        try:
-            interrupt.reraise_if_interrupted(exc)   # numba's SystemError after a Ctrl-C
-        except KeyboardInterrupt:
+        if interrupt.is_interrupt(exc):     # numba's SystemError after a Ctrl-C
             print("emt: aborted", file=sys.stderr)
             return 130
         if isinstance(exc, OSError):   # unreadable or unwritable path given by the user

@@ -38,9 +38,7 @@ def _call(main: Callable[[], int | None], name: str) -> int:
         print(f"{name}: error: {exc}", file=sys.stderr)
         return 2
     except Exception as exc:
-        try:
-            interrupt.reraise_if_interrupted(exc)   # numba's SystemError after a Ctrl-C
-        except KeyboardInterrupt:
+        if interrupt.is_interrupt(exc):     # numba's SystemError after a Ctrl-C
             return _aborted(name)
         raise
 
