@@ -12,7 +12,7 @@ import pytest
 from emtmpc.cli import main as cli_main
 from emtmpc.config import PatternConfig, load_patterns, load_vehicle
 from emtmpc.cycles import Cycle, load_cycle, make_stages
-from emtmpc.errors import CycleError
+from emtmpc.errors import ConfigError, CycleError
 from emtmpc.model.longitudinal import Longitudinal
 from emtmpc.resources import shipped_names
 
@@ -494,3 +494,53 @@ def test_probe_cycles_are_the_segment_tables_adapted_like_the_shipped_cycles(tmp
         # where they cap the climb to it (the stop-and-go blocks are too short to reach it);
         # 0.5e-3 km/h: the CSV's 3 decimals
         assert cyc.speed_kmh.max() <= 0.92 * body.max_speed_kmh + 5e-4
+
+
+def _fastsim_like(folder: Path) -> None:
+    """A folder laid out as FASTSim's cycles folder: the three standard files (400 s each, a
+    ramp to 20 m/s and back; wmtc with an empty grade in its second half, as the real file) and
+    four day-log vehicles."""
+    v = np.concatenate([np.linspace(0, 20, 101), np.full(199, 20.0), np.linspace(20, 0, 101)])
+    for name in ("wltc_3b.csv", "wmtc_all.csv", "ftpmc1b.csv"):
+        rows = [f"{t},{x:.4f},{'' if name == 'wmtc_all.csv' and t >= 200 else 0},0" for t, x in enumerate(v)]
+        (folder / name).write_text("\ufeffcycSecs,cycMps,cycGrade,cycRoadType\n" + "\n".join(rows) + "\n")
+
+    def day(vehicle: str, date: str, n: int) -> None:
+        d = folder / "cmap_subset" / vehicle
+        d.mkdir(parents=True, exist_ok=True)
+        mph = 20 * np.sin(np.pi * np.arange(n) / (n - 1))
+        rows = [f"2007-01-01 10:00:00,{t},1,{x:.3f},0.0" for t, x in enumerate(mph)]
+        (d / f"{date}.csv").write_text("timestamp,cycle_sec,timestep,speed_mph,accel_meters_ps\n"
+                                       + "\n".join(rows) + "\n")
+        (d / "trips.csv").write_text("not,a,day\n")
+
+    day("4107032_1", "2007-05-21", 400)       # a shipped vehicle's first day: not taken
+    day("4000001_1", "2007-01-01", 400)       # taken: its first day only
+    day("4000001_1", "2007-01-02", 400)
+    day("4000002_2", "2007-01-01", 100)       # 99 stages: too short, left out
+
+
+def test_unseen_cycles_take_every_whole_cycle_not_shipped_by_rule(tmp_path):
+    """benchmarks/unseen_cycles.py: the three standard files and the first day of every day-log
+    vehicle not shipped with 300..3600 stages, adapted like the shipped cycles; an empty grade is
+    flat; a folder that is not FASTSim's is one error naming it."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "unseen_cycles.py"
+    spec = importlib.util.spec_from_file_location("unseen_cycles", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    src = tmp_path / "checkout" / "python" / "fastsim" / "resources" / "cycles"
+    src.mkdir(parents=True)
+    _fastsim_like(src)
+    paths = mod.write(tmp_path / "checkout", tmp_path / "out")     # a checkout: its folder found
+    assert [p.name for p in paths] == ["wltc3b_tracked.csv", "wmtc_tracked.csv", "ftpmc1b_tracked.csv",
+                                       "cmap40000011_tracked.csv"]
+    for p in paths:
+        cyc = load_cycle(p, max_accel_m_s2=BODY.max_accel_m_s2)
+        assert cyc.n_stages in (400, 399)                # 401 and 400 samples at 1 Hz
+        assert np.all(cyc.grade_pct == 0.0)             # flat, the empty grades too
+        # the top speed scaled to 92 % of the vehicle's (the CSV's 3 decimals)
+        assert abs(cyc.speed_kmh.max() - 0.92 * BODY.max_speed_kmh) <= 5e-4
+    with pytest.raises(ConfigError, match="not a FASTSim checkout"):
+        mod.write(tmp_path / "out", tmp_path / "out2")

@@ -63,12 +63,14 @@ MPH_TO_M_S = 0.44704
 
 
 def read_fastsim(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A FASTSim trace (``cycSecs, cycMps, cycGrade``; a byte-order mark allowed), 1 Hz from 0."""
+    """A FASTSim trace (``cycSecs, cycMps, cycGrade``; a byte-order mark allowed), 1 Hz from 0.
+    An empty grade is read as 0, flat (``wmtc_all.csv`` leaves it empty in its parts 2 and 3;
+    none of the shipped sources has one)."""
     with open(path, newline="", encoding="utf-8-sig") as fh:
         rows = list(csv.DictReader(fh))
     t = np.array([float(r["cycSecs"]) for r in rows])
     v = np.array([float(r["cycMps"]) for r in rows])
-    grade = np.array([float(r["cycGrade"]) for r in rows])
+    grade = np.array([float(r["cycGrade"] or 0.0) for r in rows])
     if not np.allclose(np.diff(t), DT) or t[0] != 0.0:
         raise SystemExit(f"{path}: expected a 1 Hz trace starting at 0 s")
     return t, v, grade

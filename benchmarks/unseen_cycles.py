@@ -1,0 +1,169 @@
+"""Public cycles that are not in the repository, and the causal strategies on them
+(docs/mpc.md, "Cycles the repository does not ship").
+
+    python benchmarks/unseen_cycles.py --source DIR --write OUT      # the adapted CSVs only
+    python benchmarks/unseen_cycles.py --source DIR --run [--out FILE]
+                                         # adapt them into a temporary folder and run them
+                                         # (docs/results/unseen.json: --out's last run)
+
+``DIR`` is a checkout of NREL's FASTSim (https://github.com/NREL/fastsim, Apache-2.0; measured
+at commit bd9111bb), or its ``python/fastsim/resources/cycles`` folder. The shipped public
+cycles came from there too; this takes every further trace of that folder that is a whole
+drive cycle, by a fixed rule that looks at no result:
+
+* the standard cycles not shipped, one per family: ``wltc_3b.csv`` (WLTC class 3b),
+  ``wmtc_all.csv`` (the motorcycle WMTC, all three parts), ``ftpmc1b.csv`` (the motorcycle FTP,
+  class 1b). Left out: the WLTC and WMTC phases (parts of those), ``wltc_3a.csv`` (class 3b's
+  sibling), ``accel.csv`` (an acceleration test, 201 s) and ``longHaulDriveCycle.csv``
+  (83 043 s, beyond the shipped cycles' limit of 3600 stages);
+* the Chicago travel survey's day logs (``cmap_subset/<vehicle>_<n>/<date>.csv``): the first
+  day of every vehicle whose first day is not shipped, its trips joined by the shipped rule
+  (:func:`adapt_public.join_day`), kept if it has 300 to 3600 stages.
+
+Each is adapted to the tracked vehicle by exactly the rules of the shipped public cycles
+(``configs/cycles/adapt_public.py``: speed scaled to top out at 66.24 km/h, resistance by
+speed, the seeded electric bursts (seed: the cycle's duration in seconds for a standard cycle,
+the vehicle folder's digits for a day log), the vehicle's limits). ``--run`` then runs, for each,
+what ``emt crossval --objective fuel`` runs for the DP, the causal MPC and A-ECMS
+(:func:`emtmpc.cli.crossval.crossval`): both causal strategies trained or tuned on the ten
+shipped cycles, the fuel DP as the reference. Prints the table; about ten minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import hashlib
+import json
+import sys
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:          # run from a checkout: the checkout's package first
+    sys.path.insert(0, str(ROOT))
+
+#: name -> (file in the cycles folder, seed of the electric bursts: its duration [s])
+STANDARD = {"wltc3b": ("wltc_3b.csv", 1800), "wmtc": ("wmtc_all.csv", 1801), "ftpmc1b": ("ftpmc1b.csv", 1874)}
+#: the day-log vehicles whose first day is shipped (configs/cycles/README.md)
+SHIPPED_DAYS = ("4107032_1", "4109114_1", "4112082_1")
+MIN_STAGES, MAX_STAGES = 300, 3600
+
+
+def cycles_folder(source: Path) -> Path:
+    """The FASTSim cycles folder under ``source`` (a checkout or the folder itself)."""
+    from emtmpc.errors import ConfigError
+
+    for cand in (source, source / "python" / "fastsim" / "resources" / "cycles"):
+        if (cand / "cmap_subset").is_dir() and all((cand / f).is_file() for f, _ in STANDARD.values()):
+            return cand
+    missing = [f for f, _ in STANDARD.values() if not (source / f).is_file()]
+    raise ConfigError(f"--source {source}: not a FASTSim checkout nor its cycles folder (no "
+                      f"python/fastsim/resources/cycles; here: missing {', '.join(missing) or 'cmap_subset/'})")
+
+
+def write(source: Path, out_dir: Path) -> list[Path]:
+    """The selected traces, adapted by the shipped cycles' rules, as ``<name>_tracked.csv``
+    (the adaptation's report goes to stderr)."""
+    sys.path.insert(0, str(ROOT / "configs" / "cycles"))
+    import adapt_public
+
+    folder = cycles_folder(source)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    sources: dict[str, tuple[Path, Callable[[Path], Any], int]] = {
+        name: (folder / f, adapt_public.read_fastsim, seed) for name, (f, seed) in STANDARD.items()}
+    for vehicle in sorted(p for p in (folder / "cmap_subset").iterdir() if p.is_dir()):
+        days = sorted(d for d in vehicle.glob("*.csv") if d.name != "trips.csv")
+        if vehicle.name in SHIPPED_DAYS or not days:
+            continue
+        sources["cmap" + vehicle.name.replace("_", "")] = (days[0], adapt_public.read_cmap,
+                                                           int(vehicle.name.replace("_", "")))
+    paths = []
+    with contextlib.redirect_stdout(sys.stderr):
+        for name, (path, reader, seed) in sources.items():
+            if reader is adapt_public.read_cmap:
+                n = adapt_public.read_cmap(path)[0].size - 1
+                if not MIN_STAGES <= n <= MAX_STAGES:
+                    print(f"{name}: {n} stages, outside {MIN_STAGES}..{MAX_STAGES}: left out")
+                    continue
+            adapt_public.SOURCES[name] = (path.name, reader, seed)
+            paths.append(adapt_public.adapt(name, path.parent, out_dir))
+    return paths
+
+
+def run(paths: list[Path], progress=None) -> dict:
+    """DP, causal MPC and A-ECMS on each path, the causal ones trained on the shipped cycles."""
+    from emtmpc.cli.crossval import crossval
+
+    doc: dict = {"analysis": "public cycles not in the repository (FASTSim's cycle folder), adapted by "
+                             "the shipped rules; causal MPC and A-ECMS trained or tuned on the ten shipped "
+                             "cycles; objective fuel; SOC-corrected fuel above the fuel DP",
+                 "fastsim_commit_measured": "bd9111bb", "rows": []}
+    for path in paths:
+        cv = crossval([str(path)], "fuel", progress=progress, strategies=("dp", "mpc", "ecms"))
+        r = cv["rows"][0]
+        doc["training_pool"] = cv["training_pool"]
+        doc["rows"].append({
+            "cycle": path.stem, "cycle_sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+            "n_stages": r["n_stages"], "trained_on": [t["cycle"] for t in r["trained_on"]],
+            "dp_fuel_equiv_g": r["metrics"]["dp"]["fuel_equiv_g"],
+            **{s: {"fuel_equiv_vs_dp_pct": r["fuel_equiv_vs_dp_pct"][s],
+                   "delta_soc": r["metrics"][s].get("delta_soc"),
+                   "charge_sustaining": r["metrics"][s].get("charge_sustaining")} for s in ("mpc", "ecms")}})
+    rows = doc["rows"]
+    if rows:
+        mpc = [r["mpc"]["fuel_equiv_vs_dp_pct"] for r in rows]
+        ecms = [r["ecms"]["fuel_equiv_vs_dp_pct"] for r in rows]
+        doc["summary"] = {"cycles": len(rows), "mpc_mean_pct": sum(mpc) / len(mpc), "mpc_worst_pct": max(mpc),
+                          "ecms_mean_pct": sum(ecms) / len(ecms), "ecms_worst_pct": max(ecms),
+                          "mpc_below_ecms": sum(m < e for m, e in zip(mpc, ecms)),
+                          "charge_sustaining": {s: sum(bool(r[s]["charge_sustaining"]) for r in rows)
+                                                for s in ("mpc", "ecms")}}
+    return doc
+
+
+def table(doc: dict) -> str:
+    lines = ["| cycle | stages | causal MPC | ΔSOC | A-ECMS | ΔSOC | MPC − A-ECMS, points |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    for r in doc["rows"]:
+        m, e = r["mpc"], r["ecms"]
+        lines.append(f"| {r['cycle']} | {r['n_stages']} | {m['fuel_equiv_vs_dp_pct']:.3f} | {m['delta_soc']:+.4f} | "
+                     f"{e['fuel_equiv_vs_dp_pct']:.3f} | {e['delta_soc']:+.4f} | "
+                     f"{m['fuel_equiv_vs_dp_pct'] - e['fuel_equiv_vs_dp_pct']:+.3f} |")
+    s = doc.get("summary")
+    if s:
+        lines.append(f"| mean / worst ({s['cycles']} cycles) | | {s['mpc_mean_pct']:.3f} / "
+                     f"{s['mpc_worst_pct']:.3f} | | {s['ecms_mean_pct']:.3f} / {s['ecms_worst_pct']:.3f} | | "
+                     f"MPC below A-ECMS on {s['mpc_below_ecms']} of {s['cycles']} |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--source", type=Path, required=True,
+                    help="a FASTSim checkout (https://github.com/NREL/fastsim) or its cycles folder")
+    ap.add_argument("--write", type=Path, help="write the adapted CSVs to this folder")
+    ap.add_argument("--run", action="store_true", help="run the DP, the causal MPC and A-ECMS on them")
+    ap.add_argument("--out", type=Path, help="with --run: also write the JSON here")
+    args = ap.parse_args()
+    if not args.write and not args.run:
+        ap.error("give --write DIR or --run")
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = write(args.source, args.write or Path(tmp))
+        if not args.run:
+            return 0
+        doc = run(paths, progress=lambda msg: print(msg, file=sys.stderr, flush=True))
+        if args.out:
+            from emtmpc.io import write_atomic
+
+            write_atomic(args.out, json.dumps(doc, indent=1) + "\n")
+        print(table(doc))
+    return 0
+
+
+if __name__ == "__main__":
+    from emtmpc.cli.script import run as run_script
+
+    run_script(main, "unseen_cycles")
