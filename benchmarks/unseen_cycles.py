@@ -14,8 +14,12 @@ drive cycle, by a fixed rule that looks at no result:
 * the standard cycles not shipped, one per family: ``wltc_3b.csv`` (WLTC class 3b),
   ``wmtc_all.csv`` (the motorcycle WMTC, all three parts), ``ftpmc1b.csv`` (the motorcycle FTP,
   class 1b). Left out: the WLTC and WMTC phases (parts of those), ``wltc_3a.csv`` (class 3b's
-  sibling), ``accel.csv`` (an acceleration test, 201 s) and ``longHaulDriveCycle.csv``
-  (83 043 s, beyond the shipped cycles' limit of 3600 stages);
+  sibling) and ``accel.csv`` (an acceleration test, 201 s);
+* ``longHaulDriveCycle.csv``, a day of a long-haul truck with its real road grade (83 043 s,
+  beyond the shipped cycles' limit of 3600 stages): cut into consecutive hours from its start,
+  each hour in which the truck is at rest (below 0.5 m/s) less than half the time kept as a
+  cycle of 3600 stages (``longhaul_h<NN>``, NN the hour from 0). The day's last eleven hours are
+  parked;
 * the Chicago travel survey's day logs (``cmap_subset/<vehicle>_<n>/<date>.csv``): the first
   day of every vehicle whose first day is not shipped, its trips joined by the shipped rule
   (:func:`adapt_public.join_day`), kept if it has 300 to 3600 stages.
@@ -23,7 +27,8 @@ drive cycle, by a fixed rule that looks at no result:
 Each is adapted to the tracked vehicle by exactly the rules of the shipped public cycles
 (``configs/cycles/adapt_public.py``: speed scaled to top out at 66.24 km/h, resistance by
 speed, the seeded electric bursts (seed: the cycle's duration in seconds for a standard cycle,
-the vehicle folder's digits for a day log), the vehicle's limits). ``--run`` then runs, for each,
+the vehicle folder's digits for a day log, the hour's last second for a long-haul hour), the
+vehicle's limits). ``--run`` then runs, for each,
 what ``emt crossval --objective fuel`` runs for the DP, the causal MPC and A-ECMS
 (:func:`emtmpc.cli.crossval.crossval`): both causal strategies trained or tuned on the ten
 shipped cycles, the fuel DP as the reference. Prints the table; about ten minutes.
@@ -41,15 +46,21 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:          # run from a checkout: the checkout's package first
     sys.path.insert(0, str(ROOT))
 
 #: name -> (file in the cycles folder, seed of the electric bursts: its duration [s])
 STANDARD = {"wltc3b": ("wltc_3b.csv", 1800), "wmtc": ("wmtc_all.csv", 1801), "ftpmc1b": ("ftpmc1b.csv", 1874)}
+FILES = tuple(f for f, _ in STANDARD.values())
 #: the day-log vehicles whose first day is shipped (configs/cycles/README.md)
 SHIPPED_DAYS = ("4107032_1", "4109114_1", "4112082_1")
 MIN_STAGES, MAX_STAGES = 300, 3600
+LONG_HAUL = "longHaulDriveCycle.csv"
+#: a long-haul hour is a cycle when the truck is at rest (below REST_M_S) less than this share of it
+HOUR_S, REST_M_S, MAX_REST_SHARE = 3600, 0.5, 0.5
 
 
 def cycles_folder(source: Path) -> Path:
@@ -57,9 +68,9 @@ def cycles_folder(source: Path) -> Path:
     from emtmpc.errors import ConfigError
 
     for cand in (source, source / "python" / "fastsim" / "resources" / "cycles"):
-        if (cand / "cmap_subset").is_dir() and all((cand / f).is_file() for f, _ in STANDARD.values()):
+        if (cand / "cmap_subset").is_dir() and all((cand / f).is_file() for f in (*FILES, LONG_HAUL)):
             return cand
-    missing = [f for f, _ in STANDARD.values() if not (source / f).is_file()]
+    missing = [f for f in (*FILES, LONG_HAUL) if not (source / f).is_file()]
     raise ConfigError(f"--source {source}: not a FASTSim checkout nor its cycles folder (no "
                       f"python/fastsim/resources/cycles; here: missing {', '.join(missing) or 'cmap_subset/'})")
 
@@ -80,6 +91,12 @@ def write(source: Path, out_dir: Path) -> list[Path]:
             continue
         sources["cmap" + vehicle.name.replace("_", "")] = (days[0], adapt_public.read_cmap,
                                                            int(vehicle.name.replace("_", "")))
+    t, v, grade = adapt_public.read_fastsim(folder / LONG_HAUL)
+    for h in range(t.size // HOUR_S):
+        cut = slice(h * HOUR_S, (h + 1) * HOUR_S + 1)       # 3601 samples: 3600 stages
+        if np.mean(v[cut] < REST_M_S) < MAX_REST_SHARE:
+            piece = (t[cut] - t[cut][0], v[cut], grade[cut])
+            sources[f"longhaul_h{h:02d}"] = (folder / LONG_HAUL, lambda _p, x=piece: x, (h + 1) * HOUR_S)
     paths = []
     with contextlib.redirect_stdout(sys.stderr):
         for name, (path, reader, seed) in sources.items():

@@ -498,8 +498,8 @@ def test_probe_cycles_are_the_segment_tables_adapted_like_the_shipped_cycles(tmp
 
 def _fastsim_like(folder: Path) -> None:
     """A folder laid out as FASTSim's cycles folder: the three standard files (400 s each, a
-    ramp to 20 m/s and back; wmtc with an empty grade in its second half, as the real file) and
-    four day-log vehicles."""
+    ramp to 20 m/s and back; wmtc with an empty grade in its second half, as the real file), a
+    long-haul day and four day-log vehicles."""
     v = np.concatenate([np.linspace(0, 20, 101), np.full(199, 20.0), np.linspace(20, 0, 101)])
     for name in ("wltc_3b.csv", "wmtc_all.csv", "ftpmc1b.csv"):
         rows = [f"{t},{x:.4f},{'' if name == 'wmtc_all.csv' and t >= 200 else 0},0" for t, x in enumerate(v)]
@@ -514,6 +514,15 @@ def _fastsim_like(folder: Path) -> None:
                                        + "\n".join(rows) + "\n")
         (d / "trips.csv").write_text("not,a,day\n")
 
+    # a long-haul day: hour 0 driving, hour 1 parked, hour 2 driving up a 2 % grade, then 100 s
+    n = 3 * 3600 + 100
+    t = np.arange(n)
+    drive = np.clip(np.minimum(t % 3600, 3600 - t % 3600) / 60.0, 0.0, 1.0) * 20.0   # ramps, 20 m/s
+    speed = np.where((t // 3600) == 1, 0.0, drive)
+    slope = np.where((t // 3600) == 2, 0.02, 0.0)
+    rows = [f"{i},{x:.4f},{g},0" for i, x, g in zip(t, speed, slope, strict=True)]
+    (folder / "longHaulDriveCycle.csv").write_text("cycSecs,cycMps,cycGrade,cycRoadType\n" + "\n".join(rows) + "\n")
+
     day("4107032_1", "2007-05-21", 400)       # a shipped vehicle's first day: not taken
     day("4000001_1", "2007-01-01", 400)       # taken: its first day only
     day("4000001_1", "2007-01-02", 400)
@@ -521,9 +530,10 @@ def _fastsim_like(folder: Path) -> None:
 
 
 def test_unseen_cycles_take_every_whole_cycle_not_shipped_by_rule(tmp_path):
-    """benchmarks/unseen_cycles.py: the three standard files and the first day of every day-log
-    vehicle not shipped with 300..3600 stages, adapted like the shipped cycles; an empty grade is
-    flat; a folder that is not FASTSim's is one error naming it."""
+    """benchmarks/unseen_cycles.py: the three standard files, the first day of every day-log
+    vehicle not shipped with 300..3600 stages and every long-haul hour in which the truck moves,
+    adapted like the shipped cycles; an empty grade is flat; a folder that is not FASTSim's is one
+    error naming it."""
     import importlib.util
 
     path = Path(__file__).resolve().parent.parent / "benchmarks" / "unseen_cycles.py"
@@ -535,11 +545,16 @@ def test_unseen_cycles_take_every_whole_cycle_not_shipped_by_rule(tmp_path):
     _fastsim_like(src)
     paths = mod.write(tmp_path / "checkout", tmp_path / "out")     # a checkout: its folder found
     assert [p.name for p in paths] == ["wltc3b_tracked.csv", "wmtc_tracked.csv", "ftpmc1b_tracked.csv",
-                                       "cmap40000011_tracked.csv"]
+                                       "cmap40000011_tracked.csv", "longhaul_h00_tracked.csv",
+                                       "longhaul_h02_tracked.csv"]      # the parked hour and the tail left out
     for p in paths:
         cyc = load_cycle(p, max_accel_m_s2=BODY.max_accel_m_s2)
-        assert cyc.n_stages in (400, 399)                # 401 and 400 samples at 1 Hz
-        assert np.all(cyc.grade_pct == 0.0)             # flat, the empty grades too
+        # 401 and 400 samples at 1 Hz; a long-haul hour 3600 stages
+        assert cyc.n_stages == (3600 if p.name.startswith("longhaul") else 400 if p.name != "cmap40000011_tracked.csv"
+                                else 399)
+        # flat, the empty grades too; the third hour's 2 % grade kept, in percent, on every row a
+        # stage uses (the last row only ends the last stage: it is the next hour's first)
+        assert np.all(cyc.grade_pct[:-1] == (2.0 if p.name == "longhaul_h02_tracked.csv" else 0.0))
         # the top speed scaled to 92 % of the vehicle's (the CSV's 3 decimals)
         assert abs(cyc.speed_kmh.max() - 0.92 * BODY.max_speed_kmh) <= 5e-4
     with pytest.raises(ConfigError, match="not a FASTSim checkout"):
