@@ -2,9 +2,10 @@
 (docs/mpc.md, "Cycles the repository does not ship").
 
     python benchmarks/unseen_cycles.py --source DIR --write OUT      # the adapted CSVs only
-    python benchmarks/unseen_cycles.py --source DIR --run [--out FILE]
+    python benchmarks/unseen_cycles.py --source DIR --run [--out FILE] [--plot PNG]
                                          # adapt them into a temporary folder and run them
                                          # (docs/results/unseen.json: --out's last run)
+    python benchmarks/unseen_cycles.py --plot-only FILE --plot PNG    # redraw from a JSON
 
 ``DIR`` is a checkout of NREL's FASTSim (https://github.com/NREL/fastsim, Apache-2.0; measured
 at commit bd9111bb), or its ``python/fastsim/resources/cycles`` folder. The shipped public
@@ -31,7 +32,9 @@ the vehicle folder's digits for a day log, the hour's last second for a long-hau
 vehicle's limits). ``--run`` then runs, for each,
 what ``emt crossval --objective fuel`` runs for the DP, the causal MPC and A-ECMS
 (:func:`emtmpc.cli.crossval.crossval`): both causal strategies trained or tuned on the ten
-shipped cycles, the fuel DP as the reference. Prints the table; about ten minutes.
+shipped cycles, the fuel DP as the reference. Prints the table; a few minutes with the training
+cached. ``--plot`` draws each cycle's MPC gap against A-ECMS's (docs/unseen.png), with the shipped
+cycles' leave-one-out figures of ``docs/results/readme.json`` beside them.
 """
 
 from __future__ import annotations
@@ -157,14 +160,74 @@ def table(doc: dict) -> str:
     return "\n".join(lines)
 
 
+def plot(doc: dict, path: Path, shipped: Path | None = None) -> None:
+    """Each cycle's causal-MPC gap to the DP against A-ECMS's, log-log, with the diagonal: below
+    it the MPC is the closer to the DP. The shipped cycles' leave-one-out figures (the README's
+    run, ``shipped``) are drawn beside the unseen ones."""
+    import matplotlib
+
+    from emtmpc.io import write_atomic
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups: dict[str, list[tuple[str, float, float]]] = {}
+    for r in doc["rows"]:
+        g = "long-haul truck hours (real grade)" if r["cycle"].startswith("longhaul") else "standard and survey cycles"
+        groups.setdefault(g, []).append((r["cycle"], r["ecms"]["fuel_equiv_vs_dp_pct"],
+                                         r["mpc"]["fuel_equiv_vs_dp_pct"]))
+    if shipped is not None and shipped.is_file():
+        rows = json.loads(shipped.read_text())["crossval"]["fuel"]["rows"]
+        groups["shipped cycles (leave-one-out)"] = [(r["cycle"], r["vs_dp"]["ecms"], r["vs_dp"]["mpc"]) for r in rows]
+    fig, ax = plt.subplots(figsize=(6.5, 6.0))
+    losses = []                             # the cycles where A-ECMS is the closer, named
+    for (name, pts), marker in zip(groups.items(), ("o", "^", "s"), strict=False):
+        xs, ys = [p[1] for p in pts], [p[2] for p in pts]
+        below = sum(y < x for x, y in zip(xs, ys, strict=True))
+        ax.scatter(xs, ys, marker=marker, s=36, label=f"{name}: MPC closer on {below} of {len(pts)}")
+        losses += [p for p in pts if p[2] >= p[1]]
+    # their names stacked in the empty corner above the diagonal, each with an arrow to its point
+    # (close points' labels would overlap beside them), the highest point first
+    for i, (c, x, y) in enumerate(sorted(losses, key=lambda p: -p[2])):
+        ax.annotate(c.replace("_tracked", ""), (x, y), xytext=(0.03, 0.72 - 0.045 * i), textcoords="axes fraction",
+                    fontsize=7, arrowprops={"arrowstyle": "-", "lw": 0.5, "color": "0.4"})
+    lo, hi = 0.04, 1.0
+    ax.plot([lo, hi], [lo, hi], "k--", lw=1, label="equal gap")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlim(lo, hi)
+    ax.set_ylim(lo, hi)
+    ticks = [0.05, 0.1, 0.2, 0.5, 1.0]
+    for axis in (ax.xaxis, ax.yaxis):
+        axis.set_ticks(ticks, labels=[f"{t:g}" for t in ticks])
+    ax.set_xlabel("A-ECMS: SOC-corrected fuel above the DP [%]")
+    ax.set_ylabel("causal MPC: SOC-corrected fuel above the DP [%]")
+    ax.set_title("Causal MPC against A-ECMS, per cycle (below the diagonal: MPC closer)", fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    write_atomic(path, lambda fh: fig.savefig(fh, dpi=110, format="png"))
+    plt.close(fig)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--source", type=Path, required=True,
+    ap.add_argument("--source", type=Path,
                     help="a FASTSim checkout (https://github.com/NREL/fastsim) or its cycles folder")
     ap.add_argument("--write", type=Path, help="write the adapted CSVs to this folder")
     ap.add_argument("--run", action="store_true", help="run the DP, the causal MPC and A-ECMS on them")
     ap.add_argument("--out", type=Path, help="with --run: also write the JSON here")
+    ap.add_argument("--plot", type=Path, help="with --run or --plot-only: draw the figure here (PNG)")
+    ap.add_argument("--plot-only", type=Path, metavar="JSON", help="redraw --plot from this JSON; no run")
     args = ap.parse_args()
+    shipped = ROOT / "docs" / "results" / "readme.json"
+    if args.plot_only:
+        if not args.plot:
+            ap.error("--plot-only needs --plot PNG")
+        plot(json.loads(args.plot_only.read_text()), args.plot, shipped)
+        return 0
+    if args.source is None:
+        ap.error("--source is required (with --write or --run)")
     if not args.write and not args.run:
         ap.error("give --write DIR or --run")
     with tempfile.TemporaryDirectory() as tmp:
@@ -176,6 +239,8 @@ def main() -> int:
             from emtmpc.io import write_atomic
 
             write_atomic(args.out, json.dumps(doc, indent=1) + "\n")
+        if args.plot:
+            plot(doc, args.plot, shipped)
         print(table(doc))
     return 0
 
