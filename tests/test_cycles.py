@@ -457,8 +457,8 @@ def test_resample_non_uniform_trace(tmp_path):
 
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_cycle_length_fits_a_ci_dp(name):
-    """Every shipped cycle is at most 3600 stages: the DP costs 15-25 ms per stage here, so one
-    DP stays within about 1.5 min (configs/cycles/README.md)."""
+    """Every shipped cycle is at most 3600 stages: the DP costs up to 15-25 ms per stage here
+    under heavy load, so one DP stays within about 1.5 min (configs/cycles/README.md)."""
     assert load_cycle(name).n_stages <= 3600
 
 
