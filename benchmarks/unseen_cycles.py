@@ -49,8 +49,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:          # run from a checkout: the checkout's package first
     sys.path.insert(0, str(ROOT))
@@ -81,6 +79,8 @@ def cycles_folder(source: Path) -> Path:
 def write(source: Path, out_dir: Path) -> list[Path]:
     """The selected traces, adapted by the shipped cycles' rules, as ``<name>_tracked.csv``
     (the adaptation's report goes to stderr)."""
+    import numpy as np
+
     sys.path.insert(0, str(ROOT / "configs" / "cycles"))
     import adapt_public
 
