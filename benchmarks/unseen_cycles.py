@@ -94,7 +94,7 @@ def write(source: Path, out_dir: Path) -> list[Path]:
             continue
         sources["cmap" + vehicle.name.replace("_", "")] = (days[0], adapt_public.read_cmap,
                                                            int(vehicle.name.replace("_", "")))
-    t, v, grade = adapt_public.read_fastsim(folder / LONG_HAUL)
+    t, v, grade = _source(adapt_public.read_fastsim, folder / LONG_HAUL)
     for h in range(t.size // HOUR_S):
         cut = slice(h * HOUR_S, (h + 1) * HOUR_S + 1)       # 3601 samples: 3600 stages
         if np.mean(v[cut] < REST_M_S) < MAX_REST_SHARE:
@@ -104,13 +104,24 @@ def write(source: Path, out_dir: Path) -> list[Path]:
     with contextlib.redirect_stdout(sys.stderr):
         for name, (path, reader, seed) in sources.items():
             if reader is adapt_public.read_cmap:
-                n = adapt_public.read_cmap(path)[0].size - 1
+                n = _source(adapt_public.read_cmap, path)[0].size - 1
                 if not MIN_STAGES <= n <= MAX_STAGES:
                     print(f"{name}: {n} stages, outside {MIN_STAGES}..{MAX_STAGES}: left out")
                     continue
             adapt_public.SOURCES[name] = (path.name, reader, seed)
-            paths.append(adapt_public.adapt(name, path.parent, out_dir))
+            paths.append(_source(lambda p, n=name: adapt_public.adapt(n, p.parent, out_dir), path))
     return paths
+
+
+def _source(read: Callable[[Path], Any], path: Path) -> Any:
+    """``read(path)``, a source file that cannot be read or adapted as one error naming it (the
+    adaptation's own checks end in SystemExit, a malformed row in ValueError or KeyError)."""
+    from emtmpc.errors import ConfigError
+
+    try:
+        return read(path)
+    except (SystemExit, ValueError, KeyError, OSError) as exc:
+        raise ConfigError(f"--source: {path}: cannot be adapted: {type(exc).__name__}: {exc}") from None
 
 
 def run(paths: list[Path], progress=None) -> dict:

@@ -532,8 +532,8 @@ def _fastsim_like(folder: Path) -> None:
 def test_unseen_cycles_take_every_whole_cycle_not_shipped_by_rule(tmp_path):
     """benchmarks/unseen_cycles.py: the three standard files, the first day of every day-log
     vehicle not shipped with 300..3600 stages and every long-haul hour in which the truck moves,
-    adapted like the shipped cycles; an empty grade is flat; a folder that is not FASTSim's is one
-    error naming it."""
+    adapted like the shipped cycles; an empty grade is flat; a folder that is not FASTSim's, or a
+    malformed file in it, is one error naming it."""
     import importlib.util
 
     path = Path(__file__).resolve().parent.parent / "benchmarks" / "unseen_cycles.py"
@@ -559,3 +559,7 @@ def test_unseen_cycles_take_every_whole_cycle_not_shipped_by_rule(tmp_path):
         assert abs(cyc.speed_kmh.max() - 0.92 * BODY.max_speed_kmh) <= 5e-4
     with pytest.raises(ConfigError, match="not a FASTSim checkout"):
         mod.write(tmp_path / "out", tmp_path / "out2")
+    bad = src / "wltc_3b.csv"                     # a row that is no number: one error naming the file
+    bad.write_text(bad.read_text().replace("\n3,", "\nthree,", 1))
+    with pytest.raises(ConfigError, match=r"wltc_3b\.csv: cannot be adapted: ValueError"):
+        mod.write(tmp_path / "checkout", tmp_path / "out3")
