@@ -19,30 +19,32 @@ import os
 import platform
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:          # run from a checkout: the checkout's package first
     sys.path.insert(0, str(ROOT))
 
-import numba  # noqa: E402 -- after the checkout is put first on sys.path
-import numpy as np  # noqa: E402
+if TYPE_CHECKING:     # numpy, numba and the package are imported where used, under the entry's handlers
+    import numpy as np
 
-from emtmpc.config import load_vehicle  # noqa: E402
-from emtmpc.model import EMTModel, decision_grid  # noqa: E402
-from emtmpc.model.fast import FastGrid, evaluate_grid, pack  # noqa: E402
-from emtmpc.timing import time_calls  # noqa: E402
+    from emtmpc.model import EMTModel
 
 TARGET_US = 150.0   # H=20 x D=221 on one core
 H = 20
 
 
 def _grid(model: EMTModel, n_speed: int, n_torque: int) -> tuple[np.ndarray, np.ndarray]:
+    from emtmpc.model import decision_grid
+
     w_e, _, t_e = decision_grid(model, n_speed, n_torque)
     return w_e, t_e
 
 
 def _demands(model: EMTModel, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-stage mean speed, force and electric load of a synthetic 1 s speed trace."""
+    import numpy as np
+
     rng = np.random.default_rng(seed)
     v = [0.0]
     while len(v) < n + 1:
@@ -59,11 +61,15 @@ def _demands(model: EMTModel, n: int, seed: int = 0) -> tuple[np.ndarray, np.nda
 
 
 def _time(fn, windows, reps: int) -> np.ndarray:
+    from emtmpc.timing import time_calls
+
     calls = [windows[k % len(windows)] for k in range(reps)]
     return time_calls(fn, calls, warmup=calls[:20])
 
 
 def _stats(us: np.ndarray) -> dict[str, float]:
+    import numpy as np
+
     return {"median_us": round(float(np.median(us)), 1), "p99_us": round(float(np.percentile(us, 99)), 1),
             "min_us": round(float(us.min()), 1)}
 
@@ -76,6 +82,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.reps < 100 or args.numpy_reps < 20:
         print("bench_fast_model: need --reps >= 100 and --numpy-reps >= 20", file=sys.stderr)
         return 2
+    import numba
+    import numpy as np
+
+    from emtmpc.config import load_vehicle
+    from emtmpc.model import EMTModel
+    from emtmpc.model.fast import FastGrid, evaluate_grid, pack
+
     model = EMTModel.from_config(load_vehicle())
     vm, force, p_c = _demands(model, 600)
     soc = model.battery.soc0
@@ -116,6 +129,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from emtmpc.cli.script import run as run_script
+    from emtmpc.entry import run_script
 
     run_script(main, "bench_fast_model")

@@ -40,15 +40,14 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:          # run from a checkout: the checkout's package first
     sys.path.insert(0, str(ROOT))
 
-from emtmpc.resources import resolve  # noqa: E402
-from emtmpc.sweep.runner import DaskPool, LocalPool, run_sweep  # noqa: E402
-from emtmpc.sweep.spec import expand  # noqa: E402
-from emtmpc.sweep.table import RunStore, runs_dir  # noqa: E402
+# the package is imported where used, under the entry's interrupt handlers
 
 
 def _cycle(folder: Path, seconds: int | None) -> str:
     if seconds is None:
         return "reference"
+    from emtmpc.resources import resolve
+
     lines = resolve("cycles", "reference").read_text().splitlines()
     path = folder / f"ref{seconds}.csv"
     path.write_text("\n".join(lines[: seconds + 2]) + "\n")
@@ -56,12 +55,17 @@ def _cycle(folder: Path, seconds: int | None) -> str:
 
 
 def _sweep(cycle: str, n: int, first_seed: int = 0):
+    from emtmpc.sweep.spec import expand
+
     return expand({"base": {"cycle": cycle, "strategy": "rule"},
                    "axes": {"seed": list(range(first_seed, first_seed + n))}}, where="bench")
 
 
 def _timed(sweep, executor, folder: Path) -> tuple[float, float]:
     """Wall time of the sweep, and the sum of its runs' own times (measured in the workers)."""
+    from emtmpc.sweep.runner import run_sweep
+    from emtmpc.sweep.table import RunStore, runs_dir
+
     out = Path(tempfile.mkdtemp(dir=folder)) / "t.parquet"
     t0 = time.perf_counter()
     summary = run_sweep(sweep, out, executor, table_every_s=1e9)
@@ -123,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         cal: list[tuple[float, float]] = []
         spinners = ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn"))
         spinners.submit(_spin, 1000).result()
+        from emtmpc.sweep.runner import DaskPool, LocalPool
+
         one, two = LocalPool(1), LocalPool(2)
         cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                                dashboard_address="127.0.0.1:0")
@@ -208,6 +214,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from emtmpc.cli.script import run as run_script
+    from emtmpc.entry import run_script
 
     run_script(main, "bench_sweep")

@@ -38,8 +38,10 @@ import json
 import sys
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
+if TYPE_CHECKING:       # numpy is imported where used, under the entry's interrupt handlers
+    import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:          # run from a checkout: the checkout's package first
@@ -50,6 +52,8 @@ def twin_rows(rows: list[dict], fork: int | None, lo: float = 0.55, hi: float = 
     """B's rows and the fork row: the first ``fork`` rows of A, then A's rows
     ``2 fork - n .. fork - 1`` (as many as A has after the fork). Without ``fork``, the row in
     ``lo..hi`` of the cycle where the splice's speed and acceleration jump least."""
+    import numpy as np
+
     n = len(rows)
     v = np.array([float(r["speed_kmh"]) for r in rows])
     if fork is None:
@@ -79,6 +83,8 @@ def _solve(prob, terminal: np.ndarray, k_end: int, keep: tuple[int, ...]) -> dic
 
 
 def bound(cycle: str, fork: int | None = None, progress=print) -> dict:
+    import numpy as np
+
     from dp_offline.solver import DPSettings, build_problem, terminal_cost
     from emtmpc.calibration import accounting
     from emtmpc.context import make_context
@@ -162,6 +168,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from emtmpc.cli.script import run as run_script
+    from emtmpc.entry import run_script
 
     run_script(main, "causal_bound")

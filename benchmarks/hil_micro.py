@@ -159,6 +159,6 @@ def endpoints_stage_us(key: bytes, n: int) -> float:
 
 
 if __name__ == "__main__":
-    from emtmpc.cli.script import run as run_script
+    from emtmpc.entry import run_script
 
     run_script(main, "hil_micro")

@@ -16,13 +16,14 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:          # run from a checkout: the checkout's package first
     sys.path.insert(0, str(ROOT))
 
-from emtmpc.control.ecms import ECMSConfig, ECMSParams, load_ecms_config  # noqa: E402
-from emtmpc.control.mpc.price import PricedTerminal  # noqa: E402
+if TYPE_CHECKING:     # the package is imported where used, under the entry's interrupt handlers
+    from emtmpc.control.ecms import ECMSConfig, ECMSParams
 
 #: candidates: kp = 0 is the shape's own level; A-ECMS's 25-50; ki from none to A-ECMS's 0.02
 KP_VALUES = (0.0, 10.0, 25.0, 50.0)
@@ -61,6 +62,8 @@ def search_price(train: list[str], cfg, shape, vehicle="heavy_tracked", ecms_cfg
     from emtmpc.calibration import accounting
     from emtmpc.calibration.costtogo import causal_terminal_for
     from emtmpc.context import make_context
+    from emtmpc.control.ecms import ECMSParams, load_ecms_config
+    from emtmpc.control.mpc.price import PricedTerminal
     from emtmpc.objectives import j1_max
     from emtmpc.sim.build import base_setup, build_context
     from emtmpc.sim.spec import RunSpec
@@ -105,6 +108,7 @@ def main() -> int:
     a = ap.parse_args()
     from emtmpc.calibration.costtogo import causal_terminal_for
     from emtmpc.control.mpc import load_mpc_config
+    from emtmpc.control.mpc.price import PricedTerminal
     from emtmpc.objectives import j1_max
     from emtmpc.resources import shipped_names
     from emtmpc.sim.build import base_setup, build_context
@@ -132,6 +136,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    from emtmpc.cli.script import run as run_script
+    from emtmpc.entry import run_script
 
     run_script(main, "mpc_price_search")

@@ -123,6 +123,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    from emtmpc.cli.script import run as run_script
+    from emtmpc.entry import run_script
 
     run_script(main, "paper_fidelity")

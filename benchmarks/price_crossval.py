@@ -96,6 +96,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    from emtmpc.cli.script import run as run_script
+    from emtmpc.entry import run_script
 
     run_script(main, "price_crossval")

@@ -38,8 +38,10 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
+if TYPE_CHECKING:       # numpy is imported where used, under the entry's interrupt handlers
+    import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:          # run from a checkout: the checkout's package first
@@ -66,6 +68,8 @@ def trace(segments: list[tuple[int, float]], grade: Grade | None = None) -> tupl
     """Time [s], speed [m/s] and grade [rise/run] at 1 Hz from rest through ``segments``; the
     grade 0, or from ``grade``'s start a square wave of its period and amplitude (up in the first
     half of each period, down in the second)."""
+    import numpy as np
+
     v = [0.0]
     for dur, v_end in segments:
         v0 = v[-1]
@@ -132,6 +136,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    from emtmpc.cli.script import run as run_script
+    from emtmpc.entry import run_script
 
     run_script(main, "probe_cycles")

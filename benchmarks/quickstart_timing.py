@@ -150,6 +150,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from emtmpc.cli.script import run as run_script
+    from emtmpc.entry import run_script
 
     run_script(main, "quickstart_timing")

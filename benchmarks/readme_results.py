@@ -156,6 +156,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from emtmpc.cli.script import run as run_script
+    from emtmpc.entry import run_script
 
     run_script(main, "readme_results")

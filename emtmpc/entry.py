@@ -1,18 +1,23 @@
-"""The ``emt`` console script: SIGINT and SIGTERM are handled from the first instant.
+"""The entry points: the ``emt`` console script, and the entry of the scripts under ``benchmarks/``.
 
-The signal handlers (:func:`emtmpc.interrupt.handlers`) are installed before the command line's
-modules (typer, rich, numpy, ...) are imported, so that a Ctrl-C at any moment, even during the
-imports, ends in ``emt: aborted`` and exit 130 (143 after SIGTERM), never in a traceback.
+Both install the signal handlers (:func:`emtmpc.interrupt.handlers`) before anything heavy is
+imported: this module imports only the standard library, :mod:`emtmpc.interrupt` and
+:mod:`emtmpc.errors`, and the command line's modules (typer, rich, numpy, ...) come after.
+A Ctrl-C at any moment of a command, even during those imports, ends in ``emt: aborted`` and
+exit 130 (143 after SIGTERM), never in a traceback. Like the CLI, a place that prints.
 """
 
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
+from typing import NoReturn
+
+from emtmpc import interrupt
+from emtmpc.errors import EmtError
 
 
 def main() -> None:
-    from emtmpc import interrupt
-
     with interrupt.handlers():
         try:
             from emtmpc.cli import main as cli_main
@@ -20,6 +25,43 @@ def main() -> None:
             print("emt: aborted", file=sys.stderr)
             sys.exit(interrupt.exit_code())
         cli_main()
+
+
+def run_script(main: Callable[[], int | None], name: str) -> NoReturn:
+    """The benchmark scripts' entry: the ``emt`` command's rules for a plain ``main()``.
+
+    ``from emtmpc.entry import run_script; run_script(main, "<script>")`` in the script's
+    ``__main__`` block. From then on SIGINT and SIGTERM end the script with ``<script>: aborted``
+    on stderr and exit 130 or 143 (see :mod:`emtmpc.interrupt`), not a traceback, the imports
+    ``main`` does included; an :class:`emtmpc.errors.EmtError` with ``<script>: error: ...`` and
+    exit 2; otherwise the exit code is what ``main`` returned (None: 0). The scripts import
+    nothing heavy at module level, so the moment before this runs is a few milliseconds."""
+    with interrupt.handlers():
+        code = _call(main, name)
+    if code == 0 and interrupt.received() is not None:
+        # swallowed where Python cannot raise (a destructor, a callback): the files are whole,
+        # but the user asked the script to stop
+        code = _aborted(name)
+    sys.exit(code)
+
+
+def _call(main: Callable[[], int | None], name: str) -> int:
+    try:
+        return main() or 0
+    except KeyboardInterrupt:             # interrupt.Interrupted too
+        return _aborted(name)
+    except EmtError as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:
+        if interrupt.is_interrupt(exc):     # numba's SystemError after a Ctrl-C
+            return _aborted(name)
+        raise
+
+
+def _aborted(name: str) -> int:
+    print(f"{name}: aborted", file=sys.stderr)
+    return interrupt.exit_code()
 
 
 if __name__ == "__main__":

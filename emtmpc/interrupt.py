@@ -17,8 +17,10 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import sys
 import threading
 from collections.abc import Iterator
+from typing import Any
 
 #: exit codes of a command stopped by a signal (128 + the signal's number, the shell's rule)
 EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
@@ -80,7 +82,13 @@ def check() -> None:
 def handlers() -> Iterator[None]:
     """SIGINT and SIGTERM raise :class:`Interrupted` in the main thread for the duration. The
     first signal raises; a second one is recorded only (the clean-up must not be cut short); a
-    third ends the process at once (a clean-up that hangs). The old handlers come back."""
+    third ends the process at once (a clean-up that hangs). The old handlers come back.
+
+    An interrupt raised where Python cannot raise (a destructor, a weakref or GC callback) is
+    "unraisable": Python would print it with a traceback and run on. For the duration it is
+    silenced instead (the signal stays recorded: :func:`check` and the command's end see it),
+    and the next signal raises again, as if it were the first: the user's next Ctrl-C stops the
+    command rather than being only recorded. Other unraisable exceptions go to the old hook."""
     global _received, _depth
     if threading.current_thread() is not threading.main_thread():
         yield
@@ -99,12 +107,22 @@ def handlers() -> Iterator[None]:
         if count[0] >= 3:
             os._exit(EXIT_CODES.get(signal.Signals(_received), 130))
 
+    old_hook = sys.unraisablehook
+
+    def unraisable(info: Any) -> None:
+        if isinstance(info.exc_value, KeyboardInterrupt) and _received is not None:
+            count[0] = 0          # swallowed: the next signal raises again
+            return
+        old_hook(info)
+
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    sys.unraisablehook = unraisable
     _depth += 1
     try:
         yield
     finally:
         _depth -= 1
+        sys.unraisablehook = old_hook
         for s, h in old.items():
             signal.signal(s, h)
 

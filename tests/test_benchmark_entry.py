@@ -1,4 +1,4 @@
-"""The benchmarks' entry (:func:`emtmpc.cli.script.run`): the ``emt`` command's rules for the
+"""The benchmarks' entry (:func:`emtmpc.entry.run_script`): the ``emt`` command's rules for the
 scripts under ``benchmarks/``. Ctrl-C is ``<script>: aborted`` and exit 130, bad input one line
 and exit 2, otherwise the exit code ``main`` returned; in-process here, and a real script
 stopped by SIGINT and SIGTERM in tests/test_interrupts.py (``test_benchmark_script_interrupted``)."""
@@ -10,7 +10,7 @@ import signal
 import pytest
 
 from emtmpc import interrupt
-from emtmpc.cli.script import run
+from emtmpc.entry import run_script as run
 from emtmpc.errors import EmtError
 
 

@@ -295,7 +295,7 @@ def test_crossval_interrupted(tmp_path, cyc):
 
 @pytest.mark.parametrize("sig,expected", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_benchmark_script_interrupted(tmp_path, cyc, sig, expected):
-    """A script under benchmarks/ (emtmpc.cli.script.run): the signal at soc0_sweep's first
+    """A script under benchmarks/ (emtmpc.entry.run_script): the signal at soc0_sweep's first
     progress line, while the first crossval at SOC_0 0.5 runs. It writes its folder only after a
     whole SOC_0, so the folder holds nothing."""
     out = tmp_path / "out"
@@ -303,6 +303,32 @@ def test_benchmark_script_interrupted(tmp_path, cyc, sig, expected):
                            prog=(sys.executable, "benchmarks/soc0_sweep.py"))
     _aborted(code, err, expected, prog="soc0_sweep")
     assert not out.exists()          # fails if a half-done sweep was written as if whole
+
+
+def test_benchmark_scripts_import_nothing_heavy_before_their_entry():
+    """Every script under benchmarks/ defines its main with the standard library alone, and the
+    entry (emtmpc.entry.run_script) adds only emtmpc.interrupt and emtmpc.errors: everything
+    heavy is imported inside main, under the entry's handlers, so a Ctrl-C at once is
+    ``<script>: aborted`` too. A fresh interpreter loads each script as a module (not as
+    __main__, so main does not run) and lists the heavy packages it pulled in."""
+    root = Path(__file__).resolve().parent.parent
+    heavy = ("numpy", "numba", "typer", "pandas", "scipy", "cvxpy", "can", "matplotlib", "emtmpc.cli", "emtmpc.sim",
+             "emtmpc.control", "emtmpc.model")
+    code = ("import importlib.util, json, sys\n"
+            "out = {}\n"
+            "for path in sys.argv[1:]:\n"
+            "    before = set(sys.modules)\n"
+            "    spec = importlib.util.spec_from_file_location('script', path)\n"
+            "    spec.loader.exec_module(importlib.util.module_from_spec(spec))\n"
+            "    import emtmpc.entry\n"
+            f"    out[path] = sorted(m for m in set(sys.modules) - before if m in {heavy!r})\n"
+            "print(json.dumps(out))\n")
+    scripts = sorted(str(p) for p in (root / "benchmarks").glob("*.py"))
+    assert len(scripts) >= 19                   # fails if the glob found the wrong folder
+    done = subprocess.run([sys.executable, "-c", code, *scripts], capture_output=True, text=True, cwd=root,
+                          timeout=120, check=True)
+    pulled = {Path(p).name: mods for p, mods in json.loads(done.stdout).items() if mods}
+    assert pulled == {}                         # fails for a script importing e.g. numpy at module level
 
 
 def test_robustness_interrupted_after_the_first_run(tmp_path, cyc):
@@ -364,3 +390,37 @@ def test_an_interrupt_swallowed_in_a_destructor_still_stops_the_run(short):
                 simulate(spec, ctx=ctx, progress=progress)
     finally:
         stream.close()
+
+
+def test_an_interrupt_swallowed_in_a_destructor_is_silent_and_rearms_the_handler(monkeypatch):
+    """An interrupt raised in a destructor is "unraisable": Python would print "Exception ignored
+    in ..." with a traceback. Under the handlers it is not passed on, the signal stays recorded,
+    and the next SIGINT raises again instead of being only recorded; any other unraisable
+    exception goes to the old hook (here a recorder, in place of Python's printer); the old hook
+    comes back."""
+    seen: list[BaseException] = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda info: seen.append(info.exc_value))
+    recorder = sys.unraisablehook
+
+    class RaisesInterrupt:
+        def __del__(self) -> None:
+            raise interrupt.Interrupted(signal.SIGINT)
+
+    class RaisesBug:
+        def __del__(self) -> None:
+            raise ValueError("a bug in a destructor")
+
+    with interrupt.handlers():
+        with pytest.raises(interrupt.Interrupted):
+            signal.raise_signal(signal.SIGINT)         # the first signal raises ...
+        obj = RaisesInterrupt()
+        del obj                                        # ... the next one is swallowed in a destructor
+        assert interrupt.received() == signal.SIGINT   # fails if the recorded signal were lost
+        with pytest.raises(interrupt.Interrupted):     # fails if the next one were only recorded
+            signal.raise_signal(signal.SIGINT)
+        other = RaisesBug()
+        del other
+    # fails if the interrupt reached the printer, or if every unraisable exception were silenced
+    assert [type(e).__name__ for e in seen] == ["ValueError"]
+    assert sys.unraisablehook is recorder              # fails if our hook were left installed
+    interrupt.reset()
