@@ -35,7 +35,8 @@ def run_script(main: Callable[[], int | None], name: str) -> NoReturn:
     on stderr and exit 130 or 143 (see :mod:`emtmpc.interrupt`), not a traceback, the imports
     ``main`` does included; an :class:`emtmpc.errors.EmtError` with ``<script>: error: ...`` and
     exit 2; otherwise the exit code is what ``main`` returned (None: 0). The scripts import
-    nothing heavy at module level, so the moment before this runs is a few milliseconds."""
+    nothing heavy at module level (tests/test_interrupts.py checks it), so what comes before this
+    is the interpreter's start and 30-60 ms of imports."""
     with interrupt.handlers():
         code = _call(main, name)
     if code == 0 and interrupt.received() is not None:
