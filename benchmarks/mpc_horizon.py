@@ -111,7 +111,9 @@ def main() -> int:
         plot(json.loads(DATA.read_text()), PNG)
         return 0
     hs = [int(h) for h in a.horizons.split(",")]
-    doc = run(a.cycles.split(","), hs, progress=lambda msg: print(msg, file=sys.stderr, flush=True))
+    from emtmpc.entry import progress_line
+
+    doc = run(a.cycles.split(","), hs, progress=progress_line())
     write_atomic(DATA, json.dumps(doc, indent=1, sort_keys=True) + "\n")
     plot(doc, PNG)
     print(f"wrote {DATA} and {PNG}")

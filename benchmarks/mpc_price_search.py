@@ -120,7 +120,9 @@ def main() -> int:
     ctx = build_context(base)
     shape = causal_terminal_for(base_setup(base, ctx), test_stages=ctx.stages)
     cfg = load_mpc_config()
-    best, _scores = search_price(train, cfg, shape, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    from emtmpc.entry import progress_line
+
+    best, _scores = search_price(train, cfg, shape, progress=progress_line())
     term = PricedTerminal(shape, best, ctx.model, j1_max(ctx.vehicle_cfg.objective), level="shape")
     fuel, soc_f = rollout_mpc(base.replace(strategy="mpc"), ctx, cfg, term)
     from emtmpc.calibration import accounting

@@ -128,7 +128,9 @@ def main() -> int:
     if unknown:
         print(f"unknown variant(s) {unknown}; known: {', '.join(VARIANTS)}", file=sys.stderr)
         return 2
-    res = run(cycles, variants, progress=lambda msg: print(msg, file=sys.stderr, flush=True),
+    from emtmpc.entry import progress_line
+
+    res = run(cycles, variants, progress=progress_line(),
               objective=a.objective, account=a.account)
     if a.json:
         print(json.dumps(res, indent=1))

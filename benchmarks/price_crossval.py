@@ -86,7 +86,9 @@ def main() -> int:
     if bad:
         print(f"--laws: unknown {bad}; known: {', '.join(LAWS)}", file=sys.stderr)
         return 2
-    res = run(cycles, laws, a.soc0, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    from emtmpc.entry import progress_line
+
+    res = run(cycles, laws, a.soc0, progress=progress_line())
     if a.out is not None:
         from emtmpc.io import write_atomic
 

@@ -126,7 +126,9 @@ def main() -> int:
         print(json.dumps(fill(a.fill)))
         return 0
     cycles = a.cycles.split(",") if a.cycles else shipped_names("cycles")
-    res = run(cycles, progress=lambda m: print(m, file=sys.stderr, flush=True), memo_in=a.memo_in)
+    from emtmpc.entry import progress_line
+
+    res = run(cycles, progress=progress_line(), memo_in=a.memo_in)
     if a.json:
         print(json.dumps(res, indent=1))
         return 0

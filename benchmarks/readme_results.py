@@ -29,6 +29,7 @@ COMPARE = ("dp", "mpc", "mpc-oracle", "ecms", "rule", "rule-paper")
 def run() -> dict:
     from emtmpc.cli.crossval import crossval
     from emtmpc.control import is_available
+    from emtmpc.entry import progress_line
     from emtmpc.resources import shipped_names
     from emtmpc.sim.build import build_context
     from emtmpc.sim.loop import simulate
@@ -50,7 +51,7 @@ def run() -> dict:
         doc["compare"][objective] = rows
         print(f"crossval {objective}", file=sys.stderr, flush=True)
         cv = crossval(CROSSVAL_CYCLES[objective](shipped_names), objective,
-                      progress=lambda msg: print(f"  {msg}", file=sys.stderr, flush=True))
+                      progress=progress_line("  "))
         doc["crossval"][objective] = {"strategies": cv["strategies"], "targets": cv["targets"],
                                       "rows": [{"cycle": r["cycle"], "vs_dp": r["fuel_equiv_vs_dp_pct"],
                                                 "cost_v_vs_dp": r["cost_v_vs_dp_pct"]} for r in cv["rows"]]}

@@ -134,6 +134,8 @@ def main() -> None:
     ap.add_argument("--soc0", default="0.4,0.5,0.6", help="comma-separated SOC_0 values")
     ap.add_argument("--out-dir", type=Path, default=ROOT / "docs" / "results")
     args = ap.parse_args()
+    from emtmpc.entry import progress_line
+
     try:
         cycles = _names(args.cycles) or shipped_names("cycles")
         pool = _names(args.pool)
@@ -146,7 +148,7 @@ def main() -> None:
         for s in soc0s:
             spec_from_dict({"soc0": s}, where="--soc0")          # the SOC window, before any work
         doc = sweep(cycles, soc0s, pool, args.out_dir,
-                    progress=lambda msg: print(f"soc0_sweep: {msg}", file=sys.stderr, flush=True))
+                    progress=progress_line("soc0_sweep: "))
     except EmtError as exc:
         print(f"soc0_sweep: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None

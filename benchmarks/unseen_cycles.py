@@ -241,11 +241,13 @@ def main() -> int:
         ap.error("--source is required (with --write or --run)")
     if not args.write and not args.run:
         ap.error("give --write DIR or --run")
+    from emtmpc.entry import progress_line
+
     with tempfile.TemporaryDirectory() as tmp:
         paths = write(args.source, args.write or Path(tmp))
         if not args.run:
             return 0
-        doc = run(paths, progress=lambda msg: print(msg, file=sys.stderr, flush=True))
+        doc = run(paths, progress=progress_line())
         if args.out:
             from emtmpc.io import write_atomic
 

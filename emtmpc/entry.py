@@ -46,6 +46,19 @@ def run_script(main: Callable[[], int | None], name: str) -> NoReturn:
     sys.exit(code)
 
 
+def progress_line(prefix: str = "") -> Callable[[str], None]:
+    """A benchmark script's progress callback: each message a line on stderr after ``prefix``.
+    Each call is a safe point too (:func:`emtmpc.interrupt.check`), as the ``emt`` command's
+    progress updates are: a signal recorded but not raised (the second one, or one swallowed in
+    a destructor) stops the script at its next progress line instead of at its end."""
+
+    def line(message: str) -> None:
+        interrupt.check()
+        print(f"{prefix}{message}", file=sys.stderr, flush=True)
+
+    return line
+
+
 def _call(main: Callable[[], int | None], name: str) -> int:
     try:
         return main() or 0

@@ -80,3 +80,18 @@ def test_a_swallowed_interrupt_still_aborts(capsys):
     code, err = _exit(main, capsys)
     assert code == 143                # fails if the recorded SIGTERM were ignored
     assert err == ["x: aborted"]
+
+
+def test_progress_line_prints_and_is_a_safe_point(capsys):
+    """entry.progress_line: a line on stderr after the prefix; with a signal recorded but not
+    raised (the handler's second one, or one swallowed in a destructor) it raises instead, so
+    the script stops at its next progress line."""
+    from emtmpc.entry import progress_line
+
+    line = progress_line("x: ")
+    line("running dp")
+    assert capsys.readouterr().err == "x: running dp\n"     # fails on a lost prefix or newline
+    interrupt._received = signal.SIGINT                     # what the handler records
+    with pytest.raises(interrupt.Interrupted):              # fails if the recorded signal were ignored
+        line("running mpc")
+    assert capsys.readouterr().err == ""                    # fails if it printed before stopping
