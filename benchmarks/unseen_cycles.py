@@ -235,7 +235,15 @@ def main() -> int:
     if args.plot_only:
         if not args.plot:
             ap.error("--plot-only needs --plot PNG")
-        plot(json.loads(args.plot_only.read_text()), args.plot, shipped)
+        try:
+            doc = json.loads(args.plot_only.read_text())
+            doc["rows"]
+        except (ValueError, KeyError, TypeError) as exc:
+            from emtmpc.errors import ConfigError
+
+            raise ConfigError(f"--plot-only {args.plot_only}: not this script's JSON ({type(exc).__name__}: "
+                              f"{exc})") from None
+        plot(doc, args.plot, shipped)
         return 0
     if args.source is None:
         ap.error("--source is required (with --write or --run)")

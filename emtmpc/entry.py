@@ -33,10 +33,11 @@ def run_script(main: Callable[[], int | None], name: str) -> NoReturn:
     ``from emtmpc.entry import run_script; run_script(main, "<script>")`` in the script's
     ``__main__`` block. From then on SIGINT and SIGTERM end the script with ``<script>: aborted``
     on stderr and exit 130 or 143 (see :mod:`emtmpc.interrupt`), not a traceback, the imports
-    ``main`` does included; an :class:`emtmpc.errors.EmtError` with ``<script>: error: ...`` and
-    exit 2; otherwise the exit code is what ``main`` returned (None: 0). The scripts import
-    nothing heavy at module level (tests/test_interrupts.py checks it), so what comes before this
-    is the interpreter's start and 30-60 ms of imports."""
+    ``main`` does included; an :class:`emtmpc.errors.EmtError`, or an ``OSError`` on a path (the
+    ``emt`` command's rule), with ``<script>: error: ...`` and exit 2; otherwise the exit code is
+    what ``main`` returned (None: 0). The scripts import nothing heavy at module level
+    (tests/test_interrupts.py checks it), so what comes before this is the interpreter's start
+    and 30-60 ms of imports."""
     with interrupt.handlers():
         code = _call(main, name)
     if code == 0 and interrupt.received() is not None:
@@ -70,6 +71,9 @@ def _call(main: Callable[[], int | None], name: str) -> int:
     except Exception as exc:
         if interrupt.is_interrupt(exc):     # numba's SystemError after a Ctrl-C
             return _aborted(name)
+        if isinstance(exc, OSError):       # an unreadable or unwritable path given by the user
+            print(f"{name}: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
         raise
 
 

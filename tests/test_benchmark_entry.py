@@ -57,6 +57,19 @@ def test_emt_error_is_one_line_and_2(capsys):
     assert err == ["x: error: bad"]   # fails if the message lost its prefix or gained a traceback
 
 
+def test_a_path_error_is_one_line_and_2(capsys, tmp_path):
+    """An OSError on a path the user gave (a missing input file): the emt command's rule."""
+    missing = tmp_path / "none.json"
+
+    def main() -> int:
+        missing.read_text()
+        return 0
+
+    code, err = _exit(main, capsys)
+    assert code == 2                  # fails if the error escaped as a traceback (1)
+    assert err == [f"x: error: {missing}: No such file or directory"]   # the path and the reason
+
+
 def test_other_errors_are_not_swallowed():
     def main() -> int:
         raise ValueError("a bug")
