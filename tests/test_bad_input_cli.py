@@ -87,7 +87,10 @@ def test_spec_typo_names_only_the_key_the_user_set(tmp_path):
     spec = _spec(tmp_path, 'strategy = "mpc"\n[mpc]\nhorizn = 5\n')
     line = _one_line(["compare", "--spec", str(spec), "--strategies", "mpc"], tmp_path, str(spec),
                      "'mpc.horizn'", "did you mean 'mpc.horizon'")
-    assert "horizon': 20" not in line and "20" not in line       # a horizon the user never set
+    # a horizon the user never set (the shipped 20), looked for in the message without the file's
+    # path, whose pytest folder may hold the digits (pytest-120)
+    message = line.replace(str(spec), "<spec>")
+    assert "horizon': 20" not in message and "20" not in message
 
 
 def test_spec_nested_osqp_typo(tmp_path):
