@@ -86,29 +86,30 @@ def write(source: Path, out_dir: Path) -> list[Path]:
 
     folder = cycles_folder(source)
     out_dir.mkdir(parents=True, exist_ok=True)
-    sources: dict[str, tuple[Path, Callable[[Path], Any], int]] = {
-        name: (folder / f, adapt_public.read_fastsim, seed) for name, (f, seed) in STANDARD.items()}
-    for vehicle in sorted(p for p in (folder / "cmap_subset").iterdir() if p.is_dir()):
-        days = sorted(d for d in vehicle.glob("*.csv") if d.name != "trips.csv")
-        if vehicle.name in SHIPPED_DAYS or not days:
-            continue
-        sources["cmap" + vehicle.name.replace("_", "")] = (days[0], adapt_public.read_cmap,
-                                                           int(vehicle.name.replace("_", "")))
-    t, v, grade = _source(adapt_public.read_fastsim, folder / LONG_HAUL)
-    for h in range(t.size // HOUR_S):
-        cut = slice(h * HOUR_S, (h + 1) * HOUR_S + 1)       # 3601 samples: 3600 stages
-        if np.mean(v[cut] < REST_M_S) < MAX_REST_SHARE:
-            piece = (t[cut] - t[cut][0], v[cut], grade[cut])
-            sources[f"longhaul_h{h:02d}"] = (folder / LONG_HAUL, lambda _p, x=piece: x, (h + 1) * HOUR_S)
     paths = []
     with contextlib.redirect_stdout(sys.stderr):
-        for name, (path, reader, seed) in sources.items():
-            if reader is adapt_public.read_cmap:
-                n = _source(adapt_public.read_cmap, path)[0].size - 1
-                if not MIN_STAGES <= n <= MAX_STAGES:
-                    print(f"{name}: {n} stages, outside {MIN_STAGES}..{MAX_STAGES}: left out")
-                    continue
-            adapt_public.SOURCES[name] = (path.name, reader, seed)
+        # name -> (source file, its trace (time, speed, grade), seed); each file is read once
+        traces: dict[str, tuple[Path, Any, int]] = {
+            name: (folder / f, _source(adapt_public.read_fastsim, folder / f), seed)
+            for name, (f, seed) in STANDARD.items()}
+        for vehicle in sorted(p for p in (folder / "cmap_subset").iterdir() if p.is_dir()):
+            days = sorted(d for d in vehicle.glob("*.csv") if d.name != "trips.csv")
+            if vehicle.name in SHIPPED_DAYS or not days:
+                continue
+            name = "cmap" + vehicle.name.replace("_", "")
+            day = _source(adapt_public.read_cmap, days[0])
+            if not MIN_STAGES <= day[0].size - 1 <= MAX_STAGES:
+                print(f"{name}: {day[0].size - 1} stages, outside {MIN_STAGES}..{MAX_STAGES}: left out")
+                continue
+            traces[name] = (days[0], day, int(vehicle.name.replace("_", "")))
+        t, v, grade = _source(adapt_public.read_fastsim, folder / LONG_HAUL)
+        for h in range(t.size // HOUR_S):
+            cut = slice(h * HOUR_S, (h + 1) * HOUR_S + 1)       # 3601 samples: 3600 stages
+            if np.mean(v[cut] < REST_M_S) < MAX_REST_SHARE:
+                traces[f"longhaul_h{h:02d}"] = (folder / LONG_HAUL, (t[cut] - t[cut][0], v[cut], grade[cut]),
+                                                (h + 1) * HOUR_S)
+        for name, (path, trace, seed) in traces.items():
+            adapt_public.SOURCES[name] = (path.name, lambda _p, x=trace: x, seed)
             paths.append(_source(lambda p, n=name: adapt_public.adapt(n, p.parent, out_dir), path))
     return paths
 
