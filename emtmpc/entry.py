@@ -14,7 +14,7 @@ from collections.abc import Callable
 from typing import NoReturn
 
 from emtmpc import interrupt
-from emtmpc.errors import EmtError
+from emtmpc.errors import EmtError, os_error_message
 
 
 def main() -> None:
@@ -72,7 +72,7 @@ def _call(main: Callable[[], int | None], name: str) -> int:
         if interrupt.is_interrupt(exc):     # numba's SystemError after a Ctrl-C
             return _aborted(name)
         if isinstance(exc, OSError):       # an unreadable or unwritable path given by the user
-            print(f"{name}: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+            print(f"{name}: error: {os_error_message(exc)}", file=sys.stderr)
             return 2
         raise
 

@@ -1,6 +1,7 @@
 """One exception hierarchy. Every message names what is wrong, where, the value and the limit.
 
-The CLI turns any :class:`EmtError` into one line on stderr and exit code 2.
+The CLI turns any :class:`EmtError` into one line on stderr and exit code 2, and so does an
+``OSError`` on a path the user gave (:func:`os_error_message`).
 """
 
 
@@ -30,3 +31,10 @@ class CANError(EmtError):
 
 class EstimationError(EmtError):
     """Bad input to the estimation code (profile, power beyond the battery, estimator kind)."""
+
+
+def os_error_message(exc: OSError) -> str:
+    """The one line of an ``OSError`` on a path the user gave (an unreadable input, an unwritable
+    output): the path and the reason. The ``emt`` command and the benchmark scripts' entry print
+    it after their ``<name>: error: ``."""
+    return f"{exc.filename or ''}: {exc.strerror or exc}"

@@ -12,7 +12,7 @@ import sys
 import typer
 
 from emtmpc import __version__
-from emtmpc.errors import EmtError
+from emtmpc.errors import EmtError, os_error_message
 
 app = typer.Typer(
     name="emt",
@@ -145,7 +145,7 @@ def _run(argv: list[str] | None) -> int:
             print("emt: aborted", file=sys.stderr)
             return 130
         if isinstance(exc, OSError):   # unreadable or unwritable path given by the user
-            print(f"emt: error: {exc.filename or ''}: {exc.strerror or exc}", file=sys.stderr)
+            print(f"emt: error: {os_error_message(exc)}", file=sys.stderr)
             return 2
         raise
     # non-standalone typer returns typer.Exit's code, and Ctrl-C as 130, instead of raising
