@@ -59,7 +59,9 @@ Progress = Callable[[int, int], None]
 @contextlib.contextmanager
 def stop_on_signals() -> Iterator[None]:
     """SIGINT and SIGTERM raise :class:`Interrupted` in the main thread for the duration, so
-    that every ``finally`` runs (logs closed, buses shut down); the old handlers come back."""
+    that every ``finally`` runs (logs closed, buses shut down); the old handlers come back. A
+    second signal is logged only (the clean-up must not be cut short); a third ends the process
+    at once, with the first one's exit code (a clean-up that hangs)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -67,10 +69,12 @@ def stop_on_signals() -> Iterator[None]:
     fired: list[int] = []
 
     def handler(signum: int, frame: object) -> None:
-        if fired:                 # once: a second signal must not break the clean-up
+        fired.append(signum)
+        if len(fired) >= 3:
+            os._exit(128 + fired[0])
+        if len(fired) > 1:        # once: a second signal must not break the clean-up
             log.info("%s again: already stopping", signal.Signals(signum).name)
             return
-        fired.append(signum)
         raise Interrupted(signal.Signals(signum).name, signum)
 
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -607,7 +611,14 @@ class _Children:
 
     A child stopped by SIGINT or SIGTERM (exit 130 / 143) is the stop path: the others are
     stopped and :class:`~hil.link.Interrupted` is raised with that signal. Every message says
-    what the log holds, read back (:func:`hil.record.log_summary`)."""
+    what the log holds, read back (:func:`hil.record.log_summary`).
+
+    SIGINT and SIGTERM to this process are recorded, never raised where they land: the waits
+    (:meth:`wait_file`, :meth:`wait_all`) raise :class:`~hil.link.Interrupted` at their next
+    check, within one poll. An exception raised asynchronously inside :mod:`subprocess`'s own
+    bookkeeping (``Popen.poll`` holds a lock while it reaps) could leave a child that can never
+    be waited for, and the stop path would hang. A third signal kills the children and ends
+    this process at once."""
 
     def __init__(self, stop_timeout_s: float, log_path: Path | None = None,
                  plant_stats: Path | None = None) -> None:
@@ -615,17 +626,32 @@ class _Children:
         self.log_path = log_path
         self.plant_stats = plant_stats
         self.procs: dict[str, subprocess.Popen] = {}
-        self._signals: contextlib.AbstractContextManager = stop_on_signals()
+        #: the signals received, in order (the first one is the run's exit code)
+        self.signals: list[int] = []
+        self._old_handlers: dict[int, Any] = {}
 
     def __enter__(self) -> _Children:
-        self._signals.__enter__()
+        if threading.current_thread() is threading.main_thread():
+            self._old_handlers = {s: signal.signal(s, self._on_signal)
+                                  for s in (signal.SIGINT, signal.SIGTERM)}
         return self
 
     def __exit__(self, *exc: object) -> None:
         try:
             self.stop_all()
         finally:
-            self._signals.__exit__(None, None, None)
+            for s, h in self._old_handlers.items():
+                signal.signal(s, h)
+
+    def _on_signal(self, signum: int, frame: object) -> None:
+        self.signals.append(signum)
+        if len(self.signals) >= 3:         # the stop hangs: kill what is left and go
+            for p in self.procs.values():
+                with contextlib.suppress(OSError):
+                    os.kill(p.pid, signal.SIGKILL)
+            os._exit(128 + self.signals[0])
+        if len(self.signals) > 1:
+            log.info("%s again: already stopping", signal.Signals(signum).name)
 
     def start(self, name: str, cmd: list[str]) -> None:
         env = dict(os.environ)
@@ -638,6 +664,10 @@ class _Children:
         return log_summary(self.log_path) if self.log_path is not None else "no log asked for"
 
     def _check(self) -> None:
+        if self.signals:
+            self.stop_all()
+            signum = signal.Signals(self.signals[0])
+            raise Interrupted(signum.name, int(signum))
         for name, p in self.procs.items():
             rc = p.poll()
             if rc is None or rc == 0:

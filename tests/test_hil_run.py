@@ -32,7 +32,8 @@ from hil.secoc import SecOC, load_key
 
 ROOT = Path(__file__).resolve().parent.parent
 EMT = [sys.executable, "-c", "from emtmpc.cli import main; main()"]
-ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+#: faulthandler on: a run that hangs is sent SIGABRT and prints every thread's traceback
+ENV = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONFAULTHANDLER": "1"}
 
 
 def emt(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -259,6 +260,22 @@ def _stderr(proc: subprocess.Popen) -> str:
     return proc.err_path.read_text()      # type: ignore[attr-defined]
 
 
+def _communicate(proc: subprocess.Popen, timeout: float) -> None:
+    """``proc.communicate(timeout)``; a run that does not end in time is sent SIGABRT (its
+    faulthandler prints where every thread waits) and the test fails with that."""
+    try:
+        proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGABRT)
+        try:
+            proc.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+        pytest.fail(f"the run did not end within {timeout:g} s; its stderr, with the "
+                    f"traceback of every thread:\n{_stderr(proc)[-8000:]}")
+
+
 def _established(pid: int) -> bool:
     """The controller has an established TCP connection (to the hub)."""
     try:
@@ -296,7 +313,7 @@ def test_signal_stops_everything_and_only_loopback_listens(tmp_path, listening_s
         for pid, ss in socks.items():
             assert all(addr == "127.0.0.1" for _, addr, _ in ss), (pid, ss)
         proc.send_signal(sig)
-        proc.communicate(timeout=60)
+        _communicate(proc, 60)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -307,6 +324,54 @@ def test_signal_stops_everything_and_only_loopback_listens(tmp_path, listening_s
     assert "transport" not in _stderr(proc)
 
 
+def test_a_signal_to_the_run_is_acted_on_at_its_next_wait_not_where_it_lands():
+    """The run's process records SIGINT/SIGTERM and raises at its wait's next check. Raised
+    where it lands, it could cut subprocess's own bookkeeping short (``Popen.poll`` reaps under
+    a lock) and leave a child that no wait can reap. On the way out the children are reaped."""
+    from hil.link import Interrupted
+    from hil.process import _Children
+
+    with _Children(stop_timeout_s=30) as kids:
+        kids.start("sleeper", [sys.executable, "-c", "import time; time.sleep(120)"])
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)                    # the handler has run by now: it raised nothing
+        assert kids.signals == [signal.SIGTERM]
+        assert kids.procs["sleeper"].poll() is None
+        with pytest.raises(Interrupted) as info:
+            kids.wait_all()
+    assert info.value.exit_code == 143
+    assert kids.procs["sleeper"].returncode == -signal.SIGTERM
+
+
+def test_a_third_signal_ends_a_run_whose_stop_hangs(tmp_path):
+    """A child that ignores SIGTERM holds the stop for its whole timeout (here 300 s); the
+    user's third Ctrl-C kills it and ends the run at once, with the first signal's code."""
+    ready = tmp_path / "ready"
+    child = ("import os, signal, sys, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+             "open(sys.argv[1], 'w').write(str(os.getpid())); time.sleep(600)")
+    script = ("import sys; from pathlib import Path; from hil.process import _Children\n"
+              "with _Children(stop_timeout_s=300) as kids:\n"
+              f"    kids.start('stubborn', [sys.executable, '-c', {child!r}, {str(ready)!r}])\n"
+              f"    kids.wait_file(Path({str(ready)!r}), 120, 'stubborn')\n"
+              "    print('waiting', flush=True)\n"
+              "    kids.wait_all()\n")
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True,
+                            env=ENV, cwd=ROOT)
+    try:
+        assert proc.stdout.readline().strip() == "waiting"
+        stubborn = int(ready.read_text())
+        for _ in range(3):
+            proc.send_signal(signal.SIGINT)
+            time.sleep(0.5)
+        proc.wait(timeout=60)              # far below the 300 s the stop would otherwise take
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130
+    _wait_gone(stubborn)
+
+
 @pytest.mark.parametrize("who", ["plant", "controller"])
 def test_sigterm_to_a_child_is_the_stop_path(tmp_path, who):
     """SIGTERM to either node: both stop, the log is closed, the run exits 143 saying so,
@@ -315,7 +380,7 @@ def test_sigterm_to_a_child_is_the_stop_path(tmp_path, who):
     proc, plant, ctrl = _start_long_run(tmp_path, log)
     try:
         os.kill(plant if who == "plant" else ctrl, signal.SIGTERM)
-        proc.communicate(timeout=60)
+        _communicate(proc, 60)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -336,7 +401,7 @@ def _kill_mid_run(proc, pid: int, timeout: float):
         time.sleep(1.5)
         killed_at = time.monotonic()
         os.kill(pid, signal.SIGKILL)
-        proc.communicate(timeout=timeout)
+        _communicate(proc, timeout)
     finally:
         stop()
         if proc.poll() is None:
