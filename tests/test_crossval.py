@@ -27,3 +27,33 @@ def test_training_set_excludes_the_test_cycle_by_content(tmp_path):
 def test_shipped_cycles_have_distinct_content():
     hashes = [content_hash(n) for n in shipped_names("cycles")]
     assert len(set(hashes)) == len(hashes)
+
+
+def test_crossval_trains_on_the_pool_it_is_given(tmp_path):
+    """``pool`` replaces the shipped cycles as the training set: each row trains on the pool's
+    other cycles (a pool cycle of the test cycle's content left out), the MPC and A-ECMS alike,
+    and the result depends on the pool (here: two short pieces of the reference cycle as the
+    only training data, against the shipped cycles)."""
+    from emtmpc.cli.crossval import crossval
+
+    header, *rows = resolve("cycles", "reference").read_text().splitlines()
+
+    def piece(path, first: int, n: int):           # rows first..first+n, timed from 0 again
+        body = [f"{k}{r[r.index(','):]}" for k, r in enumerate(rows[first:first + n + 1])]
+        path.write_text("\n".join([header, *body]) + "\n")
+        return path
+
+    a, b, test = (piece(tmp_path / "a.csv", 0, 300), piece(tmp_path / "b.csv", 600, 300),
+                  piece(tmp_path / "test.csv", 1200, 200))
+    pool = [str(a), str(b), str(test)]
+    doc = crossval([str(test)], "fuel", strategies=("dp", "mpc", "ecms"), pool=pool)
+    row = doc["rows"][0]
+    assert doc["training_pool"] == pool
+    assert [t["cycle"] for t in row["trained_on"]] == [str(a), str(b)]
+    assert not row["test_cycle_in_training"]
+    shipped = crossval([str(test)], "fuel", strategies=("dp", "ecms"))["rows"][0]
+    # the shipped pool: every shipped cycle but the reference, of which the test cycle is a piece
+    assert [t["cycle"] for t in shipped["trained_on"]] == [n for n in shipped_names("cycles")
+                                                           if n != "reference"]
+    # A-ECMS tuned on 600 s of the reference cycle is not A-ECMS tuned on ten cycles
+    assert row["metrics"]["ecms"]["fuel_g"] != shipped["metrics"]["ecms"]["fuel_g"]

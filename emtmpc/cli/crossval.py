@@ -1,6 +1,7 @@
 """`emt crossval`: leave-one-cycle-out cross-validation of every causal strategy.
 
-For every test cycle, each causal strategy is trained or tuned on the OTHER shipped cycles only:
+For every test cycle, each causal strategy is trained or tuned on the OTHER cycles of the
+training pool only (default: the shipped cycles; ``--train-pool``):
 the MPC's stationary SOC cost-to-go (DP value functions of the training cycles), A-ECMS's
 equivalence-factor calibration. On the test cycle run: the DP (the lower bound of the run's
 objective), the causal MPC (predicted preview), the oracle MPC (V* of the test cycle, perfect
@@ -57,6 +58,41 @@ def training_set(test: str | Path, pool: list[str] | None = None) -> list[tuple[
     pool = shipped_names("cycles") if pool is None else pool
     return [(n, h) for n in pool
             if (h := content_hash(n)) != test_hash and not overlaps(make_context(n).stages, test_stages)]
+
+
+def _cycle_list(option: str, value: str) -> list[str]:
+    """The comma-separated cycles of ``option``, each a shipped name or a file (checked here)."""
+    from emtmpc.resources import resolve
+
+    names = [c.strip() for c in value.split(",")]
+    if not names or any(not n for n in names):
+        raise ConfigError(f"{option} {value!r}: give a comma-separated list of cycle names or files")
+    for n in names:
+        try:
+            resolve("cycles", n)
+        except ConfigError as exc:
+            raise ConfigError(f"{option}: {exc}") from None
+    return names
+
+
+def check_pool(cycles: list[str], pool: list[str] | None) -> None:
+    """Before any work: every cycle loads (a bad file fails here with its line), the pool holds
+    no two cycles of the same content (one would count twice), and each test cycle keeps at
+    least one training cycle once its own content is left out."""
+    from emtmpc.resources import shipped_names
+
+    seen: dict[str, str] = {}
+    for n in shipped_names("cycles") if pool is None else pool:
+        h = content_hash(n)
+        if pool is not None and h in seen:
+            raise ConfigError(f"--train-pool: {seen[h]} and {n} have the same content; "
+                              "each cycle may be in the pool once")
+        seen.setdefault(h, n)
+    for c in cycles:
+        if not training_set(c, pool):
+            where = "--train-pool" if pool is not None else "the shipped cycles"
+            raise ConfigError(f"{where}: no training cycle is left for {c} once its own content "
+                              "(and any cycle overlapping it) is left out; give at least one other cycle")
 
 
 def crossval(cycles: list[str], objective: str = "paper", progress: Callable[[str], None] | None = None,
@@ -153,7 +189,8 @@ def targets(rows: list[dict]) -> dict[str, Any]:
     }
     if ecms:
         out["ecms_mean_vs_dp_pct"] = mean(ecms)
-        out["mpc_ahead_of_ecms_on_average"] = mean(mpc) < mean(ecms)      # type: ignore[operator]
+        if mpc:
+            out["mpc_ahead_of_ecms_on_average"] = mean(mpc) < mean(ecms)  # type: ignore[operator]
     # issue 19's targets: the oracle within 0.08 % on every cycle; the causal MPC
     # charge-sustaining everywhere, mean <= 0.15 %, worst <= 0.30 %, below A-ECMS on every cycle
     oracle = col("mpc-oracle")
@@ -172,29 +209,30 @@ def targets(rows: list[dict]) -> dict[str, Any]:
 
 def crossval_command(
     cycles: str | None = typer.Option(None, "--cycles",
-                                         help="Comma-separated test cycles (default: every shipped cycle)."),
+        help="Comma-separated test cycles, shipped names or CSV files (default: every shipped cycle)."),
     objective: str = typer.Option("paper", "--objective",
                                   help="paper (V of eq 16) or fuel (fuel only, charge-sustaining)."),
     soc0: float | None = typer.Option(None, "--soc0",
         help="Initial SOC of every run, inside the vehicle's SOC window (default: the vehicle's "
              "soc0); charge-sustaining and the SOC correction are relative to it."),
+    train_pool: str | None = typer.Option(None, "--train-pool",
+        help="Comma-separated cycles (shipped names or CSV files) the causal strategies train on "
+             "(default: every shipped cycle); each test cycle's own content is left out of it."),
     out: Path | None = typer.Option(None, "--out", help="Also write the JSON to this file."),
     as_json: bool = typer.Option(False, "--json", help="Print the JSON on stdout."),
 ) -> None:
     """Leave-one-cycle-out test of every causal strategy.
 
     For each test cycle the causal strategies are trained (the MPC's cost-to-go) or tuned
-    (A-ECMS) on the other shipped cycles; the DP, both MPCs, A-ECMS, both rules and two MPC
-    ablations run on the test cycle.
+    (A-ECMS) on the other cycles of the training pool (default: the shipped cycles); the DP,
+    both MPCs, A-ECMS, both rules and two MPC ablations run on the test cycle.
     """
     from emtmpc.io import write_atomic
-    from emtmpc.resources import resolve, shipped_names
+    from emtmpc.resources import shipped_names
 
-    names = [c.strip() for c in cycles.split(",")] if cycles else shipped_names("cycles")
-    if not names or any(not n for n in names):
-        raise ConfigError(f"--cycles {cycles!r}: give a comma-separated list of cycle names")
-    for n in names:
-        resolve("cycles", n)
+    names = _cycle_list("--cycles", cycles) if cycles else shipped_names("cycles")
+    pool = _cycle_list("--train-pool", train_pool) if train_pool is not None else None
+    check_pool(names, pool)
     if objective not in ("paper", "fuel"):
         raise ConfigError(f"--objective {objective!r}: choose paper or fuel")
     if soc0 is not None:
@@ -204,7 +242,7 @@ def crossval_command(
     if out is not None:
         check_out_file("--out", out)
     with ProgressReporter() as bar:
-        doc = crossval(names, objective, progress=bar.note, soc0=soc0)
+        doc = crossval(names, objective, progress=bar.note, soc0=soc0, pool=pool)
     if out is not None:
         write_atomic(out, dumps(doc))
     if as_json:
@@ -242,7 +280,7 @@ def _print(doc: dict[str, Any]) -> None:
                  f"mean {f(t['mpc_mean_vs_dp_pct'])} %; without terminal cost mean "
                  f"{f(t['mpc_no_terminal_mean_vs_dp_pct'])} % (terminal cost worth "
                  f"{f(t['terminal_cost_gain_pct'])} points)")
-    if "ecms_mean_vs_dp_pct" in t:
+    if "mpc_ahead_of_ecms_on_average" in t:
         echo_wrapped(f"A-ECMS mean {f(t['ecms_mean_vs_dp_pct'])} %: MPC "
                      f"{'ahead' if t['mpc_ahead_of_ecms_on_average'] else 'behind'} on average")
 
