@@ -131,20 +131,20 @@ def test_missing_spec_file(tmp_path):
               "no such file")
 
 
-# ------------------------------------------------------------------ emt crossval --train-pool
+# ------------------------------------------------------------------ emt crossval --train
 def test_crossval_train_pool_is_checked_before_any_work(tmp_path):
     """A pool cycle that does not exist, a malformed one (its line), the same content twice, and a
     pool that leaves a test cycle nothing to train on: one line each, before any work."""
     us06 = (ROOT / "configs/cycles/us06_tracked.csv").read_text()
     (tmp_path / "mine.csv").write_text(us06)
     (tmp_path / "bad.csv").write_text("t_s,speed_kmh,resistance_coeff\n0,0,0.1\n1,x,0.1\n")
-    _one_line(["crossval", "--train-pool", "udds_tracked,nosuch"], tmp_path, "--train-pool",
+    _one_line(["crossval", "--train", "udds_tracked,nosuch"], tmp_path, "--train",
               "'nosuch'", "udds_tracked")
-    _one_line(["crossval", "--train-pool", "bad.csv"], tmp_path, "bad.csv", "line 3", "'x'")
-    _one_line(["crossval", "--train-pool", "us06_tracked,mine.csv"], tmp_path, "--train-pool",
+    _one_line(["crossval", "--train", "bad.csv"], tmp_path, "bad.csv", "line 3", "'x'")
+    _one_line(["crossval", "--train", "us06_tracked,mine.csv"], tmp_path, "--train",
               "us06_tracked and mine.csv have the same content")
-    _one_line(["crossval", "--cycles", "us06_tracked", "--train-pool", "mine.csv"], tmp_path,
-              "--train-pool", "no training cycle is left for us06_tracked")
+    _one_line(["crossval", "--cycles", "us06_tracked", "--train", "mine.csv"], tmp_path,
+              "--train", "no training cycle is left for us06_tracked")
 
 
 # ------------------------------------------------------------------ output paths, before any work

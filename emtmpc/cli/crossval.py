@@ -1,7 +1,7 @@
 """`emt crossval`: leave-one-cycle-out cross-validation of every causal strategy.
 
 For every test cycle, each causal strategy is trained or tuned on the OTHER cycles of the
-training pool only (default: the shipped cycles; ``--train-pool``):
+training pool only (default: the shipped cycles; ``--train``):
 the MPC's stationary SOC cost-to-go (DP value functions of the training cycles), A-ECMS's
 equivalence-factor calibration. On the test cycle run: the DP (the lower bound of the run's
 objective), the causal MPC (predicted preview), the oracle MPC (V* of the test cycle, perfect
@@ -85,12 +85,12 @@ def check_pool(cycles: list[str], pool: list[str] | None) -> None:
     for n in shipped_names("cycles") if pool is None else pool:
         h = content_hash(n)
         if pool is not None and h in seen:
-            raise ConfigError(f"--train-pool: {seen[h]} and {n} have the same content; "
+            raise ConfigError(f"--train: {seen[h]} and {n} have the same content; "
                               "each cycle may be in the pool once")
         seen.setdefault(h, n)
     for c in cycles:
         if not training_set(c, pool):
-            where = "--train-pool" if pool is not None else "the shipped cycles"
+            where = "--train" if pool is not None else "the shipped cycles"
             raise ConfigError(f"{where}: no training cycle is left for {c} once its own content "
                               "(and any cycle overlapping it) is left out; give at least one other cycle")
 
@@ -215,7 +215,7 @@ def crossval_command(
     soc0: float | None = typer.Option(None, "--soc0",
         help="Initial SOC of every run, inside the vehicle's SOC window (default: the vehicle's "
              "soc0); charge-sustaining and the SOC correction are relative to it."),
-    train_pool: str | None = typer.Option(None, "--train-pool",
+    train: str | None = typer.Option(None, "--train",
         help="Comma-separated cycles (shipped names or CSV files) the causal strategies train on "
              "(default: every shipped cycle); each test cycle's own content is left out of it."),
     out: Path | None = typer.Option(None, "--out", help="Also write the JSON to this file."),
@@ -231,7 +231,7 @@ def crossval_command(
     from emtmpc.resources import shipped_names
 
     names = _cycle_list("--cycles", cycles) if cycles else shipped_names("cycles")
-    pool = _cycle_list("--train-pool", train_pool) if train_pool is not None else None
+    pool = _cycle_list("--train", train) if train is not None else None
     check_pool(names, pool)
     if objective not in ("paper", "fuel"):
         raise ConfigError(f"--objective {objective!r}: choose paper or fuel")
