@@ -270,7 +270,10 @@ def _print(doc: dict[str, Any]) -> None:
             rows.append(cells)
         print_table(["cycle", *strategies], rows,
                     title=f"{what} against the DP, % (objective {doc['objective']})")
-    echo_wrapped("Causal strategies trained or tuned on the other cycles; * = not charge-sustaining.")
+    pool = doc["training_pool"]
+    where = ("the other shipped cycles" if pool == doc["shipped_cycles"]
+             else f"the other cycles of --train ({', '.join(pool)})")
+    echo_wrapped(f"Causal strategies trained or tuned on {where}; * = not charge-sustaining.")
     t = doc["targets"]
 
     def f(v: float | None) -> str:
