@@ -133,8 +133,9 @@ def test_missing_spec_file(tmp_path):
 
 # ------------------------------------------------------------------ emt crossval --train
 def test_crossval_train_pool_is_checked_before_any_work(tmp_path):
-    """A pool cycle that does not exist, a malformed one (its line), the same content twice, and a
-    pool that leaves a test cycle nothing to train on: one line each, before any work."""
+    """A pool cycle that does not exist, a malformed one (its line), the same content twice, a
+    pool that leaves a test cycle nothing to train on, an unknown strategy and the DP alone: one
+    line each, before any work."""
     us06 = (ROOT / "configs/cycles/us06_tracked.csv").read_text()
     (tmp_path / "mine.csv").write_text(us06)
     (tmp_path / "bad.csv").write_text("t_s,speed_kmh,resistance_coeff\n0,0,0.1\n1,x,0.1\n")
@@ -145,6 +146,10 @@ def test_crossval_train_pool_is_checked_before_any_work(tmp_path):
               "us06_tracked and mine.csv have the same content")
     _one_line(["crossval", "--cycles", "us06_tracked", "--train", "mine.csv"], tmp_path,
               "--train", "no training cycle is left for us06_tracked")
+    _one_line(["crossval", "--strategies", "ecms,mcp"], tmp_path, "--strategies", "'mcp'",
+              "did you mean 'mpc'")
+    _one_line(["crossval", "--strategies", "dp"], tmp_path, "--strategies 'dp'",
+              "at least one strategy besides the DP")
 
 
 # ------------------------------------------------------------------ output paths, before any work

@@ -57,3 +57,15 @@ def test_crossval_trains_on_the_pool_it_is_given(tmp_path):
                                                            if n != "reference"]
     # A-ECMS tuned on 600 s of the reference cycle is not A-ECMS tuned on ten cycles
     assert row["metrics"]["ecms"]["fuel_g"] != shipped["metrics"]["ecms"]["fuel_g"]
+    # the command: --train and --strategies reach the same comparison, the DP always runs
+    import json
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", "from emtmpc.cli import main; main()", "crossval",
+                        "--objective", "fuel", "--cycles", str(test), "--train", ",".join(pool),
+                        "--strategies", "ecms", "--json"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    cli = json.loads(r.stdout)
+    assert cli["strategies"] == ["dp", "ecms"] and cli["training_pool"] == pool
+    assert cli["rows"][0]["metrics"]["ecms"]["fuel_g"] == row["metrics"]["ecms"]["fuel_g"]

@@ -75,6 +75,29 @@ def _cycle_list(option: str, value: str) -> list[str]:
     return names
 
 
+def choose_strategies(value: str) -> tuple[str, ...]:
+    """``--strategies``: the comma-separated runs of the comparison (the DP always runs), each
+    one of :data:`STRATEGIES` or :data:`ABLATIONS`, at least one besides the DP."""
+    import difflib
+
+    from emtmpc.control import is_available
+
+    known = [*STRATEGIES, *ABLATIONS]
+    names = list(dict.fromkeys(n.strip() for n in value.split(",") if n.strip()))
+    for n in names:
+        if n not in known:
+            close = difflib.get_close_matches(n, known, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise ConfigError(f"--strategies: unknown strategy {n!r}{hint} (known: {', '.join(known)})")
+        ok, why = is_available(n if n in STRATEGIES else "mpc")
+        if not ok:
+            raise ConfigError(why)
+    if not [n for n in names if n != "dp"]:
+        raise ConfigError(f"--strategies {value!r}: name at least one strategy besides the DP "
+                          "(it always runs: every run is measured against it)")
+    return tuple(names)
+
+
 def check_pool(cycles: list[str], pool: list[str] | None) -> None:
     """Before any work: every cycle loads (a bad file fails here with its line), the pool holds
     no two cycles of the same content (one would count twice), and each test cycle keeps at
@@ -99,7 +122,7 @@ def crossval(cycles: list[str], objective: str = "paper", progress: Callable[[st
              soc0: float | None = None, strategies: tuple[str, ...] | None = None,
              pool: list[str] | None = None, mpc: dict[str, Any] | None = None) -> dict[str, Any]:
     """The leave-one-out comparison on ``cycles``: every run at ``soc0`` (default the vehicle's);
-    ``strategies`` restricts the runs (the DP always runs; no ablations then); ``pool`` is where
+    ``strategies`` restricts the runs (the DP always runs; an ablation only if named); ``pool`` is where
     the training cycles come from (default every shipped cycle); ``mpc``: MPC config overrides
     of every run (RunSpec's ``mpc``, e.g. ``{"price_law": "time-to-go"}``)."""
     from emtmpc.control import is_available
@@ -108,7 +131,7 @@ def crossval(cycles: list[str], objective: str = "paper", progress: Callable[[st
     shipped = shipped_names("cycles") if pool is None else list(pool)
     names = [s for s in STRATEGIES if is_available(s)[0] and (strategies is None or s in strategies
                                                              or s == "dp")]
-    ablations = ABLATIONS if strategies is None else {}
+    ablations = {k: v for k, v in ABLATIONS.items() if strategies is None or k in strategies}
     rows = [_one_cycle(name, objective, soc0, shipped, names, ablations, progress, mpc or {})
             for name in cycles]
     return {"analysis": "leave-one-cycle-out: causal strategies trained or tuned on the other cycles "
@@ -215,6 +238,9 @@ def crossval_command(
     soc0: float | None = typer.Option(None, "--soc0",
         help="Initial SOC of every run, inside the vehicle's SOC window (default: the vehicle's "
              "soc0); charge-sustaining and the SOC correction are relative to it."),
+    strategies: str | None = typer.Option(None, "--strategies",
+        help=f"Comma-separated runs (default: all of {', '.join([*STRATEGIES, *ABLATIONS])}); the DP "
+             "always runs."),
     train: str | None = typer.Option(None, "--train",
         help="Comma-separated cycles (shipped names or CSV files) the causal strategies train on "
              "(default: every shipped cycle); each test cycle's own content is left out of it."),
@@ -232,6 +258,7 @@ def crossval_command(
 
     names = _cycle_list("--cycles", cycles) if cycles else shipped_names("cycles")
     pool = _cycle_list("--train", train) if train is not None else None
+    chosen = choose_strategies(strategies) if strategies is not None else None
     check_pool(names, pool)
     if objective not in ("paper", "fuel"):
         raise ConfigError(f"--objective {objective!r}: choose paper or fuel")
@@ -242,7 +269,7 @@ def crossval_command(
     if out is not None:
         check_out_file("--out", out)
     with ProgressReporter() as bar:
-        doc = crossval(names, objective, progress=bar.note, soc0=soc0, pool=pool)
+        doc = crossval(names, objective, progress=bar.note, soc0=soc0, pool=pool, strategies=chosen)
     if out is not None:
         write_atomic(out, dumps(doc))
     if as_json:
@@ -279,10 +306,12 @@ def _print(doc: dict[str, Any]) -> None:
     def f(v: float | None) -> str:
         return "—" if v is None else fmt_number(v, "+.2f")
 
-    echo_wrapped(f"causal MPC, SOC-corrected fuel: worst {f(t['mpc_max_vs_dp_pct'])} %, "
-                 f"mean {f(t['mpc_mean_vs_dp_pct'])} %; without terminal cost mean "
-                 f"{f(t['mpc_no_terminal_mean_vs_dp_pct'])} % (terminal cost worth "
-                 f"{f(t['terminal_cost_gain_pct'])} points)")
+    if t["mpc_mean_vs_dp_pct"] is not None:
+        flat = (f"; without terminal cost mean {f(t['mpc_no_terminal_mean_vs_dp_pct'])} % (terminal "
+                f"cost worth {f(t['terminal_cost_gain_pct'])} points)"
+                if t["mpc_no_terminal_mean_vs_dp_pct"] is not None else "")
+        echo_wrapped(f"causal MPC, SOC-corrected fuel: worst {f(t['mpc_max_vs_dp_pct'])} %, "
+                     f"mean {f(t['mpc_mean_vs_dp_pct'])} %{flat}")
     if "mpc_ahead_of_ecms_on_average" in t:
         echo_wrapped(f"A-ECMS mean {f(t['ecms_mean_vs_dp_pct'])} %: MPC "
                      f"{'ahead' if t['mpc_ahead_of_ecms_on_average'] else 'behind'} on average")
