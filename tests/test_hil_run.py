@@ -328,9 +328,13 @@ def test_a_signal_to_the_run_is_acted_on_at_its_next_wait_not_where_it_lands():
     """The run's process records SIGINT/SIGTERM and raises at its wait's next check. Raised
     where it lands, it could cut subprocess's own bookkeeping short (``Popen.poll`` reaps under
     a lock) and leave a child that no wait can reap. On the way out the children are reaped."""
+    import threading
+
     from hil.link import Interrupted
     from hil.process import _Children
 
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signal handlers exist only in the main thread: the SIGTERM would end pytest")
     with _Children(stop_timeout_s=30) as kids:
         kids.start("sleeper", [sys.executable, "-c", "import time; time.sleep(120)"])
         os.kill(os.getpid(), signal.SIGTERM)
