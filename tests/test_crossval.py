@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from emtmpc.cli.crossval import content_hash, training_set
 from emtmpc.resources import resolve, shipped_names
 
@@ -69,3 +71,10 @@ def test_crossval_trains_on_the_pool_it_is_given(tmp_path):
     cli = json.loads(r.stdout)
     assert cli["strategies"] == ["dp", "ecms"] and cli["training_pool"] == pool
     assert cli["rows"][0]["metrics"]["ecms"]["fuel_g"] == row["metrics"]["ecms"]["fuel_g"]
+    # docs/results_schema.md documents every key of the document and of a row
+    import re
+
+    text = (Path(__file__).resolve().parent.parent / "docs" / "results_schema.md").read_text()
+    section = text[text.index("## The document of `emt crossval --json`"):]
+    documented = set(re.findall(r"^\| `(\w+)` \|", section, flags=re.M))
+    assert set(doc) | set(row) <= documented, (set(doc) | set(row)) - documented
