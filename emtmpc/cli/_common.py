@@ -122,6 +122,41 @@ def check_out_file(option: str, path: Path | str) -> Path:
     return path
 
 
+def pick_names(option: str, text: str, known: Sequence[str], noun: str, nouns: str) -> list[str]:
+    """The comma-separated names of ``option`` in their order, repeats dropped, each one of
+    ``known``: else one ConfigError naming the option, the name, the nearest known one and all."""
+    import difflib
+
+    from emtmpc.errors import ConfigError
+
+    names = list(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    if not names:
+        raise ConfigError(f"{option} {text!r}: give a comma-separated list of {nouns}")
+    for n in names:
+        if n not in known:
+            close = difflib.get_close_matches(n, known, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise ConfigError(f"{option}: unknown {noun} {n!r}{hint} (known: {', '.join(known)})")
+    return names
+
+
+def cycle_list(option: str, text: str) -> list[str]:
+    """The comma-separated cycles of ``option``, each a shipped name or a file that exists
+    (:func:`emtmpc.resources.resolve`); else one ConfigError naming the option."""
+    from emtmpc.errors import ConfigError
+    from emtmpc.resources import resolve
+
+    names = [c.strip() for c in text.split(",")]
+    if not names or any(not n for n in names):
+        raise ConfigError(f"{option} {text!r}: give a comma-separated list of cycle names or files")
+    for n in names:
+        try:
+            resolve("cycles", n)
+        except ConfigError as exc:
+            raise ConfigError(f"{option}: {exc}") from None
+    return names
+
+
 class OutputFolder:
     """An output folder that holds only whole results.
 

@@ -16,7 +16,15 @@ from typing import TYPE_CHECKING, Any
 
 import typer
 
-from emtmpc.cli._common import OutputFolder, ProgressReporter, check_out_file, dumps, echo_wrapped, print_table
+from emtmpc.cli._common import (
+    OutputFolder,
+    ProgressReporter,
+    check_out_file,
+    dumps,
+    echo_wrapped,
+    pick_names,
+    print_table,
+)
 from emtmpc.errors import ConfigError, EmtError
 from emtmpc.io import write_atomic
 from emtmpc.provenance import display_path, provenance
@@ -36,31 +44,12 @@ def _note(msg: str) -> None:
     print(f"emt: {msg}", file=sys.stderr)
 
 
-
-def _parse_list(text: str) -> list[str]:
-    names = [s.strip() for s in text.split(",") if s.strip()]
-    if not names:
-        raise ConfigError(f"--strategies {text!r}: give a comma-separated list of strategies")
-    seen: list[str] = []
-    for n in names:
-        if n not in seen:
-            seen.append(n)
-    return seen
-
-
 def _choose_strategies(requested: str | None) -> list[str]:
     from emtmpc.control import is_available, known_strategies
 
     if requested is not None:
-        names = _parse_list(requested)
-        known = known_strategies()
+        names = pick_names("--strategies", requested, known_strategies(), "strategy", "strategies")
         for n in names:
-            if n not in known:
-                import difflib
-
-                close = difflib.get_close_matches(n, known, n=1)
-                hint = f"; did you mean {close[0]!r}?" if close else ""
-                raise ConfigError(f"--strategies: unknown strategy {n!r}{hint} (known: {', '.join(known)})")
             ok, why = is_available(n)
             if not ok:
                 raise ConfigError(why)

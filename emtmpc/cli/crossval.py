@@ -19,7 +19,16 @@ from typing import Any
 
 import typer
 
-from emtmpc.cli._common import ProgressReporter, check_out_file, dumps, echo_json, echo_wrapped, print_table
+from emtmpc.cli._common import (
+    ProgressReporter,
+    check_out_file,
+    cycle_list,
+    dumps,
+    echo_json,
+    echo_wrapped,
+    pick_names,
+    print_table,
+)
 from emtmpc.errors import ConfigError
 
 #: strategies of the comparison, in order (those not available are left out, with a note)
@@ -44,51 +53,60 @@ def content_hash(name_or_path: str | Path) -> str:
     return cycle_hash(load_cycle(name_or_path))
 
 
+def _facts(name: str | Path) -> tuple[str, Any]:
+    """What the training-set rule looks at: a cycle's content hash and its stages."""
+    from emtmpc.context import make_context
+
+    return content_hash(name), make_context(name).stages
+
+
+def _left_out(test: tuple[str, Any], pool: list[tuple[str, tuple[str, Any]]]) -> list[tuple[str, str]]:
+    from emtmpc.calibration.artifact import overlaps
+
+    return [(n, h) for n, (h, stages) in pool if h != test[0] and not overlaps(stages, test[1])]
+
+
 def training_set(test: str | Path, pool: list[str] | None = None) -> list[tuple[str, str]]:
     """``(name, content hash)`` of the cycles of ``pool`` (default: every shipped cycle) whose
     CONTENT differs from the test cycle's and whose stages do not overlap it (the calibration's
     rule, :func:`emtmpc.calibration.artifact.overlaps`): a copy of the test cycle under another
     name, a cycle it is a prefix or a window of, and one that is a piece of it are all left out."""
-    from emtmpc.calibration.artifact import overlaps
-    from emtmpc.context import make_context
     from emtmpc.resources import shipped_names
 
-    test_hash = content_hash(test)
-    test_stages = make_context(test).stages
-    pool = shipped_names("cycles") if pool is None else pool
-    return [(n, h) for n in pool
-            if (h := content_hash(n)) != test_hash and not overlaps(make_context(n).stages, test_stages)]
+    names = shipped_names("cycles") if pool is None else pool
+    return _left_out(_facts(test), [(n, _facts(n)) for n in names])
 
 
-def _cycle_list(option: str, value: str) -> list[str]:
-    """The comma-separated cycles of ``option``, each a shipped name or a file (checked here)."""
-    from emtmpc.resources import resolve
+def training_sets(cycles: list[str], pool: list[str] | None = None) -> dict[str, list[tuple[str, str]]]:
+    """:func:`training_set` of each test cycle, every cycle loaded once, and checked: the pool
+    holds no two cycles of the same content (one would count twice), and each test cycle keeps
+    at least one training cycle. A cycle that does not load fails here, with its line."""
+    from emtmpc.resources import shipped_names
 
-    names = [c.strip() for c in value.split(",")]
-    if not names or any(not n for n in names):
-        raise ConfigError(f"{option} {value!r}: give a comma-separated list of cycle names or files")
-    for n in names:
-        try:
-            resolve("cycles", n)
-        except ConfigError as exc:
-            raise ConfigError(f"{option}: {exc}") from None
-    return names
+    facts = [(n, _facts(n)) for n in (shipped_names("cycles") if pool is None else pool)]
+    seen: dict[str, str] = {}
+    for n, (h, _) in facts:
+        if pool is not None and h in seen:
+            raise ConfigError(f"--train: {seen[h]} and {n} have the same content; "
+                              "each cycle may be in the pool once")
+        seen.setdefault(h, n)
+    sets = {}
+    for c in cycles:
+        sets[c] = _left_out(_facts(c), facts)
+        if not sets[c]:
+            where = "--train" if pool is not None else "the shipped cycles"
+            raise ConfigError(f"{where}: no training cycle is left for {c} once its own content "
+                              "(and any cycle overlapping it) is left out; give at least one other cycle")
+    return sets
 
 
 def choose_strategies(value: str) -> tuple[str, ...]:
     """``--strategies``: the comma-separated runs of the comparison (the DP always runs), each
     one of :data:`STRATEGIES` or :data:`ABLATIONS`, at least one besides the DP."""
-    import difflib
-
     from emtmpc.control import is_available
 
-    known = [*STRATEGIES, *ABLATIONS]
-    names = list(dict.fromkeys(n.strip() for n in value.split(",") if n.strip()))
+    names = pick_names("--strategies", value, [*STRATEGIES, *ABLATIONS], "strategy", "strategies")
     for n in names:
-        if n not in known:
-            close = difflib.get_close_matches(n, known, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise ConfigError(f"--strategies: unknown strategy {n!r}{hint} (known: {', '.join(known)})")
         ok, why = is_available(n if n in STRATEGIES else "mpc")
         if not ok:
             raise ConfigError(why)
@@ -96,26 +114,6 @@ def choose_strategies(value: str) -> tuple[str, ...]:
         raise ConfigError(f"--strategies {value!r}: name at least one strategy besides the DP "
                           "(it always runs: every run is measured against it)")
     return tuple(names)
-
-
-def check_pool(cycles: list[str], pool: list[str] | None) -> None:
-    """Before any work: every cycle loads (a bad file fails here with its line), the pool holds
-    no two cycles of the same content (one would count twice), and each test cycle keeps at
-    least one training cycle once its own content is left out."""
-    from emtmpc.resources import shipped_names
-
-    seen: dict[str, str] = {}
-    for n in shipped_names("cycles") if pool is None else pool:
-        h = content_hash(n)
-        if pool is not None and h in seen:
-            raise ConfigError(f"--train: {seen[h]} and {n} have the same content; "
-                              "each cycle may be in the pool once")
-        seen.setdefault(h, n)
-    for c in cycles:
-        if not training_set(c, pool):
-            where = "--train" if pool is not None else "the shipped cycles"
-            raise ConfigError(f"{where}: no training cycle is left for {c} once its own content "
-                              "(and any cycle overlapping it) is left out; give at least one other cycle")
 
 
 def crossval(cycles: list[str], objective: str = "paper", progress: Callable[[str], None] | None = None,
@@ -129,10 +127,11 @@ def crossval(cycles: list[str], objective: str = "paper", progress: Callable[[st
     from emtmpc.resources import shipped_names
 
     shipped = shipped_names("cycles") if pool is None else list(pool)
+    sets = training_sets(cycles, pool)          # before any work: a bad pool fails here
     names = [s for s in STRATEGIES if is_available(s)[0] and (strategies is None or s in strategies
                                                              or s == "dp")]
     ablations = {k: v for k, v in ABLATIONS.items() if strategies is None or k in strategies}
-    rows = [_one_cycle(name, objective, soc0, shipped, names, ablations, progress, mpc or {})
+    rows = [_one_cycle(name, objective, soc0, sets[name], names, ablations, progress, mpc or {})
             for name in cycles]
     return {"analysis": "leave-one-cycle-out: causal strategies trained or tuned on the other cycles "
                         "(excluded by content hash)",
@@ -141,12 +140,12 @@ def crossval(cycles: list[str], objective: str = "paper", progress: Callable[[st
             "targets": targets(rows)}
 
 
-def _one_cycle(name: str, objective: str, soc0: float | None, shipped: list[str], names: list[str],
+def _one_cycle(name: str, objective: str, soc0: float | None, train: list[tuple[str, str]], names: list[str],
                ablations: dict[str, dict[str, Any]], progress: Any,
                mpc: dict[str, Any]) -> dict[str, Any]:
     """One test cycle: the causal MPC (its cost-to-go's shape and its price) and A-ECMS trained
-    on ``training_set``, both handed to the runs as built strategies, so no default training
-    set acts."""
+    on ``train`` (:func:`training_sets`), both handed to the runs as built strategies, so no
+    default training set acts."""
     from emtmpc.calibration import prepare
     from emtmpc.control import make_controller
     from emtmpc.control import strategy as strategy_entry
@@ -158,8 +157,6 @@ def _one_cycle(name: str, objective: str, soc0: float | None, shipped: list[str]
 
     base = RunSpec(cycle=name, objective=objective, soc0=soc0, mpc=mpc)      # type: ignore[arg-type]
     ctx = build_context(base)
-    # trained on the shipped cycles whose content differs from this one's (by hash, not name)
-    train = training_set(name, shipped)
     train_names = [n for n, _ in train]
     setup = base_setup(base, ctx)
     specs = {s: base.replace(strategy=s) for s in names}
@@ -256,10 +253,9 @@ def crossval_command(
     from emtmpc.io import write_atomic
     from emtmpc.resources import shipped_names
 
-    names = _cycle_list("--cycles", cycles) if cycles else shipped_names("cycles")
-    pool = _cycle_list("--train", train) if train is not None else None
+    names = cycle_list("--cycles", cycles) if cycles else shipped_names("cycles")
+    pool = cycle_list("--train", train) if train is not None else None
     chosen = choose_strategies(strategies) if strategies is not None else None
-    check_pool(names, pool)
     if objective not in ("paper", "fuel"):
         raise ConfigError(f"--objective {objective!r}: choose paper or fuel")
     if soc0 is not None:

@@ -7,7 +7,15 @@ from pathlib import Path
 
 import typer
 
-from emtmpc.cli._common import OutputFolder, ProgressReporter, check_out_file, dumps, echo_json, echo_wrapped
+from emtmpc.cli._common import (
+    OutputFolder,
+    ProgressReporter,
+    check_out_file,
+    cycle_list,
+    dumps,
+    echo_json,
+    echo_wrapped,
+)
 from emtmpc.errors import ConfigError
 
 
@@ -98,17 +106,11 @@ def dp_command(
 
 def _train_list(train: str | None, export_causal: Path | None, settings) -> list[str] | None:
     """The --train cycles, validated (each must resolve) before any work starts."""
-    from emtmpc.resources import resolve
-
     if train is None:
         return None
     if export_causal is None:
         raise ConfigError("--train is used only with --export-causal")
-    names = [t.strip() for t in train.split(",")]
-    if not names or any(not n for n in names):
-        raise ConfigError(f"--train {train!r}: give a comma-separated list of cycles")
-    for n in names:
-        resolve("cycles", n)
+    names = cycle_list("--train", train)
     if settings.mode != "multi":
         raise ConfigError(f"--export-causal needs --mode multi (the MPC's objective), not {settings.mode!r}")
     return names
