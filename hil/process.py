@@ -57,29 +57,33 @@ Progress = Callable[[int, int], None]
 
 # ---------------------------------------------------------------------------------- signals
 @contextlib.contextmanager
-def stop_on_signals() -> Iterator[None]:
+def stop_on_signals(*, raise_first: bool = True,
+                    before_exit: Callable[[], None] | None = None) -> Iterator[list[int]]:
     """SIGINT and SIGTERM raise :class:`Interrupted` in the main thread for the duration, so
     that every ``finally`` runs (logs closed, buses shut down); the old handlers come back. A
     second signal is logged only (the clean-up must not be cut short); a third ends the process
-    at once, with the first one's exit code (a clean-up that hangs)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
+    at once, with the first one's exit code (a clean-up that hangs), after ``before_exit``.
+    Yields the signals received, in order. With ``raise_first=False`` the first one is only
+    recorded too: the caller acts on the list at its own safe points."""
     fired: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield fired
+        return
 
     def handler(signum: int, frame: object) -> None:
         fired.append(signum)
         if len(fired) >= 3:
+            if before_exit is not None:
+                before_exit()
             os._exit(128 + fired[0])
         if len(fired) > 1:        # once: a second signal must not break the clean-up
             log.info("%s again: already stopping", signal.Signals(signum).name)
-            return
-        raise Interrupted(signal.Signals(signum).name, signum)
+        elif raise_first:
+            raise Interrupted(signal.Signals(signum).name, signum)
 
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        yield
+        yield fired
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -628,30 +632,23 @@ class _Children:
         self.procs: dict[str, subprocess.Popen] = {}
         #: the signals received, in order (the first one is the run's exit code)
         self.signals: list[int] = []
-        self._old_handlers: dict[int, Any] = {}
+        self._signals = stop_on_signals(raise_first=False, before_exit=self._kill_all)
 
     def __enter__(self) -> _Children:
-        if threading.current_thread() is threading.main_thread():
-            self._old_handlers = {s: signal.signal(s, self._on_signal)
-                                  for s in (signal.SIGINT, signal.SIGTERM)}
+        self.signals = self._signals.__enter__()
         return self
 
     def __exit__(self, *exc: object) -> None:
         try:
             self.stop_all()
         finally:
-            for s, h in self._old_handlers.items():
-                signal.signal(s, h)
+            self._signals.__exit__(None, None, None)
 
-    def _on_signal(self, signum: int, frame: object) -> None:
-        self.signals.append(signum)
-        if len(self.signals) >= 3:         # the stop hangs: kill what is left and go
-            for p in self.procs.values():
-                with contextlib.suppress(OSError):
-                    os.kill(p.pid, signal.SIGKILL)
-            os._exit(128 + self.signals[0])
-        if len(self.signals) > 1:
-            log.info("%s again: already stopping", signal.Signals(signum).name)
+    def _kill_all(self) -> None:
+        """The third signal: the stop hangs, so kill what is left (the process ends next)."""
+        for p in self.procs.values():
+            with contextlib.suppress(OSError):
+                os.kill(p.pid, signal.SIGKILL)
 
     def start(self, name: str, cmd: list[str]) -> None:
         env = dict(os.environ)
