@@ -26,8 +26,18 @@ def lower_hull(x: np.ndarray, y: np.ndarray, x_tol: float = 1e-9) -> np.ndarray:
     array of vertex indices.
     """
     order = np.argsort(x)
-    n = order.size
-    hull = np.empty(n, dtype=np.int64)
+    hull = np.empty(order.size, dtype=np.int64)
+    m = monotone_chain(x, y, order, order.size, x_tol, hull)
+    return hull[:m]
+
+
+@njit(cache=True, inline="always")
+def monotone_chain(x: np.ndarray, y: np.ndarray, order: np.ndarray, n: int, x_tol: float,
+                   hull: np.ndarray) -> int:
+    """The walk of :func:`lower_hull` over the n points ``order[:n]`` (indices into x, y by
+    increasing x): the hull's vertex indices into ``hull``; returns their number. Shared with
+    the allocation-free form of :mod:`emtmpc.control.mpc.envelope_batch`, which sorts its own
+    way."""
     m = 0
     for t in range(n):
         i = order[t]
@@ -47,7 +57,7 @@ def lower_hull(x: np.ndarray, y: np.ndarray, x_tol: float = 1e-9) -> np.ndarray:
                 break
         hull[m] = i
         m += 1
-    return hull[:m]
+    return m
 
 
 def hull_at(xv: np.ndarray, yv: np.ndarray, b: np.ndarray) -> np.ndarray:

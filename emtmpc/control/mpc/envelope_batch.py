@@ -14,7 +14,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from emtmpc.control.mpc.envelope import lower_hull
+from emtmpc.control.mpc.envelope import lower_hull, monotone_chain
 
 
 class DecisionGrid(NamedTuple):
@@ -308,25 +308,7 @@ def lower_hull_into(x: np.ndarray, y: np.ndarray, n: int, x_tol: float, order: n
     """:func:`emtmpc.control.mpc.envelope.lower_hull` of the first n points without allocating:
     vertex indices into ``hull``; returns their number."""
     sort_by_x(x, n, order, counts)
-    m = 0
-    for t in range(n):
-        i = order[t]
-        if m > 0 and x[i] - x[hull[m - 1]] <= x_tol:
-            if y[i] < y[hull[m - 1]]:
-                m -= 1
-            else:
-                continue
-        while m >= 2:
-            a = hull[m - 2]
-            b = hull[m - 1]
-            cross = (x[b] - x[a]) * (y[i] - y[a]) - (y[b] - y[a]) * (x[i] - x[a])
-            if cross <= 0.0:
-                m -= 1
-            else:
-                break
-        hull[m] = i
-        m += 1
-    return m
+    return monotone_chain(x, y, order, n, x_tol, hull)
 
 
 @njit(cache=True, error_model="numpy")
