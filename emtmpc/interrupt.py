@@ -10,17 +10,26 @@ MPC's own guard, a sweep's run) must not swallow an interrupt in disguise: numba
 result with an exception set"). Such guards call :func:`reraise_if_interrupted` first: if a
 signal was recorded, or the exception was caused by a ``KeyboardInterrupt``, the interrupt is
 raised again instead of the exception being taken for a failure.
+
+:func:`on_signals` is the one signal handler under both: :func:`handlers` (the CLI's) and
+:func:`hil.process.stop_on_signals` (the HIL nodes' and ``emt hil run``'s) differ only in what
+the first signal does. Both share the second and third signal: a second is logged only (the
+clean-up must not be cut short), a third ends the process at once with the first one's exit
+code (a clean-up that hangs).
 """
 
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import signal
 import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
+
+log = logging.getLogger(__name__)
 
 #: exit codes of a command stopped by a signal (128 + the signal's number, the shell's rule)
 EXIT_CODES = {signal.SIGINT: 130, signal.SIGTERM: 143}
@@ -78,6 +87,53 @@ def check() -> None:
         raise Interrupted(_received)
 
 
+class Signals:
+    """What :func:`on_signals` has received: every signal in order (``received``), and how many
+    since the first one acted (``pending``; :meth:`rearm` sets it back, so that the next signal
+    acts as if it were the first)."""
+
+    def __init__(self) -> None:
+        self.received: list[int] = []
+        self.pending = 0
+
+    def rearm(self) -> None:
+        self.pending = 0
+
+
+@contextlib.contextmanager
+def on_signals(first: Callable[[int], None] | None = None, *,
+               before_exit: Callable[[], None] | None = None) -> Iterator[Signals]:
+    """SIGINT and SIGTERM handled in the main thread for the duration; the old handlers come
+    back. Each signal is recorded. The first calls ``first(signum)`` (which may raise; None:
+    recorded only, the caller acts on it at its own safe points); a second is logged only; a
+    third calls ``before_exit`` and ends the process at once with 128 + the first signal's
+    number (130 SIGINT, 143 SIGTERM). Outside the main thread nothing is installed and nothing
+    is recorded."""
+    got = Signals()
+    if threading.current_thread() is not threading.main_thread():
+        yield got
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        got.received.append(signum)
+        got.pending += 1
+        if got.pending >= 3:
+            if before_exit is not None:
+                before_exit()
+            os._exit(128 + got.received[0])
+        if got.pending > 1:
+            log.info("%s again: already stopping", signal.Signals(signum).name)
+        elif first is not None:
+            first(signum)
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield got
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
 @contextlib.contextmanager
 def handlers() -> Iterator[None]:
     """SIGINT and SIGTERM raise :class:`Interrupted` in the main thread for the duration. The
@@ -95,36 +151,29 @@ def handlers() -> Iterator[None]:
         return
     if _depth == 0:             # a new command (tests run several in one process)
         _received = None
-    count = [0]
 
-    def handler(signum: int, frame: object) -> None:
+    def first(signum: int) -> None:
         global _received
-        count[0] += 1
         if _received is None:
             _received = signum
-        if count[0] == 1:
-            raise Interrupted(signum)
-        if count[0] >= 3:
-            os._exit(EXIT_CODES.get(signal.Signals(_received), 130))
+        raise Interrupted(signum)
 
     old_hook = sys.unraisablehook
+    with on_signals(first) as got:
 
-    def unraisable(info: Any) -> None:
-        if isinstance(info.exc_value, KeyboardInterrupt) and _received is not None:
-            count[0] = 0          # swallowed: the next signal raises again
-            return
-        old_hook(info)
+        def unraisable(info: Any) -> None:
+            if isinstance(info.exc_value, KeyboardInterrupt) and _received is not None:
+                got.rearm()          # swallowed: the next signal raises again
+                return
+            old_hook(info)
 
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    sys.unraisablehook = unraisable
-    _depth += 1
-    try:
-        yield
-    finally:
-        _depth -= 1
-        sys.unraisablehook = old_hook
-        for s, h in old.items():
-            signal.signal(s, h)
+        sys.unraisablehook = unraisable
+        _depth += 1
+        try:
+            yield
+        finally:
+            _depth -= 1
+            sys.unraisablehook = old_hook
 
 
 def reset() -> None:

@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING, Any, cast
 import numpy as np
 
 from emtmpc.errors import CANError, ConfigError, EmtError
+from emtmpc.interrupt import on_signals
 from hil.codec import Codec, spec_hash28
 from hil.dbc import EMS, PLANT
 from hil.endpoints import ControllerEndpoint, PlantEndpoint
@@ -64,29 +65,14 @@ def stop_on_signals(*, raise_first: bool = True,
     second signal is logged only (the clean-up must not be cut short); a third ends the process
     at once, with the first one's exit code (a clean-up that hangs), after ``before_exit``.
     Yields the signals received, in order. With ``raise_first=False`` the first one is only
-    recorded too: the caller acts on the list at its own safe points."""
-    fired: list[int] = []
-    if threading.current_thread() is not threading.main_thread():
-        yield fired
-        return
+    recorded too: the caller acts on the list at its own safe points. The handler is
+    :func:`emtmpc.interrupt.on_signals`, the CLI's own."""
 
-    def handler(signum: int, frame: object) -> None:
-        fired.append(signum)
-        if len(fired) >= 3:
-            if before_exit is not None:
-                before_exit()
-            os._exit(128 + fired[0])
-        if len(fired) > 1:        # once: a second signal must not break the clean-up
-            log.info("%s again: already stopping", signal.Signals(signum).name)
-        elif raise_first:
-            raise Interrupted(signal.Signals(signum).name, signum)
+    def first(signum: int) -> None:
+        raise Interrupted(signal.Signals(signum).name, signum)
 
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield fired
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+    with on_signals(first if raise_first else None, before_exit=before_exit) as got:
+        yield got.received
 
 
 def write_json(path: str | Path, doc: dict[str, Any]) -> None:
