@@ -8,7 +8,7 @@ here creates folders (the caller decides which folders it may create).
 from __future__ import annotations
 
 import os
-import tempfile
+import secrets
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
@@ -17,10 +17,20 @@ from typing import IO, Any
 from emtmpc.errors import EmtError
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+def create_new(folder: Path, prefix: str, suffix: str, made: list[Path]) -> int:
+    """Create a new file of a random name ``prefix…suffix`` in ``folder`` (mode 0666 less the
+    umask, as ``open`` gives) and return its descriptor. Its path is appended to ``made`` before
+    the file exists, so that the caller's clean-up removes it even when a signal lands between
+    the creation and the return (``tempfile.mkstemp`` hands the name back only afterwards).
+    After any other error the path stays in ``made``: it may exist, and removing a path that
+    does not is harmless."""
+    while True:
+        candidate = Path(folder) / f"{prefix}{secrets.token_hex(6)}{suffix}"
+        made.append(candidate)
+        try:
+            return os.open(candidate, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o666)
+        except FileExistsError:
+            made.pop()          # somebody else's file: never removed
 
 
 @contextmanager
@@ -33,19 +43,20 @@ def atomic_open(path: str | Path, mode: str = "w", suffix: str = ".tmp") -> Iter
     path = Path(path)
     if not path.parent.is_dir():
         raise EmtError(f"{path}: folder {path.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    made: list[Path] = []
     try:
+        fd = create_new(path.parent, f".{path.name}.", suffix, made)
         if "b" in mode:
             fh: IO[Any] = os.fdopen(fd, "wb")
         else:
             fh = os.fdopen(fd, "w", encoding="utf-8")
         with fh:
             yield fh
-        os.chmod(tmp, 0o666 & ~_umask())   # mkstemp creates 0600; give the usual mode
-        os.replace(tmp, path)
+        os.replace(made[0], path)
     except BaseException:
-        with suppress(OSError):
-            os.unlink(tmp)
+        for tmp in made:
+            with suppress(OSError):
+                os.unlink(tmp)
         raise
 
 

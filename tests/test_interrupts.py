@@ -264,6 +264,65 @@ def test_compare_interrupted_while_writing_the_figures(tmp_path, cyc):
     assert names in (["results.json"], ["engine_map.png", "powers.png", "results.json", "soc.png"]), names
 
 
+@pytest.mark.parametrize("kind", ["new", "existing", "default"])
+def test_an_interrupt_as_the_staging_folder_is_made_leaves_no_staging_folder(tmp_path, monkeypatch,
+                                                                             kind):
+    """The signal of the test above lands just as the figures' writing asks for the staging
+    folder. Deterministically: os.mkdir makes the staging folder and then the interrupt is
+    raised, before the name can reach the caller. What was there before must be all that is
+    left: an existing --out folder as it was, a new one or a default one (with its new parents)
+    removed; never a staging folder (once seen under load, when the name was recorded only after
+    the mkdir)."""
+    from emtmpc.cli._common import OutputFolder
+
+    real_mkdir = os.mkdir
+
+    def mkdir(path, mode=0o777, *a, **k):
+        real_mkdir(path, mode, *a, **k)
+        if Path(path).name.startswith(".emt-partial-"):
+            raise interrupt.Interrupted(signal.SIGINT)
+
+    out = tmp_path / "a" / "out" if kind == "default" else tmp_path / "out"
+    if kind == "existing":
+        out.mkdir()
+        (out / "old.json").write_text("{}")
+    folder = OutputFolder("--out", out, default=kind == "default")
+    monkeypatch.setattr(os, "mkdir", mkdir)
+    with pytest.raises(interrupt.Interrupted), folder:
+        folder.stage                              # noqa: B018 (the property makes the folder)
+    monkeypatch.undo()
+    left = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*"))
+    assert left == (["out", "out/old.json"] if kind == "existing" else [])
+
+
+@pytest.mark.parametrize("where", ["write_atomic", "probe"])
+def test_an_interrupt_as_a_temporary_file_is_made_leaves_no_file(tmp_path, monkeypatch, where):
+    """The same window for a file: the atomic write's temporary file and the writability probe
+    of --out are made, then the interrupt lands before the name reaches the caller. The folder
+    must hold what it held before (the old result, whole), nothing else."""
+    from emtmpc.cli._common import check_out_dir
+    from emtmpc.io import write_atomic
+
+    (tmp_path / "r.json").write_text("old\n")
+    real_open = os.open
+
+    def open_(path, flags, mode=0o777, *a, **k):
+        fd = real_open(path, flags, mode, *a, **k)
+        if Path(path).parent == tmp_path and flags & os.O_CREAT:
+            raise interrupt.Interrupted(signal.SIGINT)
+        return fd
+
+    monkeypatch.setattr(os, "open", open_)
+    with pytest.raises(interrupt.Interrupted):
+        if where == "write_atomic":
+            write_atomic(tmp_path / "r.json", "new")
+        else:
+            check_out_dir("--out", tmp_path)
+    monkeypatch.undo()
+    assert [p.name for p in tmp_path.iterdir()] == ["r.json"]
+    assert (tmp_path / "r.json").read_text() == "old\n"
+
+
 def test_simulate_interrupted(tmp_path, cyc):
     spec = tmp_path / "spec.toml"
     code, err = _interrupt(["simulate", "--strategy", "dp", "--cycle", str(cyc), "--write-spec", str(spec)],

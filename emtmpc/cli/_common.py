@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -71,14 +72,17 @@ def echo_wrapped(line: str, indent: str = "  ") -> None:
 
 def _unwritable(folder: Path) -> str | None:
     """Why no file can be created in ``folder`` (None: one can)."""
-    import tempfile
+    from emtmpc.io import create_new
 
+    made: list[Path] = []
     try:
-        fd, tmp = tempfile.mkstemp(prefix=".emt-probe-", dir=folder)
+        os.close(create_new(folder, ".emt-probe-", "", made))
     except OSError as exc:
         return str(exc.strerror or exc)
-    os.close(fd)
-    os.unlink(tmp)
+    finally:
+        for tmp in made:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
     return None
 
 
@@ -189,18 +193,28 @@ class OutputFolder:
                                   f"{existing.resolve()} ({why}); give {option} FOLDER")
         self._created: list[Path] = []
         self._stage: Path | None = None
+        self._pending: Path | None = None
         self.existing = {p.name for p in self.path.iterdir()} if self.path.is_dir() else set()
 
     @property
     def stage(self) -> Path:
-        """The staging folder (created on first use, with the output folder if needed)."""
-        import tempfile
+        """The staging folder (created on first use, with the output folder if needed).
+
+        Each folder's name is recorded before it is made, so that :meth:`close` removes it even
+        when a signal lands between the ``mkdir`` and the assignment (a Ctrl-C arrives just as
+        a command starts writing)."""
+        import secrets
 
         if self._stage is None:
-            missing = [p for p in [self.path, *self.path.parents] if not p.exists()]
-            self.path.mkdir(parents=self.default, exist_ok=True)
-            self._created = missing         # deepest first
-            self._stage = Path(tempfile.mkdtemp(prefix=".emt-partial-", dir=self.path))
+            self._created = [p for p in [self.path, *self.path.parents] if not p.exists()]
+            self.path.mkdir(parents=self.default, exist_ok=True)     # deepest first ^
+            while self._stage is None:
+                self._pending = self.path / f".emt-partial-{secrets.token_hex(6)}"
+                try:
+                    self._pending.mkdir(mode=0o700)
+                except FileExistsError:
+                    continue
+                self._stage = self._pending
         return self._stage
 
     def commit(self, names: Iterable[str] | None = None) -> list[Path]:
@@ -216,9 +230,9 @@ class OutputFolder:
         """Remove the staging folder and whatever this run created that is left empty."""
         import shutil
 
-        if self._stage is not None:
-            shutil.rmtree(self._stage, ignore_errors=True)
-            self._stage = None
+        if self._pending is not None:       # the staging folder, made or about to be
+            shutil.rmtree(self._pending, ignore_errors=True)
+            self._stage = self._pending = None
         for p in self._created:
             try:
                 p.rmdir()       # only if empty
