@@ -60,7 +60,8 @@ if TYPE_CHECKING:
     from emtmpc.context import StrategyContext
     from emtmpc.control.base import Command, Observation, Preview
     from emtmpc.control.mpc import MPCController
-    from emtmpc.control.mpc.controller import QPSolve, Terminal
+    from emtmpc.control.mpc.config import Terminal
+    from emtmpc.control.mpc.controller import QPSolve
     from emtmpc.control.mpc.convexify import Objective, QPData
     from emtmpc.control.mpc.qp import QPLayout
     from emtmpc.control.mpc.qpsolve import QPOutcome

@@ -21,7 +21,7 @@ _WHERE = {
     "EstimationError": "emtmpc.errors",
     "BatterySensors": "sensors", "SensorConfig": "sensors",
     "EstimatorConfig": "ekf", "FilterConfig": "ekf", "FusedConfig": "ekf", "SocEKF": "ekf", "SocUKF": "ekf",
-    "TruthEstimator": "ekf", "load_estimator_config": "ekf", "make_estimator": "ekf",
+    "TruthEstimator": "ekf", "load_estimator_config": "ekf", "make_estimator": "factory",
     "SocFusedEKF": "fused",
 }
 

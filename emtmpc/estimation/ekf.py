@@ -36,7 +36,7 @@ kept, because P spans 1e-8 (SOC) to 10 (bias A^2)); a test checks it against fil
 ``update``. This is what keeps one step near 50 us (`emt bench ekf`, emtmpc/bench_ekf.py).
 :class:`SocUKF` (filterpy's ``UnscentedKalmanFilter``
 with ``MerweScaledSigmaPoints``) and :class:`TruthEstimator` (pass-through of the plant's SOC)
-have the same interface; :func:`make_estimator` builds any of them.
+have the same interface; :func:`emtmpc.estimation.factory.make_estimator` builds any of them.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ import logging
 import math
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal, Union
+from typing import Annotated, Any
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
@@ -57,9 +57,6 @@ from emtmpc.errors import EstimationError
 from emtmpc.estimation.sensors import SensorConfig
 from emtmpc.model.components import Battery
 from emtmpc.resources import resolve
-
-if TYPE_CHECKING:
-    from emtmpc.estimation.fused import SocFusedEKF
 
 log = logging.getLogger(__name__)
 
@@ -485,24 +482,3 @@ class TruthEstimator:
     @property
     def P(self) -> np.ndarray:
         return np.zeros((3, 3))
-
-
-Estimator = Union[SocEKF, SocUKF, TruthEstimator, "SocFusedEKF"]     # a forward reference: no X | "Y"
-
-
-def make_estimator(kind: Literal["ekf", "ukf", "truth", "fused"], battery: Battery,
-                   cfg: EstimatorConfig | FilterConfig | None = None) -> Estimator:
-    """Build an estimator by name; ``cfg`` defaults to the built-in filter figures (the fused
-    filter takes its ``[fused]`` figures from an :class:`EstimatorConfig`, else the defaults)."""
-    fcfg = cfg.filter if isinstance(cfg, EstimatorConfig) else (cfg or FilterConfig())
-    if kind == "fused":
-        from emtmpc.estimation.fused import SocFusedEKF
-
-        return SocFusedEKF(battery, fcfg, cfg.fused if isinstance(cfg, EstimatorConfig) else FusedConfig())
-    if kind == "ekf":
-        return SocEKF(battery, fcfg)
-    if kind == "ukf":
-        return SocUKF(battery, fcfg)
-    if kind == "truth":
-        return TruthEstimator(battery, fcfg)
-    raise EstimationError(f"estimator kind {kind!r} unknown; choose one of {', '.join(KINDS)}")

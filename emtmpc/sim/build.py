@@ -55,7 +55,7 @@ def check_spec(spec: RunSpec, where: str) -> None:
         load_vehicle(spec.vehicle, dict(spec.vehicle_overrides), where=where, prefix="vehicle_overrides.")
     if spec.mpc:
         from emtmpc.config import load_with_overrides
-        from emtmpc.control.mpc.controller import MPCConfig
+        from emtmpc.control.mpc.config import MPCConfig
         from emtmpc.resources import resolve
 
         load_with_overrides(MPCConfig, resolve("controllers", spec.mpc_config), dict(spec.mpc),

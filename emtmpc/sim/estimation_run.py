@@ -33,7 +33,8 @@ from scipy.stats import chi2
 
 from emtmpc.config import load_model
 from emtmpc.errors import CycleError, EstimationError
-from emtmpc.estimation.ekf import EstimatorConfig, TruthEstimator, make_estimator
+from emtmpc.estimation.ekf import EstimatorConfig, TruthEstimator
+from emtmpc.estimation.factory import make_estimator
 from emtmpc.estimation.fused import SocFusedEKF
 from emtmpc.estimation.sensors import BatterySensors, SensorConfig
 from emtmpc.model.battery_rc import RCBattery

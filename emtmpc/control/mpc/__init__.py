@@ -1,6 +1,7 @@
 """The receding-horizon MPC (docs/mpc.md), one module per part:
 
-* :mod:`~emtmpc.control.mpc.controller` — :class:`MPCController`, its config and its factories;
+* :mod:`~emtmpc.control.mpc.controller` — :class:`MPCController` and its factories;
+  :mod:`.config` its config and the terminal cost's interface;
 * :mod:`~emtmpc.control.mpc.convexify` — each step's stage costs on the decision grid, their lower
   convex hulls, the terminal cost's hull (one compiled pass, :mod:`.envelope_batch`; the numpy
   reference path, :mod:`.envelope`);
@@ -14,14 +15,12 @@
 What other packages use is exported here; the modules are the package's own business.
 """
 
+from emtmpc.control.mpc.config import MPCConfig, OSQPSettings, load_mpc_config
 from emtmpc.control.mpc.controller import (
-    MPCConfig,
     MPCController,
     MPCOptions,
     MPCOracleOptions,
     MPCStats,
-    OSQPSettings,
-    load_mpc_config,
     make_causal_mpc,
     make_oracle_mpc,
 )

@@ -64,7 +64,7 @@ from emtmpc.objectives import blended_weights, j1_max, normalised
 if TYPE_CHECKING:
     from emtmpc.config import Objective as ObjectiveWeights
     from emtmpc.config import PatternConfig
-    from emtmpc.control.mpc.controller import MPCConfig, Terminal
+    from emtmpc.control.mpc.config import MPCConfig, Terminal
     from emtmpc.model.emt import EMTModel
 
 Objective = Literal["paper", "fuel"]

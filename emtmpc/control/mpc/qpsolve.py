@@ -34,7 +34,7 @@ from emtmpc.control.mpc.convexify import QPData
 from emtmpc.control.mpc.qp import OSQPProblem, QPLayout, shift_solution
 
 if TYPE_CHECKING:
-    from emtmpc.control.mpc.controller import MPCConfig
+    from emtmpc.control.mpc.config import MPCConfig
 
 log = logging.getLogger(__name__)
 
