@@ -23,7 +23,6 @@ class Terminal(Protocol):
     def values(self, k: int, horizon: int, pattern_end: int, socs: np.ndarray) -> np.ndarray: ...
 
 
-
 class OSQPSettings(_Frozen):
     """OSQP's settings for ``solver = "osqp"`` (configs/controllers/mpc.toml gives the reasons)."""
 
