@@ -58,21 +58,18 @@ Progress = Callable[[int, int], None]
 
 # ---------------------------------------------------------------------------------- signals
 @contextlib.contextmanager
-def stop_on_signals(*, raise_first: bool = True,
-                    before_exit: Callable[[], None] | None = None) -> Iterator[list[int]]:
+def stop_on_signals() -> Iterator[None]:
     """SIGINT and SIGTERM raise :class:`Interrupted` in the main thread for the duration, so
     that every ``finally`` runs (logs closed, buses shut down); the old handlers come back. A
     second signal is logged only (the clean-up must not be cut short); a third ends the process
-    at once, with the first one's exit code (a clean-up that hangs), after ``before_exit``.
-    Yields the signals received, in order. With ``raise_first=False`` the first one is only
-    recorded too: the caller acts on the list at its own safe points. The handler is
+    at once, with the first one's exit code (a clean-up that hangs). The handler is
     :func:`emtmpc.interrupt.on_signals`, the CLI's own."""
 
     def first(signum: int) -> None:
         raise Interrupted(signal.Signals(signum).name, signum)
 
-    with on_signals(first if raise_first else None, before_exit=before_exit) as got:
-        yield got.received
+    with on_signals(first):
+        yield
 
 
 def write_json(path: str | Path, doc: dict[str, Any]) -> None:
@@ -616,12 +613,13 @@ class _Children:
         self.log_path = log_path
         self.plant_stats = plant_stats
         self.procs: dict[str, subprocess.Popen] = {}
-        #: the signals received, in order (the first one is the run's exit code)
+        #: the signals received, in order (the first one is the run's exit code): recorded
+        #: only (on_signals with no action for the first), acted on at the waits' checks
         self.signals: list[int] = []
-        self._signals = stop_on_signals(raise_first=False, before_exit=self._kill_all)
+        self._signals = on_signals(before_exit=self._kill_all)
 
     def __enter__(self) -> _Children:
-        self.signals = self._signals.__enter__()
+        self.signals = self._signals.__enter__().received
         return self
 
     def __exit__(self, *exc: object) -> None:
