@@ -12,25 +12,44 @@ import secrets
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, TypeVar
 
 from emtmpc.errors import EmtError
 
+T = TypeVar("T")
 
-def create_new(folder: Path, prefix: str, suffix: str, made: list[Path]) -> int:
-    """Create a new file of a random name ``prefix…suffix`` in ``folder`` (mode 0666 less the
-    umask, as ``open`` gives) and return its descriptor. Its path is appended to ``made`` before
-    the file exists, so that the caller's clean-up removes it even when a signal lands between
-    the creation and the return (``tempfile.mkstemp`` hands the name back only afterwards).
-    After any other error the path stays in ``made``: it may exist, and removing a path that
-    does not is harmless."""
+
+def _reserve(folder: Path, prefix: str, suffix: str, made: list[Path], make: Callable[[Path], T]) -> T:
+    """``make(path)`` on a new random name ``prefix…suffix`` in ``folder``. The path is appended
+    to ``made`` before it exists, so that the caller's clean-up removes it even when a signal
+    lands between the creation and the return (``tempfile.mkstemp`` and ``mkdtemp`` hand the
+    name back only afterwards). After any error but ``FileExistsError`` the path stays in
+    ``made``: it may exist, and removing a path that does not is harmless."""
     while True:
         candidate = Path(folder) / f"{prefix}{secrets.token_hex(6)}{suffix}"
         made.append(candidate)
         try:
-            return os.open(candidate, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o666)
+            return make(candidate)
         except FileExistsError:
-            made.pop()          # somebody else's file: never removed
+            made.pop()          # somebody else's: never removed
+
+
+def create_new(folder: Path, prefix: str, suffix: str, made: list[Path]) -> int:
+    """A new file of a random name in ``folder`` (mode 0666 less the umask, as ``open`` gives):
+    its descriptor; its path recorded in ``made`` first (:func:`_reserve`)."""
+    return _reserve(folder, prefix, suffix, made,
+                    lambda p: os.open(p, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o666))
+
+
+def create_new_folder(folder: Path, prefix: str, made: list[Path]) -> Path:
+    """A new folder of a random name in ``folder`` (mode 0700, as ``mkdtemp`` gives): its path,
+    recorded in ``made`` first (:func:`_reserve`)."""
+
+    def mkdir(p: Path) -> Path:
+        p.mkdir(mode=0o700)
+        return p
+
+    return _reserve(folder, prefix, "", made, mkdir)
 
 
 @contextmanager

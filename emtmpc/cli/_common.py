@@ -193,28 +193,22 @@ class OutputFolder:
                                   f"{existing.resolve()} ({why}); give {option} FOLDER")
         self._created: list[Path] = []
         self._stage: Path | None = None
-        self._pending: Path | None = None
+        self._made: list[Path] = []          # the staging folder's name, recorded before it exists
         self.existing = {p.name for p in self.path.iterdir()} if self.path.is_dir() else set()
 
     @property
     def stage(self) -> Path:
         """The staging folder (created on first use, with the output folder if needed).
 
-        Each folder's name is recorded before it is made, so that :meth:`close` removes it even
-        when a signal lands between the ``mkdir`` and the assignment (a Ctrl-C arrives just as
-        a command starts writing)."""
-        import secrets
+        Its name is recorded before it is made (:func:`emtmpc.io.create_new_folder`), so that
+        :meth:`close` removes it even when a signal lands between the ``mkdir`` and the return (a
+        Ctrl-C arrives just as a command starts writing)."""
+        from emtmpc.io import create_new_folder
 
         if self._stage is None:
             self._created = [p for p in [self.path, *self.path.parents] if not p.exists()]
             self.path.mkdir(parents=self.default, exist_ok=True)     # deepest first ^
-            while self._stage is None:
-                self._pending = self.path / f".emt-partial-{secrets.token_hex(6)}"
-                try:
-                    self._pending.mkdir(mode=0o700)
-                except FileExistsError:
-                    continue
-                self._stage = self._pending
+            self._stage = create_new_folder(self.path, ".emt-partial-", self._made)
         return self._stage
 
     def commit(self, names: Iterable[str] | None = None) -> list[Path]:
@@ -230,9 +224,10 @@ class OutputFolder:
         """Remove the staging folder and whatever this run created that is left empty."""
         import shutil
 
-        if self._pending is not None:       # the staging folder, made or about to be
-            shutil.rmtree(self._pending, ignore_errors=True)
-            self._stage = self._pending = None
+        for made in self._made:             # the staging folder, made or about to be
+            shutil.rmtree(made, ignore_errors=True)
+        self._made.clear()
+        self._stage = None
         for p in self._created:
             try:
                 p.rmdir()       # only if empty
