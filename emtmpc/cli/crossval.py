@@ -90,9 +90,10 @@ def training_sets(cycles: list[str], pool: list[str] | None = None) -> dict[str,
             raise ConfigError(f"--train: {seen[h]} and {n} have the same content; "
                               "each cycle may be in the pool once")
         seen.setdefault(h, n)
+    known = dict(facts)                 # a test cycle of the pool is not loaded twice
     sets = {}
     for c in cycles:
-        sets[c] = _left_out(_facts(c), facts)
+        sets[c] = _left_out(known[c] if c in known else _facts(c), facts)
         if not sets[c]:
             where = "--train" if pool is not None else "the shipped cycles"
             raise ConfigError(f"{where}: no training cycle is left for {c} once its own content "
@@ -126,7 +127,7 @@ def crossval(cycles: list[str], objective: str = "paper", progress: Callable[[st
     from emtmpc.control import is_available
     from emtmpc.resources import shipped_names
 
-    shipped = shipped_names("cycles") if pool is None else list(pool)
+    pool_names = shipped_names("cycles") if pool is None else list(pool)
     sets = training_sets(cycles, pool)          # before any work: a bad pool fails here
     names = [s for s in STRATEGIES if is_available(s)[0] and (strategies is None or s in strategies
                                                              or s == "dp")]
@@ -135,7 +136,7 @@ def crossval(cycles: list[str], objective: str = "paper", progress: Callable[[st
             for name in cycles]
     return {"analysis": "leave-one-cycle-out: causal strategies trained or tuned on the other cycles "
                         "(excluded by content hash)",
-            "objective": objective, "shipped_cycles": shipped_names("cycles"), "training_pool": shipped,
+            "objective": objective, "shipped_cycles": shipped_names("cycles"), "training_pool": pool_names,
             "strategies": [*names, *ablations], "mpc_overrides": dict(mpc or {}), "rows": rows,
             "targets": targets(rows)}
 
